@@ -1,0 +1,66 @@
+// Shared argument checks and dtype rules for torchsat's operators.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <c10/util/Optional.h>
+
+#include <string>
+
+namespace torchsat {
+
+// "torch.float32" etc., so that C++ and the Python fake kernels word their errors alike.
+inline std::string dtype_name(at::ScalarType t) {
+  return "torch." + std::string(c10::getDtypeNames(t).first);
+}
+
+// Output dtype of sat(input, dtype=...): float32/float64 keep their dtype, float16/bfloat16
+// accumulate and return float32, integers and bool return exact int64. `requested` may only
+// widen that default (float32 -> float64; integers -> float64).
+inline at::ScalarType sat_result_dtype(at::ScalarType in, c10::optional<at::ScalarType> requested) {
+  TORCH_CHECK(!at::isComplexType(in),
+              "sat(): expected input to be a real floating, integer or bool tensor, but got ", dtype_name(in));
+  at::ScalarType def;
+  if (in == at::kFloat || in == at::kHalf || in == at::kBFloat16) {
+    def = at::kFloat;
+  } else if (in == at::kDouble) {
+    def = at::kDouble;
+  } else if (in == at::kByte || in == at::kChar || in == at::kShort || in == at::kInt ||
+             in == at::kLong || in == at::kBool) {
+    def = at::kLong;
+  } else {
+    TORCH_CHECK(false, "sat(): expected input dtype float16, bfloat16, float32, float64, uint8, int8, "
+                "int16, int32, int64 or bool, but got ", dtype_name(in));
+  }
+  if (!requested.has_value() || *requested == def) {
+    return def;
+  }
+  const at::ScalarType r = *requested;
+  const bool ok = (def == at::kFloat && r == at::kDouble) || (def == at::kLong && r == at::kDouble);
+  TORCH_CHECK(ok, "sat(): dtype must be None, ", dtype_name(def),
+              def == at::kDouble ? "" : " or torch.float64", " for input dtype ", dtype_name(in),
+              ", but got ", dtype_name(r));
+  return r;
+}
+
+enum class SatAlgorithm { Auto, Doubling };
+
+inline SatAlgorithm parse_algorithm(c10::string_view algorithm) {
+  if (algorithm == "auto") return SatAlgorithm::Auto;
+  if (algorithm == "doubling") return SatAlgorithm::Doubling;
+  TORCH_CHECK(false, "sat(): algorithm must be 'auto' or 'doubling', but got '",
+              std::string(algorithm), "'");
+}
+
+enum class Border { Zero, Normalize, Replicate, Reflect, Wrap };
+
+inline Border parse_border(c10::string_view border, const char* fn) {
+  if (border == "zero") return Border::Zero;
+  if (border == "normalize") return Border::Normalize;
+  if (border == "replicate") return Border::Replicate;
+  if (border == "reflect") return Border::Reflect;
+  if (border == "wrap") return Border::Wrap;
+  TORCH_CHECK(false, fn, "(): border must be one of 'zero', 'normalize', 'replicate', 'reflect', "
+              "'wrap', but got '", std::string(border), "'");
+}
+
+}  // namespace torchsat

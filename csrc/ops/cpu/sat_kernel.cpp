@@ -1,0 +1,279 @@
+// CPU kernels of torchsat::sat and torchsat::_sat_backward.
+//
+// "auto": a work-efficient scan that reads the input once and writes the table once. Each row is
+// scanned in registers (log-step doubling across SIMD lanes, scan.h) and added to a running
+// column-sum row kept in cache. Large planes are split into fixed-size row blocks whose starting
+// column sums come from a cheap column-sum pre-pass, so a single plane uses every thread. The
+// blocking depends only on the shape, never on the thread count: results are bitwise identical
+// for any number of threads.
+//
+// "doubling": the paper's formulation, log2(W) passes along rows then log2(H) along columns, each
+// adding the value one doubling stride away (Hillis-Steele), ping-ponging between two buffers.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <vector>
+
+#include "ops/cpu/sat_kernel.h"
+#include "ops/cpu/scan.h"
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+constexpr int64_t kBlockRows = 256;
+constexpr int64_t kBlockMinElems = int64_t(1) << 20;
+
+int64_t rows_per_block(int64_t H, int64_t W) {
+  return (H * W >= kBlockMinElems && H > 2 * kBlockRows) ? kBlockRows : std::max<int64_t>(H, 1);
+}
+
+// Drives a blocked scan over P planes of H rows of W values, in "processed row" order k = 0..H-1.
+// colsum(p, k0, k1, dst) adds rows [k0, k1) of plane p into dst[0..W); rows(p, k0, k1, acc) scans
+// rows [k0, k1) given acc = the column sums of rows [0, k0).
+template <typename acc_t, typename Colsum, typename Rows>
+void scan_planes(int64_t P, int64_t H, int64_t W, const Colsum& colsum, const Rows& rows) {
+  if (P == 0 || H == 0 || W == 0) return;
+  const int64_t B = rows_per_block(H, W);
+  const int64_t nb = (H + B - 1) / B;
+  std::vector<acc_t> carry;
+  if (nb > 1) {
+    carry.assign(static_cast<size_t>(P * nb * W), acc_t(0));
+    at::parallel_for(0, P * (nb - 1), 1, [&](int64_t t0, int64_t t1) {
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t p = t / (nb - 1), b = t % (nb - 1);
+        colsum(p, b * B, std::min(H, (b + 1) * B), carry.data() + (p * nb + b + 1) * W);
+      }
+    });
+    // Column sums of all rows above each block, then their prefix along the row: the table row
+    // at the block boundary.
+    for (int64_t p = 0; p < P; ++p) {
+      for (int64_t b = 2; b < nb; ++b) {
+        acc_t* cur = carry.data() + (p * nb + b) * W;
+        const acc_t* prev = cur - W;
+        for (int64_t j = 0; j < W; ++j) cur[j] = wrap_add(cur[j], prev[j]);
+      }
+    }
+    for (int64_t r = 0; r < P * nb; ++r) {
+      if (r % nb == 0) continue;
+      acc_t* cur = carry.data() + r * W;
+      for (int64_t j = 1; j < W; ++j) cur[j] = wrap_add(cur[j], cur[j - 1]);
+    }
+  }
+  at::parallel_for(0, P * nb, 1, [&](int64_t t0, int64_t t1) {
+    std::vector<acc_t> acc(static_cast<size_t>(W));
+    for (int64_t t = t0; t < t1; ++t) {
+      const int64_t p = t / nb, b = t % nb;
+      if (b == 0) {
+        std::fill(acc.begin(), acc.end(), acc_t(0));
+      } else {
+        std::copy_n(carry.data() + (p * nb + b) * W, W, acc.data());
+      }
+      rows(p, b * B, std::min(H, (b + 1) * B), acc.data());
+    }
+  });
+}
+
+template <typename in_t, typename out_t>
+void sat_auto(const in_t* x, int64_t sP, int64_t sH, out_t* out, int64_t P, int64_t H, int64_t W) {
+  using acc_t = out_t;
+  const int64_t Wo = W + 1, plane = (H + 1) * Wo;
+  auto colsum = [&](int64_t p, int64_t k0, int64_t k1, acc_t* dst) {
+    for (int64_t k = k0; k < k1; ++k) {
+      const in_t* row = x + p * sP + k * sH;
+      for (int64_t j = 0; j < W; ++j) dst[j] = wrap_add(dst[j], static_cast<acc_t>(row[j]));
+    }
+  };
+  auto rows = [&](int64_t p, int64_t k0, int64_t k1, acc_t* acc) {
+    out_t* o = out + p * plane;
+    if (k0 == 0) std::fill_n(o, Wo, out_t(0));
+    for (int64_t k = k0; k < k1; ++k) {
+      out_t* orow = o + (k + 1) * Wo;
+      orow[0] = out_t(0);
+      scan_row<in_t, acc_t, out_t>(x + p * sP + k * sH, acc, orow + 1, W);
+    }
+  };
+  scan_planes<acc_t>(P, H, W, colsum, rows);
+}
+
+template <typename in_t, typename acc_t>
+void sat_doubling(const in_t* x, int64_t sP, int64_t sH, acc_t* out, int64_t P, int64_t H, int64_t W) {
+  const int64_t Wo = W + 1, Ho = H + 1, plane = Ho * Wo, nrows = P * Ho;
+  std::vector<acc_t> tmp(static_cast<size_t>(P * plane));
+  acc_t* A = out;
+  acc_t* Bf = tmp.data();
+  // Load the image into the padded layout (row 0 and column 0 are zero).
+  at::parallel_for(0, nrows, 16, [&](int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t p = r / Ho, i = r % Ho;
+      acc_t* a = A + r * Wo;
+      a[0] = acc_t(0);
+      if (i == 0) {
+        std::fill_n(a, Wo, acc_t(0));
+        continue;
+      }
+      const in_t* src = x + p * sP + (i - 1) * sH;
+      for (int64_t j = 0; j < W; ++j) a[j + 1] = static_cast<acc_t>(src[j]);
+    }
+  });
+  // Passes along rows: B[i][j] = A[i][j] + A[i][j - s]  (column 0 is zero, so j - s < 1 adds 0).
+  for (int64_t s = 1; s < W; s <<= 1) {
+    at::parallel_for(0, nrows, 16, [&](int64_t r0, int64_t r1) {
+      for (int64_t r = r0; r < r1; ++r) {
+        const acc_t* a = A + r * Wo;
+        acc_t* b = Bf + r * Wo;
+        const int64_t lim = std::min(Wo, s + 1);
+        for (int64_t j = 0; j < lim; ++j) b[j] = a[j];
+        for (int64_t j = lim; j < Wo; ++j) b[j] = wrap_add(a[j], a[j - s]);
+      }
+    });
+    std::swap(A, Bf);
+  }
+  // Passes along columns: B[i][j] = A[i][j] + A[i - s][j].
+  for (int64_t s = 1; s < H; s <<= 1) {
+    at::parallel_for(0, nrows, 16, [&](int64_t r0, int64_t r1) {
+      for (int64_t r = r0; r < r1; ++r) {
+        const int64_t i = r % Ho;
+        const acc_t* a = A + r * Wo;
+        acc_t* b = Bf + r * Wo;
+        if (i <= s) {
+          std::copy_n(a, Wo, b);
+        } else {
+          const acc_t* up = a - s * Wo;
+          for (int64_t j = 0; j < Wo; ++j) b[j] = wrap_add(a[j], up[j]);
+        }
+      }
+    });
+    std::swap(A, Bf);
+  }
+  if (A != out) std::copy_n(A, P * plane, out);
+}
+
+template <typename in_t, typename acc_t>
+void sat_backward(const in_t* g, acc_t* out, int64_t P, int64_t H, int64_t W) {
+  // Processed row k is table row a = H - k; columns are scanned right to left by scanning a
+  // reversed copy, so that the vectorised forward scan serves the reverse scan too.
+  const int64_t Wi = W + 1, plane_in = (H + 1) * Wi, plane_out = H * W;
+  auto colsum = [&](int64_t p, int64_t k0, int64_t k1, acc_t* dst) {
+    for (int64_t k = k0; k < k1; ++k) {
+      const in_t* row = g + p * plane_in + (H - k) * Wi;
+      for (int64_t j = 0; j < W; ++j) dst[j] += static_cast<acc_t>(row[W - j]);
+    }
+  };
+  auto rows = [&](int64_t p, int64_t k0, int64_t k1, acc_t* acc) {
+    std::vector<acc_t> rin(static_cast<size_t>(W)), rout(static_cast<size_t>(W));
+    for (int64_t k = k0; k < k1; ++k) {
+      const int64_t a = H - k;
+      const in_t* row = g + p * plane_in + a * Wi;
+      for (int64_t j = 0; j < W; ++j) rin[j] = static_cast<acc_t>(row[W - j]);
+      scan_row<acc_t, acc_t, acc_t>(rin.data(), acc, rout.data(), W);
+      acc_t* orow = out + p * plane_out + (a - 1) * W;
+      for (int64_t j = 0; j < W; ++j) orow[W - 1 - j] = rout[j];
+    }
+  };
+  scan_planes<acc_t>(P, H, W, colsum, rows);
+}
+
+int64_t checked_numel(at::IntArrayRef sizes, const char* what) {
+  int64_t n = 1;
+  for (int64_t s : sizes) {
+    TORCH_CHECK(!c10::mul_overflows(n, s, &n), what, ": the number of elements overflows int64 (sizes ",
+                sizes, ")");
+  }
+  return n;
+}
+
+}  // namespace
+
+at::Tensor sat_planes(const at::Tensor& x_in, at::ScalarType out_dtype, SatAlgorithm algorithm) {
+  TORCH_INTERNAL_ASSERT(x_in.dim() == 3);
+  const int64_t P = x_in.size(0), H = x_in.size(1), W = x_in.size(2);
+  checked_numel({P, H + 1, W + 1}, "sat(): output table");
+  at::Tensor x = x_in;
+  if (W > 1 && x.stride(2) != 1) x = x.contiguous();
+  at::Tensor out = at::empty({P, H + 1, W + 1}, x.options().dtype(out_dtype));
+  if (P == 0) return out;
+  if (H == 0 || W == 0) return out.zero_();
+  const int64_t sP = x.stride(0), sH = x.stride(1);
+  AT_DISPATCH_ALL_TYPES_AND3(at::kHalf, at::kBFloat16, at::kBool, x.scalar_type(), "sat_cpu", [&] {
+    using in_t = scalar_t;
+    const in_t* xp = x.const_data_ptr<in_t>();
+    auto run = [&](auto* o) {
+      using out_t = std::remove_pointer_t<decltype(o)>;
+      if (algorithm == SatAlgorithm::Doubling) {
+        sat_doubling<in_t, out_t>(xp, sP, sH, o, P, H, W);
+      } else {
+        sat_auto<in_t, out_t>(xp, sP, sH, o, P, H, W);
+      }
+    };
+    switch (out_dtype) {
+      case at::kFloat: run(out.mutable_data_ptr<float>()); break;
+      case at::kDouble: run(out.mutable_data_ptr<double>()); break;
+      case at::kLong: run(out.mutable_data_ptr<int64_t>()); break;
+      default: TORCH_INTERNAL_ASSERT(false, "sat(): unexpected output dtype ", out_dtype);
+    }
+  });
+  return out;
+}
+
+at::Tensor sat_backward_planes(const at::Tensor& g_in) {
+  TORCH_INTERNAL_ASSERT(g_in.dim() == 3);
+  const at::Tensor g = g_in.contiguous();
+  const int64_t P = g.size(0), H = g.size(1) - 1, W = g.size(2) - 1;
+  at::Tensor out = at::empty({P, H, W}, g.options());
+  if (P == 0 || H == 0 || W == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES(g.scalar_type(), "sat_backward_cpu", [&] {
+    sat_backward<scalar_t, scalar_t>(g.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), P, H,
+                                     W);
+  });
+  return out;
+}
+
+namespace {
+
+std::vector<int64_t> leading(const at::Tensor& t) {
+  return std::vector<int64_t>(t.sizes().begin(), t.sizes().end() - 2);
+}
+
+at::Tensor sat_cpu(const at::Tensor& input, c10::optional<at::ScalarType> dtype,
+                   c10::string_view algorithm) {
+  TORCH_CHECK(input.dim() >= 2, "sat(): expected input with at least 2 dimensions (..., H, W), but got ",
+              input.dim(), " dimension(s) with shape ", input.sizes());
+  const at::ScalarType out_dtype = sat_result_dtype(input.scalar_type(), dtype);
+  const SatAlgorithm algo = parse_algorithm(algorithm);
+  const int64_t H = input.size(-2), W = input.size(-1);
+  std::vector<int64_t> lead = leading(input);
+  const int64_t P = checked_numel(lead, "sat(): input batch");
+  at::Tensor table = sat_planes(input.reshape({P, H, W}), out_dtype, algo);
+  lead.push_back(H + 1);
+  lead.push_back(W + 1);
+  return table.view(lead);
+}
+
+at::Tensor sat_backward_cpu(const at::Tensor& grad) {
+  TORCH_CHECK(grad.dim() >= 2 && grad.size(-1) >= 1 && grad.size(-2) >= 1,
+              "_sat_backward(): expected grad with at least 2 dimensions (..., H+1, W+1) and H+1, W+1 >= 1, "
+              "but got shape ", grad.sizes());
+  TORCH_CHECK(grad.scalar_type() == at::kFloat || grad.scalar_type() == at::kDouble,
+              "_sat_backward(): expected grad of dtype float32 or float64, but got ", dtype_name(grad.scalar_type()));
+  const int64_t H = grad.size(-2) - 1, W = grad.size(-1) - 1;
+  std::vector<int64_t> lead = leading(grad);
+  const int64_t P = checked_numel(lead, "_sat_backward(): grad batch");
+  at::Tensor out = sat_backward_planes(grad.reshape({P, H + 1, W + 1}));
+  lead.push_back(H);
+  lead.push_back(W);
+  return out.view(lead);
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchsat, CPU, m) {
+  m.impl("sat", &sat_cpu);
+  m.impl("_sat_backward", &sat_backward_cpu);
+}
+
+}  // namespace cpu
+}  // namespace torchsat

@@ -1,0 +1,251 @@
+// SIMD row scans with runtime dispatch. See scan.h.
+#include "ops/cpu/scan.h"
+
+#include <c10/util/Exception.h>
+
+#include <atomic>
+#include <cstdlib>
+#include <cstring>
+#include <string>
+
+#if defined(__x86_64__) || defined(_M_X64)
+#define TORCHSAT_X86 1
+#include <immintrin.h>
+#else
+#define TORCHSAT_X86 0
+#endif
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+Simd detect() {
+#if TORCHSAT_X86 && defined(__GNUC__)
+  __builtin_cpu_init();
+  if (__builtin_cpu_supports("avx512f")) return Simd::Avx512;
+  if (__builtin_cpu_supports("avx2")) return Simd::Avx2;
+#endif
+  return Simd::Scalar;
+}
+
+Simd initial_level() {
+  Simd level = detect();
+  if (const char* env = std::getenv("TORCHSAT_SIMD")) {
+    const std::string s(env);
+    Simd want = level;
+    if (s == "scalar") want = Simd::Scalar;
+    else if (s == "avx2") want = Simd::Avx2;
+    else if (s == "avx512f") want = Simd::Avx512;
+    if (static_cast<int>(want) <= static_cast<int>(level)) level = want;
+  }
+  return level;
+}
+
+std::atomic<int>& level_ref() {
+  static std::atomic<int> level{static_cast<int>(initial_level())};
+  return level;
+}
+
+#if TORCHSAT_X86 && defined(__GNUC__)
+
+// ---------------------------------------------------------------- AVX-512F
+// Shift lanes up by K (lane i receives lane i-K, the low K lanes receive 0).
+template <int K>
+__attribute__((target("avx512f"))) inline __m512i shl32(__m512i v) {
+  return _mm512_alignr_epi32(v, _mm512_setzero_si512(), 16 - K);
+}
+template <int K>
+__attribute__((target("avx512f"))) inline __m512i shl64(__m512i v) {
+  return _mm512_alignr_epi64(v, _mm512_setzero_si512(), 8 - K);
+}
+
+// Inclusive prefix sum of 16 floats by recursive doubling (Hillis-Steele across lanes).
+__attribute__((target("avx512f"))) inline __m512 prefix_ps(__m512 s) {
+  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<1>(_mm512_castps_si512(s))));
+  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<2>(_mm512_castps_si512(s))));
+  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<4>(_mm512_castps_si512(s))));
+  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<8>(_mm512_castps_si512(s))));
+  return s;
+}
+__attribute__((target("avx512f"))) inline __m512d prefix_pd(__m512d s) {
+  s = _mm512_add_pd(s, _mm512_castsi512_pd(shl64<1>(_mm512_castpd_si512(s))));
+  s = _mm512_add_pd(s, _mm512_castsi512_pd(shl64<2>(_mm512_castpd_si512(s))));
+  s = _mm512_add_pd(s, _mm512_castsi512_pd(shl64<4>(_mm512_castpd_si512(s))));
+  return s;
+}
+__attribute__((target("avx512f"))) inline __m512i prefix_epi64(__m512i s) {
+  s = _mm512_add_epi64(s, shl64<1>(s));
+  s = _mm512_add_epi64(s, shl64<2>(s));
+  s = _mm512_add_epi64(s, shl64<4>(s));
+  return s;
+}
+
+__attribute__((target("avx512f"))) void scan_f32_avx512(const float* x, float* acc, float* out,
+                                                        int64_t W) {
+  const __m512i last = _mm512_set1_epi32(15);
+  __m512 carry = _mm512_setzero_ps();
+  int64_t j = 0;
+  for (; j + 16 <= W; j += 16) {
+    __m512 s = _mm512_add_ps(prefix_ps(_mm512_loadu_ps(x + j)), carry);
+    carry = _mm512_permutexvar_ps(last, s);
+    const __m512 a = _mm512_add_ps(_mm512_loadu_ps(acc + j), s);
+    _mm512_storeu_ps(acc + j, a);
+    _mm512_storeu_ps(out + j, a);
+  }
+  float running = _mm512_cvtss_f32(carry);
+  for (; j < W; ++j) {
+    running += x[j];
+    acc[j] += running;
+    out[j] = acc[j];
+  }
+}
+
+__attribute__((target("avx512f"))) void scan_f64_avx512(const double* x, double* acc, double* out,
+                                                        int64_t W) {
+  const __m512i last = _mm512_set1_epi64(7);
+  __m512d carry = _mm512_setzero_pd();
+  int64_t j = 0;
+  for (; j + 8 <= W; j += 8) {
+    __m512d s = _mm512_add_pd(prefix_pd(_mm512_loadu_pd(x + j)), carry);
+    carry = _mm512_permutexvar_pd(last, s);
+    const __m512d a = _mm512_add_pd(_mm512_loadu_pd(acc + j), s);
+    _mm512_storeu_pd(acc + j, a);
+    _mm512_storeu_pd(out + j, a);
+  }
+  double running = _mm512_cvtsd_f64(carry);
+  for (; j < W; ++j) {
+    running += x[j];
+    acc[j] += running;
+    out[j] = acc[j];
+  }
+}
+
+__attribute__((target("avx512f"))) void scan_f32_f64_avx512(const float* x, double* acc,
+                                                            double* out, int64_t W) {
+  const __m512i last = _mm512_set1_epi64(7);
+  __m512d carry = _mm512_setzero_pd();
+  int64_t j = 0;
+  for (; j + 8 <= W; j += 8) {
+    __m512d s = _mm512_add_pd(prefix_pd(_mm512_cvtps_pd(_mm256_loadu_ps(x + j))), carry);
+    carry = _mm512_permutexvar_pd(last, s);
+    const __m512d a = _mm512_add_pd(_mm512_loadu_pd(acc + j), s);
+    _mm512_storeu_pd(acc + j, a);
+    _mm512_storeu_pd(out + j, a);
+  }
+  double running = _mm512_cvtsd_f64(carry);
+  for (; j < W; ++j) {
+    running += static_cast<double>(x[j]);
+    acc[j] += running;
+    out[j] = acc[j];
+  }
+}
+
+__attribute__((target("avx512f"))) void scan_u8_i64_avx512(const uint8_t* x, int64_t* acc,
+                                                           int64_t* out, int64_t W) {
+  const __m512i last = _mm512_set1_epi64(7);
+  __m512i carry = _mm512_setzero_si512();
+  int64_t j = 0;
+  for (; j + 8 <= W; j += 8) {
+    int64_t bytes;
+    std::memcpy(&bytes, x + j, 8);
+    __m512i s = _mm512_add_epi64(prefix_epi64(_mm512_cvtepu8_epi64(_mm_cvtsi64_si128(bytes))), carry);
+    carry = _mm512_permutexvar_epi64(last, s);
+    const __m512i a = _mm512_add_epi64(_mm512_loadu_si512(acc + j), s);
+    _mm512_storeu_si512(acc + j, a);
+    _mm512_storeu_si512(out + j, a);
+  }
+  int64_t running = _mm_cvtsi128_si64(_mm512_castsi512_si128(carry));
+  for (; j < W; ++j) {
+    running += x[j];
+    acc[j] += running;
+    out[j] = acc[j];
+  }
+}
+
+// ---------------------------------------------------------------- AVX2
+__attribute__((target("avx2"))) inline __m256 prefix_ps8(__m256 s) {
+  const __m256 zero = _mm256_setzero_ps();
+  s = _mm256_add_ps(s, _mm256_blend_ps(_mm256_permutevar8x32_ps(s, _mm256_setr_epi32(0, 0, 1, 2, 3, 4, 5, 6)), zero, 0x01));
+  s = _mm256_add_ps(s, _mm256_blend_ps(_mm256_permutevar8x32_ps(s, _mm256_setr_epi32(0, 0, 0, 1, 2, 3, 4, 5)), zero, 0x03));
+  s = _mm256_add_ps(s, _mm256_blend_ps(_mm256_permutevar8x32_ps(s, _mm256_setr_epi32(0, 0, 0, 0, 0, 1, 2, 3)), zero, 0x0F));
+  return s;
+}
+
+__attribute__((target("avx2"))) void scan_f32_avx2(const float* x, float* acc, float* out, int64_t W) {
+  const __m256i last = _mm256_set1_epi32(7);
+  __m256 carry = _mm256_setzero_ps();
+  int64_t j = 0;
+  for (; j + 8 <= W; j += 8) {
+    __m256 s = _mm256_add_ps(prefix_ps8(_mm256_loadu_ps(x + j)), carry);
+    carry = _mm256_permutevar8x32_ps(s, last);
+    const __m256 a = _mm256_add_ps(_mm256_loadu_ps(acc + j), s);
+    _mm256_storeu_ps(acc + j, a);
+    _mm256_storeu_ps(out + j, a);
+  }
+  float running = _mm256_cvtss_f32(carry);
+  for (; j < W; ++j) {
+    running += x[j];
+    acc[j] += running;
+    out[j] = acc[j];
+  }
+}
+
+#endif  // TORCHSAT_X86
+
+}  // namespace
+
+Simd simd_supported() {
+  static const Simd s = detect();
+  return s;
+}
+
+Simd simd_level() { return static_cast<Simd>(level_ref().load(std::memory_order_relaxed)); }
+
+Simd set_simd(Simd level) {
+  TORCH_CHECK(static_cast<int>(level) <= static_cast<int>(simd_supported()),
+              "set_simd(): this CPU supports at most '", simd_name(simd_supported()),
+              "', but got '", simd_name(level), "'");
+  return static_cast<Simd>(level_ref().exchange(static_cast<int>(level)));
+}
+
+const char* simd_name(Simd level) {
+  switch (level) {
+    case Simd::Avx512: return "avx512f";
+    case Simd::Avx2: return "avx2";
+    default: return "scalar";
+  }
+}
+
+void scan_row_f32(const float* x, float* acc, float* out, int64_t W) {
+#if TORCHSAT_X86 && defined(__GNUC__)
+  const Simd l = simd_level();
+  if (l == Simd::Avx512) return scan_f32_avx512(x, acc, out, W);
+  if (l == Simd::Avx2) return scan_f32_avx2(x, acc, out, W);
+#endif
+  scan_row_scalar<float, float, float>(x, acc, out, W);
+}
+
+void scan_row_f64(const double* x, double* acc, double* out, int64_t W) {
+#if TORCHSAT_X86 && defined(__GNUC__)
+  if (simd_level() == Simd::Avx512) return scan_f64_avx512(x, acc, out, W);
+#endif
+  scan_row_scalar<double, double, double>(x, acc, out, W);
+}
+
+void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W) {
+#if TORCHSAT_X86 && defined(__GNUC__)
+  if (simd_level() == Simd::Avx512) return scan_f32_f64_avx512(x, acc, out, W);
+#endif
+  scan_row_scalar<float, double, double>(x, acc, out, W);
+}
+
+void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W) {
+#if TORCHSAT_X86 && defined(__GNUC__)
+  if (simd_level() == Simd::Avx512) return scan_u8_i64_avx512(x, acc, out, W);
+#endif
+  scan_row_scalar<uint8_t, int64_t, int64_t>(x, acc, out, W);
+}
+
+}  // namespace cpu
+}  // namespace torchsat

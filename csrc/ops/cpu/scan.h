@@ -1,0 +1,75 @@
+// Row scan primitive shared by the SAT and box-filter kernels.
+//
+// scan_row(x, acc, out, W) performs, for j in [0, W):
+//     running += x[j];  acc[j] += running;  out[j] = acc[j];
+// i.e. one row of a summed-area table: `acc` holds the column sums of all rows above (the
+// previous table row) and `out` receives the new table row. The fast paths do the in-register
+// step as the paper's log-step doubling across SIMD lanes (shift-and-add by 1, 2, 4, 8 lanes),
+// then carry the last lane into the next vector; the runtime dispatcher picks AVX-512F, AVX2 or
+// scalar code on first use (overridable with set_simd()).
+#pragma once
+
+#include <cstdint>
+#include <type_traits>
+
+namespace torchsat {
+namespace cpu {
+
+enum class Simd : int { Scalar = 0, Avx2 = 1, Avx512 = 2 };
+
+// The best level this CPU supports.
+Simd simd_supported();
+// The level in use (the supported one unless forced with set_simd or TORCHSAT_SIMD).
+Simd simd_level();
+// Force a level (must be supported); returns the previous one.
+Simd set_simd(Simd level);
+const char* simd_name(Simd level);
+
+// a + b, wrapping on integer overflow (as torch.cumsum does) instead of undefined behaviour.
+template <typename T>
+inline T wrap_add(T a, T b) {
+  if constexpr (std::is_integral_v<T>) {
+    using U = std::make_unsigned_t<T>;
+    return static_cast<T>(static_cast<U>(a) + static_cast<U>(b));
+  } else {
+    return a + b;
+  }
+}
+
+template <typename in_t, typename acc_t, typename out_t>
+inline void scan_row_scalar(const in_t* x, acc_t* acc, out_t* out, int64_t W) {
+  acc_t running = acc_t(0);
+  for (int64_t j = 0; j < W; ++j) {
+    running = wrap_add(running, static_cast<acc_t>(x[j]));
+    acc[j] = wrap_add(acc[j], running);
+    out[j] = static_cast<out_t>(acc[j]);
+  }
+}
+
+// Vectorised specialisations (defined in scan.cpp).
+void scan_row_f32(const float* x, float* acc, float* out, int64_t W);
+void scan_row_f64(const double* x, double* acc, double* out, int64_t W);
+void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W);
+void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W);
+
+template <typename in_t, typename acc_t, typename out_t>
+inline void scan_row(const in_t* x, acc_t* acc, out_t* out, int64_t W) {
+  if constexpr (std::is_same_v<in_t, float> && std::is_same_v<acc_t, float> &&
+                std::is_same_v<out_t, float>) {
+    scan_row_f32(x, acc, out, W);
+  } else if constexpr (std::is_same_v<in_t, double> && std::is_same_v<acc_t, double> &&
+                       std::is_same_v<out_t, double>) {
+    scan_row_f64(x, acc, out, W);
+  } else if constexpr (std::is_same_v<in_t, float> && std::is_same_v<acc_t, double> &&
+                       std::is_same_v<out_t, double>) {
+    scan_row_f32_f64(x, acc, out, W);
+  } else if constexpr (std::is_same_v<in_t, uint8_t> && std::is_same_v<acc_t, int64_t> &&
+                       std::is_same_v<out_t, int64_t>) {
+    scan_row_u8_i64(x, acc, out, W);
+  } else {
+    scan_row_scalar<in_t, acc_t, out_t>(x, acc, out, W);
+  }
+}
+
+}  // namespace cpu
+}  // namespace torchsat

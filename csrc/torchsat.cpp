@@ -1,0 +1,44 @@
+// The torchsat::_C Python module (version and build configuration) and the operator library.
+// Each csrc/ops/*.cpp adds its schemas with TORCH_LIBRARY_FRAGMENT.
+#include <torch/extension.h>
+#include <torch/library.h>
+
+#include <string>
+
+#include "ops/cpu/scan.h"
+
+TORCH_LIBRARY(torchsat, m) {}
+
+namespace {
+
+pybind11::dict build_config() {
+  pybind11::dict d;
+  d["version"] = TORCHSAT_VERSION;
+  d["torch_version"] = TORCH_VERSION;
+  d["openmp"] = static_cast<bool>(TORCHSAT_OPENMP);
+  d["sanitize"] = static_cast<bool>(TORCHSAT_SANITIZE);
+  d["simd"] = torchsat::cpu::simd_name(torchsat::cpu::simd_level());
+  d["simd_supported"] = torchsat::cpu::simd_name(torchsat::cpu::simd_supported());
+  d["compiler"] = __VERSION__;
+  return d;
+}
+
+std::string set_simd(const std::string& name) {
+  using torchsat::cpu::Simd;
+  Simd level;
+  if (name == "scalar") level = Simd::Scalar;
+  else if (name == "avx2") level = Simd::Avx2;
+  else if (name == "avx512f") level = Simd::Avx512;
+  else throw pybind11::value_error("set_simd(): name must be 'scalar', 'avx2' or 'avx512f', but got '" + name + "'");
+  return torchsat::cpu::simd_name(torchsat::cpu::set_simd(level));
+}
+
+}  // namespace
+
+PYBIND11_MODULE(_C, m) {
+  m.doc() = "torchsat compiled core: operators are registered as torch.ops.torchsat.*";
+  m.attr("__version__") = TORCHSAT_VERSION;
+  m.def("build_config", &build_config, "Version, torch version, OpenMP, SIMD path chosen at run time.");
+  m.def("set_simd", &set_simd, pybind11::arg("name"),
+        "Force the SIMD path ('scalar', 'avx2', 'avx512f'); returns the previous one.");
+}

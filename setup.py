@@ -1,0 +1,67 @@
+"""Build script for torchsat's C++ extension (``torchsat._C``).
+
+Environment variables:
+    TORCHSAT_DEBUG=1      build with -O0 -g.
+    TORCHSAT_SANITIZE=1   build with AddressSanitizer and UndefinedBehaviorSanitizer
+                          (see scripts/sanitize.sh).
+"""
+
+import glob
+import os
+
+import torch
+from setuptools import find_packages, setup
+from torch.utils.cpp_extension import BuildExtension, CppExtension
+
+ROOT = os.path.dirname(os.path.abspath(__file__))
+VERSION = "0.1.0"
+
+
+def _openmp_backend() -> bool:
+    # at::parallel_for runs serially unless the extension is compiled with the same
+    # parallel backend as torch; the CPU wheels use OpenMP.
+    return "OpenMP" in torch.__config__.parallel_info()
+
+
+def _extension() -> CppExtension:
+    sources = sorted(glob.glob(os.path.join("csrc", "**", "*.cpp"), recursive=True))
+    debug = os.environ.get("TORCHSAT_DEBUG", "0") == "1"
+    sanitize = os.environ.get("TORCHSAT_SANITIZE", "0") == "1"
+    cxx = ["-O0", "-g"] if debug or sanitize else ["-O3"]
+    cxx += ["-std=c++17", "-fvisibility=hidden", "-Wall", "-Wno-unknown-pragmas"]
+    link = []
+    openmp = _openmp_backend()
+    if openmp:
+        cxx.append("-fopenmp")
+        link.append("-fopenmp")
+    if sanitize:
+        flags = ["-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=undefined"]
+        cxx += flags
+        link += flags
+    macros = [
+        ("TORCHSAT_VERSION", f'"{VERSION}"'),
+        ("TORCHSAT_OPENMP", "1" if openmp else "0"),
+        ("TORCHSAT_SANITIZE", "1" if sanitize else "0"),
+    ]
+    return CppExtension(
+        name="torchsat._C",
+        sources=sources,
+        include_dirs=[os.path.join(ROOT, "csrc")],
+        define_macros=macros,
+        extra_compile_args={"cxx": cxx},
+        extra_link_args=link,
+    )
+
+
+setup(
+    name="torchsat",
+    version=VERSION,
+    description="Differentiable summed-area tables, spatially varying box filters and glossy "
+    "environment reflections for PyTorch",
+    packages=find_packages(include=["torchsat", "torchsat.*"]),
+    package_data={"torchsat": ["py.typed", "data/*.exr", "data/*.md"]},
+    ext_modules=[_extension()],
+    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+    python_requires=">=3.10",
+    install_requires=["torch>=2.4", "numpy", "kornia>=0.7"],
+)

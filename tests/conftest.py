@@ -1,0 +1,78 @@
+"""Shared pytest fixtures and hypothesis profiles for the torchsat test suite.
+
+Hypothesis profiles: "ci" (derandomised, moderate example count, no deadline; the default) and
+"dev" (more examples). Select one with the environment variable ``HYPOTHESIS_PROFILE``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import HealthCheck, settings
+
+# Make ``import reference`` work from every test module, whatever the rootdir/import mode.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+settings.register_profile(
+    "ci",
+    derandomize=True,
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+    print_blob=True,
+)
+settings.register_profile(
+    "dev",
+    max_examples=300,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+    print_blob=True,
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+#: (rtol, atol) for comparing an op's output with the float64 reference, per input dtype.
+#: Integer inputs are exact (int64 accumulation). float16/bfloat16 entries cover the rounding of
+#: the *input* values only (the reference sees the same rounded values); outputs of box_filter in
+#: half precision are rounded once more on the way out.
+TOLERANCES: dict[torch.dtype, tuple[float, float]] = {
+    torch.float64: (1e-12, 1e-12),
+    torch.float32: (1e-5, 1e-5),
+    torch.float16: (2e-3, 2e-3),
+    torch.bfloat16: (1.6e-2, 1.6e-2),
+    torch.uint8: (0.0, 0.0),
+    torch.int8: (0.0, 0.0),
+    torch.int16: (0.0, 0.0),
+    torch.int32: (0.0, 0.0),
+    torch.int64: (0.0, 0.0),
+    torch.bool: (0.0, 0.0),
+}
+
+
+@pytest.fixture
+def tolerances() -> dict[torch.dtype, tuple[float, float]]:
+    """The per-dtype (rtol, atol) table :data:`TOLERANCES`."""
+    return TOLERANCES
+
+
+@pytest.fixture
+def gen(request: pytest.FixtureRequest) -> torch.Generator:
+    """A CPU ``torch.Generator`` seeded from the test's node id (stable, different per test)."""
+    g = torch.Generator()
+    g.manual_seed(zlib.crc32(request.node.nodeid.encode()))
+    return g
+
+
+@pytest.fixture
+def restore_threads() -> Iterator[None]:
+    """Restore ``torch.get_num_threads()`` after a test that changes it."""
+    n = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)

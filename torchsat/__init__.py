@@ -1,0 +1,44 @@
+"""torchsat: differentiable summed-area tables, spatially varying box filters and glossy reflections.
+
+The compiled operators live in ``torch.ops.torchsat`` (registered by :mod:`torchsat._C`); this
+package adds their fake kernels and autograd formulas (:mod:`torchsat.ops`), the documented public
+functions (:mod:`torchsat.functional`), module twins (:mod:`torchsat.nn`) and the environment-map
+code (:mod:`torchsat.envmap`).
+"""
+
+from __future__ import annotations
+
+try:
+    from torchsat import _C  # noqa: F401  (registers torch.ops.torchsat.*)
+except ImportError as exc:  # pragma: no cover - only hit on a broken install
+    raise ImportError(
+        "torchsat's compiled extension torchsat._C could not be loaded "
+        f"({exc}). Build it from the project root with:\n"
+        "    bash scripts/bootstrap.sh\n"
+        "or, inside an environment that already has torch==2.13.0:\n"
+        "    pip install --no-build-isolation -e ."
+    ) from exc
+
+from torchsat import ops  # noqa: F401,E402  (fake kernels and autograd registration)
+from torchsat.functional import sat  # noqa: E402
+
+__version__: str = _C.__version__
+
+
+def build_config() -> dict:
+    """Return the build configuration of the compiled extension.
+
+    Returns:
+        A dict with ``version``, ``torch_version``, ``openmp`` (whether ``at::parallel_for`` runs
+        in parallel), ``simd`` (the SIMD path chosen at run time), ``simd_supported``,
+        ``sanitize`` and ``compiler``.
+
+    Example:
+        >>> import torchsat
+        >>> sorted(torchsat.build_config())[:3]
+        ['compiler', 'openmp', 'sanitize']
+    """
+    return dict(_C.build_config())
+
+
+__all__ = ["__version__", "box_filter", "box_sample", "build_config", "sat"]
