@@ -20,7 +20,7 @@ except ImportError as exc:  # pragma: no cover - only hit on a broken install
     ) from exc
 
 from torchsat import ops  # noqa: F401,E402  (fake kernels and autograd registration)
-from torchsat.functional import sat  # noqa: E402
+from torchsat.functional import box_filter, box_sample, sat  # noqa: E402
 
 __version__: str = _C.__version__
 

@@ -46,3 +46,131 @@ def sat(input: Tensor, *, dtype: torch.dtype | None = None, algorithm: str = "au
         True
     """
     return _lib.sat(input, dtype, algorithm)
+
+
+def _as_radius(r: float | Tensor, like: Tensor, name: str) -> Tensor:
+    if isinstance(r, Tensor):
+        return r
+    if isinstance(r, bool) or not isinstance(r, (int, float)):
+        raise TypeError(f"box_filter(): expected {name} to be a number or a tensor, but got {type(r).__name__}")
+    return torch.tensor(float(r), dtype=torch.float64, device=like.device)
+
+
+def box_filter(
+    input: Tensor,
+    radius: float | Tensor | tuple[float | Tensor, float | Tensor],
+    *,
+    border: str = "normalize",
+    table_dtype: torch.dtype | None = None,
+    offset: float | str | Tensor | None = None,
+) -> Tensor:
+    r"""Spatially varying box filter: every pixel averaged over its own box, four table reads a box.
+
+    Pixel ``(i, j)`` covers ``[j, j+1) x [i, i+1)``; its box spans ``[j + 0.5 - rx, j + 0.5 + rx]``
+    by ``[i + 0.5 - ry, i + 0.5 + ry]`` and the result is the exact area-weighted mean of the
+    piecewise-constant image over it, partial pixels included, read from a float64 summed-area
+    table built inside the call (the caller never holds it). ``r = 0.5`` is the pixel itself,
+    ``r = k + 0.5`` the ``(2k+1)``-pixel box; as ``r -> 0`` the mean tends to the pixel containing
+    the centre, and ``r = 0`` returns exactly that (with zero radius gradient). Gradients: the image
+    gradient costs O(1) per pixel whatever the box size (a scatter onto box corners and a reverse
+    SAT), radius gradients are exact derivatives of the bilinear table lookups. Non-finite inputs
+    stay local: a box is NaN only if it overlaps a NaN (or both infinities), +-Inf if it overlaps
+    only infinities of one sign, finite otherwise.
+
+    Args:
+        input: floating tensor ``(N, C, H, W)`` or any ``(..., H, W)``.
+        radius: box half-size in pixels: a number, a tensor broadcastable to ``input.shape``
+            (per pixel, per channel, per batch, ...; the same radius on both axes), or a pair
+            ``(ry, rx)`` whose elements are numbers or tensors broadcastable to ``input.shape``.
+            Must be finite and >= 0. Tensor radii receive gradients.
+        border: ``"normalize"`` (mean over the part of the box inside the image), ``"zero"``
+            (outside counts as 0, divided by the full box area), ``"replicate"``, ``"reflect"``
+            (half-sample symmetric, scipy's ``"reflect"``) or ``"wrap"`` (periodic). Boxes wider
+            than the image are exact in every mode.
+        table_dtype: internal table dtype for the forward values: None (float64, the default,
+            float32-rounding-level results) or ``torch.float32`` (a plain float32 table, for
+            precision studies). Gradients always use a float64 table.
+        offset: the paper's signed storage: a number ``c`` subtracted from the values before
+            summing and added back after, ``"mean"`` for the per-plane mean, a tensor broadcastable
+            to ``input.shape[:-2] + (1, 1)``, or None.
+
+    Returns:
+        The filtered image, same shape and dtype as ``input``.
+
+    Shape:
+        - input: :math:`(*, H, W)`
+        - radius: a number, :math:`(*, H, W)`-broadcastable, or a pair of those
+        - output: :math:`(*, H, W)`
+
+    Example:
+        >>> x = torch.tensor([[0.0, 3.0, 6.0]])
+        >>> box_filter(x, (0.5, 1.5))
+        tensor([[1.5000, 3.0000, 4.5000]])
+        >>> r = torch.full((1, 3), 1.5, requires_grad=True)
+        >>> box_filter(x, (0.5, r), border="zero").sum().backward()
+        >>> r.grad.shape
+        torch.Size([1, 3])
+    """
+    if isinstance(radius, (tuple, list)):
+        if len(radius) != 2:
+            raise ValueError(f"box_filter(): expected radius as a number, a tensor or a pair (ry, rx), but got a "
+                             f"sequence of length {len(radius)}")
+        ry = _as_radius(radius[0], input, "radius[0] (ry)")
+        rx = _as_radius(radius[1], input, "radius[1] (rx)")
+    else:
+        ry = rx = _as_radius(radius, input, "radius")
+    off: Tensor | None
+    if offset is None:
+        off = None
+    elif isinstance(offset, str):
+        if offset != "mean":
+            raise ValueError(f"box_filter(): offset must be None, a number, 'mean' or a tensor, but got '{offset}'")
+        off = input.detach().to(torch.float64).mean(dim=(-2, -1), keepdim=True)
+    elif isinstance(offset, Tensor):
+        off = offset.detach()
+    else:
+        off = torch.tensor(float(offset), dtype=torch.float64, device=input.device)
+    return _lib.box_filter(input, ry, rx, border, table_dtype, off)
+
+
+def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero") -> Tensor:
+    r"""Box-filtered lookups from a summed-area table at arbitrary centres (the paper's lookup).
+
+    Like :func:`torch.nn.functional.grid_sample`, but each output averages the image over an
+    axis-aligned box instead of interpolating a point. Centres and half sizes use
+    ``grid_sample``'s normalised coordinates with ``align_corners=False``: ``x = -1`` is the left
+    edge of pixel 0 and ``x = +1`` the right edge of pixel ``W - 1``, so a half size ``h`` in x
+    spans ``h * W / 2`` pixels. The box mean is exact for real-valued edges (bilinear reads of the
+    table), and differentiable in the table, the centres and the half sizes. A half size of 0 on
+    an axis returns the pixel containing the centre; a centre that is NaN gives NaN.
+
+    Args:
+        table: ``(N, C, H+1, W+1)`` float32/float64 table from :func:`sat` (use
+            ``dtype=torch.float64`` for large or HDR images).
+        grid: ``(N, Ho, Wo, 2)`` box centres ``(x, y)``.
+        half_size: half widths ``(hx, hy)``, a number or a tensor broadcastable to
+            ``(N, Ho, Wo, 2)``, finite and >= 0, same dtype as ``grid``.
+        border: ``"zero"``, ``"normalize"``, ``"replicate"``, ``"reflect"`` or ``"wrap"`` (see
+            :func:`box_filter`).
+
+    Returns:
+        ``(N, C, Ho, Wo)`` box means, dtype of ``table``.
+
+    Shape:
+        - table: :math:`(N, C, H + 1, W + 1)`
+        - grid: :math:`(N, H_o, W_o, 2)`
+        - half_size: broadcastable to :math:`(N, H_o, W_o, 2)`
+        - output: :math:`(N, C, H_o, W_o)`
+
+    Example:
+        >>> img = torch.arange(16.0).reshape(1, 1, 4, 4)
+        >>> table = sat(img, dtype=torch.float64)
+        >>> centre = torch.zeros(1, 1, 1, 2, dtype=torch.float64)       # the image centre
+        >>> box_sample(table, centre, 1.0)                              # the whole image
+        tensor([[[[7.5000]]]], dtype=torch.float64)
+        >>> box_sample(table, centre, 0.25)                             # the central 2x2 pixels
+        tensor([[[[7.5000]]]], dtype=torch.float64)
+    """
+    if not isinstance(half_size, Tensor):
+        half_size = torch.tensor(float(half_size), dtype=grid.dtype, device=grid.device)
+    return _lib.box_sample(table, grid, half_size, border)

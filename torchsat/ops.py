@@ -121,3 +121,253 @@ def _sat_backward_backward(ctx, gg: Tensor):
 torch.library.register_autograd(
     "torchsat::_sat_backward", _sat_backward_backward, setup_context=_sat_backward_setup_context
 )
+
+
+# ------------------------------------------------------------------------------- box_sample
+def _check_border(border: str, fn: str) -> None:
+    if border not in BORDERS:
+        raise RuntimeError(
+            f"{fn}(): border must be one of 'zero', 'normalize', 'replicate', 'reflect', 'wrap', "
+            f"but got '{border}'"
+        )
+
+
+def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) -> None:
+    if table.dim() != 4:
+        raise RuntimeError(f"{fn}(): expected table of shape (N, C, H+1, W+1), but got shape {list(table.shape)}")
+    if table.dtype not in (torch.float32, torch.float64):
+        raise RuntimeError(
+            f"{fn}(): expected table of dtype torch.float32 or torch.float64, but got {table.dtype} "
+            "(build it with torchsat.sat(x, dtype=torch.float64))"
+        )
+    if grid.dim() != 4 or grid.shape[3] != 2:
+        raise RuntimeError(f"{fn}(): expected grid of shape (N, Ho, Wo, 2), but got shape {list(grid.shape)}")
+    if grid.dtype not in (torch.float32, torch.float64):
+        raise RuntimeError(f"{fn}(): expected grid of dtype torch.float32 or torch.float64, but got {grid.dtype}")
+    if half_size.dtype != grid.dtype:
+        raise RuntimeError(
+            f"{fn}(): expected half_size of dtype {grid.dtype} (the dtype of grid), but got {half_size.dtype}"
+        )
+    if grid.shape[0] != table.shape[0]:
+        raise RuntimeError(
+            f"{fn}(): expected grid batch size {table.shape[0]} (the batch size of table), but got {grid.shape[0]}"
+        )
+    if not (table.device == grid.device == half_size.device):
+        raise RuntimeError(
+            f"{fn}(): expected table, grid and half_size on the same device, but got {table.device}, "
+            f"{grid.device} and {half_size.device}"
+        )
+    if table.shape[2] < 1 or table.shape[3] < 1:
+        raise RuntimeError(
+            f"{fn}(): expected table of shape (N, C, H+1, W+1) with H+1 >= 1 and W+1 >= 1, but got shape "
+            f"{list(table.shape)}"
+        )
+    full = [grid.shape[0], grid.shape[1], grid.shape[2], 2]
+    try:
+        torch.broadcast_shapes(half_size.shape, full)
+        ok = half_size.dim() <= 4 and all(s in (1, f) for s, f in zip(reversed(half_size.shape), reversed(full)))
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise RuntimeError(
+            f"{fn}(): expected half_size broadcastable to (N, Ho, Wo, 2) = {full}, but got shape "
+            f"{list(half_size.shape)}"
+        )
+
+
+@torch.library.register_fake("torchsat::box_sample")
+def _box_sample_fake(table: Tensor, grid: Tensor, half_size: Tensor, border: str = "zero") -> Tensor:
+    _check_border(border, "box_sample")
+    _check_sample_args(table, grid, half_size, "box_sample")
+    return table.new_empty((table.shape[0], table.shape[1], grid.shape[1], grid.shape[2]))
+
+
+@torch.library.register_fake("torchsat::_box_sample_backward")
+def _box_sample_backward_fake(grad, table, grid, half_size, border, output_mask):
+    _check_border(border, "_box_sample_backward")
+    _check_sample_args(table, grid, half_size, "_box_sample_backward")
+    n, ho, wo = grid.shape[0], grid.shape[1], grid.shape[2]
+    g_table = table.new_empty(table.shape) if output_mask[0] else table.new_empty((0,))
+    g_grid = grid.new_empty((n, ho, wo, 2)) if output_mask[1] else grid.new_empty((0,))
+    g_half = grid.new_empty((n, ho, wo, 2)) if output_mask[2] else grid.new_empty((0,))
+    return g_table, g_grid, g_half
+
+
+def _box_sample_setup_context(ctx, inputs, output) -> None:
+    table, grid, half_size, border = inputs
+    ctx.border = border
+    ctx.half_shape = half_size.shape
+    ctx.save_for_backward(table, grid, half_size)
+    ctx.set_materialize_grads(False)
+
+
+def _box_sample_backward_formula(ctx, grad: Tensor | None):
+    table, grid, half_size = ctx.saved_tensors
+    mask = list(ctx.needs_input_grad[:3])
+    if grad is None or not any(mask):
+        return None, None, None, None
+    g_table, g_grid, g_half = _lib._box_sample_backward(grad, table, grid, half_size, ctx.border, mask)
+    return (
+        g_table if mask[0] else None,
+        g_grid if mask[1] else None,
+        g_half.sum_to_size(ctx.half_shape) if mask[2] else None,
+        None,
+    )
+
+
+torch.library.register_autograd(
+    "torchsat::box_sample", _box_sample_backward_formula, setup_context=_box_sample_setup_context
+)
+
+
+def _box_sample_bwd_setup_context(ctx, inputs, output) -> None:
+    grad, table, grid, half_size, border, mask = inputs
+    ctx.border = border
+    ctx.mask = mask
+    ctx.half_shape = half_size.shape
+    ctx.save_for_backward(grad, table, grid, half_size)
+    ctx.set_materialize_grads(False)
+
+
+def _box_sample_bwd_backward(ctx, gg_table, gg_grid, gg_half):
+    # grad_table = L(grid, half)^T grad is linear in grad: <gg, L^T grad> = <L gg, grad>, so its
+    # derivative is box_sample(gg, ...) for grad and the grid/half gradient of that lookup.
+    grad, table, grid, half_size = ctx.saved_tensors
+    if gg_grid is not None or gg_half is not None:
+        raise NotImplementedError(
+            "box_sample: double backward through the grid or half_size gradients is not supported; "
+            "only the table path is twice differentiable"
+        )
+    needs = ctx.needs_input_grad
+    if gg_table is None or not (needs[0] or needs[2] or needs[3]):
+        return None, None, None, None, None, None
+    d_grad = _lib.box_sample(gg_table, grid, half_size, ctx.border) if needs[0] else None
+    d_grid = d_half = None
+    if needs[2] or needs[3]:
+        _, d_grid, d_half = _lib._box_sample_backward(
+            grad, gg_table, grid, half_size, ctx.border, [False, needs[2], needs[3]]
+        )
+        d_grid = d_grid if needs[2] else None
+        d_half = d_half.sum_to_size(ctx.half_shape) if needs[3] else None
+    return d_grad, None, d_grid, d_half, None, None
+
+
+torch.library.register_autograd(
+    "torchsat::_box_sample_backward", _box_sample_bwd_backward, setup_context=_box_sample_bwd_setup_context
+)
+
+
+# ------------------------------------------------------------------------------- box_filter
+def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: str) -> None:
+    if input.dim() < 2:
+        raise RuntimeError(
+            f"{fn}(): expected input with at least 2 dimensions (..., H, W), but got {input.dim()} "
+            f"dimension(s) with shape {list(input.shape)}"
+        )
+    if not input.dtype.is_floating_point:
+        raise RuntimeError(
+            f"{fn}(): expected input of a floating dtype (float16, bfloat16, float32, float64), but got {input.dtype}"
+        )
+    for r, name in ((radius_y, "radius_y"), (radius_x, "radius_x")):
+        if r.device != input.device:
+            raise RuntimeError(f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}")
+        ok = r.dim() <= input.dim() and all(
+            s in (1, t) for s, t in zip(reversed(r.shape), reversed(input.shape))
+        )
+        if not ok:
+            raise RuntimeError(
+                f"{fn}(): expected {name} broadcastable to the input shape {list(input.shape)}, but got shape "
+                f"{list(r.shape)}"
+            )
+        if not r.dtype.is_floating_point:
+            raise RuntimeError(f"{fn}(): expected {name} to be a floating tensor, but got {r.dtype}")
+
+
+@torch.library.register_fake("torchsat::box_filter")
+def _box_filter_fake(input, radius_y, radius_x, border="normalize", table_dtype=None, offset=None):
+    _check_border(border, "box_filter")
+    _check_filter_args(input, radius_y, radius_x, "box_filter")
+    if table_dtype not in (None, torch.float32, torch.float64):
+        raise RuntimeError(
+            f"box_filter(): expected table_dtype None, torch.float32 or torch.float64, but got {table_dtype}"
+        )
+    return torch.empty(input.shape, dtype=input.dtype, device=input.device)
+
+
+@torch.library.register_fake("torchsat::_box_filter_backward")
+def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_mask):
+    _check_border(border, "_box_filter_backward")
+    if (output_mask[1] or output_mask[2]) and input is None:
+        raise RuntimeError("_box_filter_backward(): input is required for the radius gradients")
+    _check_filter_args(input if input is not None else grad, radius_y, radius_x, "_box_filter_backward")
+    g_input = torch.empty(grad.shape, dtype=grad.dtype, device=grad.device) if output_mask[0] else grad.new_empty((0,))
+    g_ry = grad.new_empty(grad.shape, dtype=radius_y.dtype) if output_mask[1] else grad.new_empty((0,), dtype=radius_y.dtype)
+    g_rx = grad.new_empty(grad.shape, dtype=radius_x.dtype) if output_mask[2] else grad.new_empty((0,), dtype=radius_x.dtype)
+    return g_input, g_ry, g_rx
+
+
+def _box_filter_setup_context(ctx, inputs, output) -> None:
+    input, radius_y, radius_x, border, _table_dtype, _offset = inputs
+    ctx.border = border
+    ctx.shapes = (radius_y.shape, radius_x.shape)
+    needs_r = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
+    # The image gradient needs only the radii; the input is kept only for radius gradients.
+    ctx.save_for_backward(input if needs_r else None, radius_y, radius_x)
+    ctx.set_materialize_grads(False)
+
+
+def _box_filter_backward_formula(ctx, grad: Tensor | None):
+    input, radius_y, radius_x = ctx.saved_tensors
+    mask = list(ctx.needs_input_grad[:3])
+    if grad is None or not any(mask):
+        return None, None, None, None, None, None
+    g_in, g_ry, g_rx = _lib._box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
+    return (
+        g_in if mask[0] else None,
+        g_ry.sum_to_size(ctx.shapes[0]) if mask[1] else None,
+        g_rx.sum_to_size(ctx.shapes[1]) if mask[2] else None,
+        None,
+        None,
+        None,
+    )
+
+
+torch.library.register_autograd(
+    "torchsat::box_filter", _box_filter_backward_formula, setup_context=_box_filter_setup_context
+)
+
+
+def _box_filter_bwd_setup_context(ctx, inputs, output) -> None:
+    grad, input, radius_y, radius_x, border, mask = inputs
+    ctx.border = border
+    ctx.shapes = (radius_y.shape, radius_x.shape)
+    ctx.save_for_backward(grad, radius_y, radius_x)
+    ctx.set_materialize_grads(False)
+
+
+def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
+    # grad_input = L(r)^T grad: its derivative is box_filter(gg) for grad and the radius gradient
+    # of box_filter(gg) paired with grad.
+    grad, radius_y, radius_x = ctx.saved_tensors
+    if gg_ry is not None or gg_rx is not None:
+        raise NotImplementedError(
+            "box_filter: double backward through the radius gradients is not supported; only the image "
+            "path is twice differentiable"
+        )
+    needs = ctx.needs_input_grad
+    if gg_input is None or not (needs[0] or needs[2] or needs[3]):
+        return None, None, None, None, None, None
+    d_grad = _lib.box_filter(gg_input, radius_y, radius_x, ctx.border) if needs[0] else None
+    d_ry = d_rx = None
+    if needs[2] or needs[3]:
+        _, d_ry, d_rx = _lib._box_filter_backward(
+            grad, gg_input, radius_y, radius_x, ctx.border, [False, needs[2], needs[3]]
+        )
+        d_ry = d_ry.sum_to_size(ctx.shapes[0]) if needs[2] else None
+        d_rx = d_rx.sum_to_size(ctx.shapes[1]) if needs[3] else None
+    return d_grad, None, d_ry, d_rx, None, None
+
+
+torch.library.register_autograd(
+    "torchsat::_box_filter_backward", _box_filter_bwd_backward, setup_context=_box_filter_bwd_setup_context
+)

@@ -1,0 +1,246 @@
+// Exact box integrals from a padded summed-area table, shared by box_sample and box_filter.
+//
+// Along one axis of n pixels the table row T[0..n] is the integral F of the piecewise-constant
+// image at integer positions; linear interpolation gives F exactly at real positions. A border
+// mode extends the image beyond [0, n]; the integral G of the extended image is again a short
+// linear combination of table entries (zero/normalize: F(clamp(x)); replicate: linear
+// continuation; wrap: k*T[n] + F(r); reflect: period 2n, mirrored second half). The box integral
+// G(x1) - G(x0) along each axis is therefore a list of at most kMaxTerms (index, weight) pairs,
+// and the 2D box integral is the outer product of the two lists contracted with the table:
+// exact (up to rounding) for any real box, boxes wider than the image included. Derivatives
+// G'(x) are lists too, which gives exact gradients for box edges and centres.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+
+#include "ops/common.h"
+
+namespace torchsat {
+namespace cpu {
+
+constexpr int kMaxTerms = 8;
+
+struct Terms {
+  int64_t idx[kMaxTerms];
+  double w[kMaxTerms];
+  int n = 0;
+  inline void clear() { n = 0; }
+  inline void add(int64_t i, double wt) {
+    if (wt == 0.0) return;
+    for (int k = 0; k < n; ++k) {
+      if (idx[k] == i) {
+        w[k] += wt;
+        return;
+      }
+    }
+    idx[n] = i;
+    w[n] = wt;
+    ++n;
+  }
+};
+
+// Cell of x in [0, n]: floor(x) clamped to [0, n - 1] (x == n belongs to the last cell).
+inline int64_t cell_of(double x, int64_t n) {
+  int64_t i = static_cast<int64_t>(std::floor(x));
+  return std::min<int64_t>(std::max<int64_t>(i, 0), n - 1);
+}
+
+// s * F(x), x in [0, n].
+inline void add_F(Terms& t, double x, double s, int64_t n) {
+  const int64_t i = cell_of(x, n);
+  const double f = x - static_cast<double>(i);
+  t.add(i, s * (1.0 - f));
+  t.add(i + 1, s * f);
+}
+
+// s * F'(x) = s * (T[i+1] - T[i]) for the cell i of x.
+inline void add_dF(Terms& t, double x, double s, int64_t n) {
+  const int64_t i = cell_of(x, n);
+  t.add(i + 1, s);
+  t.add(i, -s);
+}
+
+// x reduced to [0, period) and the number of whole periods below it.
+inline double reduce(double x, double period, double* k) {
+  double q = std::floor(x / period);
+  double r = x - q * period;
+  if (r < 0.0) r = 0.0;
+  if (r >= period) {
+    r = 0.0;
+    q += 1.0;
+  }
+  *k = q;
+  return r;
+}
+
+// s * G(x): the integral from 0 to x of the border-extended image.
+inline void add_G(Terms& t, double x, double s, int64_t n, Border b) {
+  const double nd = static_cast<double>(n);
+  switch (b) {
+    case Border::Zero:
+    case Border::Normalize:
+      add_F(t, std::min(std::max(x, 0.0), nd), s, n);
+      break;
+    case Border::Replicate:
+      if (x < 0.0) {
+        t.add(1, s * x);
+        t.add(0, -s * x);
+      } else if (x > nd) {
+        t.add(n, s * (1.0 + (x - nd)));
+        t.add(n - 1, -s * (x - nd));
+      } else {
+        add_F(t, x, s, n);
+      }
+      break;
+    case Border::Wrap: {
+      double k;
+      const double r = reduce(x, nd, &k);
+      t.add(n, s * k);
+      add_F(t, r, s, n);
+      break;
+    }
+    case Border::Reflect: {
+      double k;
+      const double r = reduce(x, 2.0 * nd, &k);
+      t.add(n, s * 2.0 * k);
+      if (r <= nd) {
+        add_F(t, r, s, n);
+      } else {
+        t.add(n, 2.0 * s);
+        add_F(t, 2.0 * nd - r, -s, n);
+      }
+      break;
+    }
+  }
+}
+
+// s * G'(x) (one-sided at kinks).
+inline void add_dG(Terms& t, double x, double s, int64_t n, Border b) {
+  const double nd = static_cast<double>(n);
+  switch (b) {
+    case Border::Zero:
+    case Border::Normalize:
+      if (x >= 0.0 && x < nd) add_dF(t, x, s, n);
+      break;
+    case Border::Replicate:
+      add_dF(t, std::min(std::max(x, 0.0), nd), s, n);
+      break;
+    case Border::Wrap: {
+      double k;
+      add_dF(t, reduce(x, nd, &k), s, n);
+      break;
+    }
+    case Border::Reflect: {
+      double k;
+      const double r = reduce(x, 2.0 * nd, &k);
+      add_dF(t, r < nd ? r : 2.0 * nd - r, s, n);
+      break;
+    }
+  }
+}
+
+// One axis of a box [c - r, c + r].
+struct Axis {
+  Terms D;           // G(x1) - G(x0)
+  Terms P0, P1;      // G'(x0), G'(x1)  (only when gradients are requested)
+  double L = 0.0;    // length entering the area (normalize: the part inside the image)
+  double dL0 = 0.0;  // dL/dx0
+  double dL1 = 0.0;  // dL/dx1
+  double Lin = 0.0;  // length inside the image (for value offsets under the zero border)
+  bool degenerate = false;  // r == 0: the pixel containing c, zero gradients on this axis
+};
+
+// Returns false when c or r is not finite (the caller writes NaN and zero gradients).
+inline bool make_axis(Axis& a, double c, double r, int64_t n, Border b, bool grads) {
+  a.D.clear();
+  a.P0.clear();
+  a.P1.clear();
+  double x0 = c - r, x1 = c + r;
+  if (!std::isfinite(x0) || !std::isfinite(x1)) return false;
+  const double nd = static_cast<double>(n);
+  a.degenerate = !(r > 0.0);
+  if (a.degenerate) {
+    x0 = std::floor(c);
+    x1 = x0 + 1.0;
+  }
+  const int64_t i0 = static_cast<int64_t>(std::floor(x0));
+  if (x0 >= 0.0 && x1 <= nd && i0 == cell_of(x1, n)) {
+    // Both edges in one cell: weights +-(x1 - x0) exactly, so tiny boxes keep their precision.
+    const double len = x1 - x0;
+    a.D.add(i0 + 1, len);
+    a.D.add(i0, -len);
+  } else {
+    add_G(a.D, x1, 1.0, n, b);
+    add_G(a.D, x0, -1.0, n, b);
+  }
+  const double lo = std::min(std::max(x0, 0.0), nd), hi = std::min(std::max(x1, 0.0), nd);
+  a.Lin = hi - lo;
+  if (b == Border::Normalize) {
+    a.L = a.Lin;
+    a.dL0 = (x0 > 0.0 && x0 < nd) ? -1.0 : 0.0;
+    a.dL1 = (x1 > 0.0 && x1 < nd) ? 1.0 : 0.0;
+  } else {
+    a.L = x1 - x0;
+    a.dL0 = -1.0;
+    a.dL1 = 1.0;
+  }
+  if (grads && !a.degenerate) {
+    add_dG(a.P0, x0, 1.0, n, b);
+    add_dG(a.P1, x1, 1.0, n, b);
+  }
+  return true;
+}
+
+// sum_b ty.w[b] * sum_a tx.w[a] * T[ty.idx[b] * ld + tx.idx[a]]
+template <typename T>
+inline double contract(const T* tab, int64_t ld, const Terms& ty, const Terms& tx) {
+  double s = 0.0;
+  for (int b = 0; b < ty.n; ++b) {
+    const T* row = tab + ty.idx[b] * ld;
+    double sx = 0.0;
+    for (int a = 0; a < tx.n; ++a) sx += tx.w[a] * static_cast<double>(row[tx.idx[a]]);
+    s += ty.w[b] * sx;
+  }
+  return s;
+}
+
+// Scatter s * (ty outer tx) into a table-shaped buffer.
+template <typename T>
+inline void scatter(T* tab, int64_t ld, const Terms& ty, const Terms& tx, double s) {
+  for (int b = 0; b < ty.n; ++b) {
+    T* row = tab + ty.idx[b] * ld;
+    const double sb = s * ty.w[b];
+    for (int a = 0; a < tx.n; ++a) row[tx.idx[a]] += static_cast<T>(sb * tx.w[a]);
+  }
+}
+
+// Value and gradients of one box mean V = B / A from the axes and the table.
+struct BoxGrad {
+  double dc_x = 0.0, dc_y = 0.0, dr_x = 0.0, dr_y = 0.0;
+};
+
+template <typename T>
+inline BoxGrad box_grad(const T* tab, int64_t ld, const Axis& ax, const Axis& ay, double B, double V) {
+  BoxGrad g;
+  const double A = ax.L * ay.L;
+  if (!(A > 0.0)) return g;
+  if (!ax.degenerate) {
+    const double dx1 = (contract(tab, ld, ay.D, ax.P1) - V * ay.L * ax.dL1) / A;
+    const double dx0 = (-contract(tab, ld, ay.D, ax.P0) - V * ay.L * ax.dL0) / A;
+    g.dc_x = dx1 + dx0;
+    g.dr_x = dx1 - dx0;
+  }
+  if (!ay.degenerate) {
+    const double dy1 = (contract(tab, ld, ay.P1, ax.D) - V * ax.L * ay.dL1) / A;
+    const double dy0 = (-contract(tab, ld, ay.P0, ax.D) - V * ax.L * ay.dL0) / A;
+    g.dc_y = dy1 + dy0;
+    g.dr_y = dy1 - dy0;
+  }
+  (void)B;
+  return g;
+}
+
+}  // namespace cpu
+}  // namespace torchsat

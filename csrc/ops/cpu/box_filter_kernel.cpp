@@ -1,0 +1,346 @@
+// CPU kernels of torchsat::box_filter and torchsat::_box_filter_backward.
+//
+// Forward: a float64 SAT of every plane (sat_planes), then every pixel's box mean read from it
+// through the exact box functionals of box_common.h. With a radius that is constant over each
+// plane the y-part of a box is combined once per row (R = sum_b wy_b T[iy_b, :], a vector loop)
+// and every pixel then needs only its few x-terms.
+//
+// Non-finite inputs stay local: when the input holds NaN or +-Inf, the finite values are summed
+// with those zeroed, and NaN, +Inf and -Inf are counted in tables of their own; a box that
+// overlaps a NaN (or both infinities) is NaN, one that overlaps only +Inf (-Inf) is +Inf (-Inf),
+// exactly what direct summation gives.
+//
+// Backward: the image gradient is linear in the output gradient alone. The adjoint of each box
+// lookup scatters +-g/area onto the box's table corners (each plane owned by one task, so the
+// result is deterministic), and the adjoint of sat, a reverse SAT, turns that into the image
+// gradient: O(1) per pixel whatever the box size. Radius gradients are the exact derivatives of
+// the bilinear table lookups.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <limits>
+#include <vector>
+
+#include "ops/common.h"
+#include "ops/cpu/box_common.h"
+#include "ops/cpu/sat_kernel.h"
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+// Overlaps smaller than this (in pixel^2) do not count as covering a non-finite pixel.
+constexpr double kCoverEps = 1e-9;
+
+at::Tensor to4d(const at::Tensor& t) {
+  const int64_t d = t.dim();
+  if (d == 2) return t.unsqueeze(0).unsqueeze(0);
+  if (d == 3) return t.unsqueeze(0);
+  if (d == 4) return t;
+  int64_t lead = 1;
+  for (int64_t k = 0; k < d - 3; ++k) lead *= t.size(k);
+  return t.reshape({lead, t.size(-3), t.size(-2), t.size(-1)});
+}
+
+struct FilterArgs {
+  at::Tensor x;       // (N, C, H, W)
+  at::Tensor ry, rx;  // float64, expanded to (N, C, H, W)
+  int64_t N = 0, C = 0, H = 0, W = 0;
+  bool per_plane = false;  // radii constant over each plane
+};
+
+void check_radius(const at::Tensor& r, const char* fn, const char* name) {
+  TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
+              " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
+  if (r.numel() == 0) return;
+  TORCH_CHECK(at::isfinite(r).all().item<bool>(), fn, "(): expected ", name,
+              " to be finite and >= 0, but it contains NaN or Inf");
+  const double mn = r.min().item<double>();
+  TORCH_CHECK(mn >= 0.0, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ", mn);
+}
+
+FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
+                             const char* fn) {
+  TORCH_CHECK(input.dim() >= 2, fn, "(): expected input with at least 2 dimensions (..., H, W), but got ",
+              input.dim(), " dimension(s) with shape ", input.sizes());
+  TORCH_CHECK(at::isFloatingType(input.scalar_type()), fn,
+              "(): expected input of a floating dtype (float16, bfloat16, float32, float64), but got ",
+              dtype_name(input.scalar_type()));
+  for (const auto& [r, name] : {std::pair<const at::Tensor&, const char*>{radius_y, "radius_y"},
+                                std::pair<const at::Tensor&, const char*>{radius_x, "radius_x"}}) {
+    TORCH_CHECK(r.device() == input.device(), fn, "(): expected ", name, " on the device of input (",
+                input.device(), "), but got ", r.device());
+    TORCH_CHECK(at::is_expandable_to(r.sizes(), input.sizes()), fn, "(): expected ", name,
+                " broadcastable to the input shape ", input.sizes(), ", but got shape ", r.sizes());
+    check_radius(r, fn, name);
+  }
+  FilterArgs a;
+  a.x = to4d(input);
+  a.N = a.x.size(0);
+  a.C = a.x.size(1);
+  a.H = a.x.size(2);
+  a.W = a.x.size(3);
+  a.ry = to4d(radius_y.to(at::kDouble).expand(input.sizes()));
+  a.rx = to4d(radius_x.to(at::kDouble).expand(input.sizes()));
+  a.per_plane = a.ry.stride(2) == 0 && a.ry.stride(3) == 0 && a.rx.stride(2) == 0 && a.rx.stride(3) == 0;
+  return a;
+}
+
+inline double at4(const double* p, const at::Tensor& t, int64_t n, int64_t c, int64_t i, int64_t j) {
+  return p[n * t.stride(0) + c * t.stride(1) + i * t.stride(2) + j * t.stride(3)];
+}
+
+// The tables a filter reads: values (finite part) and, when needed, NaN/+Inf/-Inf counts.
+struct Tables {
+  at::Tensor value, nan, pinf, ninf;  // (P, H+1, W+1)
+  bool nonfinite = false;
+};
+
+Tables build_tables(const FilterArgs& a, at::ScalarType table_dtype, const c10::optional<at::Tensor>& offset,
+                    const at::Tensor& off4) {
+  const int64_t P = a.N * a.C;
+  Tables t;
+  at::Tensor x = a.x;
+  t.nonfinite = !at::isfinite(x).all().item<bool>();
+  if (t.nonfinite) {
+    const at::Tensor finite = at::isfinite(x);
+    t.nan = sat_planes(at::isnan(x).reshape({P, a.H, a.W}), at::kDouble, SatAlgorithm::Auto);
+    t.pinf = sat_planes(at::isposinf(x).reshape({P, a.H, a.W}), at::kDouble, SatAlgorithm::Auto);
+    t.ninf = sat_planes(at::isneginf(x).reshape({P, a.H, a.W}), at::kDouble, SatAlgorithm::Auto);
+    x = at::where(finite, x, at::zeros({}, x.options()));
+  }
+  if (offset.has_value()) x = x.to(at::kDouble) - off4;
+  if (table_dtype == at::kFloat && x.scalar_type() != at::kFloat) x = x.to(at::kFloat);
+  t.value = sat_planes(x.reshape({P, a.H, a.W}), table_dtype, SatAlgorithm::Auto);
+  return t;
+}
+
+// Combine a box's finite mean with its non-finite counts.
+inline double nonfinite_value(const Tables& t, int64_t p, int64_t ld, int64_t plane, const Axis& ax,
+                              const Axis& ay, double finite_value) {
+  const double nn = contract(t.nan.const_data_ptr<double>() + p * plane, ld, ay.D, ax.D);
+  const double np = contract(t.pinf.const_data_ptr<double>() + p * plane, ld, ay.D, ax.D);
+  const double nm = contract(t.ninf.const_data_ptr<double>() + p * plane, ld, ay.D, ax.D);
+  const bool has_nan = std::abs(nn) > kCoverEps, has_p = std::abs(np) > kCoverEps, has_m = std::abs(nm) > kCoverEps;
+  if (has_nan || (has_p && has_m)) return std::numeric_limits<double>::quiet_NaN();
+  if (has_p) return std::numeric_limits<double>::infinity();
+  if (has_m) return -std::numeric_limits<double>::infinity();
+  return finite_value;
+}
+
+template <typename table_t, typename out_t>
+void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
+  const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
+  const table_t* T = tabs.value.const_data_ptr<table_t>();
+  const double* ryp = a.ry.const_data_ptr<double>();
+  const double* rxp = a.rx.const_data_ptr<double>();
+  const bool fast = a.per_plane && !tabs.nonfinite;
+  at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
+    std::vector<Axis> xaxes;
+    std::vector<bool> xok;
+    std::vector<double> R;
+    int64_t cached = -1;
+    Axis ax, ay;
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t p = r / H, i = r % H, n = p / a.C, c = p % a.C;
+      const table_t* Tp = T + p * plane;
+      out_t* orow = out + p * H * W + i * W;
+      const double o = off ? off[p] : 0.0;
+      auto finish = [&](const Axis& bx, const Axis& by, double B) {
+        const double A = bx.L * by.L;
+        if (!(A > 0.0)) return 0.0;
+        double v = B / A;
+        if (off) v += border == Border::Zero ? o * (bx.Lin * by.Lin) / A : o;
+        return v;
+      };
+      if (fast) {
+        if (cached != p) {
+          xaxes.resize(W);
+          xok.resize(W);
+          const double rx = at4(rxp, a.rx, n, c, 0, 0);
+          for (int64_t j = 0; j < W; ++j) xok[j] = make_axis(xaxes[j], j + 0.5, rx, W, border, false);
+          R.resize(ld);
+          cached = p;
+        }
+        make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, 0, 0), H, border, false);
+        std::fill(R.begin(), R.end(), 0.0);
+        for (int b = 0; b < ay.D.n; ++b) {
+          const table_t* row = Tp + ay.D.idx[b] * ld;
+          const double w = ay.D.w[b];
+          for (int64_t k = 0; k < ld; ++k) R[k] += w * static_cast<double>(row[k]);
+        }
+        for (int64_t j = 0; j < W; ++j) {
+          const Axis& bx = xaxes[j];
+          double B = 0.0;
+          for (int t = 0; t < bx.D.n; ++t) B += bx.D.w[t] * R[bx.D.idx[t]];
+          orow[j] = static_cast<out_t>(finish(bx, ay, B));
+        }
+        continue;
+      }
+      for (int64_t j = 0; j < W; ++j) {
+        const bool ok = make_axis(ax, j + 0.5, at4(rxp, a.rx, n, c, i, j), W, border, false) &&
+                        make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, i, j), H, border, false);
+        double v = ok ? finish(ax, ay, contract(Tp, ld, ay.D, ax.D)) : std::numeric_limits<double>::quiet_NaN();
+        if (ok && tabs.nonfinite) v = nonfinite_value(tabs, p, ld, plane, ax, ay, v);
+        orow[j] = static_cast<out_t>(v);
+      }
+    }
+  });
+}
+
+at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
+                          c10::string_view border_name, c10::optional<at::ScalarType> table_dtype,
+                          const c10::optional<at::Tensor>& offset) {
+  const Border border = parse_border(border_name, "box_filter");
+  FilterArgs a = check_filter_args(input, radius_y, radius_x, "box_filter");
+  const at::ScalarType tdt = table_dtype.value_or(at::kDouble);
+  TORCH_CHECK(tdt == at::kDouble || tdt == at::kFloat,
+              "box_filter(): expected table_dtype None, torch.float32 or torch.float64, but got ", dtype_name(tdt));
+  at::Tensor off4, offp;
+  if (offset.has_value()) {
+    std::vector<int64_t> osz(input.sizes().begin(), input.sizes().end());
+    osz[osz.size() - 1] = 1;
+    osz[osz.size() - 2] = 1;
+    TORCH_CHECK(offset->device() == input.device(), "box_filter(): expected offset on the device of input (",
+                input.device(), "), but got ", offset->device());
+    TORCH_CHECK(at::is_expandable_to(offset->sizes(), osz),
+                "box_filter(): expected offset broadcastable to input.shape[:-2] + (1, 1) = ", at::IntArrayRef(osz),
+                ", but got shape ", offset->sizes());
+    off4 = to4d(offset->to(at::kDouble).expand(osz)).contiguous();
+    offp = off4.reshape({-1});
+  }
+  at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
+  if (out.numel() == 0) return out;
+  const Tables tabs = build_tables(a, tdt, offset, off4);
+  const double* off = offset.has_value() ? offp.const_data_ptr<double>() : nullptr;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "box_filter_cpu", [&] {
+    using out_t = scalar_t;
+    if (tdt == at::kDouble) {
+      filter_forward<double, out_t>(a, tabs, border, off, out.mutable_data_ptr<out_t>());
+    } else {
+      filter_forward<float, out_t>(a, tabs, border, off, out.mutable_data_ptr<out_t>());
+    }
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
+    const at::Tensor& grad_in, const c10::optional<at::Tensor>& input, const at::Tensor& radius_y,
+    const at::Tensor& radius_x, c10::string_view border_name, std::array<bool, 3> mask) {
+  const char* fn = "_box_filter_backward";
+  const Border border = parse_border(border_name, fn);
+  TORCH_CHECK(!(mask[1] || mask[2]) || input.has_value(), fn,
+              "(): input is required for the radius gradients");
+  if (input.has_value()) {
+    TORCH_CHECK(input->sizes() == grad_in.sizes(), fn, "(): expected grad of the input shape ", input->sizes(),
+                ", but got shape ", grad_in.sizes());
+  }
+  // The output gradient stands in for the input when only the image gradient is needed.
+  FilterArgs a = check_filter_args(input.has_value() ? *input : grad_in, radius_y, radius_x, fn);
+  const at::Tensor g4 = to4d(grad_in.to(at::kDouble)).contiguous();
+  const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
+  const double* gp = g4.const_data_ptr<double>();
+  const double* ryp = a.ry.const_data_ptr<double>();
+  const double* rxp = a.rx.const_data_ptr<double>();
+  at::Tensor g_input = at::empty({0}, grad_in.options());
+  at::Tensor g_ry = at::empty({0}, grad_in.options().dtype(radius_y.scalar_type()));
+  at::Tensor g_rx = at::empty({0}, grad_in.options().dtype(radius_x.scalar_type()));
+  const bool empty = grad_in.numel() == 0;
+
+  if (mask[0]) {
+    at::Tensor G = at::zeros({P, H + 1, W + 1}, g4.options());
+    double* Gp = G.mutable_data_ptr<double>();
+    if (!empty) {
+      at::parallel_for(0, P, 1, [&](int64_t p0, int64_t p1) {
+        std::vector<Axis> xaxes;
+        std::vector<double> Radj(static_cast<size_t>(ld));
+        Axis ax, ay;
+        for (int64_t p = p0; p < p1; ++p) {
+          const int64_t n = p / a.C, c = p % a.C;
+          double* Gplane = Gp + p * plane;
+          const double* gplane = gp + p * H * W;
+          if (a.per_plane) {
+            xaxes.resize(W);
+            const double rx = at4(rxp, a.rx, n, c, 0, 0), ry = at4(ryp, a.ry, n, c, 0, 0);
+            for (int64_t j = 0; j < W; ++j) make_axis(xaxes[j], j + 0.5, rx, W, border, false);
+            for (int64_t i = 0; i < H; ++i) {
+              make_axis(ay, i + 0.5, ry, H, border, false);
+              std::fill(Radj.begin(), Radj.end(), 0.0);
+              for (int64_t j = 0; j < W; ++j) {
+                const Axis& bx = xaxes[j];
+                const double A = bx.L * ay.L;
+                if (!(A > 0.0)) continue;
+                const double s = gplane[i * W + j] / A;
+                for (int t = 0; t < bx.D.n; ++t) Radj[bx.D.idx[t]] += s * bx.D.w[t];
+              }
+              for (int b = 0; b < ay.D.n; ++b) {
+                double* row = Gplane + ay.D.idx[b] * ld;
+                const double w = ay.D.w[b];
+                for (int64_t k = 0; k < ld; ++k) row[k] += w * Radj[k];
+              }
+            }
+          } else {
+            for (int64_t i = 0; i < H; ++i) {
+              for (int64_t j = 0; j < W; ++j) {
+                if (!make_axis(ax, j + 0.5, at4(rxp, a.rx, n, c, i, j), W, border, false) ||
+                    !make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, i, j), H, border, false))
+                  continue;
+                const double A = ax.L * ay.L;
+                if (A > 0.0) scatter(Gplane, ld, ay.D, ax.D, gplane[i * W + j] / A);
+              }
+            }
+          }
+        }
+      });
+    }
+    g_input = sat_backward_planes(G).to(grad_in.scalar_type()).view(grad_in.sizes());
+  }
+
+  if (mask[1] || mask[2]) {
+    at::Tensor gy = at::zeros({a.N, a.C, H, W}, g4.options());
+    at::Tensor gx = at::zeros({a.N, a.C, H, W}, g4.options());
+    if (!empty) {
+      const Tables tabs = build_tables(a, at::kDouble, c10::nullopt, at::Tensor());
+      const double* T = tabs.value.const_data_ptr<double>();
+      double* gyp = gy.mutable_data_ptr<double>();
+      double* gxp = gx.mutable_data_ptr<double>();
+      at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
+        Axis ax, ay;
+        for (int64_t r = r0; r < r1; ++r) {
+          const int64_t p = r / H, i = r % H, n = p / a.C, c = p % a.C;
+          const double* Tp = T + p * plane;
+          for (int64_t j = 0; j < W; ++j) {
+            const int64_t q = p * H * W + i * W + j;
+            const double g = gp[q];
+            if (g == 0.0) continue;
+            if (!make_axis(ax, j + 0.5, at4(rxp, a.rx, n, c, i, j), W, border, true) ||
+                !make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, i, j), H, border, true))
+              continue;
+            const double A = ax.L * ay.L;
+            if (!(A > 0.0)) continue;
+            const double B = contract(Tp, ld, ay.D, ax.D);
+            if (tabs.nonfinite && !std::isfinite(nonfinite_value(tabs, p, ld, plane, ax, ay, 0.0))) continue;
+            const BoxGrad bg = box_grad(Tp, ld, ax, ay, B, B / A);
+            gyp[q] = g * bg.dr_y;
+            gxp[q] = g * bg.dr_x;
+          }
+        }
+      });
+    }
+    if (mask[1]) g_ry = gy.view(grad_in.sizes()).to(radius_y.scalar_type());
+    if (mask[2]) g_rx = gx.view(grad_in.sizes()).to(radius_x.scalar_type());
+  }
+  return {g_input, g_ry, g_rx};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchsat, CPU, m) {
+  m.impl("box_filter", &box_filter_cpu);
+  m.impl("_box_filter_backward", &box_filter_backward_cpu);
+}
+
+}  // namespace cpu
+}  // namespace torchsat
