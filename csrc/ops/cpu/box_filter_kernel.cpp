@@ -19,7 +19,9 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <atomic>
 #include <limits>
+#include <type_traits>
 #include <vector>
 
 #include "ops/common.h"
@@ -88,8 +90,37 @@ FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y
   return a;
 }
 
-inline double at4(const double* p, const at::Tensor& t, int64_t n, int64_t c, int64_t i, int64_t j) {
-  return p[n * t.stride(0) + c * t.stride(1) + i * t.stride(2) + j * t.stride(3)];
+// A strided (N, C, H, W) float64 view, indexed without going through at::Tensor.
+struct View4 {
+  const double* p;
+  int64_t s0, s1, s2, s3;
+  explicit View4(const at::Tensor& t)
+      : p(t.const_data_ptr<double>()), s0(t.stride(0)), s1(t.stride(1)), s2(t.stride(2)), s3(t.stride(3)) {}
+  inline double operator()(int64_t n, int64_t c, int64_t i, int64_t j) const {
+    return p[n * s0 + c * s1 + i * s2 + j * s3];
+  }
+};
+
+// True when every value is finite: one vectorisable pass (x * 0 is NaN exactly for NaN/Inf).
+bool all_finite(const at::Tensor& x_in) {
+  const at::Tensor x = x_in.contiguous();
+  bool ok = true;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "all_finite", [&] {
+    if constexpr (std::is_same_v<scalar_t, float> || std::is_same_v<scalar_t, double>) {
+      const scalar_t* p = x.const_data_ptr<scalar_t>();
+      const int64_t n = x.numel();
+      std::atomic<bool> bad{false};
+      at::parallel_for(0, n, 1 << 16, [&](int64_t b, int64_t e) {
+        scalar_t acc = 0;
+        for (int64_t k = b; k < e; ++k) acc += p[k] * scalar_t(0);
+        if (acc != acc) bad = true;
+      });
+      ok = !bad;
+    } else {
+      ok = at::isfinite(x).all().item<bool>();
+    }
+  });
+  return ok;
 }
 
 // The tables a filter reads: values (finite part) and, when needed, NaN/+Inf/-Inf counts.
@@ -103,7 +134,7 @@ Tables build_tables(const FilterArgs& a, at::ScalarType table_dtype, const c10::
   const int64_t P = a.N * a.C;
   Tables t;
   at::Tensor x = a.x;
-  t.nonfinite = !at::isfinite(x).all().item<bool>();
+  t.nonfinite = !all_finite(x);
   if (t.nonfinite) {
     const at::Tensor finite = at::isfinite(x);
     t.nan = sat_planes(at::isnan(x).reshape({P, a.H, a.W}), at::kDouble, SatAlgorithm::Auto);
@@ -130,18 +161,95 @@ inline double nonfinite_value(const Tables& t, int64_t p, int64_t ld, int64_t pl
   return finite_value;
 }
 
+// Columns j whose box [j + 0.5 - r, j + 0.5 + r] lies inside [0, n] (all borders agree there).
+inline void interior_range(double r, int64_t n, int64_t* lo, int64_t* hi) {
+  // j >= r - 0.5 and j <= n - 0.5 - r
+  const double a = std::ceil(r - 0.5), b = std::floor(static_cast<double>(n) - 0.5 - r);
+  *lo = static_cast<int64_t>(std::max(a, 0.0));
+  *hi = static_cast<int64_t>(std::min(b + 1.0, static_cast<double>(n)));
+  if (*hi < *lo) *hi = *lo;
+}
+
+// Corner cells and fractions of an interior box (see interior_box).
+struct InteriorBox {
+  int64_t ix0, ix1, iy0, iy1;
+  double fx0, fx1, fy0, fy1, Lx, Ly;
+  inline bool init(int64_t W, int64_t H, double cx, double rx, double cy, double ry) {
+    if (!(rx >= 0.5 && ry >= 0.5)) return false;
+    const double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
+    if (!(x0 >= 0.0 && y0 >= 0.0 && x1 <= static_cast<double>(W) && y1 <= static_cast<double>(H))) return false;
+    ix0 = static_cast<int64_t>(x0);
+    iy0 = static_cast<int64_t>(y0);
+    ix1 = std::min<int64_t>(static_cast<int64_t>(x1), W - 1);
+    iy1 = std::min<int64_t>(static_cast<int64_t>(y1), H - 1);
+    fx0 = x0 - ix0;
+    fx1 = x1 - ix1;
+    fy0 = y0 - iy0;
+    fy1 = y1 - iy1;
+    Lx = x1 - x0;
+    Ly = y1 - y0;
+    return true;
+  }
+};
+
+// Image-gradient scatter of an interior box: the adjoint of interior_box.
+inline void interior_scatter(double* G, int64_t ld, const InteriorBox& b, double s) {
+  const double wy[4] = {s * (1.0 - b.fy1), s * b.fy1, -s * (1.0 - b.fy0), -s * b.fy0};
+  const int64_t ry[4] = {b.iy1, b.iy1 + 1, b.iy0, b.iy0 + 1};
+  for (int k = 0; k < 4; ++k) {
+    double* row = G + ry[k] * ld;
+    row[b.ix1] += wy[k] * (1.0 - b.fx1);
+    row[b.ix1 + 1] += wy[k] * b.fx1;
+    row[b.ix0] -= wy[k] * (1.0 - b.fx0);
+    row[b.ix0 + 1] -= wy[k] * b.fx0;
+  }
+}
+
+// dV/drx and dV/dry of an interior box mean.
+inline void interior_radius_grad(const double* T, int64_t ld, const InteriorBox& b, double* dry, double* drx) {
+  const double* r[4] = {T + b.iy1 * ld, T + (b.iy1 + 1) * ld, T + b.iy0 * ld, T + (b.iy0 + 1) * ld};
+  const double wy[4] = {1.0 - b.fy1, b.fy1, -(1.0 - b.fy0), -b.fy0};
+  double gx[4], p1 = 0.0, p0 = 0.0, B = 0.0;
+  for (int k = 0; k < 4; ++k) {
+    const double* row = r[k];
+    gx[k] = ((1.0 - b.fx1) * row[b.ix1] + b.fx1 * row[b.ix1 + 1]) - ((1.0 - b.fx0) * row[b.ix0] + b.fx0 * row[b.ix0 + 1]);
+    B += wy[k] * gx[k];
+    p1 += wy[k] * (row[b.ix1 + 1] - row[b.ix1]);
+    p0 += wy[k] * (row[b.ix0 + 1] - row[b.ix0]);
+  }
+  const double A = b.Lx * b.Ly, V = B / A;
+  const double dBdy1 = gx[1] - gx[0], dBdy0 = -(gx[3] - gx[2]);
+  *drx = (p1 + p0 - 2.0 * V * b.Ly) / A;
+  *dry = (dBdy1 - dBdy0 - 2.0 * V * b.Lx) / A;
+}
+
+// Mean over an interior box (inside the image, both sides >= 1 pixel): 16 table reads, no border
+// logic. Returns false (leaving the work to the general path) otherwise.
+template <typename table_t>
+inline bool interior_box(const table_t* T, int64_t ld, int64_t W, int64_t H, double cx, double rx, double cy,
+                         double ry, double off, double* out) {
+  InteriorBox b;
+  if (!b.init(W, H, cx, rx, cy, ry)) return false;
+  auto gx = [&](const table_t* row) {
+    return ((1.0 - b.fx1) * row[b.ix1] + b.fx1 * row[b.ix1 + 1]) - ((1.0 - b.fx0) * row[b.ix0] + b.fx0 * row[b.ix0 + 1]);
+  };
+  const double B = ((1.0 - b.fy1) * gx(T + b.iy1 * ld) + b.fy1 * gx(T + (b.iy1 + 1) * ld)) -
+                   ((1.0 - b.fy0) * gx(T + b.iy0 * ld) + b.fy0 * gx(T + (b.iy0 + 1) * ld));
+  *out = B / (b.Lx * b.Ly) + off;
+  return true;
+}
+
 template <typename table_t, typename out_t>
 void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
   const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
   const table_t* T = tabs.value.const_data_ptr<table_t>();
-  const double* ryp = a.ry.const_data_ptr<double>();
-  const double* rxp = a.rx.const_data_ptr<double>();
+  const View4 ryv(a.ry), rxv(a.rx);
   const bool fast = a.per_plane && !tabs.nonfinite;
   at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
     std::vector<Axis> xaxes;
     std::vector<bool> xok;
     std::vector<double> R;
-    int64_t cached = -1;
+    int64_t cached = -1, interior_lo = 0, interior_hi = 0;
     Axis ax, ay;
     for (int64_t r = r0; r < r1; ++r) {
       const int64_t p = r / H, i = r % H, n = p / a.C, c = p % a.C;
@@ -159,19 +267,54 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
         if (cached != p) {
           xaxes.resize(W);
           xok.resize(W);
-          const double rx = at4(rxp, a.rx, n, c, 0, 0);
+          const double rx = rxv(n, c, 0, 0);
           for (int64_t j = 0; j < W; ++j) xok[j] = make_axis(xaxes[j], j + 0.5, rx, W, border, false);
+          interior_range(rx, W, &interior_lo, &interior_hi);
           R.resize(ld);
           cached = p;
         }
-        make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, 0, 0), H, border, false);
+        make_axis(ay, i + 0.5, ryv(n, c, 0, 0), H, border, false);
         std::fill(R.begin(), R.end(), 0.0);
         for (int b = 0; b < ay.D.n; ++b) {
           const table_t* row = Tp + ay.D.idx[b] * ld;
           const double w = ay.D.w[b];
           for (int64_t k = 0; k < ld; ++k) R[k] += w * static_cast<double>(row[k]);
         }
+        // Interior columns (box inside the image) share one shifted set of x-terms: a vector loop.
+        const int64_t jlo = interior_lo, jhi = interior_hi;
         for (int64_t j = 0; j < W; ++j) {
+          if (j == jlo && jhi > jlo) {
+            const Axis& bx = xaxes[jlo];
+            const double A = bx.L * ay.L;
+            const double inv = A > 0.0 ? 1.0 / A : 0.0;
+            const double add = off ? (border == Border::Zero ? o * (bx.Lin * ay.Lin) * inv : o) : 0.0;
+            const int nt = bx.D.n;
+            int64_t sh[kMaxTerms];
+            double w[kMaxTerms];
+            for (int t = 0; t < nt; ++t) {
+              sh[t] = bx.D.idx[t] - jlo;
+              w[t] = bx.D.w[t] * inv;
+            }
+            const double* Rp = R.data();
+            if (nt == 2) {
+              const double* R0 = Rp + sh[0];
+              const double* R1 = Rp + sh[1];
+              for (int64_t jj = jlo; jj < jhi; ++jj)
+                orow[jj] = static_cast<out_t>(w[0] * R0[jj] + w[1] * R1[jj] + add);
+            } else if (nt == 4) {
+              const double *R0 = Rp + sh[0], *R1 = Rp + sh[1], *R2 = Rp + sh[2], *R3 = Rp + sh[3];
+              for (int64_t jj = jlo; jj < jhi; ++jj)
+                orow[jj] = static_cast<out_t>(w[0] * R0[jj] + w[1] * R1[jj] + w[2] * R2[jj] + w[3] * R3[jj] + add);
+            } else {
+              for (int64_t jj = jlo; jj < jhi; ++jj) {
+                double B = 0.0;
+                for (int t = 0; t < nt; ++t) B += w[t] * Rp[jj + sh[t]];
+                orow[jj] = static_cast<out_t>(B + add);
+              }
+            }
+            j = jhi - 1;
+            continue;
+          }
           const Axis& bx = xaxes[j];
           double B = 0.0;
           for (int t = 0; t < bx.D.n; ++t) B += bx.D.w[t] * R[bx.D.idx[t]];
@@ -180,8 +323,16 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
         continue;
       }
       for (int64_t j = 0; j < W; ++j) {
-        const bool ok = make_axis(ax, j + 0.5, at4(rxp, a.rx, n, c, i, j), W, border, false) &&
-                        make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, i, j), H, border, false);
+        if (!tabs.nonfinite) {
+          double v;
+          if (interior_box(Tp, ld, W, H, j + 0.5, rxv(n, c, i, j), i + 0.5,
+                           ryv(n, c, i, j), off ? o : 0.0, &v)) {
+            orow[j] = static_cast<out_t>(v);
+            continue;
+          }
+        }
+        const bool ok = make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, false) &&
+                        make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, false);
         double v = ok ? finish(ax, ay, contract(Tp, ld, ay.D, ax.D)) : std::numeric_limits<double>::quiet_NaN();
         if (ok && tabs.nonfinite) v = nonfinite_value(tabs, p, ld, plane, ax, ay, v);
         orow[j] = static_cast<out_t>(v);
@@ -242,8 +393,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
   const at::Tensor g4 = to4d(grad_in.to(at::kDouble)).contiguous();
   const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
   const double* gp = g4.const_data_ptr<double>();
-  const double* ryp = a.ry.const_data_ptr<double>();
-  const double* rxp = a.rx.const_data_ptr<double>();
+  const View4 ryv(a.ry), rxv(a.rx);
   at::Tensor g_input = at::empty({0}, grad_in.options());
   at::Tensor g_ry = at::empty({0}, grad_in.options().dtype(radius_y.scalar_type()));
   at::Tensor g_rx = at::empty({0}, grad_in.options().dtype(radius_x.scalar_type()));
@@ -263,7 +413,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
           const double* gplane = gp + p * H * W;
           if (a.per_plane) {
             xaxes.resize(W);
-            const double rx = at4(rxp, a.rx, n, c, 0, 0), ry = at4(ryp, a.ry, n, c, 0, 0);
+            const double rx = rxv(n, c, 0, 0), ry = ryv(n, c, 0, 0);
             for (int64_t j = 0; j < W; ++j) make_axis(xaxes[j], j + 0.5, rx, W, border, false);
             for (int64_t i = 0; i < H; ++i) {
               make_axis(ay, i + 0.5, ry, H, border, false);
@@ -282,10 +432,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
               }
             }
           } else {
+            InteriorBox ib;
             for (int64_t i = 0; i < H; ++i) {
               for (int64_t j = 0; j < W; ++j) {
-                if (!make_axis(ax, j + 0.5, at4(rxp, a.rx, n, c, i, j), W, border, false) ||
-                    !make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, i, j), H, border, false))
+                if (ib.init(W, H, j + 0.5, rxv(n, c, i, j), i + 0.5, ryv(n, c, i, j))) {
+                  interior_scatter(Gplane, ld, ib, gplane[i * W + j] / (ib.Lx * ib.Ly));
+                  continue;
+                }
+                if (!make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, false) ||
+                    !make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, false))
                   continue;
                 const double A = ax.L * ay.L;
                 if (A > 0.0) scatter(Gplane, ld, ay.D, ax.D, gplane[i * W + j] / A);
@@ -308,6 +463,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       double* gxp = gx.mutable_data_ptr<double>();
       at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
         Axis ax, ay;
+        InteriorBox ib;
         for (int64_t r = r0; r < r1; ++r) {
           const int64_t p = r / H, i = r % H, n = p / a.C, c = p % a.C;
           const double* Tp = T + p * plane;
@@ -315,8 +471,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
             const int64_t q = p * H * W + i * W + j;
             const double g = gp[q];
             if (g == 0.0) continue;
-            if (!make_axis(ax, j + 0.5, at4(rxp, a.rx, n, c, i, j), W, border, true) ||
-                !make_axis(ay, i + 0.5, at4(ryp, a.ry, n, c, i, j), H, border, true))
+            if (!tabs.nonfinite && ib.init(W, H, j + 0.5, rxv(n, c, i, j), i + 0.5, ryv(n, c, i, j))) {
+              double dry, drx;
+              interior_radius_grad(Tp, ld, ib, &dry, &drx);
+              gyp[q] = g * dry;
+              gxp[q] = g * drx;
+              continue;
+            }
+            if (!make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, true) ||
+                !make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, true))
               continue;
             const double A = ax.L * ay.L;
             if (!(A > 0.0)) continue;
