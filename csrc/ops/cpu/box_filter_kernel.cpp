@@ -364,6 +364,7 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   }
   at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
+  advise_huge_pages(out);
   const Tables tabs = build_tables(a, tdt, offset, off4);
   const double* off = offset.has_value() ? offp.const_data_ptr<double>() : nullptr;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "box_filter_cpu", [&] {
@@ -400,7 +401,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
   const bool empty = grad_in.numel() == 0;
 
   if (mask[0]) {
-    at::Tensor G = at::zeros({P, H + 1, W + 1}, g4.options());
+    at::Tensor G = at::empty({P, H + 1, W + 1}, g4.options());
+    advise_huge_pages(G);
+    G.zero_();
     double* Gp = G.mutable_data_ptr<double>();
     if (!empty) {
       at::parallel_for(0, P, 1, [&](int64_t p0, int64_t p1) {

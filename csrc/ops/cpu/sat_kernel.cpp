@@ -16,6 +16,10 @@
 #include <algorithm>
 #include <vector>
 
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+
 #include "ops/cpu/sat_kernel.h"
 #include "ops/cpu/scan.h"
 
@@ -26,6 +30,7 @@ namespace {
 
 constexpr int64_t kBlockRows = 256;
 constexpr int64_t kBlockMinElems = int64_t(1) << 20;
+constexpr double kStreamBytes = 16.0 * (1 << 20);
 
 int64_t rows_per_block(int64_t H, int64_t W) {
   return (H * W >= kBlockMinElems && H > 2 * kBlockRows) ? kBlockRows : std::max<int64_t>(H, 1);
@@ -87,14 +92,17 @@ void sat_auto(const in_t* x, int64_t sP, int64_t sH, out_t* out, int64_t P, int6
       for (int64_t j = 0; j < W; ++j) dst[j] = wrap_add(dst[j], static_cast<acc_t>(row[j]));
     }
   };
+  // Tables larger than the caches are written with non-temporal stores: they are not read back.
+  const bool stream = static_cast<double>(P) * plane * sizeof(out_t) > kStreamBytes;
   auto rows = [&](int64_t p, int64_t k0, int64_t k1, acc_t* acc) {
     out_t* o = out + p * plane;
     if (k0 == 0) std::fill_n(o, Wo, out_t(0));
     for (int64_t k = k0; k < k1; ++k) {
       out_t* orow = o + (k + 1) * Wo;
       orow[0] = out_t(0);
-      scan_row<in_t, acc_t, out_t>(x + p * sP + k * sH, acc, orow + 1, W);
+      scan_row<in_t, acc_t, out_t>(x + p * sP + k * sH, acc, orow + 1, W, stream);
     }
+    if (stream) stream_fence();
   };
   scan_planes<acc_t>(P, H, W, colsum, rows);
 }
@@ -177,6 +185,25 @@ void sat_backward(const in_t* g, acc_t* out, int64_t P, int64_t H, int64_t W) {
   scan_planes<acc_t>(P, H, W, colsum, rows);
 }
 
+}  // namespace
+
+void advise_huge_pages(const at::Tensor& t) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  // Fresh large outputs are first touched here; with transparent huge pages in "madvise" mode, 2 MiB
+  // pages make those first-touch faults ~500x fewer (the largest single cost of writing a table).
+  constexpr uintptr_t kHuge = uintptr_t(2) << 20;
+  const size_t bytes = t.nbytes();
+  if (bytes < 4 * kHuge) return;
+  const uintptr_t lo = (reinterpret_cast<uintptr_t>(t.data_ptr()) + kHuge - 1) & ~(kHuge - 1);
+  const uintptr_t hi = (reinterpret_cast<uintptr_t>(t.data_ptr()) + bytes) & ~(kHuge - 1);
+  if (hi > lo) madvise(reinterpret_cast<void*>(lo), hi - lo, MADV_HUGEPAGE);
+#else
+  (void)t;
+#endif
+}
+
+namespace {
+
 int64_t checked_numel(at::IntArrayRef sizes, const char* what) {
   int64_t n = 1;
   for (int64_t s : sizes) {
@@ -196,6 +223,7 @@ at::Tensor sat_planes(const at::Tensor& x_in, at::ScalarType out_dtype, SatAlgor
   if (W > 1 && x.stride(2) != 1) x = x.contiguous();
   at::Tensor out = at::empty({P, H + 1, W + 1}, x.options().dtype(out_dtype));
   if (P == 0) return out;
+  advise_huge_pages(out);
   if (H == 0 || W == 0) return out.zero_();
   const int64_t sP = x.stride(0), sH = x.stride(1);
   AT_DISPATCH_ALL_TYPES_AND3(at::kHalf, at::kBFloat16, at::kBool, x.scalar_type(), "sat_cpu", [&] {
@@ -225,6 +253,7 @@ at::Tensor sat_backward_planes(const at::Tensor& g_in) {
   const int64_t P = g.size(0), H = g.size(1) - 1, W = g.size(2) - 1;
   at::Tensor out = at::empty({P, H, W}, g.options());
   if (P == 0 || H == 0 || W == 0) return out;
+  advise_huge_pages(out);
   AT_DISPATCH_FLOATING_TYPES(g.scalar_type(), "sat_backward_cpu", [&] {
     sat_backward<scalar_t, scalar_t>(g.const_data_ptr<scalar_t>(), out.mutable_data_ptr<scalar_t>(), P, H,
                                      W);

@@ -15,5 +15,8 @@ at::Tensor sat_planes(const at::Tensor& x, at::ScalarType out_dtype, SatAlgorith
 // out[p, i, j] = sum_{a > i, b > j} g[p, a, b], the adjoint of sat_planes.
 at::Tensor sat_backward_planes(const at::Tensor& g);
 
+// Ask for transparent huge pages on a large, not yet touched buffer (Linux; a no-op elsewhere).
+void advise_huge_pages(const at::Tensor& t);
+
 }  // namespace cpu
 }  // namespace torchsat

@@ -3,6 +3,7 @@
 
 #include <c10/util/Exception.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cstdlib>
 #include <cstring>
@@ -81,17 +82,41 @@ __attribute__((target("avx512f"))) inline __m512i prefix_epi64(__m512i s) {
   return s;
 }
 
+// With kStream, the output row is written with non-temporal stores (it is not read back), after a
+// scalar prologue that brings `out` to a 64-byte boundary.
+template <typename T>
+inline int64_t align_prologue(const T* out, int64_t W) {
+  const uintptr_t mis = reinterpret_cast<uintptr_t>(out) % 64;
+  if (mis % sizeof(T) != 0) return -1;  // cannot align: no streaming
+  const int64_t n = mis == 0 ? 0 : static_cast<int64_t>((64 - mis) / sizeof(T));
+  return std::min<int64_t>(n, W);
+}
+
+template <bool kStream>
 __attribute__((target("avx512f"))) void scan_f32_avx512(const float* x, float* acc, float* out,
                                                         int64_t W) {
   const __m512i last = _mm512_set1_epi32(15);
   __m512 carry = _mm512_setzero_ps();
   int64_t j = 0;
+  int64_t pro = kStream ? align_prologue(out, W) : 0;
+  if (pro < 0) return scan_f32_avx512<false>(x, acc, out, W);
+  float run0 = 0.0f;
+  for (; j < pro; ++j) {
+    run0 += x[j];
+    acc[j] += run0;
+    out[j] = acc[j];
+  }
+  carry = _mm512_set1_ps(run0);
   for (; j + 16 <= W; j += 16) {
     __m512 s = _mm512_add_ps(prefix_ps(_mm512_loadu_ps(x + j)), carry);
     carry = _mm512_permutexvar_ps(last, s);
     const __m512 a = _mm512_add_ps(_mm512_loadu_ps(acc + j), s);
     _mm512_storeu_ps(acc + j, a);
-    _mm512_storeu_ps(out + j, a);
+    if constexpr (kStream) {
+      _mm512_stream_ps(out + j, a);
+    } else {
+      _mm512_storeu_ps(out + j, a);
+    }
   }
   float running = _mm512_cvtss_f32(carry);
   for (; j < W; ++j) {
@@ -101,17 +126,30 @@ __attribute__((target("avx512f"))) void scan_f32_avx512(const float* x, float* a
   }
 }
 
+template <bool kStream>
 __attribute__((target("avx512f"))) void scan_f64_avx512(const double* x, double* acc, double* out,
                                                         int64_t W) {
   const __m512i last = _mm512_set1_epi64(7);
-  __m512d carry = _mm512_setzero_pd();
   int64_t j = 0;
+  int64_t pro = kStream ? align_prologue(out, W) : 0;
+  if (pro < 0) return scan_f64_avx512<false>(x, acc, out, W);
+  double run0 = 0.0;
+  for (; j < pro; ++j) {
+    run0 += x[j];
+    acc[j] += run0;
+    out[j] = acc[j];
+  }
+  __m512d carry = _mm512_set1_pd(run0);
   for (; j + 8 <= W; j += 8) {
     __m512d s = _mm512_add_pd(prefix_pd(_mm512_loadu_pd(x + j)), carry);
     carry = _mm512_permutexvar_pd(last, s);
     const __m512d a = _mm512_add_pd(_mm512_loadu_pd(acc + j), s);
     _mm512_storeu_pd(acc + j, a);
-    _mm512_storeu_pd(out + j, a);
+    if constexpr (kStream) {
+      _mm512_stream_pd(out + j, a);
+    } else {
+      _mm512_storeu_pd(out + j, a);
+    }
   }
   double running = _mm512_cvtsd_f64(carry);
   for (; j < W; ++j) {
@@ -121,17 +159,30 @@ __attribute__((target("avx512f"))) void scan_f64_avx512(const double* x, double*
   }
 }
 
+template <bool kStream>
 __attribute__((target("avx512f"))) void scan_f32_f64_avx512(const float* x, double* acc,
                                                             double* out, int64_t W) {
   const __m512i last = _mm512_set1_epi64(7);
-  __m512d carry = _mm512_setzero_pd();
   int64_t j = 0;
+  int64_t pro = kStream ? align_prologue(out, W) : 0;
+  if (pro < 0) return scan_f32_f64_avx512<false>(x, acc, out, W);
+  double run0 = 0.0;
+  for (; j < pro; ++j) {
+    run0 += static_cast<double>(x[j]);
+    acc[j] += run0;
+    out[j] = acc[j];
+  }
+  __m512d carry = _mm512_set1_pd(run0);
   for (; j + 8 <= W; j += 8) {
     __m512d s = _mm512_add_pd(prefix_pd(_mm512_cvtps_pd(_mm256_loadu_ps(x + j))), carry);
     carry = _mm512_permutexvar_pd(last, s);
     const __m512d a = _mm512_add_pd(_mm512_loadu_pd(acc + j), s);
     _mm512_storeu_pd(acc + j, a);
-    _mm512_storeu_pd(out + j, a);
+    if constexpr (kStream) {
+      _mm512_stream_pd(out + j, a);
+    } else {
+      _mm512_storeu_pd(out + j, a);
+    }
   }
   double running = _mm512_cvtsd_f64(carry);
   for (; j < W; ++j) {
@@ -141,11 +192,20 @@ __attribute__((target("avx512f"))) void scan_f32_f64_avx512(const float* x, doub
   }
 }
 
+template <bool kStream>
 __attribute__((target("avx512f"))) void scan_u8_i64_avx512(const uint8_t* x, int64_t* acc,
                                                            int64_t* out, int64_t W) {
   const __m512i last = _mm512_set1_epi64(7);
-  __m512i carry = _mm512_setzero_si512();
   int64_t j = 0;
+  int64_t pro = kStream ? align_prologue(out, W) : 0;
+  if (pro < 0) return scan_u8_i64_avx512<false>(x, acc, out, W);
+  int64_t run0 = 0;
+  for (; j < pro; ++j) {
+    run0 += x[j];
+    acc[j] += run0;
+    out[j] = acc[j];
+  }
+  __m512i carry = _mm512_set1_epi64(run0);
   for (; j + 8 <= W; j += 8) {
     int64_t bytes;
     std::memcpy(&bytes, x + j, 8);
@@ -153,7 +213,11 @@ __attribute__((target("avx512f"))) void scan_u8_i64_avx512(const uint8_t* x, int
     carry = _mm512_permutexvar_epi64(last, s);
     const __m512i a = _mm512_add_epi64(_mm512_loadu_si512(acc + j), s);
     _mm512_storeu_si512(acc + j, a);
-    _mm512_storeu_si512(out + j, a);
+    if constexpr (kStream) {
+      _mm512_stream_si512(reinterpret_cast<__m512i*>(out + j), a);
+    } else {
+      _mm512_storeu_si512(out + j, a);
+    }
   }
   int64_t running = _mm_cvtsi128_si64(_mm512_castsi512_si128(carry));
   for (; j < W; ++j) {
@@ -195,6 +259,12 @@ __attribute__((target("avx2"))) void scan_f32_avx2(const float* x, float* acc, f
 
 }  // namespace
 
+void stream_fence() {
+#if TORCHSAT_X86 && defined(__GNUC__)
+  _mm_sfence();
+#endif
+}
+
 Simd simd_supported() {
   static const Simd s = detect();
   return s;
@@ -217,32 +287,32 @@ const char* simd_name(Simd level) {
   }
 }
 
-void scan_row_f32(const float* x, float* acc, float* out, int64_t W) {
+void scan_row_f32(const float* x, float* acc, float* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
   const Simd l = simd_level();
-  if (l == Simd::Avx512) return scan_f32_avx512(x, acc, out, W);
+  if (l == Simd::Avx512) return stream ? scan_f32_avx512<true>(x, acc, out, W) : scan_f32_avx512<false>(x, acc, out, W);
   if (l == Simd::Avx2) return scan_f32_avx2(x, acc, out, W);
 #endif
   scan_row_scalar<float, float, float>(x, acc, out, W);
 }
 
-void scan_row_f64(const double* x, double* acc, double* out, int64_t W) {
+void scan_row_f64(const double* x, double* acc, double* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return scan_f64_avx512(x, acc, out, W);
+  if (simd_level() == Simd::Avx512) return stream ? scan_f64_avx512<true>(x, acc, out, W) : scan_f64_avx512<false>(x, acc, out, W);
 #endif
   scan_row_scalar<double, double, double>(x, acc, out, W);
 }
 
-void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W) {
+void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return scan_f32_f64_avx512(x, acc, out, W);
+  if (simd_level() == Simd::Avx512) return stream ? scan_f32_f64_avx512<true>(x, acc, out, W) : scan_f32_f64_avx512<false>(x, acc, out, W);
 #endif
   scan_row_scalar<float, double, double>(x, acc, out, W);
 }
 
-void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W) {
+void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return scan_u8_i64_avx512(x, acc, out, W);
+  if (simd_level() == Simd::Avx512) return stream ? scan_u8_i64_avx512<true>(x, acc, out, W) : scan_u8_i64_avx512<false>(x, acc, out, W);
 #endif
   scan_row_scalar<uint8_t, int64_t, int64_t>(x, acc, out, W);
 }
