@@ -8,6 +8,8 @@ code (:mod:`torchsat.envmap`).
 
 from __future__ import annotations
 
+import torch  # noqa: F401  (loads libtorch, which torchsat._C links against)
+
 try:
     from torchsat import _C  # noqa: F401  (registers torch.ops.torchsat.*)
 except ImportError as exc:  # pragma: no cover - only hit on a broken install

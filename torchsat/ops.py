@@ -124,6 +124,10 @@ torch.library.register_autograd(
 
 
 # ------------------------------------------------------------------------------- box_sample
+def _nonempty(t: Tensor | None) -> bool:
+    return t is not None and t.numel() > 0
+
+
 def _check_border(border: str, fn: str) -> None:
     if border not in BORDERS:
         raise RuntimeError(
@@ -233,7 +237,8 @@ def _box_sample_bwd_backward(ctx, gg_table, gg_grid, gg_half):
     # grad_table = L(grid, half)^T grad is linear in grad: <gg, L^T grad> = <L gg, grad>, so its
     # derivative is box_sample(gg, ...) for grad and the grid/half gradient of that lookup.
     grad, table, grid, half_size = ctx.saved_tensors
-    if gg_grid is not None or gg_half is not None:
+    # Outputs masked out by output_mask are empty; their (zero) cotangents carry nothing.
+    if _nonempty(gg_grid) or _nonempty(gg_half):
         raise NotImplementedError(
             "box_sample: double backward through the grid or half_size gradients is not supported; "
             "only the table path is twice differentiable"
@@ -349,7 +354,7 @@ def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
     # grad_input = L(r)^T grad: its derivative is box_filter(gg) for grad and the radius gradient
     # of box_filter(gg) paired with grad.
     grad, radius_y, radius_x = ctx.saved_tensors
-    if gg_ry is not None or gg_rx is not None:
+    if _nonempty(gg_ry) or _nonempty(gg_rx):
         raise NotImplementedError(
             "box_filter: double backward through the radius gradients is not supported; only the image "
             "path is twice differentiable"
