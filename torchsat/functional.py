@@ -52,7 +52,9 @@ def _as_radius(r: float | Tensor, like: Tensor, name: str) -> Tensor:
     if isinstance(r, Tensor):
         return r
     if isinstance(r, bool) or not isinstance(r, (int, float)):
-        raise TypeError(f"box_filter(): expected {name} to be a number or a tensor, but got {type(r).__name__}")
+        raise TypeError(
+            f"box_filter(): expected {name} to be a number or a tensor, but got {type(r).__name__}"
+        )
     return torch.tensor(float(r), dtype=torch.float64, device=like.device)
 
 
@@ -113,8 +115,10 @@ def box_filter(
     """
     if isinstance(radius, (tuple, list)):
         if len(radius) != 2:
-            raise ValueError(f"box_filter(): expected radius as a number, a tensor or a pair (ry, rx), but got a "
-                             f"sequence of length {len(radius)}")
+            raise ValueError(
+                f"box_filter(): expected radius as a number, a tensor or a pair (ry, rx), but got a "
+                f"sequence of length {len(radius)}"
+            )
         ry = _as_radius(radius[0], input, "radius[0] (ry)")
         rx = _as_radius(radius[1], input, "radius[1] (rx)")
     else:
@@ -124,7 +128,9 @@ def box_filter(
         off = None
     elif isinstance(offset, str):
         if offset != "mean":
-            raise ValueError(f"box_filter(): offset must be None, a number, 'mean' or a tensor, but got '{offset}'")
+            raise ValueError(
+                f"box_filter(): offset must be None, a number, 'mean' or a tensor, but got '{offset}'"
+            )
         off = input.detach().to(torch.float64).mean(dim=(-2, -1), keepdim=True)
     elif isinstance(offset, Tensor):
         off = offset.detach()
@@ -174,3 +180,67 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
     if not isinstance(half_size, Tensor):
         half_size = torch.tensor(float(half_size), dtype=grid.dtype, device=grid.device)
     return _lib.box_sample(table, grid, half_size, border)
+
+
+def box_sample_image(
+    input: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero"
+) -> Tensor:
+    r"""Box-filtered lookups straight from an image, with non-finite values kept local.
+
+    Builds the float64 table of ``input`` and calls :func:`box_sample`. A table is a running sum,
+    so one NaN or Inf pixel makes every entry below and to the right of it non-finite, and
+    ``box_sample`` on such a table returns NaN for boxes that never touch the bad pixel. This
+    function instead gives, for every box, what direct summation over the box would: NaN if the
+    box overlaps a NaN (or both +Inf and -Inf), +-Inf if it overlaps only infinities of one sign,
+    the finite mean otherwise (finite values are summed with the non-finite ones zeroed, which are
+    counted in tables of their own). With a finite input it costs one check.
+
+    Args:
+        input: ``(N, C, H, W)`` floating image.
+        grid: ``(N, Ho, Wo, 2)`` box centres ``(x, y)`` (``grid_sample`` convention,
+            ``align_corners=False``).
+        half_size: half sizes broadcastable to ``(N, Ho, Wo, 2)``, same units.
+        border: as in :func:`box_sample`.
+
+    Returns:
+        ``(N, C, Ho, Wo)`` box means in float64 (cast them as you need).
+
+    Shape:
+        - input: :math:`(N, C, H, W)`
+        - grid: :math:`(N, H_o, W_o, 2)`
+        - output: :math:`(N, C, H_o, W_o)`
+
+    Example:
+        >>> img = torch.ones(1, 1, 4, 4)
+        >>> img[0, 0, 0, 0] = float("nan")
+        >>> grid = torch.tensor([[[[-0.75, -0.75], [0.75, 0.75]]]], dtype=torch.float64)
+        >>> box_sample_image(img, grid, 0.2).isnan()  # only the box over the NaN pixel is NaN
+        tensor([[[[ True, False]]]])
+    """
+    if not isinstance(half_size, Tensor):
+        half_size = torch.tensor(float(half_size), dtype=grid.dtype, device=grid.device)
+    if input.dim() != 4:
+        raise RuntimeError(
+            f"box_sample_image(): expected input of shape (N, C, H, W), but got shape {list(input.shape)}"
+        )
+    if not input.dtype.is_floating_point:
+        raise RuntimeError(f"box_sample_image(): expected a floating input, but got {input.dtype}")
+    compiling = torch.compiler.is_compiling()
+    if not compiling and bool(torch.isfinite(input).all()):
+        return _lib.box_sample(sat(input, dtype=torch.float64), grid, half_size, border)
+    finite = torch.isfinite(input)
+    clean = torch.where(finite, input, torch.zeros((), dtype=input.dtype, device=input.device))
+    value = _lib.box_sample(sat(clean, dtype=torch.float64), grid, half_size, border)
+
+    # Box means of indicator images: > 0 exactly when the box overlaps such a pixel (up to rounding).
+    def covered(mask: Tensor) -> Tensor:
+        mean = _lib.box_sample(sat(mask, dtype=torch.float64), grid.detach(), half_size.detach(), "zero")
+        return mean > 1e-10
+
+    nan = covered(torch.isnan(input))
+    pos = covered(torch.isposinf(input))
+    neg = covered(torch.isneginf(input))
+    inf = torch.tensor(float("inf"), dtype=value.dtype, device=value.device)
+    out = torch.where(pos, inf, value)
+    out = torch.where(neg, -inf, out)
+    return torch.where(nan | (pos & neg), torch.full_like(value, float("nan")), out)

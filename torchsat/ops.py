@@ -66,7 +66,9 @@ def _check_sat_grad(grad: Tensor) -> None:
             f"but got shape {list(grad.shape)}"
         )
     if grad.dtype not in (torch.float32, torch.float64):
-        raise RuntimeError(f"_sat_backward(): expected grad of dtype float32 or float64, but got {grad.dtype}")
+        raise RuntimeError(
+            f"_sat_backward(): expected grad of dtype float32 or float64, but got {grad.dtype}"
+        )
 
 
 # --------------------------------------------------------------------------------------- sat
@@ -138,7 +140,9 @@ def _check_border(border: str, fn: str) -> None:
 
 def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) -> None:
     if table.dim() != 4:
-        raise RuntimeError(f"{fn}(): expected table of shape (N, C, H+1, W+1), but got shape {list(table.shape)}")
+        raise RuntimeError(
+            f"{fn}(): expected table of shape (N, C, H+1, W+1), but got shape {list(table.shape)}"
+        )
     if table.dtype not in (torch.float32, torch.float64):
         raise RuntimeError(
             f"{fn}(): expected table of dtype torch.float32 or torch.float64, but got {table.dtype} "
@@ -147,7 +151,9 @@ def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) 
     if grid.dim() != 4 or grid.shape[3] != 2:
         raise RuntimeError(f"{fn}(): expected grid of shape (N, Ho, Wo, 2), but got shape {list(grid.shape)}")
     if grid.dtype not in (torch.float32, torch.float64):
-        raise RuntimeError(f"{fn}(): expected grid of dtype torch.float32 or torch.float64, but got {grid.dtype}")
+        raise RuntimeError(
+            f"{fn}(): expected grid of dtype torch.float32 or torch.float64, but got {grid.dtype}"
+        )
     if half_size.dtype != grid.dtype:
         raise RuntimeError(
             f"{fn}(): expected half_size of dtype {grid.dtype} (the dtype of grid), but got {half_size.dtype}"
@@ -169,7 +175,9 @@ def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) 
     full = [grid.shape[0], grid.shape[1], grid.shape[2], 2]
     try:
         torch.broadcast_shapes(half_size.shape, full)
-        ok = half_size.dim() <= 4 and all(s in (1, f) for s, f in zip(reversed(half_size.shape), reversed(full)))
+        ok = half_size.dim() <= 4 and all(
+            s in (1, f) for s, f in zip(reversed(half_size.shape), reversed(full))
+        )
     except RuntimeError:
         ok = False
     if not ok:
@@ -275,7 +283,9 @@ def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: st
         )
     for r, name in ((radius_y, "radius_y"), (radius_x, "radius_x")):
         if r.device != input.device:
-            raise RuntimeError(f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}")
+            raise RuntimeError(
+                f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}"
+            )
         ok = r.dim() <= input.dim() and all(
             s in (1, t) for s, t in zip(reversed(r.shape), reversed(input.shape))
         )
@@ -305,9 +315,21 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
     if (output_mask[1] or output_mask[2]) and input is None:
         raise RuntimeError("_box_filter_backward(): input is required for the radius gradients")
     _check_filter_args(input if input is not None else grad, radius_y, radius_x, "_box_filter_backward")
-    g_input = torch.empty(grad.shape, dtype=grad.dtype, device=grad.device) if output_mask[0] else grad.new_empty((0,))
-    g_ry = grad.new_empty(grad.shape, dtype=radius_y.dtype) if output_mask[1] else grad.new_empty((0,), dtype=radius_y.dtype)
-    g_rx = grad.new_empty(grad.shape, dtype=radius_x.dtype) if output_mask[2] else grad.new_empty((0,), dtype=radius_x.dtype)
+    g_input = (
+        torch.empty(grad.shape, dtype=grad.dtype, device=grad.device)
+        if output_mask[0]
+        else grad.new_empty((0,))
+    )
+    g_ry = (
+        grad.new_empty(grad.shape, dtype=radius_y.dtype)
+        if output_mask[1]
+        else grad.new_empty((0,), dtype=radius_y.dtype)
+    )
+    g_rx = (
+        grad.new_empty(grad.shape, dtype=radius_x.dtype)
+        if output_mask[2]
+        else grad.new_empty((0,), dtype=radius_x.dtype)
+    )
     return g_input, g_ry, g_rx
 
 
