@@ -131,7 +131,10 @@ def box_filter(
             raise ValueError(
                 f"box_filter(): offset must be None, a number, 'mean' or a tensor, but got '{offset}'"
             )
-        off = input.detach().to(torch.float64).mean(dim=(-2, -1), keepdim=True)
+        # Any finite constant is exact; the plane mean keeps the sums smallest. Non-finite values
+        # count as 0 here (they are handled separately by the kernel).
+        x64 = input.detach().to(torch.float64)
+        off = torch.where(torch.isfinite(x64), x64, 0.0).mean(dim=(-2, -1), keepdim=True)
     elif isinstance(offset, Tensor):
         off = offset.detach()
     else:

@@ -129,22 +129,46 @@ struct Tables {
   bool nonfinite = false;
 };
 
+// True when the last entry (the plane total) of every table is finite. A float64 running sum of
+// float32/16 values cannot overflow, so this holds exactly when every input is finite; for float64
+// inputs it can also fail on overflow, which only sends the call down the (correct) slow path.
+bool totals_finite(const at::Tensor& table) {
+  const int64_t P = table.size(0), plane = table.size(1) * table.size(2);
+  bool ok = true;
+  AT_DISPATCH_FLOATING_TYPES(table.scalar_type(), "totals_finite", [&] {
+    const scalar_t* t = table.const_data_ptr<scalar_t>();
+    for (int64_t p = 0; p < P && ok; ++p) ok = std::isfinite(static_cast<double>(t[(p + 1) * plane - 1]));
+  });
+  return ok;
+}
+
 Tables build_tables(const FilterArgs& a, at::ScalarType table_dtype, const c10::optional<at::Tensor>& offset,
                     const at::Tensor& off4) {
   const int64_t P = a.N * a.C;
   Tables t;
+  auto value_table = [&](at::Tensor x) {
+    if (offset.has_value()) x = x.to(at::kDouble) - off4;
+    if (table_dtype == at::kFloat && x.scalar_type() != at::kFloat) x = x.to(at::kFloat);
+    return sat_planes(x.reshape({P, a.H, a.W}), table_dtype, SatAlgorithm::Auto);
+  };
+  // Common case first: build the table and check its totals; only a non-finite total (or a float32
+  // table, whose totals may overflow) pays for a scan of the input.
+  if (table_dtype == at::kDouble && !offset.has_value()) {
+    t.value = value_table(a.x);
+    if (totals_finite(t.value)) return t;
+    t.nonfinite = !all_finite(a.x);
+    if (!t.nonfinite) return t;
+  } else {
+    t.nonfinite = !all_finite(a.x);
+  }
   at::Tensor x = a.x;
-  t.nonfinite = !all_finite(x);
   if (t.nonfinite) {
-    const at::Tensor finite = at::isfinite(x);
     t.nan = sat_planes(at::isnan(x).reshape({P, a.H, a.W}), at::kDouble, SatAlgorithm::Auto);
     t.pinf = sat_planes(at::isposinf(x).reshape({P, a.H, a.W}), at::kDouble, SatAlgorithm::Auto);
     t.ninf = sat_planes(at::isneginf(x).reshape({P, a.H, a.W}), at::kDouble, SatAlgorithm::Auto);
-    x = at::where(finite, x, at::zeros({}, x.options()));
+    x = at::where(at::isfinite(x), x, at::zeros({}, x.options()));
   }
-  if (offset.has_value()) x = x.to(at::kDouble) - off4;
-  if (table_dtype == at::kFloat && x.scalar_type() != at::kFloat) x = x.to(at::kFloat);
-  t.value = sat_planes(x.reshape({P, a.H, a.W}), table_dtype, SatAlgorithm::Auto);
+  t.value = value_table(x);
   return t;
 }
 
