@@ -27,6 +27,7 @@
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
 #include "ops/cpu/sat_kernel.h"
+#include "ops/cpu/vec.h"
 
 namespace torchsat {
 namespace cpu {
@@ -298,12 +299,8 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
           cached = p;
         }
         make_axis(ay, i + 0.5, ryv(n, c, 0, 0), H, border, false);
-        std::fill(R.begin(), R.end(), 0.0);
-        for (int b = 0; b < ay.D.n; ++b) {
-          const table_t* row = Tp + ay.D.idx[b] * ld;
-          const double w = ay.D.w[b];
-          for (int64_t k = 0; k < ld; ++k) R[k] += w * static_cast<double>(row[k]);
-        }
+        if (ay.D.n == 0) std::fill(R.begin(), R.end(), 0.0);
+        for (int b = 0; b < ay.D.n; ++b) axpy(R.data(), Tp + ay.D.idx[b] * ld, ay.D.w[b], ld, b > 0);
         // Interior columns (box inside the image) share one shifted set of x-terms: a vector loop.
         const int64_t jlo = interior_lo, jhi = interior_hi;
         for (int64_t j = 0; j < W; ++j) {
@@ -320,15 +317,14 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
               w[t] = bx.D.w[t] * inv;
             }
             const double* Rp = R.data();
-            if (nt == 2) {
-              const double* R0 = Rp + sh[0];
-              const double* R1 = Rp + sh[1];
-              for (int64_t jj = jlo; jj < jhi; ++jj)
-                orow[jj] = static_cast<out_t>(w[0] * R0[jj] + w[1] * R1[jj] + add);
-            } else if (nt == 4) {
-              const double *R0 = Rp + sh[0], *R1 = Rp + sh[1], *R2 = Rp + sh[2], *R3 = Rp + sh[3];
-              for (int64_t jj = jlo; jj < jhi; ++jj)
-                orow[jj] = static_cast<out_t>(w[0] * R0[jj] + w[1] * R1[jj] + w[2] * R2[jj] + w[3] * R3[jj] + add);
+            constexpr bool kVec = std::is_same_v<out_t, float> || std::is_same_v<out_t, double>;
+            if (kVec && nt == 2) {
+              if constexpr (kVec)
+                combine2(orow + jlo, Rp + sh[0] + jlo, Rp + sh[1] + jlo, w[0], w[1], add, jhi - jlo);
+            } else if (kVec && nt == 4) {
+              if constexpr (kVec)
+                combine4(orow + jlo, Rp + sh[0] + jlo, Rp + sh[1] + jlo, Rp + sh[2] + jlo, Rp + sh[3] + jlo, w[0],
+                         w[1], w[2], w[3], add, jhi - jlo);
             } else {
               for (int64_t jj = jlo; jj < jhi; ++jj) {
                 double B = 0.0;

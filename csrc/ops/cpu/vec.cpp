@@ -1,0 +1,62 @@
+// See vec.h.
+#include "ops/cpu/vec.h"
+
+#if defined(__GNUC__) && (defined(__x86_64__) || defined(_M_X64)) && !defined(__clang__)
+#define TORCHSAT_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define TORCHSAT_CLONES
+#endif
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+template <typename T>
+inline void axpy_impl(double* __restrict r, const T* __restrict row, double w, int64_t n, bool accumulate) {
+  if (accumulate) {
+    for (int64_t k = 0; k < n; ++k) r[k] += w * static_cast<double>(row[k]);
+  } else {
+    for (int64_t k = 0; k < n; ++k) r[k] = w * static_cast<double>(row[k]);
+  }
+}
+
+template <typename T>
+inline void combine2_impl(T* __restrict out, const double* a, const double* b, double w0, double w1, double add,
+                          int64_t n) {
+  for (int64_t k = 0; k < n; ++k) out[k] = static_cast<T>(w0 * a[k] + w1 * b[k] + add);
+}
+
+template <typename T>
+inline void combine4_impl(T* __restrict out, const double* a, const double* b, const double* c, const double* d,
+                          double w0, double w1, double w2, double w3, double add, int64_t n) {
+  for (int64_t k = 0; k < n; ++k) out[k] = static_cast<T>(w0 * a[k] + w1 * b[k] + w2 * c[k] + w3 * d[k] + add);
+}
+
+}  // namespace
+
+TORCHSAT_CLONES void axpy(double* r, const double* row, double w, int64_t n, bool accumulate) {
+  axpy_impl(r, row, w, n, accumulate);
+}
+TORCHSAT_CLONES void axpy(double* r, const float* row, double w, int64_t n, bool accumulate) {
+  axpy_impl(r, row, w, n, accumulate);
+}
+TORCHSAT_CLONES void combine2(float* out, const double* a, const double* b, double w0, double w1, double add,
+                              int64_t n) {
+  combine2_impl(out, a, b, w0, w1, add, n);
+}
+TORCHSAT_CLONES void combine2(double* out, const double* a, const double* b, double w0, double w1, double add,
+                              int64_t n) {
+  combine2_impl(out, a, b, w0, w1, add, n);
+}
+TORCHSAT_CLONES void combine4(float* out, const double* a, const double* b, const double* c, const double* d,
+                              double w0, double w1, double w2, double w3, double add, int64_t n) {
+  combine4_impl(out, a, b, c, d, w0, w1, w2, w3, add, n);
+}
+TORCHSAT_CLONES void combine4(double* out, const double* a, const double* b, const double* c, const double* d,
+                              double w0, double w1, double w2, double w3, double add, int64_t n) {
+  combine4_impl(out, a, b, c, d, w0, w1, w2, w3, add, n);
+}
+
+}  // namespace cpu
+}  // namespace torchsat

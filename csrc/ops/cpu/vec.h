@@ -1,0 +1,23 @@
+// Small contiguous loops with runtime ISA dispatch (GCC/Clang target_clones): the default build
+// stays portable (x86-64 baseline) while AVX-512/AVX2 machines get full-width vectors.
+#pragma once
+
+#include <cstdint>
+
+namespace torchsat {
+namespace cpu {
+
+// r[k] = w * row[k]  (accumulate=false)  or  r[k] += w * row[k]  (accumulate=true)
+void axpy(double* r, const double* row, double w, int64_t n, bool accumulate);
+void axpy(double* r, const float* row, double w, int64_t n, bool accumulate);
+
+// out[k] = w0 * a[k] + w1 * b[k] (+ w2 * c[k] + w3 * d[k]) + add
+void combine2(float* out, const double* a, const double* b, double w0, double w1, double add, int64_t n);
+void combine2(double* out, const double* a, const double* b, double w0, double w1, double add, int64_t n);
+void combine4(float* out, const double* a, const double* b, const double* c, const double* d, double w0, double w1,
+              double w2, double w3, double add, int64_t n);
+void combine4(double* out, const double* a, const double* b, const double* c, const double* d, double w0,
+              double w1, double w2, double w3, double add, int64_t n);
+
+}  // namespace cpu
+}  // namespace torchsat
