@@ -186,15 +186,6 @@ inline double nonfinite_value(const Tables& t, int64_t p, int64_t ld, int64_t pl
   return finite_value;
 }
 
-// Columns j whose box [j + 0.5 - r, j + 0.5 + r] lies inside [0, n] (all borders agree there).
-inline void interior_range(double r, int64_t n, int64_t* lo, int64_t* hi) {
-  // j >= r - 0.5 and j <= n - 0.5 - r
-  const double a = std::ceil(r - 0.5), b = std::floor(static_cast<double>(n) - 0.5 - r);
-  *lo = static_cast<int64_t>(std::max(a, 0.0));
-  *hi = static_cast<int64_t>(std::min(b + 1.0, static_cast<double>(n)));
-  if (*hi < *lo) *hi = *lo;
-}
-
 // Corner cells and fractions of an interior box (see interior_box).
 struct InteriorBox {
   int64_t ix0, ix1, iy0, iy1;
@@ -264,6 +255,55 @@ inline bool interior_box(const table_t* T, int64_t ld, int64_t W, int64_t H, dou
   return true;
 }
 
+// Columns j whose box [j + 0.5 - r, j + 0.5 + r] lies inside [0, n] (all borders agree there).
+inline void interior_range(double r, int64_t n, int64_t* lo, int64_t* hi) {
+  // j >= r - 0.5 and j <= n - 0.5 - r
+  const double a = std::ceil(r - 0.5), b = std::floor(static_cast<double>(n) - 0.5 - r);
+  *lo = static_cast<int64_t>(std::max(a, 0.0));
+  *hi = static_cast<int64_t>(std::min(b + 1.0, static_cast<double>(n)));
+  if (*hi < *lo) *hi = *lo;
+}
+
+// Row order and row terms of a per-plane radius ry along an axis of H rows. Interior rows (box
+// inside [0, H], radius >= 0.5) read the table rows i + o0 (+1) for the top and i + o1 (+1) for
+// the bottom of their box, with constant fractions f0, f1; K = o1 - o0 rows apart.
+struct RowChain {
+  int64_t o0 = 0, o1 = 0, K = 1, lo = 0, hi = 0, H = 0, q = 0, rem = 0;
+  double f0 = 0.0, f1 = 0.0;
+  void init(double ry, int64_t rows) {
+    H = rows;
+    if (ry >= 0.5) {
+      const double c0 = 0.5 - ry, c1 = 0.5 + ry;
+      o0 = static_cast<int64_t>(std::floor(c0));
+      o1 = static_cast<int64_t>(std::floor(c1));
+      f0 = c0 - static_cast<double>(o0);
+      f1 = c1 - static_cast<double>(o1);
+      K = std::max<int64_t>(o1 - o0, 1);
+      interior_range(ry, H, &lo, &hi);
+    } else {
+      K = 1;
+      lo = hi = 0;
+    }
+    q = H / K;
+    rem = H % K;
+  }
+  // Row visited at position u of the chain order: chains s = 0..K-1, each s, s + K, s + 2K, ...
+  int64_t row(int64_t u) const {
+    if (K == 1) return u;
+    int64_t s, m;
+    if (u < rem * (q + 1)) {
+      s = u / (q + 1);
+      m = u % (q + 1);
+    } else {
+      const int64_t v = u - rem * (q + 1);
+      s = rem + v / q;
+      m = v % q;
+    }
+    return s + m * K;
+  }
+  bool interior(int64_t i) const { return i >= lo && i < hi; }
+};
+
 template <typename table_t, typename out_t>
 void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
   const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
@@ -273,11 +313,17 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
   at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
     std::vector<Axis> xaxes;
     std::vector<bool> xok;
-    std::vector<double> R;
-    int64_t cached = -1, interior_lo = 0, interior_hi = 0;
+    std::vector<double> R, bottom, top, carried;
+    int64_t cached = -1, interior_lo = 0, interior_hi = 0, expect = -1;
+    RowChain chain;
     Axis ax, ay;
     for (int64_t r = r0; r < r1; ++r) {
-      const int64_t p = r / H, i = r % H, n = p / a.C, c = p % a.C;
+      const int64_t p = r / H, n = p / a.C, c = p % a.C;
+      if (fast && cached != p) chain.init(ryv(n, c, 0, 0), H);
+      // With a per-plane radius, rows are visited along chains i, i + K, i + 2K, ... where K is
+      // the distance between a box's bottom and top table rows: each table row pair is then read
+      // once, for the bottom of one box and the top of the next.
+      const int64_t i = fast ? chain.row(r % H) : r % H;
       const table_t* Tp = T + p * plane;
       out_t* orow = out + p * H * W + i * W;
       const double o = off ? off[p] : 0.0;
@@ -296,11 +342,32 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
           for (int64_t j = 0; j < W; ++j) xok[j] = make_axis(xaxes[j], j + 0.5, rx, W, border, false);
           interior_range(rx, W, &interior_lo, &interior_hi);
           R.resize(ld);
+          bottom.resize(ld);
+          top.resize(ld);
+          carried.resize(ld);
+          expect = -1;
           cached = p;
         }
         make_axis(ay, i + 0.5, ryv(n, c, 0, 0), H, border, false);
-        if (ay.D.n == 0) std::fill(R.begin(), R.end(), 0.0);
-        for (int b = 0; b < ay.D.n; ++b) axpy(R.data(), Tp + ay.D.idx[b] * ld, ay.D.w[b], ld, b > 0);
+        if (chain.interior(i)) {
+          const table_t* rb = Tp + (i + chain.o1) * ld;
+          lerp(bottom.data(), rb, rb + ld, chain.f1, ld);
+          if (expect == i) {
+            std::swap(top, carried);
+          } else {
+            const table_t* rt = Tp + (i + chain.o0) * ld;
+            lerp(top.data(), rt, rt + ld, chain.f0, ld);
+          }
+          sub(R.data(), bottom.data(), top.data(), ld);
+          expect = -1;
+          if (chain.interior(i + chain.K)) {
+            lerp(carried.data(), rb, rb + ld, chain.f0, ld);
+            expect = i + chain.K;
+          }
+        } else {
+          if (ay.D.n == 0) std::fill(R.begin(), R.end(), 0.0);
+          for (int b = 0; b < ay.D.n; ++b) axpy(R.data(), Tp + ay.D.idx[b] * ld, ay.D.w[b], ld, b > 0);
+        }
         // Interior columns (box inside the image) share one shifted set of x-terms: a vector loop.
         const int64_t jlo = interior_lo, jhi = interior_hi;
         for (int64_t j = 0; j < W; ++j) {

@@ -33,7 +33,27 @@ inline void combine4_impl(T* __restrict out, const double* a, const double* b, c
   for (int64_t k = 0; k < n; ++k) out[k] = static_cast<T>(w0 * a[k] + w1 * b[k] + w2 * c[k] + w3 * d[k] + add);
 }
 
+template <typename T>
+inline void lerp_impl(double* __restrict out, const T* a, const T* b, double f, int64_t n) {
+  if (f == 0.0) {
+    for (int64_t k = 0; k < n; ++k) out[k] = static_cast<double>(a[k]);
+  } else {
+    const double g = 1.0 - f;
+    for (int64_t k = 0; k < n; ++k) out[k] = g * static_cast<double>(a[k]) + f * static_cast<double>(b[k]);
+  }
+}
+
 }  // namespace
+
+TORCHSAT_CLONES void lerp(double* out, const double* a, const double* b, double f, int64_t n) {
+  lerp_impl(out, a, b, f, n);
+}
+TORCHSAT_CLONES void lerp(double* out, const float* a, const float* b, double f, int64_t n) {
+  lerp_impl(out, a, b, f, n);
+}
+TORCHSAT_CLONES void sub(double* __restrict out, const double* a, const double* b, int64_t n) {
+  for (int64_t k = 0; k < n; ++k) out[k] = a[k] - b[k];
+}
 
 TORCHSAT_CLONES void axpy(double* r, const double* row, double w, int64_t n, bool accumulate) {
   axpy_impl(r, row, w, n, accumulate);

@@ -11,6 +11,12 @@ namespace cpu {
 void axpy(double* r, const double* row, double w, int64_t n, bool accumulate);
 void axpy(double* r, const float* row, double w, int64_t n, bool accumulate);
 
+// out[k] = (1 - f) * a[k] + f * b[k]  (b is not read when f == 0)
+void lerp(double* out, const double* a, const double* b, double f, int64_t n);
+void lerp(double* out, const float* a, const float* b, double f, int64_t n);
+// out[k] = a[k] - b[k]
+void sub(double* out, const double* a, const double* b, int64_t n);
+
 // out[k] = w0 * a[k] + w1 * b[k] (+ w2 * c[k] + w3 * d[k]) + add
 void combine2(float* out, const double* a, const double* b, double w0, double w1, double add, int64_t n);
 void combine2(double* out, const double* a, const double* b, double w0, double w1, double add, int64_t n);
