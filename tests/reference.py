@@ -150,9 +150,7 @@ def _axis_weights(c: float, r: float, n: int, border: str) -> tuple[np.ndarray, 
     return w, 2.0 * r, inside
 
 
-def box_mean_ref(
-    image: torch.Tensor | np.ndarray, cy: float, cx: float, ry: float, rx: float, border: str
-) -> float:
+def box_mean_ref(image: torch.Tensor | np.ndarray, cy: float, cx: float, ry: float, rx: float, border: str) -> float:
     """Exact area-weighted mean of ``image`` over the box [cx-rx, cx+rx] x [cy-ry, cy+ry].
 
     Computed as ``wy^T X wx / area`` with the per-axis weights of :func:`box_weights_1d`.

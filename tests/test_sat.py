@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -69,9 +71,7 @@ def test_values(dtype: torch.dtype, algorithm: str, shape: tuple[int, int], gen:
 @pytest.mark.parametrize("lead", [(), (1,), (2, 3), (2, 1, 3)], ids=str)
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.int32], ids=str)
-def test_leading_dims(
-    lead: tuple[int, ...], algorithm: str, dtype: torch.dtype, gen: torch.Generator
-) -> None:
+def test_leading_dims(lead: tuple[int, ...], algorithm: str, dtype: torch.dtype, gen: torch.Generator) -> None:
     x = rand((*lead, 11, 23), dtype, gen)
     out = torchsat.sat(x, algorithm=algorithm)
     assert_sat_matches(out, x)
@@ -88,6 +88,13 @@ def test_large(algorithm: str, gen: torch.Generator) -> None:
     out = torchsat.sat(x, algorithm=algorithm)
     assert out.dtype == torch.float32
     assert_sat_matches(out, x)
+
+
+def test_import_without_importing_torch_first(tmp_path: Path) -> None:
+    # `python -c "import torchsat"` and `python -m torchsat` import the package before torch.
+    code = "import torchsat; print(int(torchsat.sat(__import__('torch').ones(2, 2))[-1, -1]))"
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "4", res.stderr[-2000:]
 
 
 def test_the_op_is_registered(gen: torch.Generator) -> None:
@@ -170,6 +177,12 @@ def test_int32_overflow_boundary(algorithm: str, gen: torch.Generator) -> None:
     ref = sat_ref(x)
     assert ref.max() > 2**31 * 50
     assert out.dtype == torch.int64 and torch.equal(out, ref)
+    # Just past the boundary: only the last table entries exceed 2**31 - 1.
+    base = 2**31 // (h * w)
+    x = torch.randint(base, base + 3, (h, w), generator=gen, dtype=torch.int32)
+    ref = sat_ref(x)
+    assert ref[-1, -1] > 2**31 - 1 and ref[-2, -2] < 2**31
+    assert torch.equal(torchsat.sat(x, algorithm=algorithm), ref)
     # Extremes of int32, both signs.
     e = torch.tensor([[2**31 - 1, -(2**31)], [2**31 - 1, 2**31 - 1]], dtype=torch.int32).repeat(8, 8)
     assert torch.equal(torchsat.sat(e, algorithm=algorithm), sat_ref(e))
@@ -299,7 +312,7 @@ def test_sat_backward_op(name: str, gen: torch.Generator) -> None:
 
 
 def test_sat_backward_gradcheck(gen: torch.Generator) -> None:
-    g = torch.rand(2, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    g = torch.rand(2, 3, 4, generator=gen, dtype=torch.float64, requires_grad=True)
     assert gradcheck(torch.ops.torchsat._sat_backward, (g,))
     assert gradgradcheck(torch.ops.torchsat._sat_backward, (g,))
 
