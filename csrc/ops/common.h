@@ -42,6 +42,19 @@ inline at::ScalarType sat_result_dtype(at::ScalarType in, c10::optional<at::Scal
   return r;
 }
 
+inline void check_sat_input(const at::Tensor& input) {
+  TORCH_CHECK(input.dim() >= 2, "sat(): expected input with at least 2 dimensions (..., H, W), but got ",
+              input.dim(), " dimension(s) with shape ", input.sizes());
+}
+
+inline void check_sat_grad(const at::Tensor& grad) {
+  TORCH_CHECK(grad.dim() >= 2 && grad.size(-1) >= 1 && grad.size(-2) >= 1,
+              "_sat_backward(): expected grad with at least 2 dimensions (..., H+1, W+1) and H+1, W+1 >= 1, "
+              "but got shape ", grad.sizes());
+  TORCH_CHECK(grad.scalar_type() == at::kFloat || grad.scalar_type() == at::kDouble,
+              "_sat_backward(): expected grad of dtype float32 or float64, but got ", dtype_name(grad.scalar_type()));
+}
+
 enum class SatAlgorithm { Auto, Doubling };
 
 inline SatAlgorithm parse_algorithm(c10::string_view algorithm) {

@@ -269,8 +269,7 @@ std::vector<int64_t> leading(const at::Tensor& t) {
 
 at::Tensor sat_cpu(const at::Tensor& input, c10::optional<at::ScalarType> dtype,
                    c10::string_view algorithm) {
-  TORCH_CHECK(input.dim() >= 2, "sat(): expected input with at least 2 dimensions (..., H, W), but got ",
-              input.dim(), " dimension(s) with shape ", input.sizes());
+  check_sat_input(input);
   const at::ScalarType out_dtype = sat_result_dtype(input.scalar_type(), dtype);
   const SatAlgorithm algo = parse_algorithm(algorithm);
   const int64_t H = input.size(-2), W = input.size(-1);
@@ -283,11 +282,7 @@ at::Tensor sat_cpu(const at::Tensor& input, c10::optional<at::ScalarType> dtype,
 }
 
 at::Tensor sat_backward_cpu(const at::Tensor& grad) {
-  TORCH_CHECK(grad.dim() >= 2 && grad.size(-1) >= 1 && grad.size(-2) >= 1,
-              "_sat_backward(): expected grad with at least 2 dimensions (..., H+1, W+1) and H+1, W+1 >= 1, "
-              "but got shape ", grad.sizes());
-  TORCH_CHECK(grad.scalar_type() == at::kFloat || grad.scalar_type() == at::kDouble,
-              "_sat_backward(): expected grad of dtype float32 or float64, but got ", dtype_name(grad.scalar_type()));
+  check_sat_grad(grad);
   const int64_t H = grad.size(-2) - 1, W = grad.size(-1) - 1;
   std::vector<int64_t> lead = leading(grad);
   const int64_t P = checked_numel(lead, "_sat_backward(): grad batch");

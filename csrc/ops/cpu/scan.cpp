@@ -126,46 +126,18 @@ __attribute__((target("avx512f"))) void scan_f32_avx512(const float* x, float* a
   }
 }
 
-template <bool kStream>
-__attribute__((target("avx512f"))) void scan_f64_avx512(const double* x, double* acc, double* out,
-                                                        int64_t W) {
-  const __m512i last = _mm512_set1_epi64(7);
-  int64_t j = 0;
-  int64_t pro = kStream ? align_prologue(out, W) : 0;
-  if (pro < 0) return scan_f64_avx512<false>(x, acc, out, W);
-  double run0 = 0.0;
-  for (; j < pro; ++j) {
-    run0 += x[j];
-    acc[j] += run0;
-    out[j] = acc[j];
-  }
-  __m512d carry = _mm512_set1_pd(run0);
-  for (; j + 8 <= W; j += 8) {
-    __m512d s = _mm512_add_pd(prefix_pd(_mm512_loadu_pd(x + j)), carry);
-    carry = _mm512_permutexvar_pd(last, s);
-    const __m512d a = _mm512_add_pd(_mm512_loadu_pd(acc + j), s);
-    _mm512_storeu_pd(acc + j, a);
-    if constexpr (kStream) {
-      _mm512_stream_pd(out + j, a);
-    } else {
-      _mm512_storeu_pd(out + j, a);
-    }
-  }
-  double running = _mm512_cvtsd_f64(carry);
-  for (; j < W; ++j) {
-    running += x[j];
-    acc[j] += running;
-    out[j] = acc[j];
-  }
+// float64 accumulation of float64 or float32 input, 8 lanes per vector.
+__attribute__((target("avx512f"))) inline __m512d load8_pd(const double* x) { return _mm512_loadu_pd(x); }
+__attribute__((target("avx512f"))) inline __m512d load8_pd(const float* x) {
+  return _mm512_cvtps_pd(_mm256_loadu_ps(x));
 }
 
-template <bool kStream>
-__attribute__((target("avx512f"))) void scan_f32_f64_avx512(const float* x, double* acc,
-                                                            double* out, int64_t W) {
+template <bool kStream, typename in_t>
+__attribute__((target("avx512f"))) void scan_pd_avx512(const in_t* x, double* acc, double* out, int64_t W) {
   const __m512i last = _mm512_set1_epi64(7);
   int64_t j = 0;
   int64_t pro = kStream ? align_prologue(out, W) : 0;
-  if (pro < 0) return scan_f32_f64_avx512<false>(x, acc, out, W);
+  if (pro < 0) return scan_pd_avx512<false, in_t>(x, acc, out, W);
   double run0 = 0.0;
   for (; j < pro; ++j) {
     run0 += static_cast<double>(x[j]);
@@ -174,7 +146,7 @@ __attribute__((target("avx512f"))) void scan_f32_f64_avx512(const float* x, doub
   }
   __m512d carry = _mm512_set1_pd(run0);
   for (; j + 8 <= W; j += 8) {
-    __m512d s = _mm512_add_pd(prefix_pd(_mm512_cvtps_pd(_mm256_loadu_ps(x + j))), carry);
+    __m512d s = _mm512_add_pd(prefix_pd(load8_pd(x + j)), carry);
     carry = _mm512_permutexvar_pd(last, s);
     const __m512d a = _mm512_add_pd(_mm512_loadu_pd(acc + j), s);
     _mm512_storeu_pd(acc + j, a);
@@ -298,14 +270,14 @@ void scan_row_f32(const float* x, float* acc, float* out, int64_t W, bool stream
 
 void scan_row_f64(const double* x, double* acc, double* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return stream ? scan_f64_avx512<true>(x, acc, out, W) : scan_f64_avx512<false>(x, acc, out, W);
+  if (simd_level() == Simd::Avx512) return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
 #endif
   scan_row_scalar<double, double, double>(x, acc, out, W);
 }
 
 void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return stream ? scan_f32_f64_avx512<true>(x, acc, out, W) : scan_f32_f64_avx512<false>(x, acc, out, W);
+  if (simd_level() == Simd::Avx512) return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
 #endif
   scan_row_scalar<float, double, double>(x, acc, out, W);
 }

@@ -23,8 +23,7 @@ at::Tensor doubling_pass(const at::Tensor& x, int64_t dim, int64_t s) {
 
 at::Tensor sat_generic(const at::Tensor& input, c10::optional<at::ScalarType> dtype,
                        c10::string_view algorithm) {
-  TORCH_CHECK(input.dim() >= 2, "sat(): expected input with at least 2 dimensions (..., H, W), but got ",
-              input.dim(), " dimension(s) with shape ", input.sizes());
+  check_sat_input(input);
   const at::ScalarType out_dtype = sat_result_dtype(input.scalar_type(), dtype);
   const SatAlgorithm algo = parse_algorithm(algorithm);
   at::Tensor x = input.to(out_dtype);
@@ -38,11 +37,7 @@ at::Tensor sat_generic(const at::Tensor& input, c10::optional<at::ScalarType> dt
 }
 
 at::Tensor sat_backward_generic(const at::Tensor& grad) {
-  TORCH_CHECK(grad.dim() >= 2 && grad.size(-1) >= 1 && grad.size(-2) >= 1,
-              "_sat_backward(): expected grad with at least 2 dimensions (..., H+1, W+1) and H+1, W+1 >= 1, "
-              "but got shape ", grad.sizes());
-  TORCH_CHECK(grad.scalar_type() == at::kFloat || grad.scalar_type() == at::kDouble,
-              "_sat_backward(): expected grad of dtype float32 or float64, but got ", dtype_name(grad.scalar_type()));
+  check_sat_grad(grad);
   const at::Tensor g = grad.narrow(-2, 1, grad.size(-2) - 1).narrow(-1, 1, grad.size(-1) - 1);
   return g.flip({-2, -1}).cumsum(-1).cumsum(-2).flip({-2, -1});
 }
