@@ -58,6 +58,14 @@ def _as_radius(r: float | Tensor, like: Tensor, name: str) -> Tensor:
     return torch.tensor(float(r), dtype=torch.float64, device=like.device)
 
 
+def _as_half_size(half_size: Tensor | float, grid: Tensor, fn: str) -> Tensor:
+    if isinstance(half_size, Tensor):
+        return half_size
+    if isinstance(half_size, bool) or not isinstance(half_size, (int, float)):
+        raise TypeError(f"{fn}(): expected half_size to be a number or a tensor, but got {type(half_size).__name__}")
+    return torch.tensor(float(half_size), dtype=grid.dtype, device=grid.device)
+
+
 def box_filter(
     input: Tensor,
     radius: float | Tensor | tuple[float | Tensor, float | Tensor],
@@ -137,8 +145,12 @@ def box_filter(
         off = torch.where(torch.isfinite(x64), x64, 0.0).mean(dim=(-2, -1), keepdim=True)
     elif isinstance(offset, Tensor):
         off = offset.detach()
-    else:
+    elif isinstance(offset, (int, float)) and not isinstance(offset, bool):
         off = torch.tensor(float(offset), dtype=torch.float64, device=input.device)
+    else:
+        raise TypeError(
+            f"box_filter(): expected offset to be None, a number, 'mean' or a tensor, but got {type(offset).__name__}"
+        )
     return _lib.box_filter(input, ry, rx, border, table_dtype, off)
 
 
@@ -180,9 +192,7 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
         >>> box_sample(table, centre, 0.25)                             # the central 2x2 pixels
         tensor([[[[7.5000]]]], dtype=torch.float64)
     """
-    if not isinstance(half_size, Tensor):
-        half_size = torch.tensor(float(half_size), dtype=grid.dtype, device=grid.device)
-    return _lib.box_sample(table, grid, half_size, border)
+    return _lib.box_sample(table, grid, _as_half_size(half_size, grid, "box_sample"), border)
 
 
 def box_sample_image(
@@ -220,8 +230,7 @@ def box_sample_image(
         >>> box_sample_image(img, grid, 0.2).isnan()  # only the box over the NaN pixel is NaN
         tensor([[[[ True, False]]]])
     """
-    if not isinstance(half_size, Tensor):
-        half_size = torch.tensor(float(half_size), dtype=grid.dtype, device=grid.device)
+    half_size = _as_half_size(half_size, grid, "box_sample_image")
     if input.dim() != 4:
         raise RuntimeError(
             f"box_sample_image(): expected input of shape (N, C, H, W), but got shape {list(input.shape)}"

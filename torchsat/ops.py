@@ -302,6 +302,17 @@ def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: st
 def _box_filter_fake(input, radius_y, radius_x, border="normalize", table_dtype=None, offset=None):
     _check_border(border, "box_filter")
     _check_filter_args(input, radius_y, radius_x, "box_filter")
+    if offset is not None:
+        if offset.device != input.device:
+            raise RuntimeError(
+                f"box_filter(): expected offset on the device of input ({input.device}), but got {offset.device}"
+            )
+        osz = [*input.shape[:-2], 1, 1]
+        if offset.dim() > len(osz) or not all(s in (1, t) for s, t in zip(reversed(offset.shape), reversed(osz))):
+            raise RuntimeError(
+                f"box_filter(): expected offset broadcastable to input.shape[:-2] + (1, 1) = {osz}, but got shape "
+                f"{list(offset.shape)}"
+            )
     if table_dtype not in (None, torch.float32, torch.float64):
         raise RuntimeError(
             f"box_filter(): expected table_dtype None, torch.float32 or torch.float64, but got {table_dtype}"

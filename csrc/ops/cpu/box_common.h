@@ -152,14 +152,30 @@ struct Axis {
   bool degenerate = false;  // r == 0: the pixel containing c, zero gradients on this axis
 };
 
+// Under replicate/reflect/wrap, radii beyond this many pixels are clamped: the box mean then
+// differs from its limit by O(n / kMaxExtendedRadius) relative, and the weights stay far from
+// overflow.
+constexpr double kMaxExtendedRadius = 1099511627776.0;  // 2^40
+
 // Returns false when c or r is not finite (the caller writes NaN and zero gradients).
 inline bool make_axis(Axis& a, double c, double r, int64_t n, Border b, bool grads) {
   a.D.clear();
   a.P0.clear();
   a.P1.clear();
-  double x0 = c - r, x1 = c + r;
-  if (!std::isfinite(x0) || !std::isfinite(x1)) return false;
+  if (!std::isfinite(c) || !std::isfinite(r)) return false;
   const double nd = static_cast<double>(n);
+  // Move far-away centres to an equivalent place (exact: fmod is exact, the extension is periodic
+  // or constant there), so that huge coordinates do not cancel.
+  if (b == Border::Wrap || b == Border::Reflect) {
+    r = std::min(r, kMaxExtendedRadius);
+    const double period = b == Border::Wrap ? nd : 2.0 * nd;
+    c = std::fmod(c, period);
+    if (c < 0.0) c += period;
+  } else if (b == Border::Replicate) {
+    r = std::min(r, kMaxExtendedRadius);
+    c = std::min(std::max(c, -r), nd + r);
+  }
+  double x0 = c - r, x1 = c + r;
   a.degenerate = !(r > 0.0);
   if (a.degenerate) {
     x0 = std::floor(c);
