@@ -45,16 +45,49 @@ case "$WORK" in
     ;;
 esac
 
-# 1. Fresh copy of the sources; keep only the copy's build/ (ninja's incremental state).
+# 1. Copy of the sources. A file whose content changed gets a fresh mtime (plain copy), an
+#    unchanged one keeps its old mtime, and files gone from the checkout are removed; ninja, which
+#    compares mtimes, then recompiles exactly what changed. The copy's build/ directory is kept.
 echo "== copying $ROOT -> $WORK"
 mkdir -p "$WORK"
-find "$WORK" -mindepth 1 -maxdepth 1 ! -name build -exec rm -rf {} +
+STAGE=$(mktemp -d "${TMPDIR:-/tmp}/torchsat-sanitize-stage.XXXXXX")
+trap 'rm -rf "$STAGE"' EXIT
 WORK_REL=${WORK#"$ROOT"/}  # excluded too when the copy lives inside the checkout
 tar -C "$ROOT" \
   --exclude=./.venv --exclude=./.git --exclude=./build --exclude="./$WORK_REL" \
   --exclude='*.so' --exclude='*.egg-info' --exclude=__pycache__ \
   --exclude=.pytest_cache --exclude=.hypothesis --exclude=.ruff_cache \
-  -cf - . | tar -C "$WORK" -xf -
+  -cf - . | tar -C "$STAGE" -xf -
+"$PY" - "$STAGE" "$WORK" <<'PYEOF'
+import filecmp
+import os
+import shutil
+import sys
+
+stage, work = sys.argv[1], sys.argv[2]
+# Remove what the checkout no longer has (the top-level build/ stays).
+for root, dirs, files in os.walk(work):
+    rel = os.path.relpath(root, work)
+    if rel == ".":
+        dirs[:] = [d for d in dirs if d != "build"]
+    for name in list(dirs) + files:
+        path = os.path.join(root, name)
+        if not os.path.lexists(os.path.join(stage, rel, name)):
+            if os.path.isdir(path) and not os.path.islink(path):
+                shutil.rmtree(path)
+                dirs.remove(name)
+            else:
+                os.remove(path)
+# Copy what is new or changed.
+for root, _dirs, files in os.walk(stage):
+    rel = os.path.relpath(root, stage)
+    os.makedirs(os.path.join(work, rel), exist_ok=True)
+    for name in files:
+        src, dst = os.path.join(root, name), os.path.join(work, rel, name)
+        if not os.path.isfile(dst) or not filecmp.cmp(src, dst, shallow=False):
+            shutil.copyfile(src, dst)
+            shutil.copymode(src, dst)
+PYEOF
 
 # 2. Sanitized in-place build inside the copy.
 echo "== building with TORCHSAT_SANITIZE=1 (MAX_JOBS=${MAX_JOBS:-$(nproc)})"
@@ -97,6 +130,7 @@ echo "== preflight (LD_PRELOAD=$PRELOAD)"
 import os
 import sys
 
+import torch  # noqa: F401  (loads libc10/libtorch before the extension)
 import torchsat
 import torchsat._C as C
 

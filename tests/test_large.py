@@ -71,14 +71,15 @@ def _mem_available() -> int:
 
 
 LONG = 100_000
+# Table entries along the long axis reach ~LONG/2 (values in [0, 1)); a box mean is a difference
+# of entries, so its float64 error is a few ulps of LONG: 16 * 2^-53 * 1e5 ~ 1.8e-10.
+ATOL_LONG = 16 * 2.0**-53 * LONG
 
 
 @pytest.mark.parametrize("shape", [(1, LONG), (LONG, 1), (2, 1, LONG), (3, LONG, 1)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.uint8])
 @pytest.mark.parametrize("algorithm", ["auto", "doubling"])
-def test_sat_long_axis(
-    shape: tuple[int, ...], dtype: torch.dtype, algorithm: str, gen: torch.Generator
-) -> None:
+def test_sat_long_axis(shape: tuple[int, ...], dtype: torch.dtype, algorithm: str, gen: torch.Generator) -> None:
     if dtype.is_floating_point:
         # Small integers: float32 prefix sums stay exact up to 2^24, so the comparison is exact
         # for float64 and tight for float32 (sum < 4e5 here).
@@ -119,7 +120,7 @@ def test_box_filter_long_axis(shape: tuple[int, ...], border: str, gen: torch.Ge
             lo, hi = max(start - pad, 0), min(start + 16 + pad, LONG)
             window, inner = x.narrow(axis, lo, hi - lo), start - lo
         ref = box_filter_ref(window, radius, radius, border).narrow(axis, inner, 16)
-        torch.testing.assert_close(out.narrow(axis, start, 16), ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(out.narrow(axis, start, 16), ref, rtol=1e-12, atol=ATOL_LONG)
 
 
 def test_box_sample_long_axis(gen: torch.Generator) -> None:
@@ -140,7 +141,7 @@ def test_box_sample_long_axis(gen: torch.Generator) -> None:
         g = torch.tensor([[[[(c - lo) * 2 / w - 1, 0.0]]]], dtype=torch.float64)
         h = torch.tensor([1.5 * 2 / w, 1.0], dtype=torch.float64)
         ref = box_sample_ref(win, g, h, "zero")
-        torch.testing.assert_close(out[..., k : k + 1], ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(out[..., k : k + 1], ref, rtol=1e-12, atol=ATOL_LONG)
 
 
 @pytest.mark.slow
