@@ -230,7 +230,7 @@ def _sat_cases() -> list[Bad]:
             "output bytes overflow int64 (expanded 2^31 x 2^31 float64 input)",
             lambda: torchsat.sat(_huge(2**31, 2**31)),
             RuntimeError,
-            r"overflow",
+            r"sat\(\): the output table of shape .* would need more than 2\^63 bytes",
         ),
         Bad(
             "torchsat.sat",

@@ -163,7 +163,9 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
     edge of pixel 0 and ``x = +1`` the right edge of pixel ``W - 1``, so a half size ``h`` in x
     spans ``h * W / 2`` pixels. The box mean is exact for real-valued edges (bilinear reads of the
     table), and differentiable in the table, the centres and the half sizes. A half size of 0 on
-    an axis returns the pixel containing the centre; a centre that is NaN gives NaN.
+    an axis returns the pixel containing the centre; a centre that is NaN gives NaN. The table
+    is a running sum, so a NaN or Inf in the image makes every table entry below and to the right
+    of it non-finite; use :func:`box_sample_image` for lookups that keep non-finite pixels local.
 
     Args:
         table: ``(N, C, H+1, W+1)`` float32/float64 table from :func:`sat` (use

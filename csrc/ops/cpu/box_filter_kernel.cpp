@@ -446,6 +446,8 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
     TORCH_CHECK(at::is_expandable_to(offset->sizes(), osz),
                 "box_filter(): expected offset broadcastable to input.shape[:-2] + (1, 1) = ", at::IntArrayRef(osz),
                 ", but got shape ", offset->sizes());
+    TORCH_CHECK(offset->numel() == 0 || at::isfinite(*offset).all().item<bool>(),
+                "box_filter(): expected offset to be finite, but it contains NaN or Inf");
     off4 = to4d(offset->to(at::kDouble).expand(osz)).contiguous();
     offp = off4.reshape({-1});
   }

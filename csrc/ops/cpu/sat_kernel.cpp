@@ -14,6 +14,7 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <limits>
 #include <vector>
 
 #if defined(__linux__)
@@ -218,9 +219,16 @@ int64_t checked_numel(at::IntArrayRef sizes, const char* what) {
 at::Tensor sat_planes(const at::Tensor& x_in, at::ScalarType out_dtype, SatAlgorithm algorithm) {
   TORCH_INTERNAL_ASSERT(x_in.dim() == 3);
   const int64_t P = x_in.size(0), H = x_in.size(1), W = x_in.size(2);
-  checked_numel({P, H + 1, W + 1}, "sat(): output table");
+  const int64_t out_numel = checked_numel({P, H + 1, W + 1}, "sat(): output table");
+  TORCH_CHECK(out_numel <= std::numeric_limits<int64_t>::max() / 8,
+              "sat(): the output table of shape (", P, ", ", H + 1, ", ", W + 1, ") would need more than 2^63 bytes");
   at::Tensor x = x_in;
-  if (W > 1 && x.stride(2) != 1) x = x.contiguous();
+  if (W > 1 && x.stride(2) != 1) {
+    TORCH_CHECK(P * H <= std::numeric_limits<int64_t>::max() / (W * 8),
+                "sat(): input of shape (", P, ", ", H, ", ", W, ") with a non-unit last stride would be copied to a ",
+                "contiguous buffer of more than 2^63 bytes");
+    x = x.contiguous();
+  }
   at::Tensor out = at::empty({P, H + 1, W + 1}, x.options().dtype(out_dtype));
   if (P == 0) return out;
   advise_huge_pages(out);
