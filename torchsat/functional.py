@@ -142,7 +142,7 @@ def box_filter(
         # Any finite constant is exact; the plane mean keeps the sums smallest. Non-finite values
         # count as 0 here (they are handled separately by the kernel).
         x64 = input.detach().to(torch.float64)
-        off = torch.where(torch.isfinite(x64), x64, 0.0).mean(dim=(-2, -1), keepdim=True)
+        off = torch.where(torch.isfinite(x64), x64, 0.0).mean(dim=(-2, -1), keepdim=True).nan_to_num(0.0)
     elif isinstance(offset, Tensor):
         off = offset.detach()
     elif isinstance(offset, (int, float)) and not isinstance(offset, bool):

@@ -186,75 +186,6 @@ inline double nonfinite_value(const Tables& t, int64_t p, int64_t ld, int64_t pl
   return finite_value;
 }
 
-// Corner cells and fractions of an interior box (see interior_box).
-struct InteriorBox {
-  int64_t ix0, ix1, iy0, iy1;
-  double fx0, fx1, fy0, fy1, Lx, Ly;
-  inline bool init(int64_t W, int64_t H, double cx, double rx, double cy, double ry) {
-    if (!(rx >= 0.5 && ry >= 0.5)) return false;
-    const double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
-    if (!(x0 >= 0.0 && y0 >= 0.0 && x1 <= static_cast<double>(W) && y1 <= static_cast<double>(H))) return false;
-    ix0 = static_cast<int64_t>(x0);
-    iy0 = static_cast<int64_t>(y0);
-    ix1 = std::min<int64_t>(static_cast<int64_t>(x1), W - 1);
-    iy1 = std::min<int64_t>(static_cast<int64_t>(y1), H - 1);
-    fx0 = x0 - ix0;
-    fx1 = x1 - ix1;
-    fy0 = y0 - iy0;
-    fy1 = y1 - iy1;
-    Lx = x1 - x0;
-    Ly = y1 - y0;
-    return true;
-  }
-};
-
-// Image-gradient scatter of an interior box: the adjoint of interior_box.
-inline void interior_scatter(double* G, int64_t ld, const InteriorBox& b, double s) {
-  const double wy[4] = {s * (1.0 - b.fy1), s * b.fy1, -s * (1.0 - b.fy0), -s * b.fy0};
-  const int64_t ry[4] = {b.iy1, b.iy1 + 1, b.iy0, b.iy0 + 1};
-  for (int k = 0; k < 4; ++k) {
-    double* row = G + ry[k] * ld;
-    row[b.ix1] += wy[k] * (1.0 - b.fx1);
-    row[b.ix1 + 1] += wy[k] * b.fx1;
-    row[b.ix0] -= wy[k] * (1.0 - b.fx0);
-    row[b.ix0 + 1] -= wy[k] * b.fx0;
-  }
-}
-
-// dV/drx and dV/dry of an interior box mean.
-inline void interior_radius_grad(const double* T, int64_t ld, const InteriorBox& b, double* dry, double* drx) {
-  const double* r[4] = {T + b.iy1 * ld, T + (b.iy1 + 1) * ld, T + b.iy0 * ld, T + (b.iy0 + 1) * ld};
-  const double wy[4] = {1.0 - b.fy1, b.fy1, -(1.0 - b.fy0), -b.fy0};
-  double gx[4], p1 = 0.0, p0 = 0.0, B = 0.0;
-  for (int k = 0; k < 4; ++k) {
-    const double* row = r[k];
-    gx[k] = ((1.0 - b.fx1) * row[b.ix1] + b.fx1 * row[b.ix1 + 1]) - ((1.0 - b.fx0) * row[b.ix0] + b.fx0 * row[b.ix0 + 1]);
-    B += wy[k] * gx[k];
-    p1 += wy[k] * (row[b.ix1 + 1] - row[b.ix1]);
-    p0 += wy[k] * (row[b.ix0 + 1] - row[b.ix0]);
-  }
-  const double A = b.Lx * b.Ly, V = B / A;
-  const double dBdy1 = gx[1] - gx[0], dBdy0 = -(gx[3] - gx[2]);
-  *drx = (p1 + p0 - 2.0 * V * b.Ly) / A;
-  *dry = (dBdy1 - dBdy0 - 2.0 * V * b.Lx) / A;
-}
-
-// Mean over an interior box (inside the image, both sides >= 1 pixel): 16 table reads, no border
-// logic. Returns false (leaving the work to the general path) otherwise.
-template <typename table_t>
-inline bool interior_box(const table_t* T, int64_t ld, int64_t W, int64_t H, double cx, double rx, double cy,
-                         double ry, double off, double* out) {
-  InteriorBox b;
-  if (!b.init(W, H, cx, rx, cy, ry)) return false;
-  auto gx = [&](const table_t* row) {
-    return ((1.0 - b.fx1) * row[b.ix1] + b.fx1 * row[b.ix1 + 1]) - ((1.0 - b.fx0) * row[b.ix0] + b.fx0 * row[b.ix0 + 1]);
-  };
-  const double B = ((1.0 - b.fy1) * gx(T + b.iy1 * ld) + b.fy1 * gx(T + (b.iy1 + 1) * ld)) -
-                   ((1.0 - b.fy0) * gx(T + b.iy0 * ld) + b.fy0 * gx(T + (b.iy0 + 1) * ld));
-  *out = B / (b.Lx * b.Ly) + off;
-  return true;
-}
-
 // Columns j whose box [j + 0.5 - r, j + 0.5 + r] lies inside [0, n] (all borders agree there).
 inline void interior_range(double r, int64_t n, int64_t* lo, int64_t* hi) {
   // j >= r - 0.5 and j <= n - 0.5 - r
@@ -412,8 +343,9 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
       for (int64_t j = 0; j < W; ++j) {
         if (!tabs.nonfinite) {
           double v;
-          if (interior_box(Tp, ld, W, H, j + 0.5, rxv(n, c, i, j), i + 0.5,
-                           ryv(n, c, i, j), off ? o : 0.0, &v)) {
+          InteriorBox ib;
+          if (ib.init(W, H, j + 0.5, rxv(n, c, i, j), i + 0.5, ryv(n, c, i, j))) {
+            v = ib.mean(Tp, ld) + (off ? o : 0.0);
             orow[j] = static_cast<out_t>(v);
             continue;
           }
@@ -528,7 +460,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
             for (int64_t i = 0; i < H; ++i) {
               for (int64_t j = 0; j < W; ++j) {
                 if (ib.init(W, H, j + 0.5, rxv(n, c, i, j), i + 0.5, ryv(n, c, i, j))) {
-                  interior_scatter(Gplane, ld, ib, gplane[i * W + j] / (ib.Lx * ib.Ly));
+                  ib.scatter(Gplane, ld, gplane[i * W + j] / (ib.Lx * ib.Ly));
                   continue;
                 }
                 if (!make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, false) ||
@@ -564,10 +496,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
             const double g = gp[q];
             if (g == 0.0) continue;
             if (!tabs.nonfinite && ib.init(W, H, j + 0.5, rxv(n, c, i, j), i + 0.5, ryv(n, c, i, j))) {
-              double dry, drx;
-              interior_radius_grad(Tp, ld, ib, &dry, &drx);
-              gyp[q] = g * dry;
-              gxp[q] = g * drx;
+              const BoxGrad bg = ib.grad(Tp, ld);
+              gyp[q] = g * bg.dr_y;
+              gxp[q] = g * bg.dr_x;
               continue;
             }
             if (!make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, true) ||

@@ -71,6 +71,12 @@ SampleArgs check_sample_args(const at::Tensor& table, const at::Tensor& grid, co
 }
 
 // Pixel-space axes of output pixel q (flat index into (N, Ho, Wo)).
+inline bool interior_of(const SampleArgs& a, const double* grid, const double* half, int64_t q, InteriorBox& ib) {
+  const double W = static_cast<double>(a.W), H = static_cast<double>(a.H);
+  return ib.init(a.W, a.H, (grid[2 * q] + 1.0) * 0.5 * W, half[2 * q] * 0.5 * W, (grid[2 * q + 1] + 1.0) * 0.5 * H,
+                 half[2 * q + 1] * 0.5 * H);
+}
+
 inline bool make_axes(const SampleArgs& a, const double* grid, const double* half, int64_t q, Border border,
                       bool grads, Axis& ax, Axis& ay) {
   const double gx = grid[2 * q], gy = grid[2 * q + 1];
@@ -95,8 +101,14 @@ at::Tensor box_sample_cpu(const at::Tensor& table, const at::Tensor& grid, const
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, a.N * HWo, 256, [&](int64_t q0, int64_t q1) {
       Axis ax, ay;
+      InteriorBox ib;
       for (int64_t q = q0; q < q1; ++q) {
         const int64_t n = q / HWo, s = q % HWo;
+        if (interior_of(a, gp, hp, q, ib)) {
+          for (int64_t c = 0; c < a.C; ++c)
+            op[(n * a.C + c) * HWo + s] = static_cast<scalar_t>(ib.mean(tp + (n * a.C + c) * plane, ld));
+          continue;
+        }
         const bool ok = make_axes(a, gp, hp, q, border, false, ax, ay);
         const double A = ax.L * ay.L;
         for (int64_t c = 0; c < a.C; ++c) {
@@ -140,11 +152,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_sample_backward_cpu(
       table_t* gt = g_table.mutable_data_ptr<table_t>();
       at::parallel_for(0, a.N * a.C, 1, [&](int64_t p0, int64_t p1) {
         Axis ax, ay;
+        InteriorBox ib;
         for (int64_t p = p0; p < p1; ++p) {
           const int64_t n = p / a.C;
           for (int64_t s = 0; s < HWo; ++s) {
             const double g = static_cast<double>(dp[p * HWo + s]);
             if (g == 0.0) continue;
+            if (interior_of(a, gp, hp, n * HWo + s, ib)) {
+              ib.scatter(gt + p * plane, ld, g / (ib.Lx * ib.Ly));
+              continue;
+            }
             if (!make_axes(a, gp, hp, n * HWo + s, border, false, ax, ay)) continue;
             const double A = ax.L * ay.L;
             if (A > 0.0) scatter(gt + p * plane, ld, ay.D, ax.D, g / A);
@@ -160,18 +177,25 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_sample_backward_cpu(
         const double sx = 0.5 * static_cast<double>(a.W), sy = 0.5 * static_cast<double>(a.H);
         at::parallel_for(0, a.N * HWo, 64, [&](int64_t q0, int64_t q1) {
           Axis ax, ay;
+          InteriorBox ib;
           for (int64_t q = q0; q < q1; ++q) {
             const int64_t n = q / HWo, s = q % HWo;
-            if (!make_axes(a, gp, hp, q, border, true, ax, ay)) continue;
-            const double A = ax.L * ay.L;
+            const bool interior = interior_of(a, gp, hp, q, ib);
+            if (!interior && !make_axes(a, gp, hp, q, border, true, ax, ay)) continue;
+            const double A = interior ? ib.Lx * ib.Ly : ax.L * ay.L;
             if (!(A > 0.0)) continue;
             double gcx = 0, gcy = 0, grx = 0, gry = 0;
             for (int64_t c = 0; c < a.C; ++c) {
               const double g = static_cast<double>(dp[(n * a.C + c) * HWo + s]);
               if (g == 0.0) continue;
               const table_t* t = tp + (n * a.C + c) * plane;
-              const double V = contract(t, ld, ay.D, ax.D) / A;
-              const BoxGrad bg = box_grad(t, ld, ax, ay, V * A, V);
+              BoxGrad bg;
+              if (interior) {
+                bg = ib.grad(t, ld);
+              } else {
+                const double V = contract(t, ld, ay.D, ax.D) / A;
+                bg = box_grad(t, ld, ax, ay, V * A, V);
+              }
               gcx += g * bg.dc_x;
               gcy += g * bg.dc_y;
               grx += g * bg.dr_x;
