@@ -216,7 +216,9 @@ def machine_info() -> dict[str, Any]:
     Returns:
         dict with ``cpu`` (model name), ``cores`` (``os.cpu_count()``), ``platform``,
         ``python``, ``torch``, ``torch_threads`` (``torch.get_num_threads()``),
-        ``torch_parallel`` (ATen parallel backend, e.g. ``"OpenMP"``), ``cv2``,
+        ``torch_parallel`` (ATen parallel backend, e.g. ``"OpenMP"``), ``loadavg`` (1, 5 and 15
+        minute load averages when the report starts: a load above the core count means other
+        processes compete and the timings are noisy), ``cv2``,
         ``kornia`` and ``scipy`` versions where importable (``None`` otherwise), and
         ``torchsat`` (``torchsat._C.build_config()`` or ``None`` when the extension is not
         importable).
@@ -234,6 +236,7 @@ def machine_info() -> dict[str, Any]:
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "torch_parallel": _parallel_backend(),
+        "loadavg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
     for mod in ("cv2", "kornia", "scipy"):
         try:
@@ -271,6 +274,7 @@ def machine_summary(info: dict[str, Any] | None = None) -> str:
             f"Python {info['python']}, torch {info['torch']} ({info['torch_parallel']} backend), "
             f"torch threads {info['torch_threads']}",
             f"cv2 {info['cv2']}, kornia {info['kornia']}, scipy {info['scipy']}",
+            f"load average (1/5/15 min) at start: {info.get('loadavg')}",
             f"torchsat build: {ts_text}",
         ]
     )
@@ -395,9 +399,7 @@ def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str
 
     sep = (
         "|"
-        + "|".join(
-            (("-" * (w + 1) + ":") if num else (":" + "-" * (w + 1))) for w, num in zip(widths, numeric)
-        )
+        + "|".join((("-" * (w + 1) + ":") if num else (":" + "-" * (w + 1))) for w, num in zip(widths, numeric))
         + "|"
     )
     return "\n".join([fmt(list(headers)), sep] + [fmt(r) for r in text_rows])
@@ -485,7 +487,8 @@ def plot_grouped_bars(
 ) -> Path:
     """Save a grouped bar chart (one group per category, one bar per series) as a PNG.
 
-    Missing values (``None`` or NaN) leave a gap.
+    Missing values (``None`` or NaN) leave a gap. A series keeps its colour in every panel, and
+    the first panel's legend lists all series.
 
     Args:
         path: output PNG file (parent folders are created).
@@ -509,6 +512,9 @@ def plot_grouped_bars(
     """
     plt = _pyplot()
     all_panels = [(title, categories, series)] + [(t, c, s) for t, (c, s) in (panels or {}).items()]
+    labels = list(dict.fromkeys(label for _, _, ser in all_panels for label in ser))
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colour = {label: palette[i % len(palette)] for i, label in enumerate(labels)}
     fig, axes = plt.subplots(
         1,
         len(all_panels),
@@ -521,7 +527,7 @@ def plot_grouped_bars(
         for k, (label, vals) in enumerate(ser.items()):
             xs = [i + (k - (n - 1) / 2) * width for i in range(len(cats))]
             ys = [float("nan") if v is None else float(v) for v in vals]
-            ax.bar(xs, ys, width=width, label=label)
+            ax.bar(xs, ys, width=width, label=label, color=colour[label])
         ax.set_xticks(range(len(cats)))
         ax.set_xticklabels(cats, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel(ylabel)
@@ -530,7 +536,8 @@ def plot_grouped_bars(
         if t:
             ax.set_title(t, fontsize=10)
         ax.grid(axis="y", alpha=0.3, which="both")
-    axes[0][0].legend(fontsize=7)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colour[label]) for label in labels]
+    axes[0][0].legend(handles, labels, fontsize=7)
     fig.tight_layout()
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -549,6 +556,8 @@ def plot_lines(
     logy: bool = True,
     ncols: int = 2,
     suptitle: str = "",
+    styles: dict[str, dict[str, Any]] | None = None,
+    hlines: dict[str, float] | None = None,
 ) -> Path:
     """Save a grid of line plots as a PNG.
 
@@ -561,6 +570,10 @@ def plot_lines(
         logy: logarithmic y axis (non-positive values are clipped by matplotlib).
         ncols: panels per row.
         suptitle: figure title.
+        styles: line label -> extra ``Axes.plot`` keyword arguments (e.g. ``{"linestyle": "--"}``),
+            applied in every panel.
+        hlines: label -> y value of a dotted horizontal reference line drawn in every panel
+            (e.g. a target).
 
     Returns:
         The path written.
@@ -580,7 +593,10 @@ def plot_lines(
         ax.set_visible(False)
     for ax, (t, lines) in zip(axes.flat, panels.items()):
         for label, (xs, ys) in lines.items():
-            ax.plot(list(xs), list(ys), marker="o", markersize=3, label=label)
+            kw = {"marker": "o", "markersize": 3, **(styles or {}).get(label, {})}
+            ax.plot(list(xs), list(ys), label=label, **kw)
+        for label, y in (hlines or {}).items():
+            ax.axhline(y, color="black", linestyle=":", linewidth=1, label=label)
         if logx:
             ax.set_xscale("log", base=2)
         if logy:

@@ -148,30 +148,48 @@ def build_methods(x: torch.Tensor) -> dict[str, Callable[[], Any] | None]:
 def check_values(x: torch.Tensor) -> str:
     """Compare both torchsat algorithms with a float64 / int64 cumsum reference (untimed).
 
+    Integer input must match exactly. Float input is checked twice: with ``dtype=torch.float64``
+    (tolerance 1e-12 of the largest entry, which catches any indexing error) and in float32,
+    where the summation order alone moves entries by up to about (H + W)·2⁻²⁴ of the largest
+    one; that relative error is reported.
+
     Args:
         x: the benchmark input.
 
     Returns:
-        ``"ok"``, ``"n/a"`` without torchsat, or a short description of the mismatch.
+        ``"ok"`` (with the float32 relative error), ``"n/a"`` without torchsat, or a short
+        description of what is wrong.
     """
     if torchsat is None or not hasattr(torchsat, "sat"):
         return "n/a"
     wide = torch.float64 if x.dtype.is_floating_point else torch.int64
     ref = torch.nn.functional.pad(x.to(wide).cumsum(-1).cumsum(-2), (1, 0, 1, 0))
-    problems = []
+    scale = ref.abs().max().item() or 1.0
+    h, w = x.shape[-2:]
+    problems, notes = [], []
     for algo in ("auto", "doubling"):
-        s = torchsat.sat(x, algorithm=algo)
-        if s.shape != ref.shape:
-            problems.append(f"{algo}: shape {tuple(s.shape)} != {tuple(ref.shape)}")
-        elif x.dtype.is_floating_point:
-            # float32 accumulation: error grows with the table magnitude (up to H*W).
-            err = (s.double() - ref).abs().max().item()
-            tol = 1e-6 * ref.abs().max().item() + 1e-5
-            if err > tol:
-                problems.append(f"{algo}: max err {err:.3g} > {tol:.3g}")
-        elif not torch.equal(s, ref):
-            problems.append(f"{algo}: not equal to the int64 reference")
-    return "ok" if not problems else "; ".join(problems)
+        try:
+            s = torchsat.sat(x, algorithm=algo)
+            if s.shape != ref.shape:
+                problems.append(f"{algo}: shape {tuple(s.shape)} != {tuple(ref.shape)}")
+                continue
+            if not x.dtype.is_floating_point:
+                if not torch.equal(s, ref):
+                    problems.append(f"{algo}: not equal to the int64 reference")
+                continue
+            rel32 = (s.double() - ref).abs().max().item() / scale
+            if rel32 > (h + w) * 2.0**-24:
+                problems.append(f"{algo}: float32 rel err {rel32:.2g} > (H+W)·2⁻²⁴")
+            s64 = torchsat.sat(x, algorithm=algo, dtype=torch.float64)
+            rel64 = (s64 - ref).abs().max().item() / scale
+            if rel64 > 1e-12:
+                problems.append(f"{algo}: dtype=float64 rel err {rel64:.2g} > 1e-12")
+            notes.append(f"{algo} f32 rel err {rel32:.1g}")
+        except Exception as exc:  # noqa: BLE001 - a report, not a test: say what failed
+            problems.append(f"{algo}: {type(exc).__name__}: {str(exc).splitlines()[0][:80]}")
+    if problems:
+        return "; ".join(problems)
+    return "ok" + (f" ({', '.join(notes)})" if notes else "")
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -184,6 +202,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         JSON-ready dict with ``machine``, ``started``, ``settings`` and ``results``.
     """
     shapes = QUICK_SHAPES if args.quick else SHAPES
+    if args.only:
+        wanted = [w.replace("x", "×") for w in args.only]
+        shapes = {k: v for k, v in shapes.items() if any(w in k for w in wanted)}
     warmup, repeats, budget = (1, 3, 0.2) if args.quick else (2, args.repeats, args.max_seconds)
     results: list[dict[str, Any]] = []
     cases = [(c, d, t) for c in shapes for d in DTYPES for t in args.threads]
@@ -205,9 +226,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 else:
                     number = calibrate_number(fn, target_s=2e-3, max_number=200)
                     row["number"] = number
-                    row["timing"] = time_fn(
-                        fn, warmup=warmup, repeats=repeats, max_total_s=budget, number=number
-                    )
+                    row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget, number=number)
                 results.append(row)
         del x
     return {
@@ -220,12 +239,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def _median(results: list[dict[str, Any]], case: str, dtype: str, threads: int, method: str) -> float | None:
+def _stat(results: list[dict[str, Any]], case: str, dtype: str, threads: int, method: str, stat: str) -> float | None:
     for r in results:
         if (r["case"], r["dtype"], r["threads"], r["method"]) == (case, dtype, threads, method):
             t = r["timing"]
-            return None if t is None else t.median
+            return None if t is None else getattr(t, stat)
     return None
+
+
+def _median(results: list[dict[str, Any]], case: str, dtype: str, threads: int, method: str) -> float | None:
+    return _stat(results, case, dtype, threads, method, "median")
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -251,10 +274,27 @@ def report(data: dict[str, Any]) -> list[dict[str, Any]]:
 
     rows = []
     for case, dtype, threads in keys:
-        rows.append(
-            [case, dtype, threads] + [format_time(_median(res, case, dtype, threads, m)) for m in METHODS]
-        )
+        rows.append([case, dtype, threads] + [format_time(_median(res, case, dtype, threads, m)) for m in METHODS])
     print_table(["case", "dtype", "threads"] + METHODS, rows, title="Median time per call")
+    rows = []
+    for case, dtype, threads in keys:
+        rows.append([case, dtype, threads] + [format_time(_stat(res, case, dtype, threads, m, "min")) for m in METHODS])
+    print_table(["case", "dtype", "threads"] + METHODS, rows, title="Fastest call (min), for comparison")
+    threads_seen = sorted({k[2] for k in keys})
+    if len(threads_seen) > 1:
+        lo, hi = threads_seen[0], threads_seen[-1]
+        disturbed = []
+        for case, dtype, _ in keys:
+            a, b = _median(res, case, dtype, lo, "copy in"), _median(res, case, dtype, hi, "copy in")
+            if a and b and b > 1.5 * a and (case, dtype) not in disturbed:
+                disturbed.append((case, dtype))
+        if disturbed:
+            print(
+                f"WARNING: the {hi}-thread copy is more than 1.5x slower than the {lo}-thread copy for "
+                + ", ".join(f"{c} {d}" for c, d in disturbed)
+                + ": other processes are competing for the cores (see the load average), and "
+                f"{hi}-thread timings of parallel ops are not meaningful in this run.\n"
+            )
 
     rrows = []
     for case, dtype, threads in keys:
@@ -373,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--max-seconds", type=float, default=1.5, help="time budget per method and case (default 1.5 s)"
     )
+    parser.add_argument("--only", nargs="+", metavar="TEXT", help="only cases whose name contains TEXT (e.g. 4096 8x3)")
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a PNG bar chart")
     args = parser.parse_args(argv)

@@ -1,0 +1,672 @@
+"""Benchmark box filtering: torchsat.box_filter against fixed-size box filters and a hand-written SAT.
+
+Input: a 2048×2048×3 float32 image (``(1, 3, 2048, 2048)`` for torch, HWC for OpenCV, CHW for
+scipy), uniform in [0, 1). Three cases:
+
+- ``r=7`` and ``r=31``: a fixed (2r+1)² box. torchsat gets ``radius=r + 0.5`` (its radius is the
+  half width in pixels measured from the pixel centre, so r + 0.5 is the (2r+1) box); the peers
+  get ``ksize=2r+1``.
+- ``per-pixel r∈[0,31]``: every pixel has its own fractional radius (a ``(1, 1, H, W)`` map drawn
+  uniformly from [0, 31]); only torchsat and the hand-written cumsum+gather version can do this.
+
+Peers (each with its own default border; timing does not depend on it materially):
+``cv2.boxFilter`` (normalize=True, HWC, BORDER_REFLECT_101), ``kornia.filters.box_blur``
+(separable, reflect), ``F.avg_pool2d`` (stride 1, padding r, count_include_pad=False, i.e. the
+same "normalize" border as torchsat's default), ``scipy.ndimage.uniform_filter`` (CHW,
+size (1, k, k), reflect) and :func:`box_filter_cumsum_gather`, the cumsum + gather code a user
+writes by hand for fractional per-pixel boxes. OpenCV and scipy have no autograd, so they
+appear in the forward columns only.
+
+Forward+backward: ``out.backward(g)`` with a fixed random ``g``, gradients for the image (and
+for the radius map in the per-pixel case).
+
+Peak memory (issue 5): each case runs once in a fresh subprocess. After imports, a small
+warm-up call and the allocation of the inputs, the child resets the kernel's peak-RSS counter
+(writes ``5`` to ``/proc/self/clear_refs``), runs forward, reads ``VmHWM`` from
+``/proc/self/status``, runs backward and reads it again. "Peak extra" is ``VmHWM`` minus the
+RSS just before the forward: every byte the call made resident (outputs, saved tensors,
+gradients, temporaries, whichever allocator they came from), not counting the inputs. Where
+``clear_refs`` is not writable, it falls back to ``ru_maxrss`` minus the RSS before the call,
+which can only under-report (a peak below the child's earlier high-water mark is invisible);
+the table's "how" column says which was used.
+
+A report, never a test. ``avg_pool2d`` at r=31 takes seconds per call: it is timed with one
+call (and its forward+backward is skipped with ``--skip-slow``).
+
+Example:
+    .venv/bin/python benchmarks/bench_box_filter.py --json out.json --plot docs/images/bench_box_filter.png
+    .venv/bin/python benchmarks/bench_box_filter.py --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import re
+import resource
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from _common import (
+    format_time,
+    machine_info,
+    machine_summary,
+    num_threads,
+    plot_grouped_bars,
+    print_table,
+    progress,
+    time_fn,
+    write_json,
+)
+
+try:
+    import cv2
+except ImportError:
+    cv2 = None
+try:
+    import kornia
+except ImportError:
+    kornia = None
+try:
+    import scipy.ndimage as ndimage
+except ImportError:
+    ndimage = None
+try:
+    import torchsat
+except Exception as exc:  # noqa: BLE001 - report the peers without torchsat
+    torchsat = None
+    TORCHSAT_ERROR = f"{type(exc).__name__}: {exc}"
+else:
+    TORCHSAT_ERROR = ""
+
+METHODS = ["torchsat", "cumsum+gather", "cv2", "kornia", "avg_pool2d", "scipy"]
+CASES = ["r=7", "r=31", "per-pixel r∈[0,31]"]
+R_MAX = 31.0
+
+
+def box_filter_cumsum_gather(x: torch.Tensor, radius: float | torch.Tensor) -> torch.Tensor:
+    """Box-filter every pixel over its own fractional box, the way a user writes it by hand.
+
+    The padded summed-area table ``S`` (``cumsum`` twice, a zero row and column in front) is the
+    exact integral of the piecewise-constant image at integer corners; its bilinear
+    interpolation (four ``gather`` reads per corner) is the exact integral at real corners. The
+    box of radius ``r`` around pixel centre ``(j + 0.5, i + 0.5)`` is clipped to the image and
+    divided by its clipped area (torchsat's ``border="normalize"``); where the area is 0
+    (``r = 0``) the pixel itself is returned, the limit ``r -> 0``. Differentiable in ``x`` and
+    ``radius`` by autograd (floor indices carry no gradient, the interpolation weights do).
+
+    Args:
+        x: image ``(N, C, H, W)``, floating point. The table is accumulated in ``x.dtype``.
+        radius: half width in pixels, a number or a tensor broadcastable to ``(N, 1, H, W)``
+            or ``(N, C, H, W)`` (isotropic: the same radius along x and y), >= 0.
+
+    Returns:
+        The filtered image, ``(N, C, H, W)``, dtype of ``x``.
+
+    Shape:
+        - x: :math:`(N, C, H, W)`
+        - radius: scalar, :math:`(N|1, 1|C, H|1, W|1)`
+        - output: :math:`(N, C, H, W)`
+
+    Example:
+        >>> x = torch.arange(12.0).reshape(1, 1, 3, 4)
+        >>> box_filter_cumsum_gather(x, 0.5).equal(x)
+        True
+        >>> box_filter_cumsum_gather(x, 100.0)[0, 0, 0, 0].item()
+        5.5
+    """
+    if x.ndim != 4:
+        raise ValueError(f"x: expected (N, C, H, W), got shape {tuple(x.shape)}")
+    n, c, h, w = x.shape
+    r = torch.as_tensor(radius, dtype=x.dtype, device=x.device)
+    r = r.reshape((1,) * (4 - r.ndim) + tuple(r.shape)) if r.ndim < 4 else r
+    cr = r.shape[1]
+    r = r.expand(n, cr, h, w)
+    table = F.pad(x.cumsum(-1).cumsum(-2), (1, 0, 1, 0)).flatten(-2)  # (N, C, (H+1)(W+1))
+    cx = torch.arange(w, dtype=x.dtype, device=x.device) + 0.5
+    cy = (torch.arange(h, dtype=x.dtype, device=x.device) + 0.5)[:, None]
+    x0, x1 = (cx - r).clamp(0, w), (cx + r).clamp(0, w)
+    y0, y1 = (cy - r).clamp(0, h), (cy + r).clamp(0, h)
+
+    def corner(y: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
+        iy = y.detach().floor().clamp(max=h - 1)
+        ix = xx.detach().floor().clamp(max=w - 1)
+        fy, fx = y - iy, xx - ix
+        idx = (iy.long() * (w + 1) + ix.long()).reshape(n, cr, h * w)
+
+        def at(offset: int) -> torch.Tensor:
+            # One index per radius channel, broadcast (a view) over the image channels.
+            return table.gather(-1, (idx + offset).expand(n, c, h * w)).view(n, c, h, w)
+
+        top = (1 - fx) * at(0) + fx * at(1)
+        bottom = (1 - fx) * at(w + 1) + fx * at(w + 2)
+        return (1 - fy) * top + fy * bottom
+
+    box = corner(y1, x1) - corner(y0, x1) - corner(y1, x0) + corner(y0, x0)
+    area = (x1 - x0) * (y1 - y0)
+    return torch.where(area > 0, box / area.clamp_min(torch.finfo(x.dtype).tiny), x)
+
+
+def check_baseline(seed: int = 0) -> list[list[Any]]:
+    """Check the hand-written baseline, and torchsat against it, on small float64 inputs.
+
+    Args:
+        seed: generator seed.
+
+    Returns:
+        Table rows ``[check, max abs difference, ok]``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(2, 3, 37, 53, generator=g, dtype=torch.float64)
+    rows: list[list[Any]] = []
+    for k in (0, 3, 20, 60):
+        ref = F.avg_pool2d(F.pad(x, (k, k, k, k)), 2 * k + 1, stride=1, padding=0, divisor_override=1) / F.avg_pool2d(
+            F.pad(torch.ones_like(x), (k, k, k, k)), 2 * k + 1, stride=1, divisor_override=1
+        )
+        err = (box_filter_cumsum_gather(x, k + 0.5) - ref).abs().max().item()
+        rows.append([f"cumsum+gather r={k}.5 vs direct box sums ∩ image (float64)", err, err < 1e-12])
+    # Radii from 0.25 px up: below that the hand-written (table difference) / area loses digits to
+    # cancellation (error ~ eps · |S| / area, 1e-11 at r = 0.01 here), which torchsat avoids; the
+    # exact values 0 and 0.5 (kinks of the bilinear lookup) are included.
+    r = 0.25 + torch.rand(2, 1, 37, 53, generator=g, dtype=torch.float64) * 40
+    r[0, 0, :3] = 0.0
+    r[1, 0, :3] = 0.5
+    if torchsat is not None and hasattr(torchsat, "box_filter"):
+        xg, rg = x.clone().requires_grad_(True), r.clone().requires_grad_(True)
+        xt, rt = x.clone().requires_grad_(True), r.clone().requires_grad_(True)
+        gout = torch.randn(x.shape, generator=g, dtype=torch.float64)
+        a = box_filter_cumsum_gather(xg, rg)
+        b = torchsat.box_filter(xt, rt, border="normalize")
+        a.backward(gout)
+        b.backward(gout)
+        for name, u, v in (
+            ("forward", a, b),
+            ("grad input", xg.grad, xt.grad),
+            ("grad radius", rg.grad, rt.grad),
+        ):
+            err = (u - v).abs().max().item()
+            rows.append(
+                [f"torchsat vs cumsum+gather, per-pixel r∈{{0, 0.5, [0.25, 40]}}, {name} (float64)", err, err < 1e-9]
+            )
+        x32 = x.float()
+        for k in (7, 31):
+            ref = box_filter_cumsum_gather(x, k + 0.5)
+            err = (torchsat.box_filter(x32, k + 0.5).double() - ref).abs().max().item()
+            rows.append([f"torchsat float32 r={k}.5 vs float64 baseline", err, err < 1e-6])
+    else:
+        rows.append(["torchsat vs cumsum+gather", None, "n/a (no torchsat.box_filter)"])
+    return rows
+
+
+def make_inputs(size: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Return the image ``(1, 3, S, S)``, a radius map ``(1, 1, S, S)`` in [0, 31] and an output grad.
+
+    Args:
+        size: image side S.
+        seed: generator seed.
+
+    Returns:
+        ``(x, radius, grad_out)``, float32.
+
+    Example:
+        >>> x, r, g = make_inputs(8)
+        >>> tuple(x.shape), tuple(r.shape), bool(r.max() <= 31)
+        ((1, 3, 8, 8), (1, 1, 8, 8), True)
+    """
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(1, 3, size, size, generator=g)
+    r = torch.rand(1, 1, size, size, generator=g) * R_MAX
+    return x, r, torch.randn(1, 3, size, size, generator=g)
+
+
+def forward_fns(
+    case: str, x: torch.Tensor, radius: torch.Tensor
+) -> dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None]:
+    """Return, per method, ``f(x, radius_map) -> output`` for one case (``None``: cannot do it).
+
+    Args:
+        case: one of :data:`CASES`.
+        x: the image (used for the layouts OpenCV and scipy want).
+        radius: the per-pixel radius map.
+
+    Returns:
+        Method name -> callable. Non-torch peers return numpy arrays (no autograd).
+    """
+    fns: dict[str, Callable[[torch.Tensor, torch.Tensor], Any] | None] = dict.fromkeys(METHODS)
+    has_ts = torchsat is not None and hasattr(torchsat, "box_filter")
+    if case == "per-pixel r∈[0,31]":
+        if has_ts:
+            fns["torchsat"] = lambda xx, rr: torchsat.box_filter(xx, rr)
+        fns["cumsum+gather"] = box_filter_cumsum_gather
+        return fns
+    k = int(case.split("=")[1])
+    ksize = 2 * k + 1
+    if has_ts:
+        fns["torchsat"] = lambda xx, rr: torchsat.box_filter(xx, k + 0.5)
+    fns["cumsum+gather"] = lambda xx, rr: box_filter_cumsum_gather(xx, k + 0.5)
+    if cv2 is not None:
+        hwc = np.ascontiguousarray(x[0].detach().permute(1, 2, 0).numpy())
+        fns["cv2"] = lambda xx, rr: cv2.boxFilter(hwc, -1, (ksize, ksize), normalize=True)
+    if kornia is not None:
+        fns["kornia"] = lambda xx, rr: kornia.filters.box_blur(xx, (ksize, ksize))
+    fns["avg_pool2d"] = lambda xx, rr: F.avg_pool2d(xx, ksize, stride=1, padding=k, count_include_pad=False)
+    if ndimage is not None:
+        chw = np.ascontiguousarray(x[0].detach().numpy())
+        fns["scipy"] = lambda xx, rr: ndimage.uniform_filter(chw, size=(1, ksize, ksize))
+    return fns
+
+
+AUTOGRAD = {"torchsat", "cumsum+gather", "kornia", "avg_pool2d"}
+
+
+def time_case(
+    case: str, size: int, *, warmup: int, repeats: int, budget: float, skip_slow: bool
+) -> list[dict[str, Any]]:
+    """Time forward and forward+backward of every method for one case.
+
+    Args:
+        case: one of :data:`CASES`.
+        size: image side.
+        warmup: untimed calls.
+        repeats: max timed calls.
+        budget: seconds per method and mode before stopping the repeats.
+        skip_slow: skip avg_pool2d forward+backward at r=31.
+
+    Returns:
+        One row per (method, mode).
+    """
+    x, r, gout = make_inputs(size)
+    rows = []
+    for method, f in forward_fns(case, x, r).items():
+        for mode in ("forward", "forward+backward"):
+            row: dict[str, Any] = {"case": case, "size": size, "method": method, "mode": mode, "timing": None}
+            rows.append(row)
+            if f is None or (mode == "forward+backward" and method not in AUTOGRAD):
+                continue
+            if skip_slow and method == "avg_pool2d" and case == "r=31" and mode == "forward+backward":
+                row["note"] = "skipped (--skip-slow)"
+                continue
+            if mode == "forward":
+
+                def fn(f=f) -> None:
+                    with torch.no_grad():
+                        f(x, r)
+
+                setup = None
+            else:
+                xg = x.clone().requires_grad_(True)
+                rg = r.clone().requires_grad_(case.startswith("per-pixel"))
+
+                def fn(f=f, xg=xg, rg=rg) -> None:
+                    f(xg, rg).backward(gout)
+
+                def setup(xg=xg, rg=rg) -> None:
+                    xg.grad = None
+                    rg.grad = None
+
+            row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget, setup=setup)
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------
+# Peak memory, one subprocess per case.
+
+
+def _status_kib(field: str) -> int:
+    m = re.search(rf"^{field}:\s+(\d+) kB", Path("/proc/self/status").read_text(), re.M)
+    if m is None:
+        raise RuntimeError(f"/proc/self/status has no {field}")
+    return int(m.group(1))
+
+
+def memory_child(spec: dict[str, Any]) -> dict[str, Any]:
+    """Measure one case's peak resident memory (run inside a fresh subprocess).
+
+    Args:
+        spec: ``{"case", "size", "method", "threads"}``.
+
+    Returns:
+        ``{"input_bytes", "rss_before_kib", "fwd_extra_kib", "fwd_retained_kib", "fwdbwd_extra_kib",
+        "method_used"}``: peaks above the RSS before the call, and the RSS still held after the
+        forward (output + tensors saved for backward).
+    """
+    torch.set_num_threads(spec["threads"])
+    if cv2 is not None:
+        cv2.setNumThreads(spec["threads"])
+    case, method = spec["case"], spec["method"]
+    # Warm-up on a small input: lazy initialisation (thread pools, kernels) is not the op's memory.
+    xs, rs, gs = make_inputs(64)
+    fs = forward_fns(case, xs, rs)[method]
+    if fs is None:
+        raise RuntimeError(f"method {method!r} is not available for case {case!r} ({TORCHSAT_ERROR or 'no peer'})")
+    grad = method in AUTOGRAD
+    xs.requires_grad_(grad)
+    rs.requires_grad_(grad and case.startswith("per-pixel"))
+    out = fs(xs, rs)
+    if grad:
+        out.backward(gs)
+    del xs, rs, gs, out, fs
+    x, r, gout = make_inputs(spec["size"])
+    f = forward_fns(case, x, r)[method]
+    x.requires_grad_(grad)
+    r.requires_grad_(grad and case.startswith("per-pixel"))
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        how = "VmHWM after clear_refs"
+
+        def peak_kib() -> int:
+            return _status_kib("VmHWM")
+    except OSError:
+        how = "ru_maxrss"
+
+        def peak_kib() -> int:
+            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+    before = _status_kib("VmRSS")
+    out = f(x, r)
+    fwd = peak_kib() - before
+    retained = _status_kib("VmRSS") - before  # the output plus what autograd saved
+    fwdbwd = None
+    if grad:
+        out.backward(gout)
+        fwdbwd = peak_kib() - before
+    return {
+        "input_bytes": x.numel() * x.element_size(),
+        "rss_before_kib": before,
+        "fwd_extra_kib": fwd,
+        "fwd_retained_kib": retained,
+        "fwdbwd_extra_kib": fwdbwd,
+        "method_used": how,
+    }
+
+
+def measure_memory(specs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Run :func:`memory_child` for every spec in its own subprocess.
+
+    Args:
+        specs: case descriptions.
+
+    Returns:
+        The specs, each updated with the child's result (or ``error``).
+    """
+    out = []
+    for spec in progress(specs, desc="memory"):
+        cmd = [sys.executable, __file__, "--memory-child", json.dumps(spec)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
+        row = dict(spec)
+        if proc.returncode == 0:
+            row.update(json.loads(proc.stdout.strip().splitlines()[-1]))
+        else:
+            row["error"] = (proc.stderr.strip().splitlines() or ["?"])[-1]
+        out.append(row)
+    return out
+
+
+def memory_specs(quick: bool, size: int, threads: int) -> list[dict[str, Any]]:
+    """Return the memory cases: torchsat and the baseline at several sizes, other peers at ``size``.
+
+    Args:
+        quick: smaller sizes, fewer peers.
+        size: the benchmark's image side.
+        threads: thread count for the children.
+
+    Returns:
+        Case descriptions for :func:`measure_memory`.
+    """
+    sizes = [size // 4, size // 2, size] if not quick else [size // 2, size]
+    specs = []
+    for s in sizes:
+        for case in ("per-pixel r∈[0,31]", "r=31"):
+            for method in ("torchsat", "cumsum+gather"):
+                specs.append({"case": case, "size": s, "method": method, "threads": threads})
+    if not quick:
+        for method in ("cv2", "kornia", "avg_pool2d", "scipy"):
+            specs.append({"case": "r=7", "size": size, "method": method, "threads": threads})
+        specs.append({"case": "r=7", "size": size, "method": "torchsat", "threads": threads})
+    return specs
+
+
+# ----------------------------------------------------------------------------------------------
+# Report.
+
+
+def _med(rows: list[dict[str, Any]], case: str, method: str, mode: str) -> float | None:
+    for r in rows:
+        if (r["case"], r["method"], r["mode"]) == (case, method, mode) and r["timing"] is not None:
+            return r["timing"].median
+    return None
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or b == 0 else a / b
+
+
+def report(data: dict[str, Any]) -> list[dict[str, Any]]:
+    """Print every table; return the target rows.
+
+    Args:
+        data: collected results.
+
+    Returns:
+        One dict per target.
+    """
+    rows = data["timings"]
+    print(f"# bench_box_filter — {data['started']}\n")
+    print(machine_summary(data["machine"]))
+    if data["torchsat_error"]:
+        print(f"torchsat import failed: {data['torchsat_error']}")
+    print(f"settings: {data['settings']}\n")
+    print_table(["check", "max abs diff", "ok"], data["checks"], title="Baseline checks")
+
+    size = data["settings"]["size"]
+    table = []
+    for case in CASES:
+        for method in METHODS:
+            f = _med(rows, case, method, "forward")
+            fb = _med(rows, case, method, "forward+backward")
+            reps = [r["timing"].repeats for r in rows if (r["case"], r["method"]) == (case, method) and r["timing"]]
+            note = "; ".join(
+                r.get("note", "") for r in rows if (r["case"], r["method"]) == (case, method) and r.get("note")
+            )
+            if f is None and fb is None and not note:
+                continue
+            table.append(
+                [
+                    case,
+                    method,
+                    format_time(f),
+                    format_time(fb),
+                    _ratio(fb, f),
+                    _ratio(f, _med(rows, case, "cv2", "forward")),
+                    _ratio(_med(rows, case, method, "forward"), _med(rows, case, "torchsat", "forward")),
+                    "/".join(str(n) for n in reps) + (f" {note}" if note else ""),
+                ]
+            )
+    print_table(
+        [
+            "case",
+            "method",
+            "forward",
+            "fwd+bwd",
+            "fwd+bwd / fwd",
+            "fwd / cv2 fwd",
+            "fwd / torchsat fwd",
+            "repeats",
+        ],
+        table,
+        title=f"Median times, {size}²×3 float32, {data['settings']['threads']} threads",
+    )
+
+    targets = []
+
+    def target(name: str, value: float | None, limit: float, upper: bool) -> None:
+        if limit != limit:  # NaN limit: an informative row, not a target
+            met: bool | str | None = "info"
+        else:
+            met = None if value is None else (value <= limit if upper else value >= limit)
+        targets.append({"target": name, "measured": value, "limit": limit, "met": met})
+
+    for k in ("r=7", "r=31"):
+        target(
+            f"{k} fixed: torchsat fwd / cv2 fwd ≤ 1",
+            _ratio(_med(rows, k, "torchsat", "forward"), _med(rows, k, "cv2", "forward")),
+            1.0,
+            True,
+        )
+    pp = "per-pixel r∈[0,31]"
+    ts_f, ts_fb = _med(rows, pp, "torchsat", "forward"), _med(rows, pp, "torchsat", "forward+backward")
+    for k in ("r=7", "r=31"):
+        target(f"per-pixel fwd / cv2 fwd ({k}) ≤ 2", _ratio(ts_f, _med(rows, k, "cv2", "forward")), 2.0, True)
+    target(
+        "cumsum+gather fwd / per-pixel fwd ≥ 25",
+        _ratio(_med(rows, pp, "cumsum+gather", "forward"), ts_f),
+        25.0,
+        False,
+    )
+    target("per-pixel fwd+bwd / fwd ≤ 3", _ratio(ts_fb, ts_f), 3.0, True)
+    target(
+        "(info) cumsum+gather fwd+bwd / torchsat per-pixel fwd+bwd",
+        _ratio(_med(rows, pp, "cumsum+gather", "forward+backward"), ts_fb),
+        float("nan"),
+        False,
+    )
+    print_table(
+        ["target (issue 3)", "measured", "met"],
+        [[t["target"], t["measured"], {True: "yes", False: "NO", None: "—", "info": ""}[t["met"]]] for t in targets],
+        title="Targets",
+    )
+
+    mem = data.get("memory") or []
+    if mem:
+        mrows = []
+        for m in mem:
+            if "error" in m:
+                mrows.append(
+                    [m["case"], m["method"], f"{m['size']}²×3", None, None, None, None, None, None, m["error"]]
+                )
+                continue
+            mib = m["input_bytes"] / 2**20
+            fwd = m["fwd_extra_kib"] / 1024
+            kept = m.get("fwd_retained_kib")
+            kept = None if kept is None else kept / 1024
+            fb = None if m["fwdbwd_extra_kib"] is None else m["fwdbwd_extra_kib"] / 1024
+            mrows.append(
+                [
+                    m["case"],
+                    m["method"],
+                    f"{m['size']}²×3",
+                    round(mib, 2),
+                    round(fwd, 1),
+                    _ratio(fwd, mib),
+                    _ratio(kept, mib),
+                    None if fb is None else round(fb, 1),
+                    _ratio(fb, mib),
+                    m["method_used"],
+                ]
+            )
+        print_table(
+            [
+                "case",
+                "method",
+                "image",
+                "input MiB",
+                "fwd peak extra MiB",
+                "fwd / input",
+                "held after fwd / input",
+                "fwd+bwd peak extra MiB",
+                "fwd+bwd / input",
+                "how",
+            ],
+            mrows,
+            title="Peak resident memory above the inputs (fresh subprocess per case; fwd runs with autograd recording)",
+        )
+    return targets
+
+
+def plot(data: dict[str, Any], path: str) -> None:
+    """Save forward and forward+backward bar charts (one group per case).
+
+    Args:
+        data: collected results.
+        path: PNG file.
+    """
+    rows = data["timings"]
+    panels = {}
+    for mode in ("forward", "forward+backward"):
+        series = {}
+        for method in METHODS:
+            vals = [_med(rows, c, method, mode) for c in CASES]
+            if any(v is not None for v in vals):
+                series[method] = [None if v is None else v * 1e3 for v in vals]
+        panels[mode] = (CASES, series)
+    (t0, (c0, s0)), rest = next(iter(panels.items())), dict(list(panels.items())[1:])
+    plot_grouped_bars(
+        path,
+        c0,
+        s0,
+        title=f"{t0}, {data['settings']['size']}²×3 float32, {data['settings']['threads']} threads",
+        ylabel="median time [ms]",
+        panels=rest,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="512²×3 image, fewer repeats (a smoke run)")
+    parser.add_argument("--size", type=int, default=None, help="image side (default 2048, 512 with --quick)")
+    parser.add_argument("--threads", type=int, default=2, help="thread count (default 2)")
+    parser.add_argument("--repeats", type=int, default=7, help="max timed calls per method and mode")
+    parser.add_argument("--max-seconds", type=float, default=3.0, help="time budget per method and mode")
+    parser.add_argument("--skip-slow", action="store_true", help="skip avg_pool2d forward+backward at r=31")
+    parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    parser.add_argument("--memory-only", action="store_true", help="measure peak memory only, no timings")
+    parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    parser.add_argument("--plot", metavar="PATH", help="write a PNG bar chart")
+    parser.add_argument("--memory-child", metavar="SPEC", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.memory_child:
+        print(json.dumps(memory_child(json.loads(args.memory_child))))
+        return 0
+    size = args.size or (512 if args.quick else 2048)
+    warmup, repeats, budget = (1, 3, 0.5) if args.quick else (1, args.repeats, args.max_seconds)
+    data: dict[str, Any] = {
+        "benchmark": "bench_box_filter",
+        "started": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": machine_info(),
+        "settings": {
+            "size": size,
+            "threads": args.threads,
+            "quick": args.quick,
+            "warmup": warmup,
+            "repeats": repeats,
+            "max_seconds": budget,
+        },
+        "torchsat_error": TORCHSAT_ERROR,
+        "checks": check_baseline(),
+        "timings": [],
+    }
+    with num_threads(args.threads):
+        for case in progress([] if args.memory_only else CASES, desc="bench_box_filter"):
+            data["timings"] += time_case(
+                case, size, warmup=warmup, repeats=repeats, budget=budget, skip_slow=args.skip_slow
+            )
+    if not args.no_memory:
+        data["memory"] = measure_memory(memory_specs(args.quick, size, args.threads))
+    data["targets"] = report(data)
+    if args.json:
+        print(f"wrote {write_json(args.json, data)}")
+    if args.plot:
+        plot(data, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
