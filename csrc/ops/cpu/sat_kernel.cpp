@@ -23,6 +23,7 @@
 
 #include "ops/cpu/sat_kernel.h"
 #include "ops/cpu/scan.h"
+#include "ops/cpu/vec.h"
 
 namespace torchsat {
 namespace cpu {
@@ -83,14 +84,26 @@ void scan_planes(int64_t P, int64_t H, int64_t W, const Colsum& colsum, const Ro
   });
 }
 
+// float32 tables are accumulated in float64 and rounded once per entry, so every entry is within
+// half a float32 step of the exact sum (a float32 running sum drifts by many steps on large images).
+template <typename out_t>
+using acc_type = std::conditional_t<std::is_same_v<out_t, float>, double, out_t>;
+
 template <typename in_t, typename out_t>
 void sat_auto(const in_t* x, int64_t sP, int64_t sH, out_t* out, int64_t P, int64_t H, int64_t W) {
-  using acc_t = out_t;
+  using acc_t = acc_type<out_t>;
   const int64_t Wo = W + 1, plane = (H + 1) * Wo;
   auto colsum = [&](int64_t p, int64_t k0, int64_t k1, acc_t* dst) {
     for (int64_t k = k0; k < k1; ++k) {
       const in_t* row = x + p * sP + k * sH;
-      for (int64_t j = 0; j < W; ++j) dst[j] = wrap_add(dst[j], static_cast<acc_t>(row[j]));
+      constexpr bool kVec = std::is_same_v<acc_t, double> &&
+                                (std::is_same_v<in_t, float> || std::is_same_v<in_t, double>) ||
+                            std::is_same_v<acc_t, int64_t> && std::is_same_v<in_t, uint8_t>;
+      if constexpr (kVec) {
+        accumulate(dst, row, W);
+      } else {
+        for (int64_t j = 0; j < W; ++j) dst[j] = wrap_add(dst[j], static_cast<acc_t>(row[j]));
+      }
     }
   };
   // Tables larger than the caches are written with non-temporal stores: they are not read back.
@@ -161,8 +174,9 @@ void sat_doubling(const in_t* x, int64_t sP, int64_t sH, acc_t* out, int64_t P, 
   if (A != out) std::copy_n(A, P * plane, out);
 }
 
-template <typename in_t, typename acc_t>
-void sat_backward(const in_t* g, acc_t* out, int64_t P, int64_t H, int64_t W) {
+template <typename in_t, typename out_t>
+void sat_backward(const in_t* g, out_t* out, int64_t P, int64_t H, int64_t W) {
+  using acc_t = acc_type<out_t>;
   // Processed row k is table row a = H - k; columns are scanned right to left by scanning a
   // reversed copy, so that the vectorised forward scan serves the reverse scan too.
   const int64_t Wi = W + 1, plane_in = (H + 1) * Wi, plane_out = H * W;
@@ -179,8 +193,8 @@ void sat_backward(const in_t* g, acc_t* out, int64_t P, int64_t H, int64_t W) {
       const in_t* row = g + p * plane_in + a * Wi;
       for (int64_t j = 0; j < W; ++j) rin[j] = static_cast<acc_t>(row[W - j]);
       scan_row<acc_t, acc_t, acc_t>(rin.data(), acc, rout.data(), W);
-      acc_t* orow = out + p * plane_out + (a - 1) * W;
-      for (int64_t j = 0; j < W; ++j) orow[W - 1 - j] = rout[j];
+      out_t* orow = out + p * plane_out + (a - 1) * W;
+      for (int64_t j = 0; j < W; ++j) orow[W - 1 - j] = static_cast<out_t>(rout[j]);
     }
   };
   scan_planes<acc_t>(P, H, W, colsum, rows);

@@ -108,8 +108,10 @@ __attribute__((target("avx512f"))) void scan_f32_avx512(const float* x, float* a
   }
   carry = _mm512_set1_ps(run0);
   for (; j + 16 <= W; j += 16) {
-    __m512 s = _mm512_add_ps(prefix_ps(_mm512_loadu_ps(x + j)), carry);
-    carry = _mm512_permutexvar_ps(last, s);
+    // The carry chain is one add per vector; the lane broadcast is off it.
+    const __m512 pre = prefix_ps(_mm512_loadu_ps(x + j));
+    const __m512 s = _mm512_add_ps(pre, carry);
+    carry = _mm512_add_ps(carry, _mm512_permutexvar_ps(last, pre));
     const __m512 a = _mm512_add_ps(_mm512_loadu_ps(acc + j), s);
     _mm512_storeu_ps(acc + j, a);
     if constexpr (kStream) {
@@ -132,35 +134,45 @@ __attribute__((target("avx512f"))) inline __m512d load8_pd(const float* x) {
   return _mm512_cvtps_pd(_mm256_loadu_ps(x));
 }
 
-template <bool kStream, typename in_t>
-__attribute__((target("avx512f"))) void scan_pd_avx512(const in_t* x, double* acc, double* out, int64_t W) {
+__attribute__((target("avx512f"))) inline void store8(double* out, __m512d a) { _mm512_storeu_pd(out, a); }
+__attribute__((target("avx512f"))) inline void store8(float* out, __m512d a) {
+  _mm256_storeu_ps(out, _mm512_cvtpd_ps(a));
+}
+__attribute__((target("avx512f"))) inline void stream8(double* out, __m512d a) { _mm512_stream_pd(out, a); }
+__attribute__((target("avx512f"))) inline void stream8(float* out, __m512d a) {
+  _mm256_stream_ps(out, _mm512_cvtpd_ps(a));
+}
+
+template <bool kStream, typename in_t, typename out_t>
+__attribute__((target("avx512f"))) void scan_pd_avx512(const in_t* x, double* acc, out_t* out, int64_t W) {
   const __m512i last = _mm512_set1_epi64(7);
   int64_t j = 0;
   int64_t pro = kStream ? align_prologue(out, W) : 0;
-  if (pro < 0) return scan_pd_avx512<false, in_t>(x, acc, out, W);
+  if (pro < 0) return scan_pd_avx512<false, in_t, out_t>(x, acc, out, W);
   double run0 = 0.0;
   for (; j < pro; ++j) {
     run0 += static_cast<double>(x[j]);
     acc[j] += run0;
-    out[j] = acc[j];
+    out[j] = static_cast<out_t>(acc[j]);
   }
   __m512d carry = _mm512_set1_pd(run0);
   for (; j + 8 <= W; j += 8) {
-    __m512d s = _mm512_add_pd(prefix_pd(load8_pd(x + j)), carry);
-    carry = _mm512_permutexvar_pd(last, s);
+    const __m512d pre = prefix_pd(load8_pd(x + j));
+    const __m512d s = _mm512_add_pd(pre, carry);
+    carry = _mm512_add_pd(carry, _mm512_permutexvar_pd(last, pre));
     const __m512d a = _mm512_add_pd(_mm512_loadu_pd(acc + j), s);
     _mm512_storeu_pd(acc + j, a);
     if constexpr (kStream) {
-      _mm512_stream_pd(out + j, a);
+      stream8(out + j, a);
     } else {
-      _mm512_storeu_pd(out + j, a);
+      store8(out + j, a);
     }
   }
   double running = _mm512_cvtsd_f64(carry);
   for (; j < W; ++j) {
     running += static_cast<double>(x[j]);
     acc[j] += running;
-    out[j] = acc[j];
+    out[j] = static_cast<out_t>(acc[j]);
   }
 }
 
@@ -181,8 +193,9 @@ __attribute__((target("avx512f"))) void scan_u8_i64_avx512(const uint8_t* x, int
   for (; j + 8 <= W; j += 8) {
     int64_t bytes;
     std::memcpy(&bytes, x + j, 8);
-    __m512i s = _mm512_add_epi64(prefix_epi64(_mm512_cvtepu8_epi64(_mm_cvtsi64_si128(bytes))), carry);
-    carry = _mm512_permutexvar_epi64(last, s);
+    const __m512i pre = prefix_epi64(_mm512_cvtepu8_epi64(_mm_cvtsi64_si128(bytes)));
+    const __m512i s = _mm512_add_epi64(pre, carry);
+    carry = _mm512_add_epi64(carry, _mm512_permutexvar_epi64(last, pre));
     const __m512i a = _mm512_add_epi64(_mm512_loadu_si512(acc + j), s);
     _mm512_storeu_si512(acc + j, a);
     if constexpr (kStream) {
@@ -213,8 +226,9 @@ __attribute__((target("avx2"))) void scan_f32_avx2(const float* x, float* acc, f
   __m256 carry = _mm256_setzero_ps();
   int64_t j = 0;
   for (; j + 8 <= W; j += 8) {
-    __m256 s = _mm256_add_ps(prefix_ps8(_mm256_loadu_ps(x + j)), carry);
-    carry = _mm256_permutevar8x32_ps(s, last);
+    const __m256 pre = prefix_ps8(_mm256_loadu_ps(x + j));
+    const __m256 s = _mm256_add_ps(pre, carry);
+    carry = _mm256_add_ps(carry, _mm256_permutevar8x32_ps(pre, last));
     const __m256 a = _mm256_add_ps(_mm256_loadu_ps(acc + j), s);
     _mm256_storeu_ps(acc + j, a);
     _mm256_storeu_ps(out + j, a);
@@ -280,6 +294,14 @@ void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W, bool 
   if (simd_level() == Simd::Avx512) return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
 #endif
   scan_row_scalar<float, double, double>(x, acc, out, W);
+}
+
+void scan_row_f32_f64_f32(const float* x, double* acc, float* out, int64_t W, bool stream) {
+#if TORCHSAT_X86 && defined(__GNUC__)
+  if (simd_level() == Simd::Avx512)
+    return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
+#endif
+  scan_row_scalar<float, double, float>(x, acc, out, W);
 }
 
 void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W, bool stream) {

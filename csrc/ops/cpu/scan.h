@@ -52,6 +52,7 @@ inline void scan_row_scalar(const in_t* x, acc_t* acc, out_t* out, int64_t W) {
 void scan_row_f32(const float* x, float* acc, float* out, int64_t W, bool stream);
 void scan_row_f64(const double* x, double* acc, double* out, int64_t W, bool stream);
 void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W, bool stream);
+void scan_row_f32_f64_f32(const float* x, double* acc, float* out, int64_t W, bool stream);
 void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W, bool stream);
 void stream_fence();
 
@@ -66,6 +67,9 @@ inline void scan_row(const in_t* x, acc_t* acc, out_t* out, int64_t W, bool stre
   } else if constexpr (std::is_same_v<in_t, float> && std::is_same_v<acc_t, double> &&
                        std::is_same_v<out_t, double>) {
     scan_row_f32_f64(x, acc, out, W, stream);
+  } else if constexpr (std::is_same_v<in_t, float> && std::is_same_v<acc_t, double> &&
+                       std::is_same_v<out_t, float>) {
+    scan_row_f32_f64_f32(x, acc, out, W, stream);
   } else if constexpr (std::is_same_v<in_t, uint8_t> && std::is_same_v<acc_t, int64_t> &&
                        std::is_same_v<out_t, int64_t>) {
     scan_row_u8_i64(x, acc, out, W, stream);

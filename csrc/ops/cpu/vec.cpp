@@ -45,6 +45,17 @@ inline void lerp_impl(double* __restrict out, const T* a, const T* b, double f, 
 
 }  // namespace
 
+TORCHSAT_CLONES void accumulate(double* __restrict dst, const float* src, int64_t n) {
+  for (int64_t k = 0; k < n; ++k) dst[k] += static_cast<double>(src[k]);
+}
+TORCHSAT_CLONES void accumulate(double* __restrict dst, const double* src, int64_t n) {
+  for (int64_t k = 0; k < n; ++k) dst[k] += src[k];
+}
+TORCHSAT_CLONES void accumulate(int64_t* __restrict dst, const uint8_t* src, int64_t n) {
+  uint64_t* d = reinterpret_cast<uint64_t*>(dst);
+  for (int64_t k = 0; k < n; ++k) d[k] += static_cast<uint64_t>(src[k]);
+}
+
 TORCHSAT_CLONES void lerp(double* out, const double* a, const double* b, double f, int64_t n) {
   lerp_impl(out, a, b, f, n);
 }

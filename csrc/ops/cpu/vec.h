@@ -7,6 +7,11 @@
 namespace torchsat {
 namespace cpu {
 
+// dst[k] += src[k] (integers wrap on overflow)
+void accumulate(double* dst, const float* src, int64_t n);
+void accumulate(double* dst, const double* src, int64_t n);
+void accumulate(int64_t* dst, const uint8_t* src, int64_t n);
+
 // r[k] = w * row[k]  (accumulate=false)  or  r[k] += w * row[k]  (accumulate=true)
 void axpy(double* r, const double* row, double w, int64_t n, bool accumulate);
 void axpy(double* r, const float* row, double w, int64_t n, bool accumulate);
