@@ -22,6 +22,7 @@ except ImportError as exc:  # pragma: no cover - only hit on a broken install
     ) from exc
 
 from torchsat import ops  # noqa: F401,E402  (fake kernels and autograd registration)
+from torchsat import nn  # noqa: E402
 from torchsat.functional import box_filter, box_sample, box_sample_image, sat  # noqa: E402
 
 __version__: str = _C.__version__
@@ -43,4 +44,4 @@ def build_config() -> dict:
     return dict(_C.build_config())
 
 
-__all__ = ["__version__", "box_filter", "box_sample", "box_sample_image", "build_config", "sat"]
+__all__ = ["__version__", "nn", "box_filter", "box_sample", "box_sample_image", "build_config", "sat"]
