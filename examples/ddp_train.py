@@ -7,7 +7,7 @@ upsampling of coarse noise) plus Gaussian noise; each rank draws its own batches
 averaged across ranks by DDP, so every rank must end with bitwise the same parameters: the script
 checks that with ``all_gather`` and prints them.
 
-Run it on its own (spawns ``--world-size`` processes that meet on 127.0.0.1)::
+Run it on its own (spawns ``--world-size`` processes that meet at a store on 127.0.0.1 only)::
 
     python examples/ddp_train.py --steps 20 --world-size 2
 
@@ -61,17 +61,37 @@ def make_batch(generator: torch.Generator, args: argparse.Namespace) -> tuple[Te
     return noisy, clean
 
 
-def free_port() -> int:
-    """Return a TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+def loopback_store(port: int | None) -> dist.TCPStore:
+    """Start the rendezvous key-value store in this process, listening on 127.0.0.1 only.
+
+    The socket is bound here and handed to the store (``master_listen_fd``): with ``port=None`` the
+    kernel picks a free port, with no window for another program to take it, and the store does
+    not listen on other interfaces (a store given only a port binds the wildcard address).
+    """
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        sock.bind(("127.0.0.1", port or 0))
+    except OSError as exc:
+        sock.close()
+        raise SystemExit(f"--port: cannot listen on 127.0.0.1:{port}: {exc}") from exc
+    sock.listen()
+    bound = sock.getsockname()[1]
+    store = dist.TCPStore("127.0.0.1", bound, is_master=True, master_listen_fd=sock.fileno(), wait_for_workers=False)
+    sock.detach()  # the store owns the descriptor now and closes it
+    return store
 
 
-def train(rank: int, world_size: int, init_method: str, args: argparse.Namespace) -> None:
-    """Body of one rank: join the group, train ``args.steps`` steps, compare parameters."""
+def train(rank: int, world_size: int, port: int | None, args: argparse.Namespace) -> None:
+    """Body of one rank: join the group, train ``args.steps`` steps, compare parameters.
+
+    ``port`` is the loopback store started by :func:`main`; ``None`` under torchrun (``env://``).
+    """
     torch.set_num_threads(args.threads)
-    dist.init_process_group("gloo", init_method=init_method, rank=rank, world_size=world_size)
+    if port is None:
+        dist.init_process_group("gloo", init_method="env://", rank=rank, world_size=world_size)
+    else:
+        store = dist.TCPStore("127.0.0.1", port, is_master=False)
+        dist.init_process_group("gloo", store=store, rank=rank, world_size=world_size)
     try:
         torch.manual_seed(args.seed)  # the same initial model everywhere (DDP also broadcasts it)
         model = DistributedDataParallel(Denoiser())
@@ -124,6 +144,7 @@ def train(rank: int, world_size: int, init_method: str, args: argparse.Namespace
                             "max_param_difference": max_diff,
                             "radius": model.module.blur.radius.detach().tolist(),
                             "params": params,
+                            "flat_params_per_rank": [g.tolist() for g in gathered],
                             "seconds": elapsed,
                         },
                         f,
@@ -140,9 +161,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=20, help="optimiser steps (default: 20)")
     parser.add_argument("--world-size", type=int, default=2, help="processes to spawn (default: 2)")
-    parser.add_argument(
-        "--port", type=int, default=None, help="rendezvous port on 127.0.0.1 (default: a free port)"
-    )
+    parser.add_argument("--port", type=int, default=None, help="rendezvous port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--batch-size", type=int, default=8, help="images per rank and step (default: 8)")
     parser.add_argument("--size", type=int, default=32, help="image height and width (default: 32)")
     parser.add_argument("--noise", type=float, default=0.2, help="noise standard deviation (default: 0.2)")
@@ -153,8 +172,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.steps < 1 or args.world_size < 1 or args.size < 8:
         parser.error(
-            f"--steps and --world-size must be >= 1 and --size >= 8, got {args.steps}, "
-            f"{args.world_size}, {args.size}"
+            f"--steps and --world-size must be >= 1 and --size >= 8, got {args.steps}, {args.world_size}, {args.size}"
         )
     return args
 
@@ -162,13 +180,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if "RANK" in os.environ and "WORLD_SIZE" in os.environ:  # launched by torchrun
-        train(int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), "env://", args)
+        train(int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), None, args)
         return
     if sys.platform.startswith("linux"):
         os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")  # gloo's own connections: loopback only
-    port = args.port if args.port is not None else free_port()
-    print(f"spawning {args.world_size} gloo processes, rendezvous at 127.0.0.1:{port}", flush=True)
-    mp.spawn(train, args=(args.world_size, f"tcp://127.0.0.1:{port}", args), nprocs=args.world_size)
+    store = loopback_store(args.port)  # lives until every rank is done
+    print(f"spawning {args.world_size} gloo processes, rendezvous at 127.0.0.1:{store.port}", flush=True)
+    mp.spawn(train, args=(args.world_size, store.port, args), nprocs=args.world_size)
 
 
 if __name__ == "__main__":

@@ -8,15 +8,20 @@ four table reads whatever the radius (:func:`torchsat.box_filter`). Two maps:
   away from it;
 * ``radial``: sharp in the centre, radius growing with the squared distance from it.
 
-The image is a procedural test pattern (checkerboard, Siemens star, thin lines and text-like bars,
-in linear light), or any image OpenImageIO reads (``--input``; HDR images are filtered in linear
-light and tone-mapped afterwards). Written: a three-panel PNG (input, radius map, result) to
-``out/spatially_varying_blur.png`` and ``docs/images/spatially_varying_blur.png``.
+The image is the HDR environment map shipped in ``torchsat/data/courtyard.exr`` (default), any
+image OpenImageIO reads (``--input PATH``, through :mod:`torchsat.io`), or a procedural test
+pattern (``--input pattern``: checkerboard, Siemens star, thin lines and text-like bars). HDR
+images are filtered in linear light, so highlights bloom as in a real defocus, and tone-mapped
+afterwards. Written: a three-panel PNG (input, radius map from black = 0 to white =
+``--max-radius``, result) to ``out/spatially_varying_blur.png`` and
+``docs/images/spatially_varying_blur.png``. Printed: the median time of the per-pixel-radius
+``box_filter``, of a fixed-radius one and of the table alone.
 
 Example::
 
-    python examples/spatially_varying_blur.py                      # 768 x 512 test pattern
+    python examples/spatially_varying_blur.py                      # the shipped courtyard map
     python examples/spatially_varying_blur.py --mode radial --max-radius 20
+    python examples/spatially_varying_blur.py --input pattern --width 1024 --height 768
 """
 
 from __future__ import annotations
@@ -25,16 +30,17 @@ import argparse
 import math
 import statistics
 import time
+from importlib.resources import files
 from pathlib import Path
 
-import numpy as np
-import OpenImageIO as oiio
 import torch
 from torch import Tensor
 
 import torchsat
+from torchsat import io as tio
 
 ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_INPUT = files("torchsat") / "data" / "courtyard.exr"  # shipped with the package (CC0)
 
 
 def test_pattern(height: int, width: int) -> Tensor:
@@ -46,13 +52,9 @@ def test_pattern(height: int, width: int) -> Tensor:
     y = torch.arange(height, dtype=torch.float64).view(-1, 1) + 0.5
     x = torch.arange(width, dtype=torch.float64).view(1, -1) + 0.5
     cell = max(4, min(height, width) // 16)
-    checker = (
-        (torch.div(x, cell, rounding_mode="floor") + torch.div(y, cell, rounding_mode="floor")) % 2
-    ).double()
+    checker = ((torch.div(x, cell, rounding_mode="floor") + torch.div(y, cell, rounding_mode="floor")) % 2).double()
     hue = 2 * math.pi * x / width
-    tint = torch.stack([0.5 + 0.5 * torch.cos(hue - k * 2 * math.pi / 3) for k in range(3)]).expand(
-        3, height, width
-    )
+    tint = torch.stack([0.5 + 0.5 * torch.cos(hue - k * 2 * math.pi / 3) for k in range(3)]).expand(3, height, width)
     image = (0.15 + 0.85 * checker) * (0.3 + 0.7 * tint)
 
     # Siemens star of 24 spokes, radius 0.3 * min(H, W).
@@ -90,43 +92,23 @@ def radius_map(height: int, width: int, mode: str, max_radius: float, focus: flo
     raise ValueError(f"mode: expected 'dof' or 'radial', got {mode!r}")
 
 
-def read_image(path: Path) -> Tensor:
-    """Read an image with OpenImageIO as linear float ``(3, H, W)`` (first three channels)."""
-    buf = oiio.ImageBuf(str(path))
-    if buf.has_error:
-        raise OSError(f"--input: OpenImageIO cannot read {path}: {buf.geterror()}")
-    pixels = np.asarray(buf.get_pixels(oiio.FLOAT), dtype=np.float32)
-    if pixels.ndim == 2:
-        pixels = pixels[..., None]
-    pixels = pixels[..., :3] if pixels.shape[-1] >= 3 else np.repeat(pixels[..., :1], 3, axis=-1)
-    image = torch.from_numpy(np.ascontiguousarray(pixels)).permute(2, 0, 1)
-    if path.suffix.lower() not in (".exr", ".hdr"):
-        image = image.clamp(0, 1) ** 2.2  # display-encoded LDR to (approximately) linear light
-    return image
+def figure_panels(image: Tensor, radius: Tensor, blurred: Tensor, args: argparse.Namespace) -> Tensor:
+    """Display-encoded ``(3, H, 3 W + 2 gap)`` figure: input, radius map (grey, linear), result."""
+    operator = args.tonemap
+    if operator == "auto":
+        operator = "reinhard" if float(image.max()) > 1 else "clamp"
+    height, width = radius.shape
+    gap = max(2, width // 100)
+    spacer = torch.ones(3, height, gap)
+    grey = (radius / max(args.max_radius, 1e-12)).clamp(0, 1).expand(3, height, width)
+    shown = [tio.tonemap(x, exposure=args.exposure, operator=operator) for x in (image, blurred)]
+    return torch.cat([shown[0], spacer, grey, spacer, shown[1]], dim=-1)
 
 
-def to_display(image: Tensor, exposure: float) -> Tensor:
-    """Tone-map linear light for display: exposure, Reinhard ``x / (1 + x)`` for HDR, gamma 1/2.2."""
-    image = image * exposure
-    if float(image.max()) > 1:
-        image = image / (1 + image)
-    return image.clamp(0, 1) ** (1 / 2.2)
-
-
-def write_png(path: Path, image: Tensor) -> None:
-    """Write a display-ready ``(3, H, W)`` image in [0, 1] as an 8-bit PNG with OpenImageIO."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pixels = (image.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(1, 2, 0).contiguous().numpy()
-    out = oiio.ImageOutput.create(str(path))
-    if out is None:
-        raise OSError(f"OpenImageIO cannot create {path}: {oiio.geterror()}")
-    height, width, channels = pixels.shape
-    if not out.open(str(path), oiio.ImageSpec(width, height, channels, oiio.UINT8)):
-        raise OSError(f"OpenImageIO cannot open {path}: {out.geterror()}")
-    ok = out.write_image(pixels)
-    out.close()
-    if not ok:
-        raise OSError(f"OpenImageIO cannot write {path}: {out.geterror()}")
+def write_png(path: Path, display: Tensor) -> None:
+    """Write a display-encoded ``(3, H, W)`` figure as an 8-bit PNG (torchsat.io, OpenImageIO)."""
+    # write_image sRGB-encodes linear values; hand it the linear values of the display encoding.
+    tio.write_image(path, tio.srgb_decode(display), operator="clamp")
 
 
 def time_ms(fn, repeat: int) -> float:  # noqa: ANN001 - any callable
@@ -144,18 +126,31 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    parser.add_argument("--input", type=Path, default=None, help="image to blur (default: test pattern)")
+    parser.add_argument(
+        "--input",
+        default=str(DEFAULT_INPUT),
+        help="image to blur (any format OpenImageIO reads), or 'pattern' for the procedural test pattern",
+    )
     parser.add_argument("--width", type=int, default=768, help="test pattern width")
     parser.add_argument("--height", type=int, default=512, help="test pattern height")
     parser.add_argument("--mode", choices=("dof", "radial"), default="dof", help="radius map")
     parser.add_argument("--max-radius", type=float, default=12.0, help="largest box radius in pixels")
     parser.add_argument("--focus", type=float, default=0.45, help="sharp row (fraction of height), dof")
-    parser.add_argument("--border", default="normalize", help="box_filter border mode")
-    parser.add_argument("--exposure", type=float, default=1.0, help="exposure before tone mapping")
-    parser.add_argument("--repeat", type=int, default=5, help="timed runs (median reported)")
     parser.add_argument(
-        "--out", type=Path, default=ROOT / "out" / "spatially_varying_blur.png", help="output PNG"
+        "--border",
+        choices=("zero", "normalize", "replicate", "reflect", "wrap"),
+        default="normalize",
+        help="box_filter border mode",
     )
+    parser.add_argument("--exposure", type=float, default=0.0, help="exposure in stops before tone mapping")
+    parser.add_argument(
+        "--tonemap",
+        choices=("auto", "reinhard", "aces", "clamp"),
+        default="auto",
+        help="torchsat.io.tonemap operator; auto: reinhard for HDR input, clamp otherwise",
+    )
+    parser.add_argument("--repeat", type=int, default=5, help="timed runs (median reported)")
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / "spatially_varying_blur.png", help="output PNG")
     parser.add_argument(
         "--docs",
         type=str,
@@ -173,7 +168,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> dict[str, float]:
     """Run the example; return the measured timings in milliseconds."""
     args = parse_args(argv)
-    image = read_image(args.input) if args.input else test_pattern(args.height, args.width)
+    if args.input == "pattern":
+        image = test_pattern(args.height, args.width)
+    else:
+        image = tio.read_image(args.input)[:3]
+    if image.shape[0] == 1:
+        image = image.expand(3, -1, -1)
     _, height, width = image.shape
     radius = radius_map(height, width, args.mode, args.max_radius, args.focus)
     batch = image.unsqueeze(0)  # (1, 3, H, W); the (H, W) radius map broadcasts over channels
@@ -183,22 +183,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ms_fixed = time_ms(lambda: torchsat.box_filter(batch, args.max_radius, border=args.border), args.repeat)
     ms_sat = time_ms(lambda: torchsat.sat(batch), args.repeat)
 
-    gap = max(2, width // 100)
-    spacer = torch.ones(3, height, gap)
-    panels = [
-        to_display(image, args.exposure),
-        spacer,
-        (radius / max(args.max_radius, 1e-12)).expand(3, height, width),
-        spacer,
-        to_display(blurred, args.exposure),
-    ]
-    figure = torch.cat(panels, dim=-1)
+    figure = figure_panels(image, radius, blurred, args)
     written = [args.out] + ([Path(args.docs)] if args.docs else [])
     for path in written:
         write_png(path, figure)
 
     mpix = height * width / 1e6
-    print(f"image {width} x {height} x 3 float32, radius map '{args.mode}' in [0, {args.max_radius:g}] px")
+    source = "test pattern" if args.input == "pattern" else args.input
+    print(f"image {width} x {height} x 3 float32 ({source})")
+    print(f"radius map '{args.mode}' in [0, {args.max_radius:g}] px, border '{args.border}'")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, median of {args.repeat} runs:")
     print(f"  box_filter, per-pixel radius : {ms_varying:8.2f} ms ({ms_varying / mpix:.2f} ms/Mpixel)")
     print(f"  box_filter, fixed r = {args.max_radius:<6g} : {ms_fixed:8.2f} ms")

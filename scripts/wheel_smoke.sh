@@ -13,10 +13,11 @@
 #   3. A fresh venv in a temporary directory gets torch==2.13.0 (from the local wheel cache pip is
 #      configured with), the numpy and kornia pins of requirements.txt, and the wheel (--no-deps).
 #   4. From outside the source tree: import, `python -m torchsat`, sat and box_filter against a
-#      cumsum computation in float64.
+#      cumsum computation in float64, torchsat.nn.BoxFilter2d, py.typed.
 #
 # Environment: PYTHON (build interpreter, default .venv/bin/python), DIST (output dir, default dist),
-# KEEP_VENV=1 keeps the temporary venv and prints its path.
+# SKIP_BUILD=1 reuses the sdist and wheel already in DIST, KEEP_VENV=1 keeps the temporary venv
+# and prints its path.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$(pwd)
@@ -32,11 +33,16 @@ cleanup() {
 trap cleanup EXIT
 
 # --- 1. build -------------------------------------------------------------------------------
-mkdir -p "$DIST"
-rm -f "$DIST"/torchsat-*.tar.gz "$DIST"/torchsat-*.whl
-phase "building sdist and wheel into $DIST"
-"$PY" -m build --no-isolation --outdir "$DIST" . >"$TMP/build.log" 2>&1 || {
-  tail -n 60 "$TMP/build.log"; echo "[wheel_smoke] FAIL: python -m build (log above)"; exit 1; }
+for f in README.md LICENSE MANIFEST.in requirements.txt torchsat/py.typed; do
+  [ -f "$f" ] || { echo "[wheel_smoke] FAIL: $f is missing from the source tree (the sdist must ship it)"; exit 1; }
+done
+if [ "${SKIP_BUILD:-0}" != 1 ]; then
+  mkdir -p "$DIST"
+  rm -f "$DIST"/torchsat-*.tar.gz "$DIST"/torchsat-*.whl
+  phase "building sdist and wheel into $DIST"
+  "$PY" -m build --no-isolation --outdir "$DIST" . >"$TMP/build.log" 2>&1 || {
+    tail -n 60 "$TMP/build.log"; echo "[wheel_smoke] FAIL: python -m build (log above)"; exit 1; }
+fi
 SDIST=$(ls "$DIST"/torchsat-*.tar.gz)
 WHEEL=$(ls "$DIST"/torchsat-*.whl)
 phase "built $(basename "$SDIST") and $(basename "$WHEEL")"
@@ -77,11 +83,16 @@ phase "creating a fresh venv in $TMP/venv"
 "$PY" -m venv "$TMP/venv"
 VPY="$TMP/venv/bin/python"
 PINS=$(grep -E '^(numpy|kornia)\b' requirements.txt | tr '\n' ' ')
-"$VPY" -m pip install --quiet torch==2.13.0
+# pip's notes about configured index folders that do not exist are noise here; errors still show.
+vpip() {
+  "$VPY" -m pip install --quiet "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }
+  return "${PIPESTATUS[0]}"
+}
+vpip torch==2.13.0
 phase "installed torch==2.13.0"
 # shellcheck disable=SC2086  # word splitting of the pins is intended
-"$VPY" -m pip install --quiet torch==2.13.0 $PINS
-"$VPY" -m pip install --quiet --no-deps "$WHEEL"
+vpip torch==2.13.0 $PINS
+vpip --no-deps "$WHEEL"
 phase "installed $PINS and the wheel"
 
 # --- 4. smoke test, from outside the source tree ---------------------------------------------
@@ -120,6 +131,10 @@ for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-6)):
     out = torchsat.box_filter(x.to(dtype), k + 0.5, border="zero")
     err = (out.double() - box).abs().max().item()
     assert out.dtype == dtype and out.shape == x.shape and err < tol, f"box_filter {dtype}: err {err}"
-print("[wheel_smoke] sat and box_filter match the cumsum computation")
+from torchsat.nn import BoxFilter2d  # noqa: E402
+
+assert torch.equal(BoxFilter2d(k + 0.5, border="zero")(x), torchsat.box_filter(x, k + 0.5, border="zero"))
+assert os.path.isfile(os.path.join(here, "py.typed")), "py.typed missing from the installed package"
+print("[wheel_smoke] sat and box_filter match the cumsum computation; torchsat.nn and py.typed present")
 EOF
 phase "OK"

@@ -357,6 +357,57 @@ def test_gradcheck_render_normals_and_mipmap() -> None:
     torch.autograd.gradcheck(lambda f: E.mipmap_glossy_lookup(f, d, 20.0), (faces,))
 
 
+@pytest.mark.parametrize(("margin", "boxes"), [(0.25, 1), (0.25, 3), (0.0, 1)])
+def test_compile_path_equals_eager_path(margin: float, boxes: int) -> None:
+    # Under torch.compile every direction is also looked up in the other face (weight 0 outside
+    # the seam band) instead of gathering the band: values and gradients must not change.
+    faces = torch.rand(2, 2, 3, 8, 8, dtype=F64, generator=gen(40)).requires_grad_()
+    d = torch.randn(2, 60, 3, dtype=F64, generator=gen(41))
+    d[0, :25, 2] *= 0.05  # many lookups in the band in batch 0, few in batch 1
+    d[:, 25:30, 2] = 0.0  # on the seam
+    d = d.requires_grad_()
+    n = torch.logspace(-1, 4, 60, dtype=F64).expand(2, 60).clone().requires_grad_()
+    weight = torch.rand(2, 3, 60, dtype=F64, generator=gen(42))
+    results = []
+    for both in (False, True):
+        out = E._glossy_lookup(faces, d, n, margin, boxes, both_faces=both)
+        results.append((out, torch.autograd.grad((out * weight).sum(), (faces, d, n))))
+    (out0, grads0), (out1, grads1) = results
+    torch.testing.assert_close(out1, out0, rtol=0, atol=0)
+    for g1, g0 in zip(grads1, grads0, strict=True):
+        assert torch.isfinite(g1).all()
+        torch.testing.assert_close(g1, g0, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(E.glossy_lookup(faces, d, n, margin=margin, boxes=boxes), out0, rtol=0, atol=0)
+
+
+def test_glossy_renderer_traces_fullgraph() -> None:
+    # Dynamo alone (backend "eager"): the graph must have no break; torch.compile with inductor
+    # is covered by tests/test_nn.py.
+    torch._dynamo.reset()
+    faces = torch.rand(2, 2, 3, 8, 8, generator=gen(43))
+    normals = torch.randn(2, 5, 6, 3, generator=gen(44))
+    normals[0, :2, :, 2] *= 0.05  # reflections near the seam
+    view = torch.tensor([0.0, 0.0, -1.0])
+    roughness = 0.05 + 0.5 * torch.rand(2, 5, 6, generator=gen(45))
+    for boxes in (1, 3):
+        renderer = E.GlossyRenderer(roughness_model="ggx", boxes=boxes)
+        compiled = torch.compile(renderer, fullgraph=True, backend="eager")
+        torch.testing.assert_close(
+            compiled(faces, normals, view, roughness), renderer(faces, normals, view, roughness), rtol=1e-6, atol=1e-6
+        )
+
+
+def test_lobe_half_angle_validates_like_glossy_lookup() -> None:
+    torch.testing.assert_close(E.lobe_half_angle(298), torch.tensor(0.1))
+    assert E.lobe_half_angle(torch.tensor(1.0, dtype=F64)).dtype == F64
+    with pytest.raises(ValueError, match=r"exponent must be >= 0 and not NaN everywhere, got -1.0"):
+        E.lobe_half_angle(-1.0)
+    with pytest.raises(ValueError, match=r"exponent must be >= 0 and not NaN everywhere, got nan"):
+        E.lobe_half_angle(torch.tensor([1.0, math.nan]))
+    with pytest.raises(TypeError, match=r"exponent must be a number or a tensor, got str '1'"):
+        E.lobe_half_angle("1")
+
+
 def test_input_validation() -> None:
     faces = torch.rand(1, 2, 3, 8, 8)
     d = torch.randn(1, 4, 3)
@@ -388,6 +439,16 @@ def test_input_validation() -> None:
         E.paraboloid_to_direction(torch.zeros(2, 2), torch.tensor([0, 2]))
     with pytest.raises(ValueError, match="normals must have shape"):
         E.render_glossy(faces, torch.randn(4, 3), torch.randn(3), 10.0)
+    with pytest.raises(ValueError, match=r"faces and directions must be on the same device, got faces on cpu"):
+        E.glossy_lookup(faces, d.to("meta"), 10.0)
+    with pytest.raises(ValueError, match=r"directions must be finite \(no NaN or Inf\), got NaN or Inf in 1 of"):
+        E.glossy_lookup(faces, torch.tensor([[[0.0, math.nan, 1.0]]]), 10.0)
+    with pytest.raises(TypeError, match=r"exponent must be a number or a tensor, got str"):
+        E.glossy_lookup(faces, d, "10")
+    with pytest.raises(ValueError, match=r"view and normal must have broadcastable shapes, got view \(5, 3\)"):
+        E.reflect(torch.randn(5, 3), torch.randn(4, 3))
+    with pytest.raises(ValueError, match=r"view_dirs must broadcast to normals \(1, 4, 4, 3\), got \(2, 3\)"):
+        E.render_glossy(faces, torch.randn(1, 4, 4, 3), torch.randn(2, 3), 10.0)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,11 +1,11 @@
 r"""Glossy environmental reflections from dual-paraboloid maps and summed-area tables.
 
 This module implements the application of Hensley, Scheuermann, Singh and Lastra, "Interactive
-Summed-Area Table Generation for Glossy Environmental Reflections" (SIGGRAPH 2005 sketch): an environment stored as the two faces of a
-dual-paraboloid map (Heidrich & Seidel 1998), a summed-area table (SAT) built for each face at
-every call, and glossy reflections read from it with one box per lookup whose size comes from
-the glossiness. Everything is differentiable with respect to the environment, the glossiness and
-the directions (hence the normals).
+Summed-Area Table Generation for Glossy Environmental Reflections" (SIGGRAPH 2005 sketch): an
+environment stored as the two faces of a dual-paraboloid map (Heidrich & Seidel 1998), a
+summed-area table (SAT) built for each face at every call, and glossy reflections read from it
+with one box per lookup whose size comes from the glossiness. Everything is differentiable with
+respect to the environment, the glossiness and the directions (hence the normals).
 
 Conventions (used by every function here):
 
@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import functools
 import math
+import reprlib
 
 import kornia.geometry.transform as KT
 import torch
@@ -155,19 +156,63 @@ def _check_equirect(equirect: Tensor) -> None:
         raise ValueError(f"equirect must have shape (N, C, H, 2H), got {tuple(equirect.shape)}")
 
 
+def _checking_values(x: Tensor) -> bool:
+    """Whether to run the data-dependent checks of ``x``: not while compiling, not on meta tensors."""
+    return not torch.compiler.is_compiling() and x.device.type != "meta"
+
+
+def _check_same_device(name_a: str, a: Tensor, name_b: str, b: Tensor) -> None:
+    if a.device != b.device:
+        raise ValueError(
+            f"{name_a} and {name_b} must be on the same device, got {name_a} on {a.device} and {name_b} on {b.device}"
+        )
+
+
+def _check_finite_directions(name: str, d: Tensor) -> None:
+    # zero-length directions are accepted (they look up a direction on the seam); NaN/Inf are not
+    if _checking_values(d) and not bool(torch.isfinite(d).all()):
+        bad = int((~torch.isfinite(d)).any(-1).sum())
+        raise ValueError(
+            f"{name} must be finite (no NaN or Inf), got NaN or Inf in {bad} of the {d[..., 0].numel()} "
+            f"directions of shape {tuple(d.shape)}"
+        )
+
+
+def _as_exponent(exponent: Tensor | float, dtype: torch.dtype | None = None, device=None) -> Tensor:
+    """``exponent`` as a floating tensor (of ``dtype`` and on ``device`` when given), checked ``>= 0``."""
+    if isinstance(exponent, Tensor):
+        if exponent.is_complex():
+            raise TypeError(f"exponent must be a real tensor, got dtype {exponent.dtype}")
+        n = exponent
+    else:
+        if isinstance(exponent, (str, bytes)):
+            raise TypeError(f"exponent must be a number or a tensor, got {type(exponent).__name__} {exponent!r}")
+        try:
+            n = torch.as_tensor(exponent, dtype=dtype, device=device)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(
+                f"exponent must be a number or a tensor, got {type(exponent).__name__} {reprlib.repr(exponent)}"
+            ) from None
+        if n.is_complex():
+            raise TypeError(f"exponent must be a real number, got {exponent!r}")
+    if dtype is None:
+        dtype = n.dtype if n.is_floating_point() else torch.get_default_dtype()
+    n = n.to(device=device if device is not None else n.device, dtype=dtype)
+    if _checking_values(n):
+        bad = ~(n >= 0)
+        if bool(bad.any()):
+            raise ValueError(f"exponent must be >= 0 and not NaN everywhere, got {n[bad].flatten()[0].item()}")
+    return n
+
+
 def _exponent_tensor(exponent: Tensor | float, batch_shape: torch.Size, like: Tensor) -> Tensor:
-    n = torch.as_tensor(exponent, dtype=like.dtype, device=like.device)
-    if not n.is_floating_point():
-        n = n.to(like.dtype)
+    n = _as_exponent(exponent, like.dtype, like.device)
     try:
-        n = torch.broadcast_to(n, batch_shape)
+        return torch.broadcast_to(n, batch_shape)
     except RuntimeError:
         raise ValueError(
             f"exponent must be broadcastable to the direction shape {tuple(batch_shape)}, got {tuple(n.shape)}"
         ) from None
-    if bool((~(n >= 0)).any()):
-        raise ValueError("exponent must be >= 0 and not NaN everywhere")
-    return n
 
 
 def _split_batch(faces_n: int, directions: Tensor) -> None:
@@ -430,6 +475,7 @@ def sample_equirect(equirect: Tensor, directions: Tensor) -> Tensor:
     """
     _check_equirect(equirect)
     _check_directions("directions", directions, min_ndim=2)
+    _check_same_device("equirect", equirect, "directions", directions)
     _split_batch(equirect.shape[0], directions)
     n_batch, c = equirect.shape[:2]
     d = F.normalize(directions, dim=-1, eps=1e-30).reshape(n_batch, 1, -1, 3)
@@ -547,18 +593,23 @@ def lobe_half_angle(exponent: Tensor | float) -> Tensor:
     gradient is zero there).
 
     Args:
-        exponent: Phong exponents ``n >= 0``.
+        exponent: Phong exponents ``n >= 0`` (a number or a tensor).
 
     Returns:
-        Half-angles in radians, same shape.
+        Half-angles in radians, same shape (the float dtype of ``exponent`` or the default dtype).
+
+    Raises:
+        TypeError: if ``exponent`` is not a real number or tensor.
+        ValueError: if an exponent is negative or NaN.
 
     Example:
         >>> lobe_half_angle(torch.tensor([1.0, 298.0, 0.0]))
         tensor([1.0000, 0.1000, 1.2000])
     """
-    n = torch.as_tensor(exponent)
-    if not n.is_floating_point():
-        n = n.to(torch.get_default_dtype())
+    return _half_angle(_as_exponent(exponent))
+
+
+def _half_angle(n: Tensor) -> Tensor:
     return torch.sqrt(3.0 / (n.clamp(min=_MIN_EXPONENT) + 2.0))
 
 
@@ -585,7 +636,7 @@ def _lobe_boxes(directions: Tensor, exponent: Tensor, extent: float):
     """Own face, box centre (s, t) and half-widths (hs, ht) in face units, clipped to the face."""
     d = F.normalize(directions, dim=-1, eps=1e-30)
     face = (d[..., 2] < 0).to(d.dtype)
-    a = lobe_half_angle(exponent)
+    a = _half_angle(exponent)
     centre, half = _face_box(d[..., :2], d[..., 2].abs(), torch.cos(a), torch.sin(a), extent)
     return face, centre[..., 0], centre[..., 1], half[..., 0], half[..., 1]
 
@@ -623,7 +674,9 @@ def _front_weight(z: Tensor, beta: float) -> Tensor:
 def _build_table(faces: Tensor, extent: float) -> Tensor:
     """SAT of [L·dω, dω] with the two faces side by side: (N, C+1, S+1, 2S+1), float64."""
     n_batch, _, c, size, _ = faces.shape
-    w = _texel_solid_angle_cached(size, extent).to(faces.device)
+    # torch.compile traces the uncached function (it warns about, and ignores, the lru_cache)
+    solid_angle = _texel_solid_angle_cached.__wrapped__ if torch.compiler.is_compiling() else _texel_solid_angle_cached
+    w = solid_angle(size, extent).to(faces.device)
     f64 = faces.to(torch.float64)
     weighted = torch.cat([f64 * w, w.expand(n_batch, 2, 1, size, size)], dim=2)  # (N, 2, C+1, S, S)
     side_by_side = weighted.permute(0, 2, 3, 1, 4).reshape(n_batch, c + 1, size, 2 * size)
@@ -658,6 +711,11 @@ def glossy_lookup(
     ``boxes`` lookups per direction and is closer to brute force on the shipped maps
     (``benchmarks/glossy_accuracy.py --boxes 1 2 3``).
 
+    It can be compiled with ``torch.compile(fullgraph=True)``. While compiling, the checks of the
+    values (finite directions, exponents ``>= 0``) are skipped and every direction is also looked
+    up in the other face, with weight 0 outside the seam band, instead of gathering the band's
+    directions (a data-dependent shape): the same values, at about twice the box lookups.
+
     Args:
         faces: dual-paraboloid environment (module conventions).
         directions: lookup (reflection) directions, need not be unit length.
@@ -684,14 +742,29 @@ def glossy_lookup(
         True
     """
     _check_faces(faces)
-    extent = _check_margin(margin)
+    _check_margin(margin)
     _check_directions("directions", directions, min_ndim=2)
+    _check_same_device("faces", faces, "directions", directions)
     _split_batch(faces.shape[0], directions)
     if boxes not in BOX_MIXTURES:
         raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
+    _check_finite_directions("directions", directions)
+    n = _exponent_tensor(exponent, directions.shape[:-1], directions)
+    # torch.compile cannot trace the data-dependent gather of the seam band: look up every
+    # direction in both faces there (the same values, about twice the box lookups)
+    return _glossy_lookup(faces, directions, n, margin, boxes, both_faces=torch.compiler.is_compiling())
+
+
+def _glossy_lookup(faces: Tensor, directions: Tensor, n: Tensor, margin: float, boxes: int, both_faces: bool) -> Tensor:
+    """:func:`glossy_lookup` on checked inputs (``n`` broadcast to ``directions.shape[:-1]``).
+
+    The lookups in the other face, needed within the seam band only, are done for the directions
+    in the band (gathered, eager) or, with ``both_faces``, for all directions with weight 0
+    outside the band (no data-dependent shapes, for ``torch.compile(fullgraph=True)``).
+    """
+    extent = 1.0 + float(margin)
     n_batch, _, c, size, _ = faces.shape
     batch_shape = directions.shape[:-1]
-    n = _exponent_tensor(exponent, batch_shape, directions)
     table = _build_table(faces, extent)
     d = F.normalize(directions, dim=-1, eps=1e-30).reshape(n_batch, -1, 3)
     p = d.shape[1]
@@ -700,7 +773,7 @@ def glossy_lookup(
     beta = seam_band(margin)
     texel = 2 * extent / size
     h_min = MIN_BOX_TEXELS * texel
-    a = lobe_half_angle(n.reshape(n_batch, -1))
+    a = _half_angle(n.reshape(n_batch, -1))
     # face units -> normalised coordinates of the side-by-side table (width 2S, height S)
     scale = torch.tensor([0.5 / extent, -1.0 / extent], dtype=d.dtype, device=d.device)
     half_scale = scale.abs()
@@ -712,11 +785,19 @@ def glossy_lookup(
 
     own_face = (z < 0).to(d.dtype)
     w_own = _front_weight(az, beta)  # 1 outside the seam band, down to 0.5 on the seam
-    # lookups within the seam band are also done in the other face (padded to the largest count)
-    band = az < beta if beta > 0 else torch.zeros_like(az, dtype=torch.bool)
-    idx_list = [torch.nonzero(band[i]).squeeze(1) for i in range(n_batch)]
-    count = max(len(i) for i in idx_list)
-    if count:
+    other = beta > 0  # lookups within the seam band are also done in the other face
+    idx = None
+    if other and both_faces:
+
+        def pick(v: Tensor) -> Tensor:
+            return v
+
+        w_other = 1 - w_own  # exactly 0 outside the band
+    elif other:
+        # gather the band's lookups (padded to the largest count over the batch)
+        band = az < beta
+        idx_list = [torch.nonzero(band[i]).squeeze(1) for i in range(n_batch)]
+        count = max((len(i) for i in idx_list), default=0)
         idx = torch.zeros(n_batch, count, dtype=torch.int64, device=d.device)
         valid = torch.zeros(n_batch, count, dtype=torch.bool, device=d.device)
         for i, ii in enumerate(idx_list):
@@ -726,8 +807,10 @@ def glossy_lookup(
         def pick(v: Tensor) -> Tensor:
             return torch.gather(v, 1, idx) if v.ndim == 2 else torch.gather(v, 1, idx.unsqueeze(-1).expand(-1, -1, 2))
 
-        band_xy, band_z, band_face = pick(xy), -pick(az), 1 - pick(own_face)
         w_other = torch.where(valid, 1 - pick(w_own), 0.0)
+        other = count > 0
+    if other:
+        band_xy, band_z, band_face = pick(xy), -pick(az), 1 - pick(own_face)
     grids, halves = [], []
     widths, weights = BOX_MIXTURES[boxes]
     for width in widths:
@@ -736,7 +819,7 @@ def glossy_lookup(
         g, h = to_table(*_face_box(xy, az, ca, sa, extent, texel, h_min), own_face)
         grids.append(g)
         halves.append(h)
-        if count:
+        if other:
             g, h = to_table(*_face_box(band_xy, band_z, pick(ca), pick(sa), extent, texel, h_min), band_face)
             grids.append(g)
             halves.append(h)
@@ -747,14 +830,14 @@ def glossy_lookup(
     for k, wk in enumerate(weights):
         mean = mean + out[:, :c, k, :p] * (wk / out[:, c, k, :p]).unsqueeze(1)
     res = mean * w_own.to(torch.float64).unsqueeze(1)
-    if count:
+    if other:
         # a padded or weight-0 entry may be off its face (zero box): give it a harmless denominator
         extra = 0
         for k, wk in enumerate(weights):
             den = torch.where(w_other > 0, out[:, c, k, p:], 1.0)
             extra = extra + out[:, :c, k, p:] * (wk / den).unsqueeze(1)
         extra = extra * w_other.to(torch.float64).unsqueeze(1)
-        res = res.scatter_add(2, idx.unsqueeze(1).expand(-1, c, -1), extra)
+        res = res + extra if idx is None else res.scatter_add(2, idx.unsqueeze(1).expand(-1, c, -1), extra)
     return res.reshape(n_batch, c, *batch_shape[1:]).to(faces.dtype)
 
 
@@ -800,10 +883,12 @@ def mipmap_glossy_lookup(
     _check_faces(faces)
     extent = _check_margin(margin)
     _check_directions("directions", directions, min_ndim=2)
+    _check_same_device("faces", faces, "directions", directions)
     _split_batch(faces.shape[0], directions)
     n_batch, _, c, size, _ = faces.shape
     if size & (size - 1):
         raise ValueError(f"mipmap_glossy_lookup needs a power-of-two face size, got {size}")
+    _check_finite_directions("directions", directions)
     batch_shape = directions.shape[:-1]
     n = _exponent_tensor(exponent, batch_shape, directions)
     face, cs, ct, hs, ht = _lobe_boxes(directions, n, extent)
@@ -892,9 +977,11 @@ def brute_force_glossy(
     """
     _check_equirect(equirect)
     _check_directions("directions", directions, min_ndim=2)
+    _check_same_device("equirect", equirect, "directions", directions)
     _split_batch(equirect.shape[0], directions)
     if int(supersample) != supersample or supersample < 1:
         raise ValueError(f"supersample must be a positive integer, got {supersample}")
+    _check_finite_directions("directions", directions)
     n_batch, c, height, width = equirect.shape
     k = int(supersample)
     batch_shape = directions.shape[:-1]
@@ -950,11 +1037,17 @@ def roughness_to_exponent(roughness: Tensor | float, model: str = "beckmann", *,
         >>> roughness_to_exponent(torch.tensor([0.05, 0.5]))
         tensor([199.5000,   1.5000])
     """
+    if isinstance(roughness, (str, bytes)) or (isinstance(roughness, Tensor) and roughness.is_complex()):
+        kind = f"dtype {roughness.dtype}" if isinstance(roughness, Tensor) else type(roughness).__name__
+        got = kind if isinstance(roughness, Tensor) else f"{kind} {roughness!r}"
+        raise TypeError(f"roughness must be a real number or tensor, got {got}")
     a = torch.as_tensor(roughness)
     if not a.is_floating_point():
         a = a.to(torch.get_default_dtype())
-    if bool((~(a > 0)).any()):
-        raise ValueError("roughness must be > 0 everywhere")
+    if _checking_values(a):
+        bad = ~(a > 0)
+        if bool(bad.any()):
+            raise ValueError(f"roughness must be > 0 everywhere, got {a[bad].flatten()[0].item()}")
     if model == "ggx":
         q = float(cutoff)
         if not 0 < q < 1:
@@ -988,6 +1081,14 @@ def reflect(view: Tensor, normal: Tensor) -> Tensor:
     """
     _check_directions("view", view)
     _check_directions("normal", normal)
+    _check_same_device("view", view, "normal", normal)
+    try:
+        torch.broadcast_shapes(view.shape, normal.shape)
+    except RuntimeError:
+        raise ValueError(
+            f"view and normal must have broadcastable shapes, got view {tuple(view.shape)} "
+            f"and normal {tuple(normal.shape)}"
+        ) from None
     v = F.normalize(view, dim=-1, eps=1e-30)
     nrm = F.normalize(normal, dim=-1, eps=1e-30)
     return v - 2 * (v * nrm).sum(-1, keepdim=True) * nrm
@@ -1034,9 +1135,17 @@ def render_glossy(
     _check_directions("normals", normals)
     if normals.ndim != 4:
         raise ValueError(f"normals must have shape (N, H, W, 3), got {tuple(normals.shape)}")
-    r = reflect(view_dirs, normals)
-    if r.shape != normals.shape:
+    _check_directions("view_dirs", view_dirs)
+    _check_same_device("normals", normals, "view_dirs", view_dirs)
+    try:
+        shape = torch.broadcast_shapes(view_dirs.shape, normals.shape)
+    except RuntimeError:
+        shape = None
+    if shape != normals.shape:
         raise ValueError(f"view_dirs must broadcast to normals {tuple(normals.shape)}, got {tuple(view_dirs.shape)}")
+    _check_finite_directions("normals", normals)
+    _check_finite_directions("view_dirs", view_dirs)
+    r = reflect(view_dirs, normals)
     return glossy_lookup(faces, r, exponent, margin=margin, boxes=boxes)
 
 

@@ -64,14 +64,15 @@ class BoxFilter2d(nn.Module):
 
     The radius stored in the module is either
 
-    * fixed (``learnable=False``): a buffer ``fixed_radius``, moved by ``.to()`` and saved in the
-      ``state_dict``;
+    * fixed (``learnable=False``): a float64 buffer ``fixed_radius`` (so ``BoxFilter2d(r)`` filters
+      exactly like ``box_filter(x, r)``), moved by ``.to()`` and saved in the ``state_dict``;
     * learnable (``learnable=True``): a parameter ``raw_radius`` with
-      :math:`r = \operatorname{softplus}(\text{raw}) = \log(1 + e^{\text{raw}})`, so the radius stays
-      strictly positive whatever the optimiser does and its gradient never vanishes (unlike a clamp,
-      which would freeze a radius that reached 0). ``raw_radius`` is initialised with
-      :math:`\operatorname{softplus}^{-1}(r_0)`, so the initial radius is ``r0`` up to rounding;
-      ``r0`` must therefore be > 0.
+      :math:`r = \operatorname{softplus}(\text{raw}) = \log(1 + e^{\text{raw}})`, so the radius is
+      >= 0 whatever the optimiser does (> 0 unless ``raw`` falls below about -100, where softplus
+      underflows to 0) and its derivative :math:`\sigma(\text{raw})` is nonzero, unlike a clamp,
+      which would freeze a radius that reached 0. ``raw_radius`` is initialised with
+      :math:`\operatorname{softplus}^{-1}(r_0) = r_0 + \log(1 - e^{-r_0})`, so the initial radius is
+      ``r0`` up to rounding; ``r0`` must therefore be > 0.
 
     Its shape is ``()`` (one isotropic radius), ``(2,)`` (one ``(ry, rx)`` pair), ``(C,)`` (one
     isotropic radius per channel, ``per_channel=C``) or ``(C, 2)`` (a pair per channel). A radius
@@ -129,11 +130,9 @@ class BoxFilter2d(nn.Module):
         offset: float | str | None = None,
     ) -> None:
         super().__init__()
-        value = torch.as_tensor(radius, dtype=torch.get_default_dtype()).detach().clone()
+        value = torch.as_tensor(radius, dtype=torch.float64).detach().clone()
         if value.dim() > 1 or (value.dim() == 1 and value.numel() != 2):
-            raise ValueError(
-                f"radius: expected a number or a pair (ry, rx), got a value of shape {tuple(value.shape)}"
-            )
+            raise ValueError(f"radius: expected a number or a pair (ry, rx), got a value of shape {tuple(value.shape)}")
         if not bool(torch.isfinite(value).all()) or bool((value < 0).any()):
             raise ValueError(f"radius: expected finite values >= 0, got {radius!r}")
         if learnable and bool((value <= 0).any()):
@@ -153,8 +152,8 @@ class BoxFilter2d(nn.Module):
         self.anisotropic = value.dim() == (2 if per_channel is not None else 1)
         self.table_dtype = table_dtype
         self.offset = offset
-        if self.learnable:
-            self.raw_radius = nn.Parameter(_inverse_softplus(value))
+        if self.learnable:  # a parameter in the default dtype, like any other layer's
+            self.raw_radius = nn.Parameter(_inverse_softplus(value).to(torch.get_default_dtype()))
         else:
             self.register_buffer("fixed_radius", value)
 
@@ -193,9 +192,7 @@ class BoxFilter2d(nn.Module):
             The filtered image, same shape and dtype as ``input``.
         """
         r = self._stored_radius(input) if radius is None else radius
-        return torchsat.box_filter(
-            input, r, border=self.border, table_dtype=self.table_dtype, offset=self.offset
-        )
+        return torchsat.box_filter(input, r, border=self.border, table_dtype=self.table_dtype, offset=self.offset)
 
     def extra_repr(self) -> str:
         """Radius (current value), learnability, channels and border, as shown by ``repr``."""

@@ -54,14 +54,28 @@ struct FilterArgs {
   bool per_plane = false;  // radii constant over each plane
 };
 
-void check_radius(const at::Tensor& r, const char* fn, const char* name) {
+// Converts a radius to float64 (its own shape) and checks it is finite and >= 0 in one pass.
+at::Tensor checked_radius(const at::Tensor& r, const char* fn, const char* name) {
   TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
               " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
-  if (r.numel() == 0) return;
-  TORCH_CHECK(at::isfinite(r).all().item<bool>(), fn, "(): expected ", name,
-              " to be finite and >= 0, but it contains NaN or Inf");
-  const double mn = r.min().item<double>();
-  TORCH_CHECK(mn >= 0.0, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ", mn);
+  at::Tensor d = r.to(at::kDouble).contiguous();
+  const double* p = d.const_data_ptr<double>();
+  std::atomic<bool> nonfinite{false}, negative{false};
+  at::parallel_for(0, d.numel(), 1 << 16, [&](int64_t b, int64_t e) {
+    bool nf = false, ng = false;
+    for (int64_t k = b; k < e; ++k) {
+      nf |= !std::isfinite(p[k]);
+      ng |= p[k] < 0.0;
+    }
+    if (nf) nonfinite = true;
+    if (ng) negative = true;
+  });
+  TORCH_CHECK(!nonfinite, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
+  if (negative) {
+    TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ",
+                d.min().item<double>());
+  }
+  return d;
 }
 
 FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
@@ -77,7 +91,6 @@ FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y
                 input.device(), "), but got ", r.device());
     TORCH_CHECK(at::is_expandable_to(r.sizes(), input.sizes()), fn, "(): expected ", name,
                 " broadcastable to the input shape ", input.sizes(), ", but got shape ", r.sizes());
-    check_radius(r, fn, name);
   }
   FilterArgs a;
   a.x = to4d(input);
@@ -85,8 +98,11 @@ FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y
   a.C = a.x.size(1);
   a.H = a.x.size(2);
   a.W = a.x.size(3);
-  a.ry = to4d(radius_y.to(at::kDouble).expand(input.sizes()));
-  a.rx = to4d(radius_x.to(at::kDouble).expand(input.sizes()));
+  // The same tensor for both axes (an isotropic radius) is converted and checked once.
+  const at::Tensor ry = checked_radius(radius_y, fn, "radius_y");
+  const at::Tensor rx = radius_x.is_same(radius_y) ? ry : checked_radius(radius_x, fn, "radius_x");
+  a.ry = to4d(ry.expand(input.sizes()));
+  a.rx = to4d(rx.expand(input.sizes()));
   a.per_plane = a.ry.stride(2) == 0 && a.ry.stride(3) == 0 && a.rx.stride(2) == 0 && a.rx.stride(3) == 0;
   return a;
 }
