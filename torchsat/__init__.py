@@ -21,8 +21,8 @@ except ImportError as exc:  # pragma: no cover - only hit on a broken install
         "    pip install --no-build-isolation -e ."
     ) from exc
 
-from torchsat import ops  # noqa: F401,E402  (fake kernels and autograd registration)
-from torchsat import nn  # noqa: E402
+# ops registers the fake kernels and autograd formulas of torch.ops.torchsat.*.
+from torchsat import nn, ops  # noqa: E402,F401
 from torchsat.functional import box_filter, box_sample, box_sample_image, sat  # noqa: E402
 
 __version__: str = _C.__version__

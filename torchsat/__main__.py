@@ -10,9 +10,7 @@ def main() -> None:
     cfg = torchsat.build_config()
     print(f"torchsat {cfg['version']}")
     print(f"  torch (built against): {cfg['torch_version']}   torch (running): {torch.__version__}")
-    print(
-        f"  OpenMP (at::parallel_for): {'on' if cfg['openmp'] else 'off'}   threads: {torch.get_num_threads()}"
-    )
+    print(f"  OpenMP (at::parallel_for): {'on' if cfg['openmp'] else 'off'}   threads: {torch.get_num_threads()}")
     print(f"  SIMD path at run time: {cfg['simd']} (best supported: {cfg['simd_supported']})")
     print(f"  sanitizers: {'on' if cfg['sanitize'] else 'off'}   compiler: {cfg['compiler']}")
 

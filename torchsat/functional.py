@@ -52,9 +52,7 @@ def _as_radius(r: float | Tensor, like: Tensor, name: str) -> Tensor:
     if isinstance(r, Tensor):
         return r
     if isinstance(r, bool) or not isinstance(r, (int, float)):
-        raise TypeError(
-            f"box_filter(): expected {name} to be a number or a tensor, but got {type(r).__name__}"
-        )
+        raise TypeError(f"box_filter(): expected {name} to be a number or a tensor, but got {type(r).__name__}")
     return torch.tensor(float(r), dtype=torch.float64, device=like.device)
 
 
@@ -136,9 +134,7 @@ def box_filter(
         off = None
     elif isinstance(offset, str):
         if offset != "mean":
-            raise ValueError(
-                f"box_filter(): offset must be None, a number, 'mean' or a tensor, but got '{offset}'"
-            )
+            raise ValueError(f"box_filter(): offset must be None, a number, 'mean' or a tensor, but got '{offset}'")
         # Any finite constant is exact; the plane mean keeps the sums smallest. Non-finite values
         # count as 0 here (they are handled separately by the kernel).
         x64 = input.detach().to(torch.float64)
@@ -197,9 +193,7 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
     return _lib.box_sample(table, grid, _as_half_size(half_size, grid, "box_sample"), border)
 
 
-def box_sample_image(
-    input: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero"
-) -> Tensor:
+def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero") -> Tensor:
     r"""Box-filtered lookups straight from an image, with non-finite values kept local.
 
     Builds the float64 table of ``input`` and calls :func:`box_sample`. A table is a running sum,

@@ -22,9 +22,7 @@ BORDERS = ("zero", "normalize", "replicate", "reflect", "wrap")
 def sat_result_dtype(in_dtype: torch.dtype, dtype: torch.dtype | None) -> torch.dtype:
     """Output dtype of ``sat`` for an input dtype and an optional requested dtype (C++ mirror)."""
     if in_dtype.is_complex:
-        raise RuntimeError(
-            f"sat(): expected input to be a real floating, integer or bool tensor, but got {in_dtype}"
-        )
+        raise RuntimeError(f"sat(): expected input to be a real floating, integer or bool tensor, but got {in_dtype}")
     if in_dtype in _FLOATING_TO_F32:
         default = torch.float32
     elif in_dtype == torch.float64:
@@ -41,9 +39,7 @@ def sat_result_dtype(in_dtype: torch.dtype, dtype: torch.dtype | None) -> torch.
     if default in (torch.float32, torch.int64) and dtype == torch.float64:
         return dtype
     also = "" if default == torch.float64 else " or torch.float64"
-    raise RuntimeError(
-        f"sat(): dtype must be None, {default}{also} for input dtype {in_dtype}, but got {dtype}"
-    )
+    raise RuntimeError(f"sat(): dtype must be None, {default}{also} for input dtype {in_dtype}, but got {dtype}")
 
 
 def _check_algorithm(algorithm: str) -> None:
@@ -66,9 +62,7 @@ def _check_sat_grad(grad: Tensor) -> None:
             f"but got shape {list(grad.shape)}"
         )
     if grad.dtype not in (torch.float32, torch.float64):
-        raise RuntimeError(
-            f"_sat_backward(): expected grad of dtype float32 or float64, but got {grad.dtype}"
-        )
+        raise RuntimeError(f"_sat_backward(): expected grad of dtype float32 or float64, but got {grad.dtype}")
 
 
 # --------------------------------------------------------------------------------------- sat
@@ -133,16 +127,13 @@ def _nonempty(t: Tensor | None) -> bool:
 def _check_border(border: str, fn: str) -> None:
     if border not in BORDERS:
         raise RuntimeError(
-            f"{fn}(): border must be one of 'zero', 'normalize', 'replicate', 'reflect', 'wrap', "
-            f"but got '{border}'"
+            f"{fn}(): border must be one of 'zero', 'normalize', 'replicate', 'reflect', 'wrap', but got '{border}'"
         )
 
 
 def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) -> None:
     if table.dim() != 4:
-        raise RuntimeError(
-            f"{fn}(): expected table of shape (N, C, H+1, W+1), but got shape {list(table.shape)}"
-        )
+        raise RuntimeError(f"{fn}(): expected table of shape (N, C, H+1, W+1), but got shape {list(table.shape)}")
     if table.dtype not in (torch.float32, torch.float64):
         raise RuntimeError(
             f"{fn}(): expected table of dtype torch.float32 or torch.float64, but got {table.dtype} "
@@ -151,9 +142,7 @@ def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) 
     if grid.dim() != 4 or grid.shape[3] != 2:
         raise RuntimeError(f"{fn}(): expected grid of shape (N, Ho, Wo, 2), but got shape {list(grid.shape)}")
     if grid.dtype not in (torch.float32, torch.float64):
-        raise RuntimeError(
-            f"{fn}(): expected grid of dtype torch.float32 or torch.float64, but got {grid.dtype}"
-        )
+        raise RuntimeError(f"{fn}(): expected grid of dtype torch.float32 or torch.float64, but got {grid.dtype}")
     if half_size.dtype != grid.dtype:
         raise RuntimeError(
             f"{fn}(): expected half_size of dtype {grid.dtype} (the dtype of grid), but got {half_size.dtype}"
@@ -175,9 +164,7 @@ def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) 
     full = [grid.shape[0], grid.shape[1], grid.shape[2], 2]
     try:
         torch.broadcast_shapes(half_size.shape, full)
-        ok = half_size.dim() <= 4 and all(
-            s in (1, f) for s, f in zip(reversed(half_size.shape), reversed(full))
-        )
+        ok = half_size.dim() <= 4 and all(s in (1, f) for s, f in zip(reversed(half_size.shape), reversed(full)))
     except RuntimeError:
         ok = False
     if not ok:
@@ -283,12 +270,8 @@ def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: st
         )
     for r, name in ((radius_y, "radius_y"), (radius_x, "radius_x")):
         if r.device != input.device:
-            raise RuntimeError(
-                f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}"
-            )
-        ok = r.dim() <= input.dim() and all(
-            s in (1, t) for s, t in zip(reversed(r.shape), reversed(input.shape))
-        )
+            raise RuntimeError(f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}")
+        ok = r.dim() <= input.dim() and all(s in (1, t) for s, t in zip(reversed(r.shape), reversed(input.shape)))
         if not ok:
             raise RuntimeError(
                 f"{fn}(): expected {name} broadcastable to the input shape {list(input.shape)}, but got shape "
@@ -326,11 +309,7 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
     if (output_mask[1] or output_mask[2]) and input is None:
         raise RuntimeError("_box_filter_backward(): input is required for the radius gradients")
     _check_filter_args(input if input is not None else grad, radius_y, radius_x, "_box_filter_backward")
-    g_input = (
-        torch.empty(grad.shape, dtype=grad.dtype, device=grad.device)
-        if output_mask[0]
-        else grad.new_empty((0,))
-    )
+    g_input = torch.empty(grad.shape, dtype=grad.dtype, device=grad.device) if output_mask[0] else grad.new_empty((0,))
     g_ry = (
         grad.new_empty(grad.shape, dtype=radius_y.dtype)
         if output_mask[1]
