@@ -116,13 +116,14 @@ inline void add_G(Terms& t, double x, double s, int64_t n, Border b) {
   }
 }
 
-// s * G'(x) (one-sided at kinks).
+// s * G'(x): the right derivative at interior kinks (the left one at x == n, inside the image).
 inline void add_dG(Terms& t, double x, double s, int64_t n, Border b) {
   const double nd = static_cast<double>(n);
   switch (b) {
     case Border::Zero:
     case Border::Normalize:
-      if (x >= 0.0 && x < nd) add_dF(t, x, s, n);
+      // Edges exactly on the image boundary count as inside (as torch.clamp's gradient does).
+      if (x >= 0.0 && x <= nd) add_dF(t, x, s, n);
       break;
     case Border::Replicate:
       add_dF(t, std::min(std::max(x, 0.0), nd), s, n);
@@ -195,8 +196,8 @@ inline bool make_axis(Axis& a, double c, double r, int64_t n, Border b, bool gra
   a.Lin = hi - lo;
   if (b == Border::Normalize) {
     a.L = a.Lin;
-    a.dL0 = (x0 > 0.0 && x0 < nd) ? -1.0 : 0.0;
-    a.dL1 = (x1 > 0.0 && x1 < nd) ? 1.0 : 0.0;
+    a.dL0 = (x0 >= 0.0 && x0 <= nd) ? -1.0 : 0.0;
+    a.dL1 = (x1 >= 0.0 && x1 <= nd) ? 1.0 : 0.0;
   } else {
     a.L = x1 - x0;
     a.dL0 = -1.0;
