@@ -48,20 +48,13 @@ def sat(input: Tensor, *, dtype: torch.dtype | None = None, algorithm: str = "au
     return _lib.sat(input, dtype, algorithm)
 
 
-def _as_radius(r: float | Tensor, like: Tensor, name: str) -> Tensor:
-    if isinstance(r, Tensor):
-        return r
-    if isinstance(r, bool) or not isinstance(r, (int, float)):
-        raise TypeError(f"box_filter(): expected {name} to be a number or a tensor, but got {type(r).__name__}")
-    return torch.tensor(float(r), dtype=torch.float64, device=like.device)
-
-
-def _as_half_size(half_size: Tensor | float, grid: Tensor, fn: str) -> Tensor:
-    if isinstance(half_size, Tensor):
-        return half_size
-    if isinstance(half_size, bool) or not isinstance(half_size, (int, float)):
-        raise TypeError(f"{fn}(): expected half_size to be a number or a tensor, but got {type(half_size).__name__}")
-    return torch.tensor(float(half_size), dtype=grid.dtype, device=grid.device)
+def _as_tensor(value: float | Tensor, name: str, fn: str, like: Tensor, dtype: torch.dtype) -> Tensor:
+    """A tensor as is, or a Python number as a 0-d tensor of ``dtype`` on ``like``'s device."""
+    if isinstance(value, Tensor):
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{fn}(): expected {name} to be a number or a tensor, but got {type(value).__name__}")
+    return torch.tensor(float(value), dtype=dtype, device=like.device)
 
 
 def box_filter(
@@ -125,10 +118,10 @@ def box_filter(
                 f"box_filter(): expected radius as a number, a tensor or a pair (ry, rx), but got a "
                 f"sequence of length {len(radius)}"
             )
-        ry = _as_radius(radius[0], input, "radius[0] (ry)")
-        rx = _as_radius(radius[1], input, "radius[1] (rx)")
+        ry = _as_tensor(radius[0], "radius[0] (ry)", "box_filter", input, torch.float64)
+        rx = _as_tensor(radius[1], "radius[1] (rx)", "box_filter", input, torch.float64)
     else:
-        ry = rx = _as_radius(radius, input, "radius")
+        ry = rx = _as_tensor(radius, "radius", "box_filter", input, torch.float64)
     off: Tensor | None
     if offset is None:
         off = None
@@ -190,7 +183,7 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
         >>> box_sample(table, centre, 0.25)                             # the central 2x2 pixels
         tensor([[[[7.5000]]]], dtype=torch.float64)
     """
-    return _lib.box_sample(table, grid, _as_half_size(half_size, grid, "box_sample"), border)
+    return _lib.box_sample(table, grid, _as_tensor(half_size, "half_size", "box_sample", grid, grid.dtype), border)
 
 
 def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero") -> Tensor:
@@ -226,7 +219,7 @@ def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, 
         >>> box_sample_image(img, grid, 0.2).isnan()  # only the box over the NaN pixel is NaN
         tensor([[[[ True, False]]]])
     """
-    half_size = _as_half_size(half_size, grid, "box_sample_image")
+    half_size = _as_tensor(half_size, "half_size", "box_sample_image", grid, grid.dtype)
     if input.dim() != 4:
         raise RuntimeError(
             f"box_sample_image(): expected input of shape (N, C, H, W), but got shape {list(input.shape)}"
