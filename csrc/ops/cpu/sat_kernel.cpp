@@ -96,9 +96,9 @@ void sat_auto(const in_t* x, int64_t sP, int64_t sH, out_t* out, int64_t P, int6
   auto colsum = [&](int64_t p, int64_t k0, int64_t k1, acc_t* dst) {
     for (int64_t k = k0; k < k1; ++k) {
       const in_t* row = x + p * sP + k * sH;
-      constexpr bool kVec = std::is_same_v<acc_t, double> &&
-                                (std::is_same_v<in_t, float> || std::is_same_v<in_t, double>) ||
-                            std::is_same_v<acc_t, int64_t> && std::is_same_v<in_t, uint8_t>;
+      constexpr bool kVec =
+          (std::is_same_v<acc_t, double> && (std::is_same_v<in_t, float> || std::is_same_v<in_t, double>)) ||
+          (std::is_same_v<acc_t, int64_t> && std::is_same_v<in_t, uint8_t>);
       if constexpr (kVec) {
         accumulate(dst, row, W);
       } else {
