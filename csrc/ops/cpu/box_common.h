@@ -260,78 +260,105 @@ inline BoxGrad box_grad(const T* tab, int64_t ld, const Axis& ax, const Axis& ay
 }
 
 
-// A box inside the image whose edges fall in different cells along both axes: 16 table reads
-// and no border logic. Boxes with both edges of an axis in one cell take the general path, whose
-// merged weights keep tiny boxes precise.
+// A box inside the image with positive half sizes: at most 16 table reads and no border logic.
+// Along an axis whose two edges fall in one cell the weights are +-(x1 - x0) exactly (as in the
+// general path), so tiny boxes keep their precision.
 struct InteriorBox {
-  int64_t ix0, ix1, iy0, iy1;
-  double fx0, fx1, fy0, fy1, Lx, Ly;
+  int64_t xi[4], yi[4];  // table columns / rows read
+  double xw[4], yw[4];   // their weights: G(x1) - G(x0) along each axis
+  int nx = 0, ny = 0;
+  int64_t cx0, cx1, cy0, cy1;  // cells of the edges (derivatives read T[c + 1] - T[c])
+  double Lx, Ly;
+
+  static inline void axis(double x0, double x1, int64_t n, int64_t* idx, double* w, int* cnt, int64_t* c0,
+                          int64_t* c1) {
+    const int64_t i0 = static_cast<int64_t>(x0);
+    const int64_t i1 = std::min<int64_t>(static_cast<int64_t>(x1), n - 1);
+    *c0 = i0;
+    *c1 = i1;
+    if (i0 == i1) {
+      const double len = x1 - x0;
+      idx[0] = i0;
+      w[0] = -len;
+      idx[1] = i0 + 1;
+      w[1] = len;
+      *cnt = 2;
+    } else {
+      const double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
+      idx[0] = i1;
+      w[0] = 1.0 - f1;
+      idx[1] = i1 + 1;
+      w[1] = f1;
+      idx[2] = i0;
+      w[2] = -(1.0 - f0);
+      idx[3] = i0 + 1;
+      w[3] = -f0;
+      *cnt = 4;
+    }
+  }
 
   inline bool init(int64_t W, int64_t H, double cx, double rx, double cy, double ry) {
     if (!(rx > 0.0 && ry > 0.0)) return false;
     const double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
     if (!(x0 >= 0.0 && y0 >= 0.0 && x1 <= static_cast<double>(W) && y1 <= static_cast<double>(H))) return false;
-    ix0 = static_cast<int64_t>(x0);
-    iy0 = static_cast<int64_t>(y0);
-    ix1 = std::min<int64_t>(static_cast<int64_t>(x1), W - 1);
-    iy1 = std::min<int64_t>(static_cast<int64_t>(y1), H - 1);
-    if (ix0 == ix1 || iy0 == iy1) return false;
-    fx0 = x0 - static_cast<double>(ix0);
-    fx1 = x1 - static_cast<double>(ix1);
-    fy0 = y0 - static_cast<double>(iy0);
-    fy1 = y1 - static_cast<double>(iy1);
+    axis(x0, x1, W, xi, xw, &nx, &cx0, &cx1);
+    axis(y0, y1, H, yi, yw, &ny, &cy0, &cy1);
     Lx = x1 - x0;
     Ly = y1 - y0;
     return true;
   }
 
-  // G(x1) - G(x0) along one table row.
   template <typename T>
-  inline double gx(const T* row) const {
-    return ((1.0 - fx1) * row[ix1] + fx1 * row[ix1 + 1]) - ((1.0 - fx0) * row[ix0] + fx0 * row[ix0 + 1]);
+  inline double integral(const T* tab, int64_t ld) const {
+    double B = 0.0;
+    for (int b = 0; b < ny; ++b) {
+      const T* row = tab + yi[b] * ld;
+      double sx = 0.0;
+      for (int a = 0; a < nx; ++a) sx += xw[a] * static_cast<double>(row[xi[a]]);
+      B += yw[b] * sx;
+    }
+    return B;
   }
 
   template <typename T>
   inline double mean(const T* tab, int64_t ld) const {
-    const double B = ((1.0 - fy1) * gx(tab + iy1 * ld) + fy1 * gx(tab + (iy1 + 1) * ld)) -
-                     ((1.0 - fy0) * gx(tab + iy0 * ld) + fy0 * gx(tab + (iy0 + 1) * ld));
-    return B / (Lx * Ly);
+    return integral(tab, ld) / (Lx * Ly);
   }
 
-  // The adjoint of the box integral: add s * d(integral)/d(table) into a table-shaped buffer.
+  // The adjoint of integral(): add s * d(integral)/d(table) into a table-shaped buffer.
   template <typename T>
   inline void scatter(T* G, int64_t ld, double s) const {
-    const double wy[4] = {s * (1.0 - fy1), s * fy1, -s * (1.0 - fy0), -s * fy0};
-    const int64_t ry[4] = {iy1, iy1 + 1, iy0, iy0 + 1};
-    for (int k = 0; k < 4; ++k) {
-      T* row = G + ry[k] * ld;
-      row[ix1] += static_cast<T>(wy[k] * (1.0 - fx1));
-      row[ix1 + 1] += static_cast<T>(wy[k] * fx1);
-      row[ix0] -= static_cast<T>(wy[k] * (1.0 - fx0));
-      row[ix0 + 1] -= static_cast<T>(wy[k] * fx0);
+    for (int b = 0; b < ny; ++b) {
+      T* row = G + yi[b] * ld;
+      const double sb = s * yw[b];
+      for (int a = 0; a < nx; ++a) row[xi[a]] += static_cast<T>(sb * xw[a]);
     }
   }
 
   // Derivatives of the mean with respect to the centre and the half sizes.
   template <typename T>
   inline BoxGrad grad(const T* tab, int64_t ld) const {
-    const T* r[4] = {tab + iy1 * ld, tab + (iy1 + 1) * ld, tab + iy0 * ld, tab + (iy0 + 1) * ld};
-    const double wy[4] = {1.0 - fy1, fy1, -(1.0 - fy0), -fy0};
-    double g[4], p1 = 0.0, p0 = 0.0, B = 0.0;
-    for (int k = 0; k < 4; ++k) {
-      const T* row = r[k];
-      g[k] = gx(row);
-      B += wy[k] * g[k];
-      p1 += wy[k] * (static_cast<double>(row[ix1 + 1]) - static_cast<double>(row[ix1]));
-      p0 += wy[k] * (static_cast<double>(row[ix0 + 1]) - static_cast<double>(row[ix0]));
+    double B = 0.0, p1 = 0.0, p0 = 0.0, q1 = 0.0, q0 = 0.0;
+    for (int b = 0; b < ny; ++b) {
+      const T* row = tab + yi[b] * ld;
+      double sx = 0.0;
+      for (int a = 0; a < nx; ++a) sx += xw[a] * static_cast<double>(row[xi[a]]);
+      B += yw[b] * sx;
+      p1 += yw[b] * (static_cast<double>(row[cx1 + 1]) - static_cast<double>(row[cx1]));
+      p0 += yw[b] * (static_cast<double>(row[cx0 + 1]) - static_cast<double>(row[cx0]));
+    }
+    const T* r0 = tab + cy0 * ld;
+    const T* r1 = tab + cy1 * ld;
+    for (int a = 0; a < nx; ++a) {
+      q1 += xw[a] * (static_cast<double>(r1[ld + xi[a]]) - static_cast<double>(r1[xi[a]]));
+      q0 += xw[a] * (static_cast<double>(r0[ld + xi[a]]) - static_cast<double>(r0[xi[a]]));
     }
     const double A = Lx * Ly, V = B / A;
-    const double dy1 = g[1] - g[0], dy0 = -(g[3] - g[2]);
     BoxGrad out;
     out.dc_x = (p1 - p0) / A;
     out.dr_x = (p1 + p0 - 2.0 * V * Ly) / A;
-    out.dc_y = (dy1 + dy0) / A;
-    out.dr_y = (dy1 - dy0 - 2.0 * V * Lx) / A;
+    out.dc_y = (q1 - q0) / A;
+    out.dr_y = (q1 + q0 - 2.0 * V * Lx) / A;
     return out;
   }
 };
