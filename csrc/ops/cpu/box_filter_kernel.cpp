@@ -1,14 +1,17 @@
 // CPU kernels of torchsat::box_filter and torchsat::_box_filter_backward.
 //
 // Forward: a float64 SAT of every plane (sat_planes), then every pixel's box mean read from it
-// through the exact box functionals of box_common.h. With a radius that is constant over each
-// plane the y-part of a box is combined once per row (R = sum_b wy_b T[iy_b, :], a vector loop)
-// and every pixel then needs only its few x-terms.
+// through the exact box functionals of box_common.h.
+// - Radius constant over a plane: the y-part of a box is combined once per row
+//   (R = sum_b wy_b T[iy_b, :], a vector loop), rows are visited along chains so that each table
+//   row pair is read once, and interior columns share one shifted set of x-terms (a vector loop).
+// - Per-pixel radius: boxes inside the image take the 16-read InteriorBox path, the others the
+//   general border-aware path.
 //
-// Non-finite inputs stay local: when the input holds NaN or +-Inf, the finite values are summed
-// with those zeroed, and NaN, +Inf and -Inf are counted in tables of their own; a box that
-// overlaps a NaN (or both infinities) is NaN, one that overlaps only +Inf (-Inf) is +Inf (-Inf),
-// exactly what direct summation gives.
+// Non-finite inputs stay local: a non-finite plane total reveals them (no extra pass otherwise);
+// then the finite values are summed with those zeroed, and NaN, +Inf and -Inf are counted in
+// tables of their own; a box that overlaps a NaN (or both infinities) is NaN, one that overlaps
+// only +Inf (-Inf) is +Inf (-Inf), exactly what direct summation gives.
 //
 // Backward: the image gradient is linear in the output gradient alone. The adjoint of each box
 // lookup scatters +-g/area onto the box's table corners (each plane owned by one task, so the
@@ -259,7 +262,6 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
   const bool fast = a.per_plane && !tabs.nonfinite;
   at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
     std::vector<Axis> xaxes;
-    std::vector<bool> xok;
     std::vector<double> R, bottom, top, carried;
     int64_t cached = -1, interior_lo = 0, interior_hi = 0, expect = -1;
     RowChain chain;
@@ -284,9 +286,8 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
       if (fast) {
         if (cached != p) {
           xaxes.resize(W);
-          xok.resize(W);
           const double rx = rxv(n, c, 0, 0);
-          for (int64_t j = 0; j < W; ++j) xok[j] = make_axis(xaxes[j], j + 0.5, rx, W, border, false);
+          for (int64_t j = 0; j < W; ++j) make_axis(xaxes[j], j + 0.5, rx, W, border, false);
           interior_range(rx, W, &interior_lo, &interior_hi);
           R.resize(ld);
           bottom.resize(ld);
