@@ -22,8 +22,9 @@ def sat(input: Tensor, *, dtype: torch.dtype | None = None, algorithm: str = "au
 
     Args:
         input: tensor ``(..., H, W)``, any strides. float32/float64 give the same dtype,
-            float16/bfloat16 are accumulated and returned in float32, integers and bool give exact
-            int64 (wrapping on int64 overflow, as ``torch.cumsum``).
+            float16/bfloat16 give float32, integers and bool give exact int64 (wrapping on int64
+            overflow, as ``torch.cumsum``). float32 tables are accumulated in float64 and rounded
+            once, so every entry is within half a float32 step of the exact sum (``"auto"``).
         dtype: a wider output dtype (``torch.float64`` for float32 or integer input), or None.
         algorithm: ``"auto"`` (a work-efficient, cache-blocked SIMD scan; bitwise identical for any
             thread count) or ``"doubling"`` (the paper's recursive doubling: log2(W) passes along
