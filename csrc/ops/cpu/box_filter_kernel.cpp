@@ -254,6 +254,57 @@ struct RowChain {
   bool interior(int64_t i) const { return i >= lo && i < hi; }
 };
 
+// One output row of a per-plane-radius filter from R = the y-combined table row (length W + 1):
+// out[j] = sum_t wx_t(j) R[ix_t(j)] / (Lx(j) Ly), with the interior columns [jlo, jhi) sharing one
+// shifted set of x-terms (a vector loop). `ay` carries the row's L (and Lin for offsets).
+template <typename out_t>
+void emit_row(out_t* orow, const double* R, const std::vector<Axis>& xaxes, int64_t W, int64_t jlo, int64_t jhi,
+              const Axis& ay, Border border, const double* off, double o) {
+  auto offset_term = [&](const Axis& bx, double inv) {
+    return off ? (border == Border::Zero ? o * (bx.Lin * ay.Lin) * inv : o) : 0.0;
+  };
+  for (int64_t j = 0; j < W; ++j) {
+    if (j == jlo && jhi > jlo) {
+      const Axis& bx = xaxes[jlo];
+      const double A = bx.L * ay.L;
+      const double inv = A > 0.0 ? 1.0 / A : 0.0;
+      const double add = offset_term(bx, inv);
+      const int nt = bx.D.n;
+      int64_t sh[kMaxTerms];
+      double w[kMaxTerms];
+      for (int t = 0; t < nt; ++t) {
+        sh[t] = bx.D.idx[t] - jlo;
+        w[t] = bx.D.w[t] * inv;
+      }
+      constexpr bool kVec = std::is_same_v<out_t, float> || std::is_same_v<out_t, double>;
+      if (kVec && nt == 2) {
+        if constexpr (kVec) combine2(orow + jlo, R + sh[0] + jlo, R + sh[1] + jlo, w[0], w[1], add, jhi - jlo);
+      } else if (kVec && nt == 4) {
+        if constexpr (kVec)
+          combine4(orow + jlo, R + sh[0] + jlo, R + sh[1] + jlo, R + sh[2] + jlo, R + sh[3] + jlo, w[0], w[1], w[2],
+                   w[3], add, jhi - jlo);
+      } else {
+        for (int64_t jj = jlo; jj < jhi; ++jj) {
+          double B = 0.0;
+          for (int t = 0; t < nt; ++t) B += w[t] * R[jj + sh[t]];
+          orow[jj] = static_cast<out_t>(B + add);
+        }
+      }
+      j = jhi - 1;
+      continue;
+    }
+    const Axis& bx = xaxes[j];
+    const double A = bx.L * ay.L;
+    double v = 0.0;
+    if (A > 0.0) {
+      double B = 0.0;
+      for (int t = 0; t < bx.D.n; ++t) B += bx.D.w[t] * R[bx.D.idx[t]];
+      v = B / A + offset_term(bx, 1.0 / A);
+    }
+    orow[j] = static_cast<out_t>(v);
+  }
+}
+
 template <typename table_t, typename out_t>
 void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
   const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
@@ -316,45 +367,7 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
           if (ay.D.n == 0) std::fill(R.begin(), R.end(), 0.0);
           for (int b = 0; b < ay.D.n; ++b) axpy(R.data(), Tp + ay.D.idx[b] * ld, ay.D.w[b], ld, b > 0);
         }
-        // Interior columns (box inside the image) share one shifted set of x-terms: a vector loop.
-        const int64_t jlo = interior_lo, jhi = interior_hi;
-        for (int64_t j = 0; j < W; ++j) {
-          if (j == jlo && jhi > jlo) {
-            const Axis& bx = xaxes[jlo];
-            const double A = bx.L * ay.L;
-            const double inv = A > 0.0 ? 1.0 / A : 0.0;
-            const double add = off ? (border == Border::Zero ? o * (bx.Lin * ay.Lin) * inv : o) : 0.0;
-            const int nt = bx.D.n;
-            int64_t sh[kMaxTerms];
-            double w[kMaxTerms];
-            for (int t = 0; t < nt; ++t) {
-              sh[t] = bx.D.idx[t] - jlo;
-              w[t] = bx.D.w[t] * inv;
-            }
-            const double* Rp = R.data();
-            constexpr bool kVec = std::is_same_v<out_t, float> || std::is_same_v<out_t, double>;
-            if (kVec && nt == 2) {
-              if constexpr (kVec)
-                combine2(orow + jlo, Rp + sh[0] + jlo, Rp + sh[1] + jlo, w[0], w[1], add, jhi - jlo);
-            } else if (kVec && nt == 4) {
-              if constexpr (kVec)
-                combine4(orow + jlo, Rp + sh[0] + jlo, Rp + sh[1] + jlo, Rp + sh[2] + jlo, Rp + sh[3] + jlo, w[0],
-                         w[1], w[2], w[3], add, jhi - jlo);
-            } else {
-              for (int64_t jj = jlo; jj < jhi; ++jj) {
-                double B = 0.0;
-                for (int t = 0; t < nt; ++t) B += w[t] * Rp[jj + sh[t]];
-                orow[jj] = static_cast<out_t>(B + add);
-              }
-            }
-            j = jhi - 1;
-            continue;
-          }
-          const Axis& bx = xaxes[j];
-          double B = 0.0;
-          for (int t = 0; t < bx.D.n; ++t) B += bx.D.w[t] * R[bx.D.idx[t]];
-          orow[j] = static_cast<out_t>(finish(bx, ay, B));
-        }
+        emit_row(orow, R.data(), xaxes, W, interior_lo, interior_hi, ay, border, off, o);
         continue;
       }
       for (int64_t j = 0; j < W; ++j) {
