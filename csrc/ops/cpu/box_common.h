@@ -15,10 +15,39 @@
 #include <cmath>
 #include <cstdint>
 
+#include <ATen/Parallel.h>
+
+#include <atomic>
+
 #include "ops/common.h"
 
 namespace torchsat {
 namespace cpu {
+
+// Converts a radius or half size to float64 (its own shape) and checks in one pass that it is
+// finite and >= 0.
+inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const char* name) {
+  TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
+              " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
+  at::Tensor d = r.to(at::kDouble).contiguous();
+  const double* p = d.const_data_ptr<double>();
+  std::atomic<bool> nonfinite{false}, negative{false};
+  at::parallel_for(0, d.numel(), 1 << 16, [&](int64_t b, int64_t e) {
+    bool nf = false, ng = false;
+    for (int64_t k = b; k < e; ++k) {
+      nf |= !std::isfinite(p[k]);
+      ng |= p[k] < 0.0;
+    }
+    if (nf) nonfinite = true;
+    if (ng) negative = true;
+  });
+  TORCH_CHECK(!nonfinite, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
+  if (negative) {
+    TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ",
+                d.min().item<double>());
+  }
+  return d;
+}
 
 constexpr int kMaxTerms = 8;
 

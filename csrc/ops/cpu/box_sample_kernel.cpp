@@ -19,14 +19,6 @@ struct SampleArgs {
   int64_t N, C, H, W, Ho, Wo;
 };
 
-void check_finite_nonnegative(const at::Tensor& t, const char* fn, const char* name) {
-  if (t.numel() == 0) return;
-  const bool finite = at::isfinite(t).all().item<bool>();
-  TORCH_CHECK(finite, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
-  const double mn = t.min().item<double>();
-  TORCH_CHECK(mn >= 0.0, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ", mn);
-}
-
 SampleArgs check_sample_args(const at::Tensor& table, const at::Tensor& grid, const at::Tensor& half_size,
                              const char* fn) {
   TORCH_CHECK(table.dim() == 4, fn, "(): expected table of shape (N, C, H+1, W+1), but got shape ",
@@ -63,10 +55,9 @@ SampleArgs check_sample_args(const at::Tensor& table, const at::Tensor& grid, co
   TORCH_CHECK(!has_output || (a.H >= 1 && a.W >= 1), fn,
               "(): expected table of an image with H >= 1 and W >= 1 (table shape (N, C, H+1, W+1) with "
               "H+1, W+1 >= 2), but got shape ", table.sizes());
-  check_finite_nonnegative(half_size, fn, "half_size");
+  a.half = checked_nonnegative(half_size, fn, "half_size").expand(full).contiguous();
   a.table = table.contiguous();
   a.grid = grid.to(at::kDouble).contiguous();
-  a.half = half_size.to(at::kDouble).expand(full).contiguous();
   return a;
 }
 
