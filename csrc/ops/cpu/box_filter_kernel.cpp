@@ -57,30 +57,6 @@ struct FilterArgs {
   bool per_plane = false;  // radii constant over each plane
 };
 
-// Converts a radius to float64 (its own shape) and checks it is finite and >= 0 in one pass.
-at::Tensor checked_radius(const at::Tensor& r, const char* fn, const char* name) {
-  TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
-              " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
-  at::Tensor d = r.to(at::kDouble).contiguous();
-  const double* p = d.const_data_ptr<double>();
-  std::atomic<bool> nonfinite{false}, negative{false};
-  at::parallel_for(0, d.numel(), 1 << 16, [&](int64_t b, int64_t e) {
-    bool nf = false, ng = false;
-    for (int64_t k = b; k < e; ++k) {
-      nf |= !std::isfinite(p[k]);
-      ng |= p[k] < 0.0;
-    }
-    if (nf) nonfinite = true;
-    if (ng) negative = true;
-  });
-  TORCH_CHECK(!nonfinite, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
-  if (negative) {
-    TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ",
-                d.min().item<double>());
-  }
-  return d;
-}
-
 FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
                              const char* fn) {
   TORCH_CHECK(input.dim() >= 2, fn, "(): expected input with at least 2 dimensions (..., H, W), but got ",
@@ -102,8 +78,8 @@ FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y
   a.H = a.x.size(2);
   a.W = a.x.size(3);
   // The same tensor for both axes (an isotropic radius) is converted and checked once.
-  const at::Tensor ry = checked_radius(radius_y, fn, "radius_y");
-  const at::Tensor rx = radius_x.is_same(radius_y) ? ry : checked_radius(radius_x, fn, "radius_x");
+  const at::Tensor ry = checked_nonnegative(radius_y, fn, "radius_y");
+  const at::Tensor rx = radius_x.is_same(radius_y) ? ry : checked_nonnegative(radius_x, fn, "radius_x");
   a.ry = to4d(ry.expand(input.sizes()));
   a.rx = to4d(rx.expand(input.sizes()));
   a.per_plane = a.ry.stride(2) == 0 && a.ry.stride(3) == 0 && a.rx.stride(2) == 0 && a.rx.stride(3) == 0;
@@ -257,18 +233,28 @@ struct RowChain {
 // One output row of a per-plane-radius filter from R = the y-combined table row (length W + 1):
 // out[j] = sum_t wx_t(j) R[ix_t(j)] / (Lx(j) Ly), with the interior columns [jlo, jhi) sharing one
 // shifted set of x-terms (a vector loop). `ay` carries the row's L (and Lin for offsets).
+// The mean B / (Lx Ly) of a box integral B, plus the value offset o when `off` is set (the paper's
+// signed storage: under the zero border only the part of the box inside the image had o removed).
+inline double offset_term(const Axis& bx, const Axis& by, double inv_area, Border border, const double* off,
+                          double o) {
+  return off ? (border == Border::Zero ? o * (bx.Lin * by.Lin) * inv_area : o) : 0.0;
+}
+
+inline double box_mean(const Axis& bx, const Axis& by, double B, Border border, const double* off, double o) {
+  const double A = bx.L * by.L;
+  if (!(A > 0.0)) return 0.0;
+  return B / A + offset_term(bx, by, 1.0 / A, border, off, o);
+}
+
 template <typename out_t>
 void emit_row(out_t* orow, const double* R, const std::vector<Axis>& xaxes, int64_t W, int64_t jlo, int64_t jhi,
               const Axis& ay, Border border, const double* off, double o) {
-  auto offset_term = [&](const Axis& bx, double inv) {
-    return off ? (border == Border::Zero ? o * (bx.Lin * ay.Lin) * inv : o) : 0.0;
-  };
   for (int64_t j = 0; j < W; ++j) {
     if (j == jlo && jhi > jlo) {
       const Axis& bx = xaxes[jlo];
       const double A = bx.L * ay.L;
       const double inv = A > 0.0 ? 1.0 / A : 0.0;
-      const double add = offset_term(bx, inv);
+      const double add = offset_term(bx, ay, inv, border, off, o);
       const int nt = bx.D.n;
       int64_t sh[kMaxTerms];
       double w[kMaxTerms];
@@ -294,14 +280,9 @@ void emit_row(out_t* orow, const double* R, const std::vector<Axis>& xaxes, int6
       continue;
     }
     const Axis& bx = xaxes[j];
-    const double A = bx.L * ay.L;
-    double v = 0.0;
-    if (A > 0.0) {
-      double B = 0.0;
-      for (int t = 0; t < bx.D.n; ++t) B += bx.D.w[t] * R[bx.D.idx[t]];
-      v = B / A + offset_term(bx, 1.0 / A);
-    }
-    orow[j] = static_cast<out_t>(v);
+    double B = 0.0;
+    for (int t = 0; t < bx.D.n; ++t) B += bx.D.w[t] * R[bx.D.idx[t]];
+    orow[j] = static_cast<out_t>(box_mean(bx, ay, B, border, off, o));
   }
 }
 
@@ -327,13 +308,6 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
       const table_t* Tp = T + p * plane;
       out_t* orow = out + p * H * W + i * W;
       const double o = off ? off[p] : 0.0;
-      auto finish = [&](const Axis& bx, const Axis& by, double B) {
-        const double A = bx.L * by.L;
-        if (!(A > 0.0)) return 0.0;
-        double v = B / A;
-        if (off) v += border == Border::Zero ? o * (bx.Lin * by.Lin) / A : o;
-        return v;
-      };
       if (fast) {
         if (cached != p) {
           xaxes.resize(W);
@@ -382,7 +356,8 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
         }
         const bool ok = make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, false) &&
                         make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, false);
-        double v = ok ? finish(ax, ay, contract(Tp, ld, ay.D, ax.D)) : std::numeric_limits<double>::quiet_NaN();
+        double v = ok ? box_mean(ax, ay, contract(Tp, ld, ay.D, ax.D), border, off, o)
+                      : std::numeric_limits<double>::quiet_NaN();
         if (ok && tabs.nonfinite) v = nonfinite_value(tabs, p, ld, plane, ax, ay, v);
         orow[j] = static_cast<out_t>(v);
       }
