@@ -23,11 +23,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchsat
+from torchsat.ops import ALGORITHMS, BORDERS
 
 __all__ = ["SAT", "BoxFilter2d", "BoxSample"]
 
-BORDERS = ("zero", "normalize", "replicate", "reflect", "wrap")
-ALGORITHMS = ("auto", "doubling")
 
 RadiusLike = float | Tensor | tuple[float | Tensor, float | Tensor]
 

@@ -15,7 +15,7 @@ _lib = torch.ops.torchsat
 
 _FLOATING_TO_F32 = (torch.float16, torch.bfloat16, torch.float32)
 _INTEGRAL = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)
-_ALGORITHMS = ("auto", "doubling")
+ALGORITHMS = ("auto", "doubling")
 BORDERS = ("zero", "normalize", "replicate", "reflect", "wrap")
 
 
@@ -43,7 +43,7 @@ def sat_result_dtype(in_dtype: torch.dtype, dtype: torch.dtype | None) -> torch.
 
 
 def _check_algorithm(algorithm: str) -> None:
-    if algorithm not in _ALGORITHMS:
+    if algorithm not in ALGORITHMS:
         raise RuntimeError(f"sat(): algorithm must be 'auto' or 'doubling', but got '{algorithm}'")
 
 
@@ -120,6 +120,11 @@ torch.library.register_autograd(
 
 
 # ------------------------------------------------------------------------------- box_sample
+def _expandable(shape, target) -> bool:
+    """Whether ``shape`` expands to ``target`` (the C++ ``at::is_expandable_to``)."""
+    return len(shape) <= len(target) and all(s in (1, t) for s, t in zip(reversed(shape), reversed(target)))
+
+
 def _nonempty(t: Tensor | None) -> bool:
     return t is not None and t.numel() > 0
 
@@ -162,12 +167,7 @@ def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) 
             f"{list(table.shape)}"
         )
     full = [grid.shape[0], grid.shape[1], grid.shape[2], 2]
-    try:
-        torch.broadcast_shapes(half_size.shape, full)
-        ok = half_size.dim() <= 4 and all(s in (1, f) for s, f in zip(reversed(half_size.shape), reversed(full)))
-    except RuntimeError:
-        ok = False
-    if not ok:
+    if not _expandable(half_size.shape, full):
         raise RuntimeError(
             f"{fn}(): expected half_size broadcastable to (N, Ho, Wo, 2) = {full}, but got shape "
             f"{list(half_size.shape)}"
@@ -271,8 +271,7 @@ def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: st
     for r, name in ((radius_y, "radius_y"), (radius_x, "radius_x")):
         if r.device != input.device:
             raise RuntimeError(f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}")
-        ok = r.dim() <= input.dim() and all(s in (1, t) for s, t in zip(reversed(r.shape), reversed(input.shape)))
-        if not ok:
+        if not _expandable(r.shape, input.shape):
             raise RuntimeError(
                 f"{fn}(): expected {name} broadcastable to the input shape {list(input.shape)}, but got shape "
                 f"{list(r.shape)}"
@@ -291,7 +290,7 @@ def _box_filter_fake(input, radius_y, radius_x, border="normalize", table_dtype=
                 f"box_filter(): expected offset on the device of input ({input.device}), but got {offset.device}"
             )
         osz = [*input.shape[:-2], 1, 1]
-        if offset.dim() > len(osz) or not all(s in (1, t) for s, t in zip(reversed(offset.shape), reversed(osz))):
+        if not _expandable(offset.shape, osz):
             raise RuntimeError(
                 f"box_filter(): expected offset broadcastable to input.shape[:-2] + (1, 1) = {osz}, but got shape "
                 f"{list(offset.shape)}"
