@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 from hypothesis import HealthCheck, settings
+from torch.utils._python_dispatch import TorchDispatchMode
 
 # Make ``import reference`` work from every test module, whatever the rootdir/import mode.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -76,3 +77,19 @@ def restore_threads() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(n)
+
+
+def capture_calls(target: torch._ops.OpOverload, fn) -> list:
+    """Run ``fn()`` and record (args, kwargs) of every call of ``target`` (e.g. inside a backward)."""
+    seen: list = []
+
+    class Capture(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            if func is target:
+                seen.append((tuple(a.detach().clone() if isinstance(a, torch.Tensor) else a for a in args), kwargs))
+            return func(*args, **kwargs)
+
+    with Capture():
+        fn()
+    return seen

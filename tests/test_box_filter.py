@@ -6,10 +6,9 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 import torch
-from conftest import TOLERANCES
+from conftest import TOLERANCES, capture_calls
 from reference import BORDERS, box_filter_ref
 from torch.autograd import gradcheck, gradgradcheck
-from torch.utils._python_dispatch import TorchDispatchMode
 
 import torchsat
 
@@ -365,22 +364,6 @@ def test_opcheck_box_filter(gen: torch.Generator) -> None:
     ]
     for args in samples:
         torch.library.opcheck(op, args)
-
-
-def capture_calls(target: torch._ops.OpOverload, fn) -> list:
-    """Run ``fn()`` and record (args, kwargs) of every call of ``target`` (e.g. inside a backward)."""
-    seen: list = []
-
-    class Capture(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            kwargs = kwargs or {}
-            if func is target:
-                seen.append((tuple(a.detach().clone() if isinstance(a, torch.Tensor) else a for a in args), kwargs))
-            return func(*args, **kwargs)
-
-    with Capture():
-        fn()
-    return seen
 
 
 def test_opcheck_box_filter_backward(gen: torch.Generator) -> None:

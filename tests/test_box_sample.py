@@ -6,9 +6,9 @@ import pytest
 import scipy.ndimage as ndi
 import torch
 import torch.nn.functional as F
+from conftest import capture_calls
 from reference import BORDERS, box_sample_ref
 from torch.autograd import gradcheck, gradgradcheck
-from torch.utils._python_dispatch import TorchDispatchMode
 
 import torchsat
 
@@ -308,22 +308,6 @@ def test_determinism(gen: torch.Generator) -> None:
 
 
 # ----------------------------------------------------------------------------- op registration
-
-
-def capture_calls(target: torch._ops.OpOverload, fn) -> list:
-    """Run ``fn()`` and record (args, kwargs) of every call of ``target`` (e.g. inside a backward)."""
-    seen: list = []
-
-    class Capture(TorchDispatchMode):
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            kwargs = kwargs or {}
-            if func is target:
-                seen.append((tuple(a.detach().clone() if isinstance(a, torch.Tensor) else a for a in args), kwargs))
-            return func(*args, **kwargs)
-
-    with Capture():
-        fn()
-    return seen
 
 
 def test_opcheck_box_sample(gen: torch.Generator) -> None:
