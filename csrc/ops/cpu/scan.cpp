@@ -53,22 +53,11 @@ std::atomic<int>& level_ref() {
 // ---------------------------------------------------------------- AVX-512F
 // Shift lanes up by K (lane i receives lane i-K, the low K lanes receive 0).
 template <int K>
-__attribute__((target("avx512f"))) inline __m512i shl32(__m512i v) {
-  return _mm512_alignr_epi32(v, _mm512_setzero_si512(), 16 - K);
-}
-template <int K>
 __attribute__((target("avx512f"))) inline __m512i shl64(__m512i v) {
   return _mm512_alignr_epi64(v, _mm512_setzero_si512(), 8 - K);
 }
 
-// Inclusive prefix sum of 16 floats by recursive doubling (Hillis-Steele across lanes).
-__attribute__((target("avx512f"))) inline __m512 prefix_ps(__m512 s) {
-  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<1>(_mm512_castps_si512(s))));
-  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<2>(_mm512_castps_si512(s))));
-  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<4>(_mm512_castps_si512(s))));
-  s = _mm512_add_ps(s, _mm512_castsi512_ps(shl32<8>(_mm512_castps_si512(s))));
-  return s;
-}
+// Inclusive prefix sums by recursive doubling (Hillis-Steele across lanes).
 __attribute__((target("avx512f"))) inline __m512d prefix_pd(__m512d s) {
   s = _mm512_add_pd(s, _mm512_castsi512_pd(shl64<1>(_mm512_castpd_si512(s))));
   s = _mm512_add_pd(s, _mm512_castsi512_pd(shl64<2>(_mm512_castpd_si512(s))));
@@ -90,42 +79,6 @@ inline int64_t align_prologue(const T* out, int64_t W) {
   if (mis % sizeof(T) != 0) return -1;  // cannot align: no streaming
   const int64_t n = mis == 0 ? 0 : static_cast<int64_t>((64 - mis) / sizeof(T));
   return std::min<int64_t>(n, W);
-}
-
-template <bool kStream>
-__attribute__((target("avx512f"))) void scan_f32_avx512(const float* x, float* acc, float* out,
-                                                        int64_t W) {
-  const __m512i last = _mm512_set1_epi32(15);
-  __m512 carry = _mm512_setzero_ps();
-  int64_t j = 0;
-  int64_t pro = kStream ? align_prologue(out, W) : 0;
-  if (pro < 0) return scan_f32_avx512<false>(x, acc, out, W);
-  float run0 = 0.0f;
-  for (; j < pro; ++j) {
-    run0 += x[j];
-    acc[j] += run0;
-    out[j] = acc[j];
-  }
-  carry = _mm512_set1_ps(run0);
-  for (; j + 16 <= W; j += 16) {
-    // The carry chain is one add per vector; the lane broadcast is off it.
-    const __m512 pre = prefix_ps(_mm512_loadu_ps(x + j));
-    const __m512 s = _mm512_add_ps(pre, carry);
-    carry = _mm512_add_ps(carry, _mm512_permutexvar_ps(last, pre));
-    const __m512 a = _mm512_add_ps(_mm512_loadu_ps(acc + j), s);
-    _mm512_storeu_ps(acc + j, a);
-    if constexpr (kStream) {
-      _mm512_stream_ps(out + j, a);
-    } else {
-      _mm512_storeu_ps(out + j, a);
-    }
-  }
-  float running = _mm512_cvtss_f32(carry);
-  for (; j < W; ++j) {
-    running += x[j];
-    acc[j] += running;
-    out[j] = acc[j];
-  }
 }
 
 // float64 accumulation of float64 or float32 input, 8 lanes per vector.
@@ -213,31 +166,34 @@ __attribute__((target("avx512f"))) void scan_u8_i64_avx512(const uint8_t* x, int
 }
 
 // ---------------------------------------------------------------- AVX2
-__attribute__((target("avx2"))) inline __m256 prefix_ps8(__m256 s) {
-  const __m256 zero = _mm256_setzero_ps();
-  s = _mm256_add_ps(s, _mm256_blend_ps(_mm256_permutevar8x32_ps(s, _mm256_setr_epi32(0, 0, 1, 2, 3, 4, 5, 6)), zero, 0x01));
-  s = _mm256_add_ps(s, _mm256_blend_ps(_mm256_permutevar8x32_ps(s, _mm256_setr_epi32(0, 0, 0, 1, 2, 3, 4, 5)), zero, 0x03));
-  s = _mm256_add_ps(s, _mm256_blend_ps(_mm256_permutevar8x32_ps(s, _mm256_setr_epi32(0, 0, 0, 0, 0, 1, 2, 3)), zero, 0x0F));
+// float64 accumulation, 4 lanes per vector: (0, s0, s1, s2), then (0, 0, s0, s1) shifted in.
+__attribute__((target("avx2"))) inline __m256d prefix_pd4(__m256d s) {
+  s = _mm256_add_pd(s, _mm256_blend_pd(_mm256_permute4x64_pd(s, 0x90), _mm256_setzero_pd(), 0x1));
+  s = _mm256_add_pd(s, _mm256_permute2f128_pd(s, s, 0x08));
   return s;
 }
+__attribute__((target("avx2"))) inline __m256d load4_pd(const double* x) { return _mm256_loadu_pd(x); }
+__attribute__((target("avx2"))) inline __m256d load4_pd(const float* x) { return _mm256_cvtps_pd(_mm_loadu_ps(x)); }
+__attribute__((target("avx2"))) inline void store4(double* out, __m256d a) { _mm256_storeu_pd(out, a); }
+__attribute__((target("avx2"))) inline void store4(float* out, __m256d a) { _mm_storeu_ps(out, _mm256_cvtpd_ps(a)); }
 
-__attribute__((target("avx2"))) void scan_f32_avx2(const float* x, float* acc, float* out, int64_t W) {
-  const __m256i last = _mm256_set1_epi32(7);
-  __m256 carry = _mm256_setzero_ps();
+template <typename in_t, typename out_t>
+__attribute__((target("avx2"))) void scan_pd_avx2(const in_t* x, double* acc, out_t* out, int64_t W) {
+  __m256d carry = _mm256_setzero_pd();
   int64_t j = 0;
-  for (; j + 8 <= W; j += 8) {
-    const __m256 pre = prefix_ps8(_mm256_loadu_ps(x + j));
-    const __m256 s = _mm256_add_ps(pre, carry);
-    carry = _mm256_add_ps(carry, _mm256_permutevar8x32_ps(pre, last));
-    const __m256 a = _mm256_add_ps(_mm256_loadu_ps(acc + j), s);
-    _mm256_storeu_ps(acc + j, a);
-    _mm256_storeu_ps(out + j, a);
+  for (; j + 4 <= W; j += 4) {
+    const __m256d pre = prefix_pd4(load4_pd(x + j));
+    const __m256d s = _mm256_add_pd(pre, carry);
+    carry = _mm256_add_pd(carry, _mm256_permute4x64_pd(pre, 0xFF));
+    const __m256d a = _mm256_add_pd(_mm256_loadu_pd(acc + j), s);
+    _mm256_storeu_pd(acc + j, a);
+    store4(out + j, a);
   }
-  float running = _mm256_cvtss_f32(carry);
+  double running = _mm256_cvtsd_f64(carry);
   for (; j < W; ++j) {
-    running += x[j];
+    running += static_cast<double>(x[j]);
     acc[j] += running;
-    out[j] = acc[j];
+    out[j] = static_cast<out_t>(acc[j]);
   }
 }
 
@@ -273,35 +229,31 @@ const char* simd_name(Simd level) {
   }
 }
 
-void scan_row_f32(const float* x, float* acc, float* out, int64_t W, bool stream) {
+namespace {
+
+// float64-accumulating scans: AVX-512F, AVX2 or scalar.
+template <typename in_t, typename out_t>
+void scan_pd(const in_t* x, double* acc, out_t* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
   const Simd l = simd_level();
-  if (l == Simd::Avx512) return stream ? scan_f32_avx512<true>(x, acc, out, W) : scan_f32_avx512<false>(x, acc, out, W);
-  if (l == Simd::Avx2) return scan_f32_avx2(x, acc, out, W);
+  if (l == Simd::Avx512) return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
+  if (l == Simd::Avx2) return scan_pd_avx2(x, acc, out, W);
 #endif
-  scan_row_scalar<float, float, float>(x, acc, out, W);
+  scan_row_scalar<in_t, double, out_t>(x, acc, out, W);
 }
 
+}  // namespace
+
 void scan_row_f64(const double* x, double* acc, double* out, int64_t W, bool stream) {
-#if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
-#endif
-  scan_row_scalar<double, double, double>(x, acc, out, W);
+  scan_pd(x, acc, out, W, stream);
 }
 
 void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W, bool stream) {
-#if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
-#endif
-  scan_row_scalar<float, double, double>(x, acc, out, W);
+  scan_pd(x, acc, out, W, stream);
 }
 
 void scan_row_f32_f64_f32(const float* x, double* acc, float* out, int64_t W, bool stream) {
-#if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512)
-    return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
-#endif
-  scan_row_scalar<float, double, float>(x, acc, out, W);
+  scan_pd(x, acc, out, W, stream);
 }
 
 void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W, bool stream) {

@@ -3,10 +3,11 @@
 // scan_row(x, acc, out, W) performs, for j in [0, W):
 //     running += x[j];  acc[j] += running;  out[j] = acc[j];
 // i.e. one row of a summed-area table: `acc` holds the column sums of all rows above (the
-// previous table row) and `out` receives the new table row. The fast paths do the in-register
-// step as the paper's log-step doubling across SIMD lanes (shift-and-add by 1, 2, 4, 8 lanes),
-// then carry the last lane into the next vector; the runtime dispatcher picks AVX-512F, AVX2 or
-// scalar code on first use (overridable with set_simd()).
+// previous table row) and `out` receives the new table row. The fast paths accumulate in float64
+// (int64 for uint8) and do the in-register step as the paper's log-step doubling across SIMD
+// lanes (shift-and-add by 1, 2, 4 lanes), then carry the last lane into the next vector; the
+// runtime dispatcher picks AVX-512F, AVX2 or scalar code on first use (overridable with
+// set_simd()).
 #pragma once
 
 #include <cstdint>
@@ -49,7 +50,6 @@ inline void scan_row_scalar(const in_t* x, acc_t* acc, out_t* out, int64_t W) {
 // Vectorised specialisations (defined in scan.cpp).
 // stream=true writes `out` with non-temporal stores where possible (for tables larger than the
 // caches; call stream_fence() before another thread reads them).
-void scan_row_f32(const float* x, float* acc, float* out, int64_t W, bool stream);
 void scan_row_f64(const double* x, double* acc, double* out, int64_t W, bool stream);
 void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W, bool stream);
 void scan_row_f32_f64_f32(const float* x, double* acc, float* out, int64_t W, bool stream);
@@ -58,10 +58,7 @@ void stream_fence();
 
 template <typename in_t, typename acc_t, typename out_t>
 inline void scan_row(const in_t* x, acc_t* acc, out_t* out, int64_t W, bool stream = false) {
-  if constexpr (std::is_same_v<in_t, float> && std::is_same_v<acc_t, float> &&
-                std::is_same_v<out_t, float>) {
-    scan_row_f32(x, acc, out, W, stream);
-  } else if constexpr (std::is_same_v<in_t, double> && std::is_same_v<acc_t, double> &&
+  if constexpr (std::is_same_v<in_t, double> && std::is_same_v<acc_t, double> &&
                        std::is_same_v<out_t, double>) {
     scan_row_f64(x, acc, out, W, stream);
   } else if constexpr (std::is_same_v<in_t, float> && std::is_same_v<acc_t, double> &&
