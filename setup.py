@@ -29,6 +29,8 @@ def _extension() -> CppExtension:
     sanitize = os.environ.get("TORCHSAT_SANITIZE", "0") == "1"
     cxx = ["-O0", "-g"] if debug or sanitize else ["-O3"]
     cxx += ["-std=c++17", "-fvisibility=hidden", "-Wall", "-Wno-unknown-pragmas"]
+    # no errno from sqrt and no FP traps: lets loops with sqrt and selects vectorise (values are unchanged)
+    cxx += ["-fno-math-errno", "-fno-trapping-math"]
     link = []
     openmp = _openmp_backend()
     if openmp:

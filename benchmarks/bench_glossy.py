@@ -12,7 +12,9 @@ Every frame rebuilds the SATs (the environment is dynamic). Peers measured in th
   frame, trilinear lookups at the same footprint);
 - ``brute force``: :func:`torchsat.envmap.brute_force_glossy` over the 1024x512 map, timed on
   ``--brute-pixels`` pixels and scaled to the full frame (marked as scaled);
-- the SAT rebuild alone, ``box_sample`` alone, and a copy of the output's bytes (memory floor).
+- the SAT rebuild alone (the fused CPU operator with no lookups), ``reflect`` alone, the generic
+  ``box_sample`` on random boxes over the same table size, and a copy of the output's bytes
+  (memory floor).
 
 Example:
     python benchmarks/bench_glossy.py --threads 2 --json out/bench_glossy.json
@@ -116,11 +118,29 @@ def main() -> None:
             note=f" (timed on {k} px, scaled)",
         )
         extent = 1 + E.DEFAULT_MARGIN
-        record("  SAT rebuild only (2 faces, 4 ch, float64)", lambda: E._build_table(faces, extent))
+        sa = E._solid_angle(args.face_size, extent)
+        no_dirs = torch.zeros(1, 0, 3)
+        record(
+            "  SAT rebuild only (2 faces, 4 ch, float64)",
+            lambda: torch.ops.torchsat._glossy_lookup(
+                faces,
+                sa,
+                no_dirs,
+                no_dirs[..., 0],
+                extent,
+                E.seam_band(),
+                E.MIN_BOX_TEXELS,
+                E.MAX_HALF_ANGLE,
+                E._MIN_DEN,
+                [1.0],
+                [1.0],
+            ),
+        )
+        record("  reflect only", lambda: E.reflect(view, normals))
         table = E._build_table(faces, extent)
         grid = torch.rand(1, 1, pixels, 2, dtype=torch.float64) * 2 - 1
         half = torch.rand(1, 1, pixels, 2, dtype=torch.float64) * 0.02
-        record("  box_sample only (one box per pixel)", lambda: torchsat.box_sample(table, grid, half))
+        record("  box_sample only (random boxes, the generic op)", lambda: torchsat.box_sample(table, grid, half))
         out = torch.empty(1, 3, args.size, args.size)
         record("  copy of the output bytes", lambda: out.copy_(g_out))
 

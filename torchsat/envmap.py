@@ -170,7 +170,8 @@ def _check_same_device(name_a: str, a: Tensor, name_b: str, b: Tensor) -> None:
 
 def _check_finite_directions(name: str, d: Tensor) -> None:
     # zero-length directions are accepted (they look up a direction on the seam); NaN/Inf are not
-    if _checking_values(d) and not bool(torch.isfinite(d).all()):
+    # one sum first: it is finite unless an entry is NaN/Inf (or the sum overflows: then look closer)
+    if _checking_values(d) and not bool(torch.isfinite(d.sum())) and not bool(torch.isfinite(d).all()):
         bad = int((~torch.isfinite(d)).any(-1).sum())
         raise ValueError(
             f"{name} must be finite (no NaN or Inf), got NaN or Inf in {bad} of the {d[..., 0].numel()} "
@@ -671,12 +672,18 @@ def _front_weight(z: Tensor, beta: float) -> Tensor:
     return u * u * (3 - 2 * u)
 
 
+def _solid_angle(size: int, extent: float) -> Tensor:
+    """Texel solid angles (S, S), float64 on the CPU (cached, except while compiling)."""
+    # torch.compile traces the uncached function (it warns about, and ignores, the lru_cache)
+    if torch.compiler.is_compiling():
+        return _texel_solid_angle_cached.__wrapped__(size, extent)
+    return _texel_solid_angle_cached(size, extent)
+
+
 def _build_table(faces: Tensor, extent: float) -> Tensor:
     """SAT of [L·dω, dω] with the two faces side by side: (N, C+1, S+1, 2S+1), float64."""
     n_batch, _, c, size, _ = faces.shape
-    # torch.compile traces the uncached function (it warns about, and ignores, the lru_cache)
-    solid_angle = _texel_solid_angle_cached.__wrapped__ if torch.compiler.is_compiling() else _texel_solid_angle_cached
-    w = solid_angle(size, extent).to(faces.device)
+    w = _solid_angle(size, extent).to(faces.device)
     f64 = faces.to(torch.float64)
     weighted = torch.cat([f64 * w, w.expand(n_batch, 2, 1, size, size)], dim=2)  # (N, 2, C+1, S, S)
     side_by_side = weighted.permute(0, 2, 3, 1, 4).reshape(n_batch, c + 1, size, 2 * size)
@@ -711,10 +718,16 @@ def glossy_lookup(
     ``boxes`` lookups per direction and is closer to brute force on the shipped maps
     (``benchmarks/glossy_accuracy.py --boxes 1 2 3``).
 
+    On the CPU the SAT rebuild and all the lookups run in one fused operator
+    (``torch.ops.torchsat._glossy_lookup``, with a registered backward ``_glossy_lookup_backward``):
+    one pass per direction, no intermediate tensors, deterministic gradients for a given thread
+    count. Its double backward is not supported. On other devices the same arithmetic runs as
+    tensor ops over ``box_sample``.
+
     It can be compiled with ``torch.compile(fullgraph=True)``. While compiling, the checks of the
-    values (finite directions, exponents ``>= 0``) are skipped and every direction is also looked
-    up in the other face, with weight 0 outside the seam band, instead of gathering the band's
-    directions (a data-dependent shape): the same values, at about twice the box lookups.
+    values (finite directions, exponents ``>= 0``) are skipped; off the CPU every direction is then
+    also looked up in the other face, with weight 0 outside the seam band, instead of gathering the
+    band's directions (a data-dependent shape): the same values, at about twice the box lookups.
 
     Args:
         faces: dual-paraboloid environment (module conventions).
@@ -757,6 +770,38 @@ def glossy_lookup(
 
 def _glossy_lookup(faces: Tensor, directions: Tensor, n: Tensor, margin: float, boxes: int, both_faces: bool) -> Tensor:
     """:func:`glossy_lookup` on checked inputs (``n`` broadcast to ``directions.shape[:-1]``).
+
+    On the CPU one fused operator (``torch.ops.torchsat._glossy_lookup``) does the whole lookup
+    after the SAT rebuild; elsewhere the same arithmetic runs as tensor ops
+    (:func:`_glossy_lookup_composite`, also the tests' reference for the fused operator).
+    """
+    if faces.device.type != "cpu":
+        return _glossy_lookup_composite(faces, directions, n, margin, boxes, both_faces)
+    extent = 1.0 + float(margin)
+    n_batch, _, c, size, _ = faces.shape
+    batch_shape = directions.shape[:-1]
+    dtype = directions.dtype if directions.dtype in (torch.float32, torch.float64) else torch.float32
+    widths, weights = BOX_MIXTURES[boxes]
+    out, _table = torch.ops.torchsat._glossy_lookup(
+        faces if faces.dtype in (torch.float32, torch.float64) else faces.float(),
+        _solid_angle(size, extent),
+        directions.reshape(n_batch, -1, 3).to(dtype),
+        n.reshape(n_batch, -1).to(dtype),
+        extent,
+        seam_band(margin),
+        MIN_BOX_TEXELS,
+        MAX_HALF_ANGLE,
+        _MIN_DEN,
+        list(widths),
+        list(weights),
+    )
+    return out.reshape(n_batch, c, *batch_shape[1:]).to(faces.dtype)
+
+
+def _glossy_lookup_composite(
+    faces: Tensor, directions: Tensor, n: Tensor, margin: float, boxes: int, both_faces: bool
+) -> Tensor:
+    """:func:`glossy_lookup` as tensor ops, on checked inputs (``n`` broadcast to ``directions.shape[:-1]``).
 
     The lookups in the other face, needed within the seam band only, are done for the directions
     in the band (gathered, eager) or, with ``both_faces``, for all directions with weight 0
@@ -1090,8 +1135,9 @@ def reflect(view: Tensor, normal: Tensor) -> Tensor:
             f"and normal {tuple(normal.shape)}"
         ) from None
     v = F.normalize(view, dim=-1, eps=1e-30)
-    nrm = F.normalize(normal, dim=-1, eps=1e-30)
-    return v - 2 * (v * nrm).sum(-1, keepdim=True) * nrm
+    # v - 2 (v . n) n / |n|^2: the same as with a normalised n, in fewer passes over the pixels
+    n2 = (normal * normal).sum(-1, keepdim=True).clamp(min=1e-60)
+    return torch.addcmul(v, (v * normal).sum(-1, keepdim=True) * (-2.0 / n2), normal)
 
 
 def render_glossy(

@@ -387,3 +387,145 @@ def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
 torch.library.register_autograd(
     "torchsat::_box_filter_backward", _box_filter_bwd_backward, setup_context=_box_filter_bwd_setup_context
 )
+
+
+# ---------------------------------------------------------------------------- _glossy_lookup
+def _check_glossy_args(faces, solid_angle, directions, exponent, widths, weights, fn: str) -> None:
+    if faces.dim() != 5 or faces.shape[1] != 2 or min(faces.shape[2:]) < 1 or faces.shape[3] != faces.shape[4]:
+        raise RuntimeError(
+            f"{fn}(): expected faces of shape (N, 2, C, S, S) with C >= 1 and S >= 1, but got shape {list(faces.shape)}"
+        )
+    if faces.dtype not in (torch.float32, torch.float64):
+        raise RuntimeError(f"{fn}(): expected faces of dtype torch.float32 or torch.float64, but got {faces.dtype}")
+    s = faces.shape[3]
+    if list(solid_angle.shape) != [s, s] or solid_angle.dtype != torch.float64:
+        raise RuntimeError(
+            f"{fn}(): expected solid_angle of shape (S, S) = ({s}, {s}) and dtype torch.float64, but got "
+            f"{list(solid_angle.shape)} {solid_angle.dtype}"
+        )
+    if directions.dim() != 3 or directions.shape[2] != 3 or directions.shape[0] != faces.shape[0]:
+        raise RuntimeError(
+            f"{fn}(): expected directions of shape (N, P, 3) with N = {faces.shape[0]} (the batch size of faces), "
+            f"but got shape {list(directions.shape)}"
+        )
+    if directions.dtype not in (torch.float32, torch.float64):
+        raise RuntimeError(
+            f"{fn}(): expected directions of dtype torch.float32 or torch.float64, but got {directions.dtype}"
+        )
+    if exponent.dtype != directions.dtype:
+        raise RuntimeError(
+            f"{fn}(): expected exponent of dtype {directions.dtype} (the dtype of directions), but got {exponent.dtype}"
+        )
+    if exponent.dim() != 2 or list(exponent.shape) != list(directions.shape[:2]):
+        raise RuntimeError(
+            f"{fn}(): expected exponent of shape (N, P) = ({directions.shape[0]}, {directions.shape[1]}), but got "
+            f"shape {list(exponent.shape)}"
+        )
+    if not (faces.device == solid_angle.device == directions.device == exponent.device):
+        raise RuntimeError(
+            f"{fn}(): expected faces, solid_angle, directions and exponent on the same device, but got "
+            f"{faces.device}, {solid_angle.device}, {directions.device} and {exponent.device}"
+        )
+    if not 1 <= len(widths) <= 3 or len(weights) != len(widths):
+        raise RuntimeError(
+            f"{fn}(): expected 1 to 3 widths and as many weights, but got {len(widths)} widths and "
+            f"{len(weights)} weights"
+        )
+
+
+def _glossy_table_shape(faces: Tensor) -> tuple[int, ...]:
+    n, _, c, s, _ = faces.shape
+    group = 4 if c + 1 <= 4 else 8
+    return (n, 2, s + 1, s + 1, -(-(c + 1) // group) * group)
+
+
+@torch.library.register_fake("torchsat::_glossy_lookup")
+def _glossy_lookup_fake(
+    faces,
+    solid_angle,
+    directions,
+    exponent,
+    extent,
+    seam_band,
+    min_box_texels,
+    max_half_angle,
+    min_den,
+    widths,
+    weights,
+):
+    _check_glossy_args(faces, solid_angle, directions, exponent, widths, weights, "_glossy_lookup")
+    n, p = directions.shape[:2]
+    out = faces.new_empty((n, faces.shape[2], p))
+    return out, faces.new_empty(_glossy_table_shape(faces), dtype=torch.float64)
+
+
+@torch.library.register_fake("torchsat::_glossy_lookup_backward")
+def _glossy_lookup_backward_fake(
+    grad,
+    faces,
+    table,
+    solid_angle,
+    directions,
+    exponent,
+    extent,
+    seam_band,
+    min_box_texels,
+    max_half_angle,
+    min_den,
+    widths,
+    weights,
+    output_mask,
+):
+    _check_glossy_args(faces, solid_angle, directions, exponent, widths, weights, "_glossy_lookup_backward")
+    return (
+        torch.empty_like(faces) if output_mask[0] else faces.new_empty((0,)),
+        torch.empty_like(directions) if output_mask[1] else directions.new_empty((0,)),
+        torch.empty_like(exponent) if output_mask[2] else exponent.new_empty((0,)),
+    )
+
+
+def _glossy_setup_context(ctx, inputs, output) -> None:
+    faces, solid_angle, directions, exponent, *scalars = inputs
+    ctx.scalars = scalars
+    ctx.mark_non_differentiable(output[1])
+    ctx.save_for_backward(faces, output[1], solid_angle, directions, exponent)
+    ctx.set_materialize_grads(False)
+
+
+def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | None):
+    faces, table, solid_angle, directions, exponent = ctx.saved_tensors
+    needs = ctx.needs_input_grad
+    mask = [needs[0], needs[2], needs[3]]
+    if grad is None or not any(mask):
+        return (None,) * 11
+    g_faces, g_dir, g_exp = _lib._glossy_lookup_backward(
+        grad, faces, table, solid_angle, directions, exponent, *ctx.scalars, mask
+    )
+    return (
+        g_faces if mask[0] else None,
+        None,
+        g_dir if mask[1] else None,
+        g_exp if mask[2] else None,
+        *(None,) * 7,
+    )
+
+
+torch.library.register_autograd(
+    "torchsat::_glossy_lookup", _glossy_backward_formula, setup_context=_glossy_setup_context
+)
+
+
+def _glossy_bwd_setup_context(ctx, inputs, output) -> None:
+    pass
+
+
+def _glossy_bwd_backward(ctx, *grads):
+    raise NotImplementedError(
+        "glossy_lookup: double backward is not supported on the CPU fast path; the tensor-op path "
+        "(torchsat.envmap._glossy_lookup_composite) is twice differentiable through the faces"
+    )
+
+
+torch.library.register_autograd(
+    "torchsat::_glossy_lookup_backward", _glossy_bwd_backward, setup_context=_glossy_bwd_setup_context
+)

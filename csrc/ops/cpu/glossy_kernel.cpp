@@ -1,0 +1,835 @@
+// CPU kernels of torchsat::_glossy_lookup and torchsat::_glossy_lookup_backward.
+//
+// The forward op builds the float64 SAT of [dw, L dw] of the two faces side by side, with the
+// channels interleaved (table (N, S+1, 2S+1, CP), channel 0 = dw, CP a multiple of the group
+// width 4 or 8), then does per lookup direction what envmap._glossy_lookup_composite does with
+// ~40 tensor ops: normalise the direction, pick its face, turn the Phong exponent into the lobe's
+// cone, bound the cone's image on the face by a square (clipped to the face), read the box
+// integrals of dw and L dw (16 table cells, every channel of a cell in one vector), and blend
+// with the other face's lookup within the seam band. The backward pass runs the same geometry on
+// dual numbers (forward-mode derivatives with respect to the direction's three components and
+// the exponent), so the gradients are the exact derivatives of the forward arithmetic; the
+// table gradient is a scatter onto the same 16 cells followed by a reverse SAT.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <memory>
+#include <type_traits>
+#include <vector>
+
+#include "ops/common.h"
+#include "ops/cpu/scan.h"
+
+// The lookups are compiled twice: for the baseline x86-64 target and for AVX2 + FMA (picked at
+// run time by simd_level()); FMA contraction is allowed in this file.
+#pragma GCC optimize("fp-contract=fast")
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
+#define TORCHSAT_GLOSSY_AVX2 1
+#define TS_AVX2 __attribute__((target("avx2,fma")))
+#define TS_AVX512 __attribute__((target("avx512f,avx2,fma")))
+#else
+#define TS_AVX512
+#define TORCHSAT_GLOSSY_AVX2 0
+#define TS_AVX2
+#endif
+#define TS_INLINE inline __attribute__((always_inline))
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+// A value and its derivatives with respect to (dx, dy, dz, n).
+struct Dual {
+  double v;
+  double d[4];
+  Dual(double x = 0.0) : v(x), d{0.0, 0.0, 0.0, 0.0} {}  // NOLINT: implicit from a constant
+};
+
+TS_INLINE Dual operator+(const Dual& a, const Dual& b) {
+  Dual r(a.v + b.v);
+  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] + b.d[j];
+  return r;
+}
+TS_INLINE Dual operator-(const Dual& a, const Dual& b) {
+  Dual r(a.v - b.v);
+  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] - b.d[j];
+  return r;
+}
+TS_INLINE Dual operator-(const Dual& a) {
+  Dual r(-a.v);
+  for (int j = 0; j < 4; ++j) r.d[j] = -a.d[j];
+  return r;
+}
+TS_INLINE Dual operator*(const Dual& a, const Dual& b) {
+  Dual r(a.v * b.v);
+  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] * b.v + a.v * b.d[j];
+  return r;
+}
+TS_INLINE Dual operator/(const Dual& a, const Dual& b) {
+  const double inv = 1.0 / b.v, q = a.v * inv;
+  Dual r(q);
+  for (int j = 0; j < 4; ++j) r.d[j] = (a.d[j] - q * b.d[j]) * inv;
+  return r;
+}
+TS_INLINE Dual operator+(const Dual& a, double b) { return a + Dual(b); }
+TS_INLINE Dual operator-(const Dual& a, double b) { return a - Dual(b); }
+TS_INLINE Dual operator*(const Dual& a, double b) {
+  Dual r(a.v * b);
+  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] * b;
+  return r;
+}
+TS_INLINE Dual operator*(double a, const Dual& b) { return b * a; }
+TS_INLINE Dual operator/(double a, const Dual& b) { return Dual(a) / b; }
+TS_INLINE Dual operator-(double a, const Dual& b) { return Dual(a) - b; }
+TS_INLINE Dual sqrt(const Dual& a) {
+  const double s = std::sqrt(a.v);
+  Dual r(s);
+  const double h = s > 0.0 ? 0.5 / s : 0.0;  // sqrt(0): derivative taken as 0 (a zero direction)
+  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] * h;
+  return r;
+}
+
+TS_INLINE double val(double x) { return x; }
+TS_INLINE double val(const Dual& x) { return x.v; }
+// torch.clamp's convention: a value equal to the bound keeps its derivative.
+template <class T>
+TS_INLINE T at_least(const T& x, double lo) {
+  return val(x) < lo ? T(lo) : x;
+}
+template <class T>
+TS_INLINE T at_most(const T& x, double hi) {
+  return val(x) > hi ? T(hi) : x;
+}
+
+// sin and cos by their Taylor series (|a| <= max_half_angle <= pi / 2, so the truncation error is
+// below 1e-16): vectorisable, and exact derivatives on dual numbers.
+template <class T>
+TS_INLINE void sin_cos(const T& a, T& s, T& c) {
+  const T a2 = a * a;
+  // coefficients (-1)^k / (2k + 1)! and (-1)^k / (2k)!, highest first
+  static constexpr double sc[] = {-8.22063524662432971696e-18, 2.81145725434552076319e-15,
+                                  -7.64716373181981647590e-13, 1.60590438368216145994e-10,
+                                  -2.50521083854417187751e-08, 2.75573192239858906526e-06,
+                                  -1.98412698412698412698e-04, 8.33333333333333333333e-03,
+                                  -1.66666666666666666667e-01, 1.0};
+  static constexpr double cc[] = {4.11031762331216485848e-19, -1.56192069685862264622e-16,
+                                  4.77947733238738529744e-14, -1.14707455977297247139e-11,
+                                  2.08767569878680989792e-09, -2.75573192239858906526e-07,
+                                  2.48015873015873015873e-05, -1.38888888888888888889e-03,
+                                  4.16666666666666666667e-02, -0.5, 1.0};
+  T ps(sc[0]);
+#pragma GCC unroll 16
+  for (int k = 1; k < 10; ++k) ps = ps * a2 + sc[k];
+  T pc(cc[0]);
+#pragma GCC unroll 16
+  for (int k = 1; k < 11; ++k) pc = pc * a2 + cc[k];
+  s = a * ps;
+  c = pc;
+}
+
+struct Geometry {
+  int64_t S;           // face size
+  double ext, k;       // face half-extent; texels per face unit (S / (2 ext))
+  double texel2_4;     // (texel / 2)^2, texel = 2 ext / S
+  double hmin2;        // (min_box_texels * texel)^2
+  double beta;         // seam band half-width in z (0: hard switch)
+  double min_exp, max_half, min_den;
+  int K;
+  double wid[3], wt[3];
+};
+
+template <class T>
+struct Prepared {
+  T x, y, az, w_own;
+  T ca[3], sa[3];
+  int own;     // face of the direction (0: z >= 0, 1: z < 0)
+  bool other;  // within the seam band: also looked up in the other face
+};
+
+template <class T>
+TS_INLINE void prepare(const Geometry& g, const T& dx, const T& dy, const T& dz, const T& n, Prepared<T>& p) {
+  using std::sqrt;
+  const T inv = 1.0 / at_least(sqrt(dx * dx + dy * dy + dz * dz), 1e-30);  // F.normalize(eps=1e-30)
+  p.x = dx * inv;
+  p.y = dy * inv;
+  const T z = dz * inv;
+  p.own = val(z) < 0.0 ? 1 : 0;
+  p.az = p.own ? -z : (val(z) > 0.0 ? z : z * 0.0);  // |z|, with torch's derivative 0 at z = 0
+  const T a = sqrt(3.0 / (at_least(n, g.min_exp) + 2.0));
+  for (int k = 0; k < g.K; ++k) {
+    const T ak = g.wid[k] == 1.0 ? a : at_most(a * g.wid[k], g.max_half);
+    sin_cos(ak, p.sa[k], p.ca[k]);
+  }
+  if (g.beta > 0.0) {
+    const T u = at_most(at_least((p.az + g.beta) * (0.5 / g.beta), 0.0), 1.0);
+    p.w_own = u * u * (3.0 - 2.0 * u);
+    p.other = val(u) < 1.0;
+  } else {
+    p.w_own = T(1.0);
+    p.other = false;
+  }
+}
+
+
+// Edges (x0, x1, y0, y1), in texels of the face's table, of the bounding square of the cone (axis
+// (x, y, zf) in the coordinates of the face, half-angle with cos ca and sin sa), clipped to the
+// face; false when the square misses the face or a coordinate is NaN.
+template <class T>
+TS_INLINE bool box_edges(const Geometry& g, const T& x, const T& y, const T& zf, const T& ca, const T& sa, T e[4]) {
+  using std::sqrt;
+  const T inv = 1.0 / at_least(zf + ca, g.min_den);
+  const T cs = x * inv, ct = y * inv;
+  T h = sa * inv;
+  h = sqrt(at_least(h * h - g.texel2_4, g.hmin2));
+  const T slo = at_least(cs - h, -g.ext), shi = at_most(cs + h, g.ext);
+  const T tlo = at_least(ct - h, -g.ext), thi = at_most(ct + h, g.ext);
+  if (!(val(shi) > val(slo) && val(thi) > val(tlo))) return false;
+  const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
+  e[0] = at_most(at_least(slo * g.k + half, 0.0), Sd);
+  e[1] = at_most(at_least(shi * g.k + half, 0.0), Sd);
+  e[2] = at_most(at_least(half - thi * g.k, 0.0), Sd);
+  e[3] = at_most(at_least(half - tlo * g.k, 0.0), Sd);
+  return val(e[1]) > val(e[0]) && val(e[3]) > val(e[2]);
+}
+
+// The table cells read along one axis, i1, i1 + 1, i0, i0 + 1 (i0, i1 the cells of the edges
+// x0 < x1 in [0, n]), and their weights: sum w F = F(x1) - F(x0) for the linear interpolation F of
+// the table. When both edges are in one cell the weights are (x0 - x1, x1 - x0, 0, 0) on
+// (i0, i0 + 1): the same value without the cancellation of two interpolations. Either way
+// dw/dx1 = (-1, 1, 0, 0) and dw/dx0 = (0, 0, 1, -1).
+struct AxisCells {
+  int64_t i[4];
+  double w[4];
+};
+
+TS_INLINE void axis_cells(double x0, double x1, int64_t n, AxisCells& a) {
+  const int64_t i0 = std::min<int64_t>(static_cast<int64_t>(x0), n - 1);
+  const int64_t i1 = std::min<int64_t>(static_cast<int64_t>(x1), n - 1);
+  const double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
+  const bool same = i0 == i1;
+  a.i[0] = i1;
+  a.i[1] = i1 + 1;
+  a.i[2] = i0;
+  a.i[3] = i0 + 1;
+  a.w[0] = same ? x0 - x1 : 1.0 - f1;
+  a.w[1] = same ? x1 - x0 : f1;
+  a.w[2] = same ? 0.0 : f0 - 1.0;
+  a.w[3] = same ? 0.0 : -f0;
+}
+
+// v[c] = box integral of channels [c0, c0 + G) of a face table (row stride ldc, cell stride cp).
+template <int G>
+TS_INLINE void box_read(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
+                     double* __restrict v) {
+  for (int c = 0; c < G; ++c) v[c] = 0.0;
+  for (int b = 0; b < 4; ++b) {
+    const double* row = tab + ay.i[b] * ldc;
+    double t[G] = {};
+    for (int a = 0; a < 4; ++a) {
+      const double* p = row + ax.i[a] * cp;
+      for (int c = 0; c < G; ++c) t[c] += ax.w[a] * p[c];
+    }
+    for (int c = 0; c < G; ++c) v[c] += ay.w[b] * t[c];
+  }
+}
+
+// box_read plus the derivatives of v with respect to the edges x0, x1, y0, y1 (d[0..3][c]).
+template <int G>
+TS_INLINE void box_read_grad(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
+                          double* __restrict v, double (*__restrict d)[G]) {
+  for (int c = 0; c < G; ++c) v[c] = d[0][c] = d[1][c] = d[2][c] = d[3][c] = 0.0;
+  for (int b = 0; b < 4; ++b) {
+    const double* row = tab + ay.i[b] * ldc;
+    const double* p0 = row + ax.i[0] * cp;
+    const double* p1 = row + ax.i[1] * cp;
+    const double* p2 = row + ax.i[2] * cp;
+    const double* p3 = row + ax.i[3] * cp;
+    const double dy1 = b == 0 ? -1.0 : (b == 1 ? 1.0 : 0.0), dy0 = b == 2 ? 1.0 : (b == 3 ? -1.0 : 0.0);
+    for (int c = 0; c < G; ++c) {
+      const double t = ax.w[0] * p0[c] + ax.w[1] * p1[c] + ax.w[2] * p2[c] + ax.w[3] * p3[c];
+      v[c] += ay.w[b] * t;
+      d[0][c] += ay.w[b] * (p2[c] - p3[c]);
+      d[1][c] += ay.w[b] * (p1[c] - p0[c]);
+      d[2][c] += dy0 * t;
+      d[3][c] += dy1 * t;
+    }
+  }
+}
+
+// The adjoint of box_read: add q[c] * dv[c]/d(table) into a face-table-shaped buffer.
+template <int G>
+TS_INLINE void box_scatter(double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
+                        const double* __restrict q) {
+  for (int b = 0; b < 4; ++b) {
+    double* row = tab + ay.i[b] * ldc;
+    for (int a = 0; a < 4; ++a) {
+      const double w = ay.w[b] * ax.w[a];
+      double* p = row + ax.i[a] * cp;
+      for (int c = 0; c < G; ++c) p[c] += w * q[c];
+    }
+  }
+}
+
+struct Args {
+  at::Tensor faces, solid_angle, directions, exponent;
+  int64_t N, C, P, cp, group;  // C radiance channels; the table has cp >= C + 1 channels, in groups
+  Geometry g;
+};
+
+Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at::Tensor& directions,
+                const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
+                double max_half_angle, double min_den, at::ArrayRef<double> widths, at::ArrayRef<double> weights,
+                const char* fn) {
+  TORCH_CHECK(faces.dim() == 5 && faces.size(1) == 2 && faces.size(2) >= 1 && faces.size(3) >= 1 &&
+                  faces.size(3) == faces.size(4),
+              fn, "(): expected faces of shape (N, 2, C, S, S) with C >= 1 and S >= 1, but got shape ",
+              faces.sizes());
+  TORCH_CHECK(faces.scalar_type() == at::kFloat || faces.scalar_type() == at::kDouble, fn,
+              "(): expected faces of dtype torch.float32 or torch.float64, but got ", dtype_name(faces.scalar_type()));
+  const int64_t S = faces.size(3);
+  TORCH_CHECK(solid_angle.dim() == 2 && solid_angle.size(0) == S && solid_angle.size(1) == S &&
+                  solid_angle.scalar_type() == at::kDouble,
+              fn, "(): expected solid_angle of shape (S, S) = (", S, ", ", S, ") and dtype torch.float64, but got ",
+              solid_angle.sizes(), " ", dtype_name(solid_angle.scalar_type()));
+  TORCH_CHECK(directions.dim() == 3 && directions.size(2) == 3 && directions.size(0) == faces.size(0), fn,
+              "(): expected directions of shape (N, P, 3) with N = ", faces.size(0),
+              " (the batch size of faces), but got shape ", directions.sizes());
+  TORCH_CHECK(directions.scalar_type() == at::kFloat || directions.scalar_type() == at::kDouble, fn,
+              "(): expected directions of dtype torch.float32 or torch.float64, but got ",
+              dtype_name(directions.scalar_type()));
+  TORCH_CHECK(exponent.scalar_type() == directions.scalar_type(), fn, "(): expected exponent of dtype ",
+              dtype_name(directions.scalar_type()), " (the dtype of directions), but got ",
+              dtype_name(exponent.scalar_type()));
+  TORCH_CHECK(exponent.dim() == 2 && exponent.size(0) == directions.size(0) && exponent.size(1) == directions.size(1),
+              fn, "(): expected exponent of shape (N, P) = (", directions.size(0), ", ", directions.size(1),
+              "), but got shape ", exponent.sizes());
+  TORCH_CHECK(faces.device() == directions.device() && directions.device() == exponent.device() &&
+                  faces.device() == solid_angle.device(),
+              fn, "(): expected faces, solid_angle, directions and exponent on the same device, but got ",
+              faces.device(), ", ", solid_angle.device(), ", ", directions.device(), " and ", exponent.device());
+  TORCH_CHECK(std::isfinite(extent) && extent > 0.0, fn, "(): expected extent > 0, but got ", extent);
+  TORCH_CHECK(std::isfinite(seam_band) && seam_band >= 0.0 && seam_band < 1.0, fn,
+              "(): expected seam_band in [0, 1), but got ", seam_band);
+  TORCH_CHECK(std::isfinite(min_box_texels) && min_box_texels >= 0.0, fn,
+              "(): expected min_box_texels >= 0, but got ", min_box_texels);
+  TORCH_CHECK(max_half_angle > 0.0 && max_half_angle <= 1.5, fn, "(): expected max_half_angle in (0, 1.5], but got ",
+              max_half_angle);
+  TORCH_CHECK(min_den > 0.0, fn, "(): expected min_den > 0, but got ", min_den);
+  TORCH_CHECK(widths.size() >= 1 && widths.size() <= 3 && weights.size() == widths.size(), fn,
+              "(): expected 1 to 3 widths and as many weights, but got ", widths.size(), " widths and ",
+              weights.size(), " weights");
+  Args a;
+  a.faces = faces.contiguous();
+  a.solid_angle = solid_angle.contiguous();
+  a.directions = directions.contiguous();
+  a.exponent = exponent.contiguous();
+  a.N = faces.size(0);
+  a.C = faces.size(2);
+  a.P = directions.size(1);
+  a.group = a.C + 1 <= 4 ? 4 : 8;
+  a.cp = (a.C + 1 + a.group - 1) / a.group * a.group;
+  Geometry& g = a.g;
+  g.S = S;
+  g.ext = extent;
+  g.k = static_cast<double>(S) / (2.0 * extent);
+  const double texel = 2.0 * extent / static_cast<double>(S);
+  g.texel2_4 = 0.25 * texel * texel;
+  g.hmin2 = (min_box_texels * texel) * (min_box_texels * texel);
+  g.beta = seam_band;
+  g.max_half = max_half_angle;
+  g.min_exp = 3.0 / (max_half_angle * max_half_angle) - 2.0;
+  g.min_den = min_den;
+  g.K = static_cast<int>(widths.size());
+  for (int k = 0; k < g.K; ++k) {
+    TORCH_CHECK(widths[k] > 0.0 && std::isfinite(weights[k]), fn, "(): expected widths > 0 and finite weights");
+    g.wid[k] = widths[k];
+    g.wt[k] = weights[k];
+  }
+  return a;
+}
+
+// Face (0 or 1) and z in that face's coordinates of lookup `which` (0: own face, 1: other face).
+template <class T>
+TS_INLINE void face_of(const Prepared<T>& p, int which, int& face, T& zf) {
+  face = which == 0 ? p.own : 1 - p.own;
+  zf = which == 0 ? p.az : -p.az;
+}
+
+// tab (N, 2, S+1, S+1, cp): the padded SAT of x = (dw, L_0 dw, ..., L_{C-1} dw, 0...) per face.
+template <typename F>
+void build_tables(const Args& a, const F* faces, const double* sa, double* tab) {
+  const int64_t S = a.g.S, C = a.C, cp = a.cp, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  at::parallel_for(0, a.N * 2, 1, [&](int64_t f0, int64_t f1) {
+    std::vector<double> run(cp), x(cp, 0.0);
+    for (int64_t nf = f0; nf < f1; ++nf) {
+      double* T = tab + nf * face_size;
+      std::fill(T, T + ldc, 0.0);
+      const F* src = faces + nf * C * S * S;
+      for (int64_t i = 0; i < S; ++i) {
+        const double* prev = T + i * ldc;
+        double* cur = T + (i + 1) * ldc;
+        std::fill(cur, cur + cp, 0.0);
+        std::fill(run.begin(), run.end(), 0.0);
+        for (int64_t j = 0; j < S; ++j) {
+          const double w = sa[i * S + j];
+          x[0] = w;
+          for (int64_t c = 0; c < C; ++c) x[1 + c] = static_cast<double>(src[(c * S + i) * S + j]) * w;
+          const double* up = prev + (j + 1) * cp;
+          double* out = cur + (j + 1) * cp;
+          for (int64_t c = 0; c < cp; ++c) {
+            run[c] += x[c];
+            out[c] = up[c] + run[c];
+          }
+        }
+      }
+    }
+  });
+}
+
+// The forward lookups of a block of directions in three passes, so that the geometry (the same
+// arithmetic as prepare() and box_edges(), without branches) vectorises across directions and
+// the table reads of different boxes overlap: (1) normalised direction, face, half-angle and
+// seam weight; (2) per box j = which * K + k (which 0: own face, 1: other face): edges, weight
+// (0: not needed, NaN: the own face has no box, i.e. a NaN input) and the cells and weights of
+// each axis; (3) table reads.
+constexpr int kBlock = 64;
+constexpr int kMaxBoxes = 6;
+
+struct ForwardBlock {
+  double x[kBlock], y[kBlock], az[kBlock], w_own[kBlock], a[kBlock], own[kBlock];
+  double wgt[kMaxBoxes][kBlock];
+  double wx[kMaxBoxes][4][kBlock], wy[kMaxBoxes][4][kBlock];
+  int32_t ix0[kMaxBoxes][kBlock], ix1[kMaxBoxes][kBlock], iy0[kMaxBoxes][kBlock], iy1[kMaxBoxes][kBlock];
+  int32_t face[kMaxBoxes][kBlock];
+};
+
+template <typename D>
+TS_INLINE void block_prepare(const Geometry& g, const D* __restrict dp, const D* __restrict np, int cnt,
+                             ForwardBlock& b) {
+  const bool seam = g.beta > 0.0;
+  const double ib = seam ? 0.5 / g.beta : 0.0;
+  for (int i = 0; i < cnt; ++i) {
+    const double dx = static_cast<double>(dp[3 * i]), dy = static_cast<double>(dp[3 * i + 1]),
+                 dz = static_cast<double>(dp[3 * i + 2]), n = static_cast<double>(np[i]);
+    const double r = std::sqrt(dx * dx + dy * dy + dz * dz);
+    const double inv = 1.0 / (r < 1e-30 ? 1e-30 : r);
+    const double z = dz * inv;
+    b.x[i] = dx * inv;
+    b.y[i] = dy * inv;
+    b.own[i] = z < 0.0 ? 1.0 : 0.0;
+    b.az[i] = z < 0.0 ? -z : z;
+    b.a[i] = std::sqrt(3.0 / ((n < g.min_exp ? g.min_exp : n) + 2.0));
+    double u = (b.az[i] + g.beta) * ib;
+    u = u < 0.0 ? 0.0 : (u > 1.0 ? 1.0 : u);
+    b.w_own[i] = seam ? u * u * (3.0 - 2.0 * u) : 1.0;
+  }
+}
+
+TS_INLINE void block_axis(const double* __restrict e0, const double* __restrict e1, int cnt, int32_t S,
+                          int32_t* __restrict i0s, int32_t* __restrict i1s, double (*__restrict w)[kBlock]) {
+  for (int i = 0; i < cnt; ++i) {
+    const double x0 = e0[i], x1 = e1[i];
+    int32_t i0 = static_cast<int32_t>(x0), i1 = static_cast<int32_t>(x1);
+    i0 = i0 > S - 1 ? S - 1 : i0;
+    i1 = i1 > S - 1 ? S - 1 : i1;
+    const double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
+    const bool same = i0 == i1;
+    i0s[i] = i0;
+    i1s[i] = i1;
+    w[0][i] = same ? x0 - x1 : 1.0 - f1;
+    w[1][i] = same ? x1 - x0 : f1;
+    w[2][i] = same ? 0.0 : f0 - 1.0;
+    w[3][i] = same ? 0.0 : -f0;
+  }
+}
+
+TS_INLINE void block_boxes(const Geometry& g, int cnt, ForwardBlock& b) {
+  const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
+  const double nan = std::numeric_limits<double>::quiet_NaN();
+  double e[4][kBlock];
+  for (int k = 0; k < g.K; ++k) {
+    const double wid = g.wid[k];
+    const double cap = wid == 1.0 ? std::numeric_limits<double>::infinity() : g.max_half;
+    double ca[kBlock], sa[kBlock];
+    for (int i = 0; i < cnt; ++i) {
+      double ak = b.a[i] * wid;
+      ak = ak > cap ? cap : ak;
+      double s, c;
+      sin_cos(ak, s, c);
+      sa[i] = s;
+      ca[i] = c;
+    }
+    for (int which = 0; which < 2; ++which) {
+      const int j = which * g.K + k;
+      // own face (which 0): z, w_own, face own; other face: -z, 1 - w_own, face 1 - own
+      const double sign = which == 0 ? 1.0 : -1.0, base = which == 0 ? 0.0 : 1.0;
+      const double wk = sign * g.wt[k], wk0 = base * g.wt[k], bad = which == 0 ? nan : 0.0;
+      for (int i = 0; i < cnt; ++i) {
+        const double zf = sign * b.az[i];
+        const double den = zf + ca[i];
+        const double inv = 1.0 / (den < g.min_den ? g.min_den : den);
+        const double cs = b.x[i] * inv, ct = b.y[i] * inv, hs = sa[i] * inv;
+        double h2 = hs * hs - g.texel2_4;
+        h2 = h2 < g.hmin2 ? g.hmin2 : h2;
+        const double h = std::sqrt(h2);
+        double slo = cs - h, shi = cs + h, tlo = ct - h, thi = ct + h;
+        slo = slo < -g.ext ? -g.ext : slo;
+        tlo = tlo < -g.ext ? -g.ext : tlo;
+        shi = shi > g.ext ? g.ext : shi;
+        thi = thi > g.ext ? g.ext : thi;
+        double x0 = slo * g.k + half, x1 = shi * g.k + half, y0 = half - thi * g.k, y1 = half - tlo * g.k;
+        x0 = x0 < 0.0 ? 0.0 : (x0 > Sd ? Sd : x0);
+        x1 = x1 < 0.0 ? 0.0 : (x1 > Sd ? Sd : x1);
+        y0 = y0 < 0.0 ? 0.0 : (y0 > Sd ? Sd : y0);
+        y1 = y1 < 0.0 ? 0.0 : (y1 > Sd ? Sd : y1);
+        const bool valid = shi > slo && thi > tlo && x1 > x0 && y1 > y0;
+        b.wgt[j][i] = valid ? wk0 + wk * b.w_own[i] : bad;
+        // an invalid box reads harmless cells (its weight is 0 or NaN)
+        e[0][i] = valid ? x0 : 0.0;
+        e[1][i] = valid ? x1 : 1.0;
+        e[2][i] = valid ? y0 : 0.0;
+        e[3][i] = valid ? y1 : 1.0;
+        b.face[j][i] = static_cast<int32_t>(base + sign * b.own[i]);
+      }
+      const int32_t S = static_cast<int32_t>(g.S);
+      block_axis(e[0], e[1], cnt, S, b.ix0[j], b.ix1[j], b.wx[j]);
+      block_axis(e[2], e[3], cnt, S, b.iy0[j], b.iy1[j], b.wy[j]);
+    }
+  }
+}
+
+// Box integral of channels [0, G) at cells (xs, ys) with weights (wx, wy); the four rows are
+// summed independently (short dependency chains).
+template <int G>
+TS_INLINE void box_read4(const double* tab, int64_t ldc, int64_t cp, const int64_t xs[4], const int64_t ys[4],
+                         const double wx[4], const double wy[4], double* __restrict v) {
+  double r[4][G];
+  for (int b = 0; b < 4; ++b) {
+    const double* row = tab + ys[b] * ldc;
+    const double* p0 = row + xs[0] * cp;
+    const double* p1 = row + xs[1] * cp;
+    const double* p2 = row + xs[2] * cp;
+    const double* p3 = row + xs[3] * cp;
+    for (int c = 0; c < G; ++c) r[b][c] = (wx[0] * p0[c] + wx[1] * p1[c]) + (wx[2] * p2[c] + wx[3] * p3[c]);
+  }
+  for (int c = 0; c < G; ++c) v[c] = (wy[0] * r[0][c] + wy[1] * r[1][c]) + (wy[2] * r[2][c] + wy[3] * r[3][c]);
+}
+
+template <int G, typename D, typename F>
+TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0,
+                             int64_t q1) {
+  const Geometry& g = a.g;
+  const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  const int nbox = 2 * g.K;
+  const bool one_group = cp == G;  // C + 1 <= G: the accumulators stay in registers
+  std::vector<double> res(cp), v(cp);
+  std::unique_ptr<ForwardBlock> blk(new ForwardBlock);
+  ForwardBlock& b = *blk;
+  for (int64_t q = q0; q < q1;) {
+    // a block stays within one batch item
+    const int64_t n = q / P, s0 = q % P;
+    const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - q, P - s0}));
+    block_prepare(g, dp + 3 * q, np + q, cnt, b);
+    block_boxes(g, cnt, b);
+    for (int i = 0; i < cnt; ++i) {
+      double r1[G] = {};
+      if (!one_group) std::fill(res.begin(), res.end(), 0.0);
+      for (int j = 0; j < nbox; ++j) {
+        const double w = b.wgt[j][i];
+        if (w == 0.0) continue;
+        const double* T = tab + (n * 2 + b.face[j][i]) * face_size;
+        const int64_t xs[4] = {b.ix1[j][i], b.ix1[j][i] + 1, b.ix0[j][i], b.ix0[j][i] + 1};
+        const int64_t ys[4] = {b.iy1[j][i], b.iy1[j][i] + 1, b.iy0[j][i], b.iy0[j][i] + 1};
+        const double wx[4] = {b.wx[j][0][i], b.wx[j][1][i], b.wx[j][2][i], b.wx[j][3][i]};
+        const double wy[4] = {b.wy[j][0][i], b.wy[j][1][i], b.wy[j][2][i], b.wy[j][3][i]};
+        if (one_group) {
+          double v1[G];
+          box_read4<G>(T, ldc, cp, xs, ys, wx, wy, v1);
+          // a sliver at the face's edge whose dw rounds to <= 0 is skipped (NaN weights propagate)
+          if (!(v1[0] > 0.0) && w == w) continue;
+          const double f = w / v1[0];
+          for (int c = 0; c < G; ++c) r1[c] += f * v1[c];
+        } else {
+          for (int64_t c0 = 0; c0 < cp; c0 += G) box_read4<G>(T + c0, ldc, cp, xs, ys, wx, wy, v.data() + c0);
+          if (!(v[0] > 0.0) && w == w) continue;
+          const double f = w / v[0];
+          for (int64_t c = 1; c <= C; ++c) res[c] += f * v[c];
+        }
+      }
+      const double* out = one_group ? r1 : res.data();
+      for (int64_t c = 0; c < C; ++c) op[(n * C + c) * P + s0 + i] = static_cast<F>(out[1 + c]);
+    }
+    q += cnt;
+  }
+}
+
+template <int G, typename D, typename F>
+TS_AVX2 void forward_range_avx2(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0,
+                                int64_t q1) {
+  forward_range<G>(a, tab, dp, np, op, q0, q1);
+}
+
+template <int G, typename D, typename F>
+TS_AVX512 void forward_range_avx512(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0,
+                                    int64_t q1) {
+  forward_range<G>(a, tab, dp, np, op, q0, q1);
+}
+
+template <int G, typename D, typename F>
+void forward_range_base(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0, int64_t q1) {
+  forward_range<G>(a, tab, dp, np, op, q0, q1);
+}
+
+inline bool use_avx2() { return TORCHSAT_GLOSSY_AVX2 && simd_level() != Simd::Scalar; }
+
+template <int G, typename D, typename F>
+void lookups_forward(const Args& a, const double* tab, const D* dp, const D* np, F* op) {
+  const Simd level = TORCHSAT_GLOSSY_AVX2 ? simd_level() : Simd::Scalar;
+  at::parallel_for(0, a.N * a.P, 256, [&](int64_t q0, int64_t q1) {
+    if (level == Simd::Avx512) forward_range_avx512<G>(a, tab, dp, np, op, q0, q1);
+    else if (level == Simd::Avx2) forward_range_avx2<G>(a, tab, dp, np, op, q0, q1);
+    else forward_range_base<G>(a, tab, dp, np, op, q0, q1);
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor> glossy_lookup_cpu(const at::Tensor& faces, const at::Tensor& solid_angle,
+                                                     const at::Tensor& directions, const at::Tensor& exponent,
+                                                     double extent, double seam_band, double min_box_texels,
+                                                     double max_half_angle, double min_den,
+                                                     at::ArrayRef<double> widths, at::ArrayRef<double> weights) {
+  Args a = check_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
+                      min_den, widths, weights, "_glossy_lookup");
+  const int64_t S = a.g.S;
+  at::Tensor table = at::empty({a.N, 2, S + 1, S + 1, a.cp}, faces.options().dtype(at::kDouble));
+  at::Tensor out = at::empty({a.N, a.C, a.P}, faces.options());
+  if (table.numel() == 0) return {out, table};
+  double* tp = table.mutable_data_ptr<double>();
+  AT_DISPATCH_FLOATING_TYPES(faces.scalar_type(), "glossy_lookup_cpu", [&] {
+    using face_t = scalar_t;
+    build_tables<face_t>(a, a.faces.const_data_ptr<face_t>(), a.solid_angle.const_data_ptr<double>(), tp);
+    if (out.numel() == 0) return;
+    AT_DISPATCH_FLOATING_TYPES(directions.scalar_type(), "glossy_lookup_cpu_dir", [&] {
+      const scalar_t* dp = a.directions.const_data_ptr<scalar_t>();
+      const scalar_t* np = a.exponent.const_data_ptr<scalar_t>();
+      face_t* op = out.mutable_data_ptr<face_t>();
+      if (a.group == 4) lookups_forward<4>(a, tp, dp, np, op);
+      else lookups_forward<8>(a, tp, dp, np, op);
+    });
+  });
+  return {out, table};
+}
+
+// kGeo: also the direction and exponent gradients (dual-number geometry); otherwise the table
+// gradient only, from plain double geometry.
+template <int G, bool kGeo, typename D>
+TS_INLINE void backward_chunks_t(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
+                               const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
+  const Geometry& g = a.g;
+  const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  const int64_t total = a.N * P, chunks = static_cast<int64_t>(gtabs.size());
+  using T = typename std::conditional<kGeo, Dual, double>::type;
+  {
+    std::vector<double> gc(C), v(cp), q(cp, 0.0), dv(4 * cp);
+    AxisCells ax, ay;
+    for (int64_t t = t0; t < t1; ++t) {
+      double* Gt = gtabs[t];
+      for (int64_t qi = total * t / chunks; qi < total * (t + 1) / chunks; ++qi) {
+        const int64_t n = qi / P, s = qi % P;
+        bool any = false;
+        for (int64_t c = 0; c < C; ++c) {
+          gc[c] = gp[(n * C + c) * P + s];
+          any |= gc[c] != 0.0;
+        }
+        if (!any) continue;
+        T dx(static_cast<double>(dp[3 * qi])), dy(static_cast<double>(dp[3 * qi + 1])),
+            dz(static_cast<double>(dp[3 * qi + 2])), dn(static_cast<double>(np[qi]));
+        if constexpr (kGeo) dx.d[0] = dy.d[1] = dz.d[2] = dn.d[3] = 1.0;
+        Prepared<T> pr;
+        prepare<T>(g, dx, dy, dz, dn, pr);
+        double gin[4] = {0.0, 0.0, 0.0, 0.0}, dW[2] = {0.0, 0.0};
+        for (int which = 0; which < (pr.other ? 2 : 1); ++which) {
+          int face;
+          T zf, e[4];
+          face_of(pr, which, face, zf);
+          const double w = which == 0 ? val(pr.w_own) : 1.0 - val(pr.w_own);
+          if (!(w > 0.0)) continue;
+          const int64_t fo = (n * 2 + face) * face_size;
+          for (int k = 0; k < g.K; ++k) {
+            if (!box_edges(g, pr.x, pr.y, zf, pr.ca[k], pr.sa[k], e)) continue;
+            axis_cells(val(e[0]), val(e[1]), S, ax);
+            axis_cells(val(e[2]), val(e[3]), S, ay);
+            for (int64_t c0 = 0; c0 < cp; c0 += G) {
+              if constexpr (kGeo) {
+                double d[4][G];
+                box_read_grad<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0, d);
+                for (int i = 0; i < 4; ++i)
+                  for (int c = 0; c < G; ++c) dv[i * cp + c0 + c] = d[i][c];
+              } else {
+                box_read<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0);
+              }
+            }
+            const double Iw = v[0];
+            if (!(Iw > 0.0)) continue;
+            const double f = w * g.wt[k] / Iw;
+            double dot = 0.0;
+            for (int64_t c = 0; c < C; ++c) dot += gc[c] * v[1 + c];
+            dW[which] += g.wt[k] * dot / Iw;
+            q[0] = -f * dot / Iw;
+            for (int64_t c = 0; c < C; ++c) q[1 + c] = f * gc[c];
+            if (Gt)
+              for (int64_t c0 = 0; c0 < cp; c0 += G) box_scatter<G>(Gt + fo + c0, ldc, cp, ax, ay, q.data() + c0);
+            if constexpr (kGeo) {
+              for (int i = 0; i < 4; ++i) {
+                double ge = 0.0;
+                for (int64_t c = 0; c <= C; ++c) ge += q[c] * dv[i * cp + c];
+                for (int j = 0; j < 4; ++j) gin[j] += ge * e[i].d[j];
+              }
+            }
+          }
+        }
+        if constexpr (kGeo) {
+          for (int j = 0; j < 4; ++j) gin[j] += (dW[0] - dW[1]) * pr.w_own.d[j];
+          if (gdp)
+            for (int j = 0; j < 3; ++j) gdp[3 * qi + j] = static_cast<D>(gin[j]);
+          if (gnp) gnp[qi] = static_cast<D>(gin[3]);
+        }
+      }
+    }
+  }
+}
+
+template <int G, typename D>
+TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
+                               const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
+  if (gdp != nullptr || gnp != nullptr) backward_chunks_t<G, true>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+  else backward_chunks_t<G, false>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+}
+
+template <int G, typename D>
+TS_AVX2 void backward_chunks_avx2(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
+                                  const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
+  backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+}
+
+template <int G, typename D>
+void backward_chunks_base(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
+                          const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
+  backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+}
+
+template <int G, typename D>
+void lookups_backward(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
+                      const std::vector<double*>& gtabs, D* gdp, D* gnp) {
+  const bool avx2 = use_avx2();
+  at::parallel_for(0, static_cast<int64_t>(gtabs.size()), 1, [&](int64_t t0, int64_t t1) {
+    if (avx2) backward_chunks_avx2<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+    else backward_chunks_base<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+  });
+}
+
+// grad_faces[n, f, c, i, j] = dw[i, j] * sum over table cells (u, v) > (i, j) of G[n, f, u, v, 1 + c].
+template <typename F>
+void reverse_tables(const Args& a, const double* G, const double* sa, F* gf) {
+  const int64_t S = a.g.S, C = a.C, cp = a.cp, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  at::parallel_for(0, a.N * 2, 1, [&](int64_t f0, int64_t f1) {
+    std::vector<double> col((S + 1) * cp), run(cp);
+    for (int64_t nf = f0; nf < f1; ++nf) {
+      const double* T = G + nf * face_size;
+      F* dst = gf + nf * C * S * S;
+      std::fill(col.begin(), col.end(), 0.0);
+      for (int64_t u = S; u >= 1; --u) {
+        std::fill(run.begin(), run.end(), 0.0);
+        for (int64_t v = S; v >= 1; --v) {
+          const double* cell = T + u * ldc + v * cp;
+          double* acc = col.data() + v * cp;
+          for (int64_t c = 0; c < cp; ++c) {
+            run[c] += cell[c];
+            acc[c] += run[c];
+          }
+          const double w = sa[(u - 1) * S + (v - 1)];
+          for (int64_t c = 0; c < C; ++c) dst[(c * S + (u - 1)) * S + (v - 1)] = static_cast<F>(w * acc[1 + c]);
+        }
+      }
+    }
+  });
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
+    const at::Tensor& grad_in, const at::Tensor& faces, const at::Tensor& table, const at::Tensor& solid_angle,
+    const at::Tensor& directions, const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
+    double max_half_angle, double min_den, at::ArrayRef<double> widths, at::ArrayRef<double> weights,
+    std::array<bool, 3> mask) {
+  Args a = check_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
+                      min_den, widths, weights, "_glossy_lookup_backward");
+  const int64_t S = a.g.S;
+  TORCH_CHECK(grad_in.dim() == 3 && grad_in.size(0) == a.N && grad_in.size(1) == a.C && grad_in.size(2) == a.P,
+              "_glossy_lookup_backward(): expected grad of shape (N, C, P) = (", a.N, ", ", a.C, ", ", a.P,
+              "), but got shape ", grad_in.sizes());
+  const std::vector<int64_t> tshape{a.N, 2, S + 1, S + 1, a.cp};
+  TORCH_CHECK(table.sizes() == at::IntArrayRef(tshape) && table.scalar_type() == at::kDouble,
+              "_glossy_lookup_backward(): expected table of shape ", at::IntArrayRef(tshape),
+              " and dtype torch.float64 (the second output of _glossy_lookup), but got ", table.sizes(), " ",
+              dtype_name(table.scalar_type()));
+  const at::Tensor grad = grad_in.to(at::kDouble).contiguous();
+  const at::Tensor tab = table.contiguous();
+  at::Tensor g_faces = mask[0] ? at::empty(faces.sizes(), faces.options()) : at::empty({0}, faces.options());
+  at::Tensor g_dir = mask[1] ? at::zeros(directions.sizes(), directions.options()) : at::empty({0}, directions.options());
+  at::Tensor g_exp = mask[2] ? at::zeros(exponent.sizes(), exponent.options()) : at::empty({0}, exponent.options());
+  const int64_t total = a.N * a.P;
+  if (!(mask[0] || mask[1] || mask[2])) return {g_faces, g_dir, g_exp};
+  // The table gradient is a scatter: chunk t of the lookups adds into buffer t and the buffers
+  // are summed in chunk order. The chunks depend only on the thread count (and the sizes), so the
+  // result is deterministic for a given thread count.
+  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), total / 4096));
+  std::vector<at::Tensor> bufs;
+  std::vector<double*> gtabs(chunks, nullptr);
+  if (mask[0]) {
+    for (int64_t t = 0; t < chunks; ++t) {
+      bufs.push_back(at::zeros(tshape, tab.options()));
+      gtabs[t] = bufs.back().mutable_data_ptr<double>();
+    }
+  }
+  const double* tp = tab.const_data_ptr<double>();
+  const double* sap = a.solid_angle.const_data_ptr<double>();
+  if (total > 0) {
+    AT_DISPATCH_FLOATING_TYPES(directions.scalar_type(), "glossy_lookup_backward_cpu", [&] {
+      const scalar_t* dp = a.directions.const_data_ptr<scalar_t>();
+      const scalar_t* np = a.exponent.const_data_ptr<scalar_t>();
+      scalar_t* gdp = mask[1] ? g_dir.mutable_data_ptr<scalar_t>() : nullptr;
+      scalar_t* gnp = mask[2] ? g_exp.mutable_data_ptr<scalar_t>() : nullptr;
+      if (a.group == 4) lookups_backward<4>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
+      else lookups_backward<8>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
+    });
+  }
+  if (mask[0] && g_faces.numel() > 0) {
+    double* G = gtabs[0];
+    const int64_t size = bufs[0].numel();
+    if (chunks > 1) {
+      at::parallel_for(0, size, 1 << 14, [&](int64_t b, int64_t e) {
+        for (int64_t t = 1; t < chunks; ++t) {
+          const double* B = gtabs[t];
+          for (int64_t i = b; i < e; ++i) G[i] += B[i];
+        }
+      });
+    }
+    AT_DISPATCH_FLOATING_TYPES(faces.scalar_type(), "glossy_lookup_backward_faces", [&] {
+      reverse_tables<scalar_t>(a, G, sap, g_faces.mutable_data_ptr<scalar_t>());
+    });
+  }
+  return {g_faces, g_dir, g_exp};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(torchsat, CPU, m) {
+  m.impl("_glossy_lookup", &glossy_lookup_cpu);
+  m.impl("_glossy_lookup_backward", &glossy_lookup_backward_cpu);
+}
+
+}  // namespace cpu
+}  // namespace torchsat

@@ -1,0 +1,208 @@
+"""Tests for the fused CPU glossy lookup (torch.ops.torchsat._glossy_lookup and its backward).
+
+The reference is ``envmap._glossy_lookup_composite``: the same arithmetic as tensor ops over the
+side-by-side float64 SAT (itself tested against brute force in test_envmap.py).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from conftest import capture_calls
+
+import torchsat
+from torchsat import envmap as E
+
+F64 = torch.float64
+OP = torch.ops.torchsat._glossy_lookup
+BWD = torch.ops.torchsat._glossy_lookup_backward
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def inputs(
+    n: int, c: int, s: int, p: int, seed: int, dtype: torch.dtype = F64, band: float = 0.3, special: bool = True
+):
+    """Faces, directions (a third of them near the seam) and exponents from 1 to 1e4.
+
+    With ``special``, also the poles, a direction exactly on the seam and exponent 0.
+    """
+    g = gen(seed)
+    faces = torch.rand(n, 2, c, s, s, dtype=dtype, generator=g) * 4
+    d = torch.randn(n, p, 3, dtype=dtype, generator=g)
+    d[:, : p // 3, 2] *= band  # near the seam: both faces are read
+    expo = torch.exp(torch.rand(n, p, dtype=dtype, generator=g) * 9.2)  # 1 .. 1e4
+    if not special:
+        return faces, d, expo
+    d[:, 0] = torch.tensor([0.0, 0.0, 1.0], dtype=dtype)  # the poles and the seam exactly
+    if p > 2:
+        d[:, 1] = torch.tensor([0.0, 0.0, -1.0], dtype=dtype)
+        d[:, 2] = torch.tensor([1.0, 0.0, 0.0], dtype=dtype)
+    expo[:, -1] = 0.0
+    return faces, d, expo
+
+
+def op_args(s: int, margin: float, boxes: int) -> tuple:
+    extent = 1 + margin
+    widths, weights = E.BOX_MIXTURES[boxes]
+    sa = E._solid_angle(s, extent)
+    scalars = (extent, E.seam_band(margin), E.MIN_BOX_TEXELS, E.MAX_HALF_ANGLE, E._MIN_DEN, list(widths), list(weights))
+    return sa, scalars
+
+
+@pytest.mark.parametrize("boxes", [1, 2, 3])
+@pytest.mark.parametrize("margin", [0.25, 0.0, 0.6])
+@pytest.mark.parametrize("c", [1, 3, 4, 9])  # C + 1 = 2, 4 (one group of 4), 5 (one of 8), 10 (two of 8)
+def test_fused_matches_composite(boxes: int, margin: float, c: int) -> None:
+    faces, d, n = inputs(2, c, 12, 150, seed=c * 10 + boxes)
+    ref = E._glossy_lookup_composite(faces, d, n, margin, boxes, both_faces=False)
+    got = E._glossy_lookup(faces, d, n, margin, boxes, both_faces=False)
+    torch.testing.assert_close(got, ref, rtol=1e-11, atol=1e-11)
+
+
+@pytest.mark.parametrize("boxes", [1, 3])
+@pytest.mark.parametrize("c", [3, 9])
+def test_fused_gradients_match_composite(boxes: int, c: int) -> None:
+    faces, d, n = inputs(1, c, 10, 90, seed=7 + c)
+    leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
+    g = torch.randn(1, c, 90, dtype=F64, generator=gen(3))
+    grads = []
+    for fn in (E._glossy_lookup, E._glossy_lookup_composite):
+        out = fn(*leaves, 0.25, boxes, both_faces=False)
+        grads.append(torch.autograd.grad(out, leaves, g))
+    for got, ref in zip(*grads):
+        torch.testing.assert_close(got, ref, rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("face_dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("dir_dtype", [torch.float32, torch.float64])
+def test_dtypes(face_dtype: torch.dtype, dir_dtype: torch.dtype) -> None:
+    faces, d, n = inputs(1, 3, 16, 200, seed=11)
+    ref = E._glossy_lookup_composite(faces, d, n, 0.25, 1, both_faces=False)
+    out = E.glossy_lookup(faces.to(face_dtype), d.to(dir_dtype), n.to(dir_dtype))
+    assert out.dtype == face_dtype
+    # float32 inputs: the rounding of the inputs moves the boxes a little
+    tol = 1e-10 if face_dtype == dir_dtype == F64 else 1e-4
+    torch.testing.assert_close(out.to(F64), ref, rtol=tol, atol=tol)
+
+
+def test_gradcheck() -> None:
+    faces, d, n = inputs(1, 2, 5, 12, seed=5, band=0.15, special=False)
+    n = n.clamp(max=300.0)  # the box edges move by more than gradcheck's step at every exponent
+    sa, scalars = op_args(5, 0.25, 2)
+
+    def f(faces, d, n):  # noqa: ANN001, ANN202
+        return OP(faces, sa, d, n, *scalars)[0]
+
+    leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
+    assert torch.autograd.gradcheck(f, leaves)
+
+
+def test_opcheck() -> None:
+    faces, d, n = inputs(1, 3, 6, 20, seed=9)
+    sa, scalars = op_args(6, 0.25, 1)
+    for mask in ([True, False, False], [False, True, True], [True, True, True]):
+        leaves = [t.clone().requires_grad_(m) for t, m in zip((faces, d, n), mask)]
+        torch.library.opcheck(OP.default, (leaves[0], sa, leaves[1], leaves[2], *scalars))
+    out, table = OP(faces, sa, d, n, *scalars)
+    g = torch.randn_like(out)
+    torch.library.opcheck(BWD.default, (g, faces, table, sa, d, n, *scalars, [True, True, True]))
+
+
+def test_backward_calls_the_registered_op_and_double_backward_is_refused() -> None:
+    faces, d, n = inputs(1, 3, 6, 20, seed=2)
+    faces.requires_grad_()
+    out = E.glossy_lookup(faces, d, n)
+    calls = capture_calls(BWD.default, lambda: torch.autograd.grad(out.sum(), faces, create_graph=True))
+    assert calls
+    g = torch.autograd.grad(E.glossy_lookup(faces, d, n).sum(), faces, create_graph=True)[0]
+    with pytest.raises(NotImplementedError, match="double backward"):
+        g.sum().backward()
+
+
+def test_deterministic_gradients() -> None:
+    faces, d, n = inputs(1, 3, 32, 20000, seed=4)
+    leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
+    g = torch.randn(1, 3, 20000, dtype=F64, generator=gen(1))
+    first = torch.autograd.grad(E.glossy_lookup(*leaves), leaves, g)
+    for _ in range(2):
+        again = torch.autograd.grad(E.glossy_lookup(*leaves), leaves, g)
+        for a, b in zip(first, again):
+            assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("level", ["scalar", "avx2", "avx512f"])
+def test_simd_levels_agree(level: str) -> None:
+    faces, d, n = inputs(1, 3, 16, 500, seed=6)
+    ref = E._glossy_lookup_composite(faces, d, n, 0.25, 3, both_faces=False)
+    prev = torchsat._C.set_simd(level)
+    try:
+        leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
+        out = E.glossy_lookup(*leaves, boxes=3)
+        grads = torch.autograd.grad(out.sum(), leaves)
+    finally:
+        torchsat._C.set_simd(prev)
+    torch.testing.assert_close(out, ref, rtol=1e-11, atol=1e-11)
+    leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
+    ref_grads = torch.autograd.grad(E._glossy_lookup_composite(*leaves, 0.25, 3, False).sum(), leaves)
+    for a, b in zip(grads, ref_grads):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+def test_nan_inputs_give_nan_not_a_crash() -> None:
+    faces, d, n = inputs(1, 3, 8, 6, seed=1)
+    sa, scalars = op_args(8, 0.25, 1)
+    d[0, 0] = float("nan")
+    n[0, 1] = float("nan")
+    out = OP(faces, sa, d, n, *scalars)[0]
+    assert out[0, :, :2].isnan().all()
+    assert out[0, :, 2:].isfinite().all()
+
+
+def test_empty_and_tiny() -> None:
+    faces, d, n = inputs(1, 3, 1, 5, seed=3)  # a 1x1 face
+    out = E.glossy_lookup(faces, d, n)
+    ref = E._glossy_lookup_composite(faces, d, n, 0.25, 1, both_faces=False)
+    torch.testing.assert_close(out, ref, rtol=1e-11, atol=1e-11)
+    faces = faces.requires_grad_()
+    out = E.glossy_lookup(faces, d[:, :0], n[:, :0])
+    assert out.shape == (1, 3, 0)
+    (g,) = torch.autograd.grad(out.sum(), faces)
+    assert torch.equal(g, torch.zeros_like(faces))
+
+
+def test_errors_name_the_argument() -> None:
+    faces, d, n = inputs(1, 3, 8, 6, seed=1)
+    sa, scalars = op_args(8, 0.25, 1)
+    cases = [
+        ((faces[:, :1], sa, d, n), "faces of shape"),
+        ((faces, sa[:4], d, n), "solid_angle of shape"),
+        ((faces, sa, d[..., :2], n), "directions of shape"),
+        ((faces, sa, d, n.float()), "exponent of dtype"),
+        ((faces, sa, d, n[:, :3]), "exponent of shape"),
+        ((faces.int(), sa, d, n), "faces of dtype"),
+    ]
+    for args, msg in cases:
+        with pytest.raises(RuntimeError, match=msg):
+            OP(*args, *scalars)
+        with pytest.raises(RuntimeError, match=msg):  # the fake kernel words it alike
+            OP(*(a.to("meta") for a in args), *scalars)
+    with pytest.raises(RuntimeError, match="seam_band"):
+        OP(faces, sa, d, n, 1.25, 1.5, *scalars[2:])
+
+
+def test_compile_matches_eager() -> None:
+    faces, d, n = inputs(1, 3, 16, 64, seed=8)
+    normals = F.normalize(d, dim=-1).reshape(1, 8, 8, 3)
+    view = torch.tensor([0.0, 0.0, -1.0], dtype=F64)
+    n = n.reshape(1, 8, 8)
+
+    def render(faces, normals, n):  # noqa: ANN001, ANN202
+        return E.render_glossy(faces, normals, view, n)
+
+    torch._dynamo.reset()
+    compiled = torch.compile(render, fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(compiled(faces, normals, n), render(faces, normals, n), rtol=1e-12, atol=1e-12)
