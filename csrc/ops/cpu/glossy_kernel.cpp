@@ -222,55 +222,63 @@ TS_INLINE void axis_cells(double x0, double x1, int64_t n, AxisCells& a) {
   a.w[3] = same ? 0.0 : -f0;
 }
 
-// v[c] = box integral of channels [c0, c0 + G) of a face table (row stride ldc, cell stride cp).
+// Four doubles (one table cell of 4 channels): GCC vector extensions, so that the same code is
+// one AVX register in the AVX2 / AVX-512 clones and two SSE2 registers in the baseline build.
+typedef double v4d __attribute__((vector_size(32)));
+typedef double v4du __attribute__((vector_size(32), aligned(8), may_alias));
+TS_INLINE v4d load4(const double* p) { return *reinterpret_cast<const v4du*>(p); }
+TS_INLINE void store4(double* p, v4d v) { *reinterpret_cast<v4du*>(p) = v; }
+
+// v[c] = box integral of channels [0, G) of a face table (row stride ldc, cell stride cp).
 template <int G>
 TS_INLINE void box_read(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
-                     double* __restrict v) {
-  for (int c = 0; c < G; ++c) v[c] = 0.0;
-  for (int b = 0; b < 4; ++b) {
-    const double* row = tab + ay.i[b] * ldc;
-    double t[G] = {};
-    for (int a = 0; a < 4; ++a) {
-      const double* p = row + ax.i[a] * cp;
-      for (int c = 0; c < G; ++c) t[c] += ax.w[a] * p[c];
+                        double* __restrict v) {
+  for (int q = 0; q < G / 4; ++q) {
+    v4d t[4];
+    for (int b = 0; b < 4; ++b) {
+      const double* row = tab + ay.i[b] * ldc + 4 * q;
+      t[b] = (ax.w[0] * load4(row + ax.i[0] * cp) + ax.w[1] * load4(row + ax.i[1] * cp)) +
+             (ax.w[2] * load4(row + ax.i[2] * cp) + ax.w[3] * load4(row + ax.i[3] * cp));
     }
-    for (int c = 0; c < G; ++c) v[c] += ay.w[b] * t[c];
+    store4(v + 4 * q, (ay.w[0] * t[0] + ay.w[1] * t[1]) + (ay.w[2] * t[2] + ay.w[3] * t[3]));
   }
 }
 
-// box_read plus the derivatives of v with respect to the edges x0, x1, y0, y1 (d[0..3][c]).
+// box_read plus the derivatives of v with respect to the edges x0, x1, y0, y1 (d[0..3][c]):
+// dw/dx1 = (-1, 1, 0, 0) and dw/dx0 = (0, 0, 1, -1) along each axis (see AxisCells).
 template <int G>
 TS_INLINE void box_read_grad(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
-                          double* __restrict v, double (*__restrict d)[G]) {
-  for (int c = 0; c < G; ++c) v[c] = d[0][c] = d[1][c] = d[2][c] = d[3][c] = 0.0;
-  for (int b = 0; b < 4; ++b) {
-    const double* row = tab + ay.i[b] * ldc;
-    const double* p0 = row + ax.i[0] * cp;
-    const double* p1 = row + ax.i[1] * cp;
-    const double* p2 = row + ax.i[2] * cp;
-    const double* p3 = row + ax.i[3] * cp;
-    const double dy1 = b == 0 ? -1.0 : (b == 1 ? 1.0 : 0.0), dy0 = b == 2 ? 1.0 : (b == 3 ? -1.0 : 0.0);
-    for (int c = 0; c < G; ++c) {
-      const double t = ax.w[0] * p0[c] + ax.w[1] * p1[c] + ax.w[2] * p2[c] + ax.w[3] * p3[c];
-      v[c] += ay.w[b] * t;
-      d[0][c] += ay.w[b] * (p2[c] - p3[c]);
-      d[1][c] += ay.w[b] * (p1[c] - p0[c]);
-      d[2][c] += dy0 * t;
-      d[3][c] += dy1 * t;
+                             double* __restrict v, double (*__restrict d)[G]) {
+  for (int q = 0; q < G / 4; ++q) {
+    v4d t[4], dx0 = {}, dx1 = {};
+    for (int b = 0; b < 4; ++b) {
+      const double* row = tab + ay.i[b] * ldc + 4 * q;
+      const v4d p0 = load4(row + ax.i[0] * cp), p1 = load4(row + ax.i[1] * cp);
+      const v4d p2 = load4(row + ax.i[2] * cp), p3 = load4(row + ax.i[3] * cp);
+      t[b] = (ax.w[0] * p0 + ax.w[1] * p1) + (ax.w[2] * p2 + ax.w[3] * p3);
+      dx0 += ay.w[b] * (p2 - p3);
+      dx1 += ay.w[b] * (p1 - p0);
     }
+    store4(v + 4 * q, (ay.w[0] * t[0] + ay.w[1] * t[1]) + (ay.w[2] * t[2] + ay.w[3] * t[3]));
+    store4(d[0] + 4 * q, dx0);
+    store4(d[1] + 4 * q, dx1);
+    store4(d[2] + 4 * q, t[2] - t[3]);
+    store4(d[3] + 4 * q, t[1] - t[0]);
   }
 }
 
 // The adjoint of box_read: add q[c] * dv[c]/d(table) into a face-table-shaped buffer.
 template <int G>
 TS_INLINE void box_scatter(double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
-                        const double* __restrict q) {
+                           const double* __restrict q) {
+  v4d qv[G / 4];
+  for (int k = 0; k < G / 4; ++k) qv[k] = load4(q + 4 * k);
   for (int b = 0; b < 4; ++b) {
     double* row = tab + ay.i[b] * ldc;
     for (int a = 0; a < 4; ++a) {
       const double w = ay.w[b] * ax.w[a];
       double* p = row + ax.i[a] * cp;
-      for (int c = 0; c < G; ++c) p[c] += w * q[c];
+      for (int k = 0; k < G / 4; ++k) store4(p + 4 * k, load4(p + 4 * k) + w * qv[k]);
     }
   }
 }
@@ -503,26 +511,26 @@ TS_INLINE void block_boxes(const Geometry& g, int cnt, ForwardBlock& b) {
   }
 }
 
-// Box integral of channels [0, G) at cells (xs, ys) with weights (wx, wy); the four rows are
-// summed independently (short dependency chains).
-template <int G>
-TS_INLINE void box_read4(const double* tab, int64_t ldc, int64_t cp, const int64_t xs[4], const int64_t ys[4],
-                         const double wx[4], const double wy[4], double* __restrict v) {
-  double r[4][G];
-  for (int b = 0; b < 4; ++b) {
-    const double* row = tab + ys[b] * ldc;
-    const double* p0 = row + xs[0] * cp;
-    const double* p1 = row + xs[1] * cp;
-    const double* p2 = row + xs[2] * cp;
-    const double* p3 = row + xs[3] * cp;
-    for (int c = 0; c < G; ++c) r[b][c] = (wx[0] * p0[c] + wx[1] * p1[c]) + (wx[2] * p2[c] + wx[3] * p3[c]);
+// Box integral of NV * 4 channels at the cells with offsets (ox, oy) and weights (wx, wy); the
+// four rows are summed independently (short dependency chains).
+template <int NV>
+TS_INLINE void box_read_v(const double* tab, const int64_t ox[4], const int64_t oy[4], const double wx[4],
+                          const double wy[4], v4d* __restrict v) {
+  for (int q = 0; q < NV; ++q) {
+    v4d r[4];
+    for (int b = 0; b < 4; ++b) {
+      const double* row = tab + oy[b] + 4 * q;
+      r[b] = (wx[0] * load4(row + ox[0]) + wx[1] * load4(row + ox[1])) +
+             (wx[2] * load4(row + ox[2]) + wx[3] * load4(row + ox[3]));
+    }
+    v[q] = (wy[0] * r[0] + wy[1] * r[1]) + (wy[2] * r[2] + wy[3] * r[3]);
   }
-  for (int c = 0; c < G; ++c) v[c] = (wy[0] * r[0][c] + wy[1] * r[1][c]) + (wy[2] * r[2][c] + wy[3] * r[3][c]);
 }
 
 template <int G, typename D, typename F>
 TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0,
                              int64_t q1) {
+  constexpr int NV = G / 4;
   const Geometry& g = a.g;
   const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
   const int nbox = 2 * g.K;
@@ -537,30 +545,37 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
     block_prepare(g, dp + 3 * q, np + q, cnt, b);
     block_boxes(g, cnt, b);
     for (int i = 0; i < cnt; ++i) {
-      double r1[G] = {};
+      v4d acc[NV] = {};
       if (!one_group) std::fill(res.begin(), res.end(), 0.0);
       for (int j = 0; j < nbox; ++j) {
         const double w = b.wgt[j][i];
         if (w == 0.0) continue;
         const double* T = tab + (n * 2 + b.face[j][i]) * face_size;
-        const int64_t xs[4] = {b.ix1[j][i], b.ix1[j][i] + 1, b.ix0[j][i], b.ix0[j][i] + 1};
-        const int64_t ys[4] = {b.iy1[j][i], b.iy1[j][i] + 1, b.iy0[j][i], b.iy0[j][i] + 1};
+        const int64_t x1 = b.ix1[j][i], x0 = b.ix0[j][i], y1 = b.iy1[j][i], y0 = b.iy0[j][i];
+        const int64_t ox[4] = {x1 * cp, (x1 + 1) * cp, x0 * cp, (x0 + 1) * cp};
+        const int64_t oy[4] = {y1 * ldc, (y1 + 1) * ldc, y0 * ldc, (y0 + 1) * ldc};
         const double wx[4] = {b.wx[j][0][i], b.wx[j][1][i], b.wx[j][2][i], b.wx[j][3][i]};
         const double wy[4] = {b.wy[j][0][i], b.wy[j][1][i], b.wy[j][2][i], b.wy[j][3][i]};
         if (one_group) {
-          double v1[G];
-          box_read4<G>(T, ldc, cp, xs, ys, wx, wy, v1);
+          v4d val[NV];
+          box_read_v<NV>(T, ox, oy, wx, wy, val);
           // a sliver at the face's edge whose dw rounds to <= 0 is skipped (NaN weights propagate)
-          if (!(v1[0] > 0.0) && w == w) continue;
-          const double f = w / v1[0];
-          for (int c = 0; c < G; ++c) r1[c] += f * v1[c];
+          if (!(val[0][0] > 0.0) && w == w) continue;
+          const double f = w / val[0][0];
+          for (int k = 0; k < NV; ++k) acc[k] += f * val[k];
         } else {
-          for (int64_t c0 = 0; c0 < cp; c0 += G) box_read4<G>(T + c0, ldc, cp, xs, ys, wx, wy, v.data() + c0);
+          for (int64_t c0 = 0; c0 < cp; c0 += G) {
+            v4d val[NV];
+            box_read_v<NV>(T + c0, ox, oy, wx, wy, val);
+            for (int k = 0; k < NV; ++k) store4(v.data() + c0 + 4 * k, val[k]);
+          }
           if (!(v[0] > 0.0) && w == w) continue;
           const double f = w / v[0];
           for (int64_t c = 1; c <= C; ++c) res[c] += f * v[c];
         }
       }
+      double r1[G];
+      for (int k = 0; k < NV; ++k) store4(r1 + 4 * k, acc[k]);
       const double* out = one_group ? r1 : res.data();
       for (int64_t c = 0; c < C; ++c) op[(n * C + c) * P + s0 + i] = static_cast<F>(out[1 + c]);
     }
