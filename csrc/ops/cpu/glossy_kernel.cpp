@@ -639,90 +639,183 @@ std::tuple<at::Tensor, at::Tensor> glossy_lookup_cpu(const at::Tensor& faces, co
   return {out, table};
 }
 
-// kGeo: also the direction and exponent gradients (dual-number geometry); otherwise the table
-// gradient only, from plain double geometry.
-template <int G, bool kGeo, typename D>
-TS_INLINE void backward_chunks_t(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
-                               const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
-  const Geometry& g = a.g;
-  const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
-  const int64_t total = a.N * P, chunks = static_cast<int64_t>(gtabs.size());
-  using T = typename std::conditional<kGeo, Dual, double>::type;
-  {
-    std::vector<double> gc(C), v(cp), q(cp, 0.0), dv(4 * cp);
-    AxisCells ax, ay;
-    for (int64_t t = t0; t < t1; ++t) {
-      double* Gt = gtabs[t];
-      for (int64_t qi = total * t / chunks; qi < total * (t + 1) / chunks; ++qi) {
-        const int64_t n = qi / P, s = qi % P;
-        bool any = false;
-        for (int64_t c = 0; c < C; ++c) {
-          gc[c] = gp[(n * C + c) * P + s];
-          any |= gc[c] != 0.0;
-        }
-        if (!any) continue;
-        T dx(static_cast<double>(dp[3 * qi])), dy(static_cast<double>(dp[3 * qi + 1])),
-            dz(static_cast<double>(dp[3 * qi + 2])), dn(static_cast<double>(np[qi]));
-        if constexpr (kGeo) dx.d[0] = dy.d[1] = dz.d[2] = dn.d[3] = 1.0;
-        Prepared<T> pr;
-        prepare<T>(g, dx, dy, dz, dn, pr);
-        double gin[4] = {0.0, 0.0, 0.0, 0.0}, dW[2] = {0.0, 0.0};
-        for (int which = 0; which < (pr.other ? 2 : 1); ++which) {
-          int face;
-          T zf, e[4];
-          face_of(pr, which, face, zf);
-          const double w = which == 0 ? val(pr.w_own) : 1.0 - val(pr.w_own);
-          if (!(w > 0.0)) continue;
-          const int64_t fo = (n * 2 + face) * face_size;
-          for (int k = 0; k < g.K; ++k) {
-            if (!box_edges(g, pr.x, pr.y, zf, pr.ca[k], pr.sa[k], e)) continue;
-            axis_cells(val(e[0]), val(e[1]), S, ax);
-            axis_cells(val(e[2]), val(e[3]), S, ay);
-            for (int64_t c0 = 0; c0 < cp; c0 += G) {
-              if constexpr (kGeo) {
-                double d[4][G];
-                box_read_grad<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0, d);
-                for (int i = 0; i < 4; ++i)
-                  for (int c = 0; c < G; ++c) dv[i * cp + c0 + c] = d[i][c];
-              } else {
-                box_read<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0);
-              }
-            }
-            const double Iw = v[0];
-            if (!(Iw > 0.0)) continue;
-            const double f = w * g.wt[k] / Iw;
-            double dot = 0.0;
-            for (int64_t c = 0; c < C; ++c) dot += gc[c] * v[1 + c];
-            dW[which] += g.wt[k] * dot / Iw;
-            q[0] = -f * dot / Iw;
-            for (int64_t c = 0; c < C; ++c) q[1 + c] = f * gc[c];
-            if (Gt)
-              for (int64_t c0 = 0; c0 < cp; c0 += G) box_scatter<G>(Gt + fo + c0, ldc, cp, ax, ay, q.data() + c0);
-            if constexpr (kGeo) {
-              for (int i = 0; i < 4; ++i) {
-                double ge = 0.0;
-                for (int64_t c = 0; c <= C; ++c) ge += q[c] * dv[i * cp + c];
-                for (int j = 0; j < 4; ++j) gin[j] += ge * e[i].d[j];
-              }
-            }
-          }
-        }
-        if constexpr (kGeo) {
-          for (int j = 0; j < 4; ++j) gin[j] += (dW[0] - dW[1]) * pr.w_own.d[j];
-          if (gdp)
-            for (int j = 0; j < 3; ++j) gdp[3 * qi + j] = static_cast<D>(gin[j]);
-          if (gnp) gnp[qi] = static_cast<D>(gin[3]);
-        }
+// The backward pass of a block, in three phases like the forward: (A) the forward geometry
+// (block_prepare, block_boxes); (B) per direction, the box reads with their edge derivatives, the
+// scatter of the table gradient and dL/d(edges) of every box and dL/d(w_own); (C) the adjoint of
+// the geometry (block_adjoint), vectorised across directions like (A).
+struct BackwardBlock {
+  double ge[kMaxBoxes][4][kBlock];  // dL/d(x0, x1, y0, y1) of each box
+  double gw[kBlock];                // dL/d(w_own)
+};
+
+// Reverse mode through block_prepare and block_boxes (the same arithmetic, recomputed): the
+// gradients of the directions (before normalisation) and of the exponents. torch.clamp's
+// convention: a value equal to a bound keeps its derivative.
+template <typename D>
+TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D* __restrict np, int cnt,
+                             const ForwardBlock& b, const BackwardBlock& bb, D* __restrict gdp, D* __restrict gnp) {
+  const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
+  const bool seam = g.beta > 0.0;
+  const double ib = seam ? 0.5 / g.beta : 0.0;
+  double gx[kBlock], gy[kBlock], gaz[kBlock], ga[kBlock];
+  for (int i = 0; i < cnt; ++i) {
+    const double u = (b.az[i] + g.beta) * ib;
+    const bool inside = seam && u >= 0.0 && u <= 1.0;
+    gx[i] = gy[i] = ga[i] = 0.0;
+    gaz[i] = inside ? bb.gw[i] * 6.0 * u * (1.0 - u) * ib : 0.0;  // w_own = smoothstep(u)
+  }
+  for (int k = 0; k < g.K; ++k) {
+    const double wid = g.wid[k];
+    const double cap = wid == 1.0 ? std::numeric_limits<double>::infinity() : g.max_half;
+    double ca[kBlock], sa[kBlock], gak[kBlock];
+    for (int i = 0; i < cnt; ++i) {
+      double ak = b.a[i] * wid;
+      ak = ak > cap ? cap : ak;
+      double s, c;
+      sin_cos(ak, s, c);
+      sa[i] = s;
+      ca[i] = c;
+      gak[i] = 0.0;
+    }
+    for (int which = 0; which < 2; ++which) {
+      const int j = which * g.K + k;
+      const double sign = which == 0 ? 1.0 : -1.0;
+      for (int i = 0; i < cnt; ++i) {
+        const double zf = sign * b.az[i];
+        const double den = zf + ca[i];
+        const bool den_free = den >= g.min_den;
+        const double inv = 1.0 / (den_free ? den : g.min_den);
+        const double cs = b.x[i] * inv, ct = b.y[i] * inv, hs = sa[i] * inv;
+        const double h2 = hs * hs - g.texel2_4;
+        const bool h_free = h2 >= g.hmin2;
+        const double h = std::sqrt(h_free ? h2 : g.hmin2);
+        const double slo = cs - h, shi = cs + h, tlo = ct - h, thi = ct + h;
+        const double cslo = slo < -g.ext ? -g.ext : slo, cshi = shi > g.ext ? g.ext : shi;
+        const double ctlo = tlo < -g.ext ? -g.ext : tlo, cthi = thi > g.ext ? g.ext : thi;
+        const double x0 = cslo * g.k + half, x1 = cshi * g.k + half, y0 = half - cthi * g.k, y1 = half - ctlo * g.k;
+        const bool valid = cshi > cslo && cthi > ctlo;
+        const double k0 = (x0 >= 0.0 && x0 <= Sd) ? g.k : 0.0, k1 = (x1 >= 0.0 && x1 <= Sd) ? g.k : 0.0;
+        const double k2 = (y0 >= 0.0 && y0 <= Sd) ? g.k : 0.0, k3 = (y1 >= 0.0 && y1 <= Sd) ? g.k : 0.0;
+        const double gA = slo >= -g.ext ? bb.ge[j][0][i] * k0 : 0.0;   // d/d(cs - h)
+        const double gB = shi <= g.ext ? bb.ge[j][1][i] * k1 : 0.0;    // d/d(cs + h)
+        const double gD = thi <= g.ext ? -bb.ge[j][2][i] * k2 : 0.0;   // d/d(ct + h)
+        const double gC = tlo >= -g.ext ? -bb.ge[j][3][i] * k3 : 0.0;  // d/d(ct - h)
+        const double gcs = gA + gB, gct = gC + gD, gh = (gB - gA) + (gD - gC);
+        const double ghs = h_free ? gh * hs / h : 0.0;
+        const double ginv = gcs * b.x[i] + gct * b.y[i] + ghs * sa[i];
+        const double gden = den_free ? -ginv * inv * inv : 0.0;
+        gx[i] += valid ? gcs * inv : 0.0;
+        gy[i] += valid ? gct * inv : 0.0;
+        gaz[i] += valid ? sign * gden : 0.0;
+        gak[i] += valid ? ghs * inv * ca[i] - gden * sa[i] : 0.0;  // d sin = cos, d cos = -sin
       }
     }
+    for (int i = 0; i < cnt; ++i) ga[i] += b.a[i] * wid > cap ? 0.0 : gak[i] * wid;
+  }
+  for (int i = 0; i < cnt; ++i) {
+    const double dx = static_cast<double>(dp[3 * i]), dy = static_cast<double>(dp[3 * i + 1]),
+                 dz = static_cast<double>(dp[3 * i + 2]), n = static_cast<double>(np[i]);
+    const double nc = n < g.min_exp ? g.min_exp : n;
+    gnp[i] = static_cast<D>(n >= g.min_exp ? ga[i] * (-0.5 * b.a[i] / (nc + 2.0)) : 0.0);
+    // az = |z| (derivative 0 at z = 0, as torch.abs)
+    const double gz = b.own[i] > 0.0 ? -gaz[i] : (b.az[i] > 0.0 ? gaz[i] : 0.0);
+    const double r = std::sqrt(dx * dx + dy * dy + dz * dz);
+    const bool big = r >= 1e-30;
+    const double z = b.own[i] > 0.0 ? -b.az[i] : b.az[i];
+    const double dot = big ? b.x[i] * gx[i] + b.y[i] * gy[i] + z * gz : 0.0;
+    const double inv = 1.0 / (big ? r : 1e-30);
+    gdp[3 * i] = static_cast<D>((gx[i] - b.x[i] * dot) * inv);
+    gdp[3 * i + 1] = static_cast<D>((gy[i] - b.y[i] * dot) * inv);
+    gdp[3 * i + 2] = static_cast<D>((gz - z * dot) * inv);
   }
 }
 
 template <int G, typename D>
 TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                                const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
-  if (gdp != nullptr || gnp != nullptr) backward_chunks_t<G, true>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
-  else backward_chunks_t<G, false>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+  const Geometry& g = a.g;
+  const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  const int64_t total = a.N * P, chunks = static_cast<int64_t>(gtabs.size());
+  const bool geo = gdp != nullptr;  // directions and exponents together (their grads share the work)
+  const int nbox = 2 * g.K;
+  const double nan = std::numeric_limits<double>::quiet_NaN();
+  std::vector<double> gc(C), v(cp), q(cp, 0.0), dv(4 * cp);
+  std::unique_ptr<ForwardBlock> blk(new ForwardBlock);
+  std::unique_ptr<BackwardBlock> bblk(new BackwardBlock);
+  ForwardBlock& b = *blk;
+  BackwardBlock& bb = *bblk;
+  for (int64_t t = t0; t < t1; ++t) {
+    double* Gt = gtabs[t];
+    const int64_t q1 = total * (t + 1) / chunks;
+    for (int64_t qb = total * t / chunks; qb < q1;) {
+      const int64_t n = qb / P, s0 = qb % P;
+      const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - qb, P - s0}));
+      block_prepare(g, dp + 3 * qb, np + qb, cnt, b);
+      block_boxes(g, cnt, b);
+      for (int i = 0; i < cnt; ++i) {
+        bool any = false;
+        for (int64_t c = 0; c < C; ++c) {
+          gc[c] = gp[(n * C + c) * P + s0 + i];
+          any |= gc[c] != 0.0;
+        }
+        double dW[2] = {0.0, 0.0};
+        for (int j = 0; j < nbox; ++j) {
+          for (int e = 0; e < 4; ++e) bb.ge[j][e][i] = 0.0;
+          const double w = b.wgt[j][i];
+          if (!any || w == 0.0) continue;
+          if (w != w) {  // a NaN input: NaN gradients
+            for (int e = 0; e < 4; ++e) bb.ge[j][e][i] = nan;
+            continue;
+          }
+          const int which = j / g.K, k = j % g.K;
+          const int64_t fo = (n * 2 + b.face[j][i]) * face_size;
+          AxisCells ax, ay;
+          ax.i[0] = b.ix1[j][i];
+          ax.i[1] = b.ix1[j][i] + 1;
+          ax.i[2] = b.ix0[j][i];
+          ax.i[3] = b.ix0[j][i] + 1;
+          ay.i[0] = b.iy1[j][i];
+          ay.i[1] = b.iy1[j][i] + 1;
+          ay.i[2] = b.iy0[j][i];
+          ay.i[3] = b.iy0[j][i] + 1;
+          for (int e = 0; e < 4; ++e) {
+            ax.w[e] = b.wx[j][e][i];
+            ay.w[e] = b.wy[j][e][i];
+          }
+          for (int64_t c0 = 0; c0 < cp; c0 += G) {
+            if (geo) {
+              double d[4][G];
+              box_read_grad<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0, d);
+              for (int e = 0; e < 4; ++e)
+                for (int c = 0; c < G; ++c) dv[e * cp + c0 + c] = d[e][c];
+            } else {
+              box_read<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0);
+            }
+          }
+          const double Iw = v[0];
+          if (!(Iw > 0.0)) continue;
+          const double f = w / Iw;
+          double dot = 0.0;
+          for (int64_t c = 0; c < C; ++c) dot += gc[c] * v[1 + c];
+          dW[which] += g.wt[k] * dot / Iw;
+          q[0] = -f * dot / Iw;
+          for (int64_t c = 0; c < C; ++c) q[1 + c] = f * gc[c];
+          if (Gt)
+            for (int64_t c0 = 0; c0 < cp; c0 += G) box_scatter<G>(Gt + fo + c0, ldc, cp, ax, ay, q.data() + c0);
+          if (geo) {
+            for (int e = 0; e < 4; ++e) {
+              double s = 0.0;
+              for (int64_t c = 0; c <= C; ++c) s += q[c] * dv[e * cp + c];
+              bb.ge[j][e][i] = s;
+            }
+          }
+        }
+        bb.gw[i] = dW[0] - dW[1];
+      }
+      if (geo) block_adjoint(g, dp + 3 * qb, np + qb, cnt, b, bb, gdp + 3 * qb, gnp + qb);
+      qb += cnt;
+    }
+  }
 }
 
 template <int G, typename D>
@@ -793,8 +886,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
   const at::Tensor grad = grad_in.to(at::kDouble).contiguous();
   const at::Tensor tab = table.contiguous();
   at::Tensor g_faces = mask[0] ? at::empty(faces.sizes(), faces.options()) : at::empty({0}, faces.options());
-  at::Tensor g_dir = mask[1] ? at::zeros(directions.sizes(), directions.options()) : at::empty({0}, directions.options());
-  at::Tensor g_exp = mask[2] ? at::zeros(exponent.sizes(), exponent.options()) : at::empty({0}, exponent.options());
+  // the direction and exponent gradients come out of one adjoint pass: both are computed if either is asked for
+  const bool geo = mask[1] || mask[2];
+  at::Tensor g_dir = geo ? at::empty(directions.sizes(), directions.options()) : at::empty({0}, directions.options());
+  at::Tensor g_exp = geo ? at::empty(exponent.sizes(), exponent.options()) : at::empty({0}, exponent.options());
   const int64_t total = a.N * a.P;
   if (!(mask[0] || mask[1] || mask[2])) return {g_faces, g_dir, g_exp};
   // The table gradient is a scatter: chunk t of the lookups adds into buffer t and the buffers
@@ -815,8 +910,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
     AT_DISPATCH_FLOATING_TYPES(directions.scalar_type(), "glossy_lookup_backward_cpu", [&] {
       const scalar_t* dp = a.directions.const_data_ptr<scalar_t>();
       const scalar_t* np = a.exponent.const_data_ptr<scalar_t>();
-      scalar_t* gdp = mask[1] ? g_dir.mutable_data_ptr<scalar_t>() : nullptr;
-      scalar_t* gnp = mask[2] ? g_exp.mutable_data_ptr<scalar_t>() : nullptr;
+      scalar_t* gdp = geo ? g_dir.mutable_data_ptr<scalar_t>() : nullptr;
+      scalar_t* gnp = geo ? g_exp.mutable_data_ptr<scalar_t>() : nullptr;
       if (a.group == 4) lookups_backward<4>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
       else lookups_backward<8>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
     });
@@ -836,7 +931,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
       reverse_tables<scalar_t>(a, G, sap, g_faces.mutable_data_ptr<scalar_t>());
     });
   }
-  return {g_faces, g_dir, g_exp};
+  return {g_faces, mask[1] ? g_dir : at::empty({0}, directions.options()),
+          mask[2] ? g_exp : at::empty({0}, exponent.options())};
 }
 
 }  // namespace
