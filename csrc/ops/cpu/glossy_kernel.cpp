@@ -283,6 +283,43 @@ TS_INLINE void box_scatter(double* tab, int64_t ldc, int64_t cp, const AxisCells
   }
 }
 
+// box_read_grad and box_scatter on cells of NV * 4 channels held in registers.
+template <int NV>
+TS_INLINE void box_read_grad_v(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
+                               v4d* __restrict v, v4d (*__restrict d)[NV], bool grads) {
+  for (int q = 0; q < NV; ++q) {
+    v4d t[4], dx0 = {}, dx1 = {};
+    for (int b = 0; b < 4; ++b) {
+      const double* row = tab + ay.i[b] * ldc + 4 * q;
+      const v4d p0 = load4(row + ax.i[0] * cp), p1 = load4(row + ax.i[1] * cp);
+      const v4d p2 = load4(row + ax.i[2] * cp), p3 = load4(row + ax.i[3] * cp);
+      t[b] = (ax.w[0] * p0 + ax.w[1] * p1) + (ax.w[2] * p2 + ax.w[3] * p3);
+      if (grads) {
+        dx0 += ay.w[b] * (p2 - p3);
+        dx1 += ay.w[b] * (p1 - p0);
+      }
+    }
+    v[q] = (ay.w[0] * t[0] + ay.w[1] * t[1]) + (ay.w[2] * t[2] + ay.w[3] * t[3]);
+    d[0][q] = dx0;
+    d[1][q] = dx1;
+    d[2][q] = t[2] - t[3];
+    d[3][q] = t[1] - t[0];
+  }
+}
+
+template <int NV>
+TS_INLINE void box_scatter_v(double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
+                             const v4d* __restrict qv) {
+  for (int b = 0; b < 4; ++b) {
+    double* row = tab + ay.i[b] * ldc;
+    for (int a = 0; a < 4; ++a) {
+      const double w = ay.w[b] * ax.w[a];
+      double* p = row + ax.i[a] * cp;
+      for (int k = 0; k < NV; ++k) store4(p + 4 * k, load4(p + 4 * k) + w * qv[k]);
+    }
+  }
+}
+
 struct Args {
   at::Tensor faces, solid_angle, directions, exponent;
   int64_t N, C, P, cp, group;  // C radiance channels; the table has cp >= C + 1 channels, in groups
@@ -739,7 +776,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
   const bool geo = gdp != nullptr;  // directions and exponents together (their grads share the work)
   const int nbox = 2 * g.K;
   const double nan = std::numeric_limits<double>::quiet_NaN();
-  std::vector<double> gc(C), v(cp), q(cp, 0.0), dv(4 * cp);
+  std::vector<double> gc(C), gc1(cp, 0.0), v(cp), q(cp, 0.0), dv(4 * cp);  // gc1: grad at channels 1..C
   std::unique_ptr<ForwardBlock> blk(new ForwardBlock);
   std::unique_ptr<BackwardBlock> bblk(new BackwardBlock);
   ForwardBlock& b = *blk;
@@ -755,7 +792,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
       for (int i = 0; i < cnt; ++i) {
         bool any = false;
         for (int64_t c = 0; c < C; ++c) {
-          gc[c] = gp[(n * C + c) * P + s0 + i];
+          gc[c] = gc1[1 + c] = gp[(n * C + c) * P + s0 + i];
           any |= gc[c] != 0.0;
         }
         double dW[2] = {0.0, 0.0};
@@ -781,6 +818,30 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
           for (int e = 0; e < 4; ++e) {
             ax.w[e] = b.wx[j][e][i];
             ay.w[e] = b.wy[j][e][i];
+          }
+          if (cp == G) {  // one group: everything in registers
+            constexpr int NV = G / 4;
+            v4d val[NV], dd[4][NV], gv[NV], qv[NV];
+            for (int kk = 0; kk < NV; ++kk) gv[kk] = load4(gc1.data() + 4 * kk);
+            box_read_grad_v<NV>(tab + fo, ldc, cp, ax, ay, val, dd, geo);
+            const double Iw = val[0][0];
+            if (!(Iw > 0.0)) continue;
+            const double f = w / Iw;
+            v4d acc = {};
+            for (int kk = 0; kk < NV; ++kk) acc += gv[kk] * val[kk];
+            const double dot = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+            dW[which] += g.wt[k] * dot / Iw;
+            for (int kk = 0; kk < NV; ++kk) qv[kk] = f * gv[kk];
+            qv[0][0] = -f * dot / Iw;
+            if (Gt) box_scatter_v<NV>(Gt + fo, ldc, cp, ax, ay, qv);
+            if (geo) {
+              for (int e = 0; e < 4; ++e) {
+                v4d se = {};
+                for (int kk = 0; kk < NV; ++kk) se += qv[kk] * dd[e][kk];
+                bb.ge[j][e][i] = (se[0] + se[1]) + (se[2] + se[3]);
+              }
+            }
+            continue;
           }
           for (int64_t c0 = 0; c0 < cp; c0 += G) {
             if (geo) {
