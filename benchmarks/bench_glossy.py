@@ -5,10 +5,11 @@ so every pixel is a lookup, with a per-pixel Phong exponent from 10 to 10^4 acro
 is looked up in two ``--face-size``² 3-channel dual-paraboloid faces made from a shipped HDR map.
 Every frame rebuilds the SATs (the environment is dynamic). Peers measured in the same run:
 
-- ``torchsat``: reflect + :func:`torchsat.envmap.glossy_lookup` (SAT rebuild + box lookups, one
-  box or the 3-box mixture); forward, and forward + backward with gradients for the faces, the
-  normals and the exponents;
-- ``mip-map``: the same with :func:`torchsat.envmap.mipmap_glossy_lookup` (pyramid rebuilt per
+- ``torchsat``: :func:`torchsat.envmap.render_glossy` (SAT rebuild + reflection + box lookups in
+  one fused CPU operator, one box or the 3-box mixture); forward, and forward + backward with
+  gradients for the faces, the normals and the exponents; also ``glossy_lookup`` of directions
+  reflected in Python (``envmap.reflect``), as a user looking up their own directions would;
+- ``mip-map``: reflect + :func:`torchsat.envmap.mipmap_glossy_lookup` (pyramid rebuilt per
   frame, trilinear lookups at the same footprint);
 - ``brute force``: :func:`torchsat.envmap.brute_force_glossy` over the 1024x512 map, timed on
   ``--brute-pixels`` pixels and scaled to the full frame (marked as scaled);
@@ -23,7 +24,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import functools
 from importlib.resources import files
 from pathlib import Path
 
@@ -74,16 +74,22 @@ def main() -> None:
         print(machine_summary())
         print(f"frame {args.size}x{args.size} ({pixels} lookups), faces 2x{args.face_size}^2x3, map {path.name}\n")
 
-        def fwd(lookup):  # noqa: ANN001, ANN202
-            return lambda: lookup(faces, E.reflect(view, normals), exponent)
+        def via_reflect(lookup):  # noqa: ANN001, ANN202
+            return lambda f, nrm, n: lookup(f, E.reflect(view, nrm), n)
 
-        def fwd_bwd(lookup):  # noqa: ANN001, ANN202
+        def render(boxes: int = 1):  # noqa: ANN202
+            return lambda f, nrm, n: E.render_glossy(f, nrm, view, n, boxes=boxes)
+
+        def fwd(frame_fn):  # noqa: ANN001, ANN202
+            return lambda: frame_fn(faces, normals, exponent)
+
+        def fwd_bwd(frame_fn):  # noqa: ANN001, ANN202
             f = faces.clone().requires_grad_()
             nrm = normals.clone().requires_grad_()
             n = exponent.clone().requires_grad_()
 
             def run() -> None:
-                out = lookup(f, E.reflect(view, nrm), n)
+                out = frame_fn(f, nrm, n)
                 torch.autograd.backward(out, g_out)
 
             def zero() -> None:
@@ -98,15 +104,17 @@ def main() -> None:
             results[name] = {"median_s": sec, "timing": t, "scale": scale}
             rows.append([name + note, 1e3 * sec, 1e3 * t.iqr * scale, 1 / sec])
 
-        record("torchsat forward", fwd(E.glossy_lookup))
-        run, zero = fwd_bwd(E.glossy_lookup)
+        record("torchsat forward", fwd(render()))
+        run, zero = fwd_bwd(render())
         record("torchsat forward+backward", run, setup=zero)
-        three = functools.partial(E.glossy_lookup, boxes=3)
-        record("torchsat forward, 3 boxes", fwd(three))
-        run, zero = fwd_bwd(three)
+        record("torchsat forward, 3 boxes", fwd(render(3)))
+        run, zero = fwd_bwd(render(3))
         record("torchsat forward+backward, 3 boxes", run, setup=zero)
-        record("mip-map forward", fwd(E.mipmap_glossy_lookup))
-        run, zero = fwd_bwd(E.mipmap_glossy_lookup)
+        record("  torchsat, reflect in Python: forward", fwd(via_reflect(E.glossy_lookup)))
+        run, zero = fwd_bwd(via_reflect(E.glossy_lookup))
+        record("  torchsat, reflect in Python: forward+backward", run, setup=zero)
+        record("mip-map forward", fwd(via_reflect(E.mipmap_glossy_lookup)))
+        run, zero = fwd_bwd(via_reflect(E.mipmap_glossy_lookup))
         record("mip-map forward+backward", run, setup=zero)
         k = min(args.brute_pixels, pixels)
         r = E.reflect(view, normals).reshape(1, -1, 3)[:, :: max(1, pixels // k)][:, :k]

@@ -109,7 +109,11 @@ def test_opcheck() -> None:
         torch.library.opcheck(OP.default, (leaves[0], sa, leaves[1], leaves[2], *scalars))
     out, table = OP(faces, sa, d, n, *scalars)
     g = torch.randn_like(out)
-    torch.library.opcheck(BWD.default, (g, faces, table, sa, d, n, *scalars, [True, True, True]))
+    torch.library.opcheck(BWD.default, (g, faces, table, sa, d, n, *scalars, None, [True, True, True]))
+    view = torch.tensor([[[0.1, -0.2, -1.0]]], dtype=F64)
+    torch.library.opcheck(OP.default, (faces.clone().requires_grad_(), sa, d, n, *scalars, view))
+    out, table = OP(faces, sa, d, n, *scalars, view)
+    torch.library.opcheck(BWD.default, (g, faces, table, sa, d, n, *scalars, view, [True, True, True]))
 
 
 def test_backward_calls_the_registered_op_and_double_backward_is_refused() -> None:
@@ -206,3 +210,45 @@ def test_compile_matches_eager() -> None:
     torch._dynamo.reset()
     compiled = torch.compile(render, fullgraph=True, backend="aot_eager")
     torch.testing.assert_close(compiled(faces, normals, n), render(faces, normals, n), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("view_shape", [(3,), (2, 1, 1, 3), (2, 5, 6, 3)])
+@pytest.mark.parametrize("boxes", [1, 3])
+def test_render_reflects_inside_the_operator(view_shape: tuple, boxes: int) -> None:
+    g = gen(21)
+    faces = torch.rand(2, 2, 3, 12, 12, dtype=F64, generator=g) * 3
+    normals = torch.randn(2, 5, 6, 3, dtype=F64, generator=g)
+    view = torch.randn(view_shape, dtype=F64, generator=g) + torch.tensor([0.0, 0.0, -2.0], dtype=F64)
+    expo = torch.exp(torch.rand(2, 5, 6, dtype=F64, generator=g) * 9)
+    leaves = [t.clone().requires_grad_() for t in (faces, normals, expo)]
+    out = E.render_glossy(leaves[0], leaves[1], view, leaves[2], boxes=boxes)
+    r = E.reflect(view, leaves[1])
+    ref = E._glossy_lookup_composite(leaves[0], r, leaves[2], E.DEFAULT_MARGIN, boxes, both_faces=False)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    w = torch.randn_like(out)
+    for got, want in zip(torch.autograd.grad(out, leaves, w), torch.autograd.grad(ref, leaves, w)):
+        torch.testing.assert_close(got, want, rtol=1e-8, atol=1e-9)
+    # a view that needs a gradient goes through envmap.reflect
+    v = view.clone().requires_grad_()
+    out = E.render_glossy(faces, normals, v, expo, boxes=boxes)
+    (gv,) = torch.autograd.grad(out.sum(), v)
+    assert gv.shape == view.shape and gv.abs().sum() > 0
+
+
+def test_view_gradcheck_through_the_operator_and_errors() -> None:
+    faces, d, n = inputs(1, 2, 5, 12, seed=13, special=False)
+    n = n.clamp(max=300.0)
+    sa, scalars = op_args(5, 0.25, 1)
+    view = torch.tensor([[[0.1, -0.2, -1.0]]], dtype=F64)
+
+    def f(faces, d, n):  # noqa: ANN001, ANN202
+        return OP(faces, sa, d, n, *scalars, view)[0]
+
+    assert torch.autograd.gradcheck(f, [t.clone().requires_grad_() for t in (faces, d, n)])
+    for bad, msg in [(view[..., :2], "view of shape"), (view.float(), "view of dtype")]:
+        with pytest.raises(RuntimeError, match=msg):
+            OP(faces, sa, d, n, *scalars, bad)
+        with pytest.raises(RuntimeError, match=msg):
+            OP(faces.to("meta"), sa.to("meta"), d.to("meta"), n.to("meta"), *scalars, bad.to("meta"))
+    with pytest.raises(NotImplementedError, match="no gradient for view"):
+        OP(faces, sa, d, n, *scalars, view.clone().requires_grad_())[0].sum().backward()

@@ -768,12 +768,22 @@ def glossy_lookup(
     return _glossy_lookup(faces, directions, n, margin, boxes, both_faces=torch.compiler.is_compiling())
 
 
-def _glossy_lookup(faces: Tensor, directions: Tensor, n: Tensor, margin: float, boxes: int, both_faces: bool) -> Tensor:
+def _glossy_lookup(
+    faces: Tensor,
+    directions: Tensor,
+    n: Tensor,
+    margin: float,
+    boxes: int,
+    both_faces: bool,
+    view: Tensor | None = None,
+) -> Tensor:
     """:func:`glossy_lookup` on checked inputs (``n`` broadcast to ``directions.shape[:-1]``).
 
-    On the CPU one fused operator (``torch.ops.torchsat._glossy_lookup``) does the whole lookup
-    after the SAT rebuild; elsewhere the same arithmetic runs as tensor ops
-    (:func:`_glossy_lookup_composite`, also the tests' reference for the fused operator).
+    On the CPU one fused operator (``torch.ops.torchsat._glossy_lookup``) does the SAT rebuild and
+    every lookup; elsewhere the same arithmetic runs as tensor ops
+    (:func:`_glossy_lookup_composite`, also the tests' reference for the fused operator). With a
+    ``view`` (CPU only, ``(N, 1, 3)`` or ``(N, P, 3)``, no gradient), ``directions`` are normals and
+    the lookups are along ``reflect(view, directions)``, computed inside the operator.
     """
     if faces.device.type != "cpu":
         return _glossy_lookup_composite(faces, directions, n, margin, boxes, both_faces)
@@ -794,6 +804,7 @@ def _glossy_lookup(faces: Tensor, directions: Tensor, n: Tensor, margin: float, 
         _MIN_DEN,
         list(widths),
         list(weights),
+        None if view is None else view.to(dtype),
     )
     return out.reshape(n_batch, c, *batch_shape[1:]).to(faces.dtype)
 
@@ -1191,8 +1202,20 @@ def render_glossy(
         raise ValueError(f"view_dirs must broadcast to normals {tuple(normals.shape)}, got {tuple(view_dirs.shape)}")
     _check_finite_directions("normals", normals)
     _check_finite_directions("view_dirs", view_dirs)
-    r = reflect(view_dirs, normals)
-    return glossy_lookup(faces, r, exponent, margin=margin, boxes=boxes)
+    if faces.device.type != "cpu" or (view_dirs.requires_grad and torch.is_grad_enabled()):
+        return glossy_lookup(faces, reflect(view_dirs, normals), exponent, margin=margin, boxes=boxes)
+    # CPU: the reflection is computed inside the fused lookup operator (same arithmetic as reflect)
+    _check_faces(faces)
+    _check_margin(margin)
+    _check_same_device("faces", faces, "normals", normals)
+    _split_batch(faces.shape[0], normals)
+    if boxes not in BOX_MIXTURES:
+        raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
+    n = _exponent_tensor(exponent, normals.shape[:-1], normals)
+    v = torch.broadcast_to(view_dirs, normals.shape)
+    one_view = v.stride(1) == 0 and v.stride(2) == 0
+    v = v[:, :1, :1].reshape(v.shape[0], 1, 3) if one_view else v.reshape(v.shape[0], -1, 3)
+    return _glossy_lookup(faces, normals, n, margin, boxes, both_faces=False, view=v)
 
 
 class EquirectToParaboloid(nn.Module):

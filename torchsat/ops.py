@@ -439,44 +439,42 @@ def _glossy_table_shape(faces: Tensor) -> tuple[int, ...]:
     return (n, 2, s + 1, s + 1, -(-(c + 1) // group) * group)
 
 
+def _check_glossy_view(view, directions: Tensor, fn: str) -> None:
+    if view is None:
+        return
+    n, p = directions.shape[:2]
+    if view.dim() != 3 or view.shape[0] != n or view.shape[2] != 3 or view.shape[1] not in (1, p):
+        raise RuntimeError(
+            f"{fn}(): expected view of shape (N, 1, 3) or (N, P, 3) = ({n}, {p}, 3), but got shape {list(view.shape)}"
+        )
+    if view.dtype != directions.dtype:
+        raise RuntimeError(
+            f"{fn}(): expected view of dtype {directions.dtype} (the dtype of directions), but got {view.dtype}"
+        )
+    if view.device != directions.device:
+        raise RuntimeError(
+            f"{fn}(): expected view on the device of directions ({directions.device}), but got {view.device}"
+        )
+
+
+# scalars: extent, seam_band, min_box_texels, max_half_angle, min_den, widths, weights
 @torch.library.register_fake("torchsat::_glossy_lookup")
-def _glossy_lookup_fake(
-    faces,
-    solid_angle,
-    directions,
-    exponent,
-    extent,
-    seam_band,
-    min_box_texels,
-    max_half_angle,
-    min_den,
-    widths,
-    weights,
-):
-    _check_glossy_args(faces, solid_angle, directions, exponent, widths, weights, "_glossy_lookup")
+def _glossy_lookup_fake(faces, solid_angle, directions, exponent, *scalars, view=None):
+    if len(scalars) == 8:  # view given positionally
+        *scalars, view = scalars
+    _check_glossy_args(faces, solid_angle, directions, exponent, scalars[5], scalars[6], "_glossy_lookup")
+    _check_glossy_view(view, directions, "_glossy_lookup")
     n, p = directions.shape[:2]
     out = faces.new_empty((n, faces.shape[2], p))
     return out, faces.new_empty(_glossy_table_shape(faces), dtype=torch.float64)
 
 
 @torch.library.register_fake("torchsat::_glossy_lookup_backward")
-def _glossy_lookup_backward_fake(
-    grad,
-    faces,
-    table,
-    solid_angle,
-    directions,
-    exponent,
-    extent,
-    seam_band,
-    min_box_texels,
-    max_half_angle,
-    min_den,
-    widths,
-    weights,
-    output_mask,
-):
-    _check_glossy_args(faces, solid_angle, directions, exponent, widths, weights, "_glossy_lookup_backward")
+def _glossy_lookup_backward_fake(grad, faces, table, solid_angle, directions, exponent, *rest):
+    *scalars, view, output_mask = rest
+    fn = "_glossy_lookup_backward"
+    _check_glossy_args(faces, solid_angle, directions, exponent, scalars[5], scalars[6], fn)
+    _check_glossy_view(view, directions, fn)
     return (
         torch.empty_like(faces) if output_mask[0] else faces.new_empty((0,)),
         torch.empty_like(directions) if output_mask[1] else directions.new_empty((0,)),
@@ -486,28 +484,29 @@ def _glossy_lookup_backward_fake(
 
 def _glossy_setup_context(ctx, inputs, output) -> None:
     faces, solid_angle, directions, exponent, *scalars = inputs
+    view = scalars.pop() if len(scalars) == 8 else None  # view given (it may be omitted)
     ctx.scalars = scalars
     ctx.mark_non_differentiable(output[1])
-    ctx.save_for_backward(faces, output[1], solid_angle, directions, exponent)
+    ctx.save_for_backward(faces, output[1], solid_angle, directions, exponent, view)
     ctx.set_materialize_grads(False)
 
 
 def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | None):
-    faces, table, solid_angle, directions, exponent = ctx.saved_tensors
+    faces, table, solid_angle, directions, exponent, view = ctx.saved_tensors
     needs = ctx.needs_input_grad
+    if len(needs) > 11 and needs[11]:
+        raise NotImplementedError(
+            "_glossy_lookup: there is no gradient for view; reflect the view directions with envmap.reflect and "
+            "look up the reflected directions instead"
+        )
     mask = [needs[0], needs[2], needs[3]]
     if grad is None or not any(mask):
-        return (None,) * 11
+        return (None,) * len(needs)
     g_faces, g_dir, g_exp = _lib._glossy_lookup_backward(
-        grad, faces, table, solid_angle, directions, exponent, *ctx.scalars, mask
+        grad, faces, table, solid_angle, directions, exponent, *ctx.scalars, view, mask
     )
-    return (
-        g_faces if mask[0] else None,
-        None,
-        g_dir if mask[1] else None,
-        g_exp if mask[2] else None,
-        *(None,) * 7,
-    )
+    grads = (g_faces if mask[0] else None, None, g_dir if mask[1] else None, g_exp if mask[2] else None)
+    return grads + (None,) * (len(needs) - 4)
 
 
 torch.library.register_autograd(

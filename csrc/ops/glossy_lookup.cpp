@@ -7,15 +7,17 @@ TORCH_LIBRARY_FRAGMENT(torchsat, m) {
   // Builds the float64 SATs of [dw, L dw] of both faces (the second output, (N, 2, S+1, S+1, CP),
   // kept for the backward), then per direction: its Phong exponent gives a box on its own face
   // (and, within the seam band |z| < seam_band, on the other face too, blended by a smoothstep);
-  // widths/weights give the concentric-box mixture. Returns ((N, C, P) in the dtype of faces, table).
+  // widths/weights give the concentric-box mixture. With a view ((N, 1, 3) or (N, P, 3)), the
+  // directions are surface normals and each lookup is along the reflection of the view direction
+  // (envmap.reflect). Returns ((N, C, P) in the dtype of faces, table).
   m.def(
       "_glossy_lookup(Tensor faces, Tensor solid_angle, Tensor directions, Tensor exponent, float extent, "
       "float seam_band, float min_box_texels, float max_half_angle, float min_den, float[] widths, "
-      "float[] weights) -> (Tensor, Tensor)");
-  // Returns (grad_faces, grad_directions, grad_exponent); outputs not asked for by output_mask are
-  // empty tensors. faces is read for its shape and dtype only.
+      "float[] weights, Tensor? view=None) -> (Tensor, Tensor)");
+  // Returns (grad_faces, grad_directions, grad_exponent) (no gradient for the view); outputs not
+  // asked for by output_mask are empty tensors. faces is read for its shape and dtype only.
   m.def(
       "_glossy_lookup_backward(Tensor grad, Tensor faces, Tensor table, Tensor solid_angle, Tensor directions, "
       "Tensor exponent, float extent, float seam_band, float min_box_texels, float max_half_angle, "
-      "float min_den, float[] widths, float[] weights, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
+      "float min_den, float[] widths, float[] weights, Tensor? view, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
 }

@@ -321,15 +321,15 @@ TS_INLINE void box_scatter_v(double* tab, int64_t ldc, int64_t cp, const AxisCel
 }
 
 struct Args {
-  at::Tensor faces, solid_angle, directions, exponent;
-  int64_t N, C, P, cp, group;  // C radiance channels; the table has cp >= C + 1 channels, in groups
+  at::Tensor faces, solid_angle, directions, exponent, view;  // view: undefined, or (N, Pv, 3)
+  int64_t N, C, P, Pv, cp, group;  // C radiance channels; the table has cp >= C + 1 channels, in groups
   Geometry g;
 };
 
 Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at::Tensor& directions,
                 const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
                 double max_half_angle, double min_den, at::ArrayRef<double> widths, at::ArrayRef<double> weights,
-                const char* fn) {
+                const c10::optional<at::Tensor>& view, const char* fn) {
   TORCH_CHECK(faces.dim() == 5 && faces.size(1) == 2 && faces.size(2) >= 1 && faces.size(3) >= 1 &&
                   faces.size(3) == faces.size(4),
               fn, "(): expected faces of shape (N, 2, C, S, S) with C >= 1 and S >= 1, but got shape ",
@@ -369,6 +369,21 @@ Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at
               "(): expected 1 to 3 widths and as many weights, but got ", widths.size(), " widths and ",
               weights.size(), " weights");
   Args a;
+  a.Pv = 0;
+  if (view.has_value() && view->defined()) {
+    const at::Tensor& v = *view;
+    TORCH_CHECK(v.dim() == 3 && v.size(0) == directions.size(0) && v.size(2) == 3 &&
+                    (v.size(1) == 1 || v.size(1) == directions.size(1)),
+                fn, "(): expected view of shape (N, 1, 3) or (N, P, 3) = (", directions.size(0), ", ",
+                directions.size(1), ", 3), but got shape ", v.sizes());
+    TORCH_CHECK(v.scalar_type() == directions.scalar_type(), fn, "(): expected view of dtype ",
+                dtype_name(directions.scalar_type()), " (the dtype of directions), but got ",
+                dtype_name(v.scalar_type()));
+    TORCH_CHECK(v.device() == directions.device(), fn, "(): expected view on the device of directions (",
+                directions.device(), "), but got ", v.device());
+    a.view = v.contiguous();
+    a.Pv = v.size(1);
+  }
   a.faces = faces.contiguous();
   a.solid_angle = solid_angle.contiguous();
   a.directions = directions.contiguous();
@@ -453,14 +468,49 @@ struct ForwardBlock {
   int32_t face[kMaxBoxes][kBlock];
 };
 
+// Lookup direction i: dp[i] itself or, with a view (vp, element stride vs: 0 or 3), the
+// reflection of the view direction about the normal dp[i] as envmap.reflect computes it:
+// v - 2 (v . n) n / |n|^2 with v = view / |view|. Also returns v, n . n and (v . n) / (n . n).
+struct Reflected {
+  double vx, vy, vz, nn, s;
+};
+
 template <typename D>
-TS_INLINE void block_prepare(const Geometry& g, const D* __restrict dp, const D* __restrict np, int cnt,
-                             ForwardBlock& b) {
+TS_INLINE void lookup_dir(const D* __restrict dp, const D* __restrict vp, int64_t vs, int i, double& rx, double& ry,
+                          double& rz, Reflected& rf) {
+  const double nx = static_cast<double>(dp[3 * i]), ny = static_cast<double>(dp[3 * i + 1]),
+               nz = static_cast<double>(dp[3 * i + 2]);
+  if (vp == nullptr) {
+    rx = nx;
+    ry = ny;
+    rz = nz;
+    return;
+  }
+  const double ux = static_cast<double>(vp[vs * i]), uy = static_cast<double>(vp[vs * i + 1]),
+               uz = static_cast<double>(vp[vs * i + 2]);
+  const double ul = std::sqrt(ux * ux + uy * uy + uz * uz);
+  const double iu = 1.0 / (ul < 1e-30 ? 1e-30 : ul);
+  rf.vx = ux * iu;
+  rf.vy = uy * iu;
+  rf.vz = uz * iu;
+  const double nn = nx * nx + ny * ny + nz * nz;
+  rf.nn = nn < 1e-60 ? 1e-60 : nn;
+  rf.s = (rf.vx * nx + rf.vy * ny + rf.vz * nz) / rf.nn;
+  rx = rf.vx - 2.0 * rf.s * nx;
+  ry = rf.vy - 2.0 * rf.s * ny;
+  rz = rf.vz - 2.0 * rf.s * nz;
+}
+
+template <typename D>
+TS_INLINE void block_prepare(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
+                             const D* __restrict np, int cnt, ForwardBlock& b) {
   const bool seam = g.beta > 0.0;
   const double ib = seam ? 0.5 / g.beta : 0.0;
   for (int i = 0; i < cnt; ++i) {
-    const double dx = static_cast<double>(dp[3 * i]), dy = static_cast<double>(dp[3 * i + 1]),
-                 dz = static_cast<double>(dp[3 * i + 2]), n = static_cast<double>(np[i]);
+    double dx, dy, dz;
+    Reflected rf;
+    lookup_dir(dp, vp, vs, i, dx, dy, dz, rf);
+    const double n = static_cast<double>(np[i]);
     const double r = std::sqrt(dx * dx + dy * dy + dz * dz);
     const double inv = 1.0 / (r < 1e-30 ? 1e-30 : r);
     const double z = dz * inv;
@@ -570,6 +620,8 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
   constexpr int NV = G / 4;
   const Geometry& g = a.g;
   const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  const D* vp = a.view.defined() ? a.view.const_data_ptr<D>() : nullptr;
+  const int64_t vs = a.Pv == 1 ? 0 : 3;
   const int nbox = 2 * g.K;
   const bool one_group = cp == G;  // C + 1 <= G: the accumulators stay in registers
   std::vector<double> res(cp), v(cp);
@@ -579,7 +631,8 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
     // a block stays within one batch item
     const int64_t n = q / P, s0 = q % P;
     const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - q, P - s0}));
-    block_prepare(g, dp + 3 * q, np + q, cnt, b);
+    const D* vb = vp ? vp + 3 * n * a.Pv + vs * s0 : nullptr;
+    block_prepare(g, dp + 3 * q, vb, vs, np + q, cnt, b);
     block_boxes(g, cnt, b);
     for (int i = 0; i < cnt; ++i) {
       v4d acc[NV] = {};
@@ -653,9 +706,10 @@ std::tuple<at::Tensor, at::Tensor> glossy_lookup_cpu(const at::Tensor& faces, co
                                                      const at::Tensor& directions, const at::Tensor& exponent,
                                                      double extent, double seam_band, double min_box_texels,
                                                      double max_half_angle, double min_den,
-                                                     at::ArrayRef<double> widths, at::ArrayRef<double> weights) {
+                                                     at::ArrayRef<double> widths, at::ArrayRef<double> weights,
+                                                     const c10::optional<at::Tensor>& view) {
   Args a = check_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
-                      min_den, widths, weights, "_glossy_lookup");
+                      min_den, widths, weights, view, "_glossy_lookup");
   const int64_t S = a.g.S;
   at::Tensor table = at::empty({a.N, 2, S + 1, S + 1, a.cp}, faces.options().dtype(at::kDouble));
   at::Tensor out = at::empty({a.N, a.C, a.P}, faces.options());
@@ -689,8 +743,9 @@ struct BackwardBlock {
 // gradients of the directions (before normalisation) and of the exponents. torch.clamp's
 // convention: a value equal to a bound keeps its derivative.
 template <typename D>
-TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D* __restrict np, int cnt,
-                             const ForwardBlock& b, const BackwardBlock& bb, D* __restrict gdp, D* __restrict gnp) {
+TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
+                             const D* __restrict np, int cnt, const ForwardBlock& b, const BackwardBlock& bb,
+                             D* __restrict gdp, D* __restrict gnp) {
   const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
   const bool seam = g.beta > 0.0;
   const double ib = seam ? 0.5 / g.beta : 0.0;
@@ -750,8 +805,10 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
     for (int i = 0; i < cnt; ++i) ga[i] += b.a[i] * wid > cap ? 0.0 : gak[i] * wid;
   }
   for (int i = 0; i < cnt; ++i) {
-    const double dx = static_cast<double>(dp[3 * i]), dy = static_cast<double>(dp[3 * i + 1]),
-                 dz = static_cast<double>(dp[3 * i + 2]), n = static_cast<double>(np[i]);
+    double dx, dy, dz;
+    Reflected rf;
+    lookup_dir(dp, vp, vs, i, dx, dy, dz, rf);
+    const double n = static_cast<double>(np[i]);
     const double nc = n < g.min_exp ? g.min_exp : n;
     gnp[i] = static_cast<D>(n >= g.min_exp ? ga[i] * (-0.5 * b.a[i] / (nc + 2.0)) : 0.0);
     // az = |z| (derivative 0 at z = 0, as torch.abs)
@@ -761,9 +818,21 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
     const double z = b.own[i] > 0.0 ? -b.az[i] : b.az[i];
     const double dot = big ? b.x[i] * gx[i] + b.y[i] * gy[i] + z * gz : 0.0;
     const double inv = 1.0 / (big ? r : 1e-30);
-    gdp[3 * i] = static_cast<D>((gx[i] - b.x[i] * dot) * inv);
-    gdp[3 * i + 1] = static_cast<D>((gy[i] - b.y[i] * dot) * inv);
-    gdp[3 * i + 2] = static_cast<D>((gz - z * dot) * inv);
+    const double grx = (gx[i] - b.x[i] * dot) * inv, gry = (gy[i] - b.y[i] * dot) * inv,
+                 grz = (gz - z * dot) * inv;
+    if (vp == nullptr) {
+      gdp[3 * i] = static_cast<D>(grx);
+      gdp[3 * i + 1] = static_cast<D>(gry);
+      gdp[3 * i + 2] = static_cast<D>(grz);
+    } else {
+      // r = v - 2 s n, s = (v . n) / (n . n): dL/dn = -2 (s g + (g . n) / (n . n) r)
+      const double nx = static_cast<double>(dp[3 * i]), ny = static_cast<double>(dp[3 * i + 1]),
+                   nz = static_cast<double>(dp[3 * i + 2]);
+      const double gn = (grx * nx + gry * ny + grz * nz) / rf.nn;
+      gdp[3 * i] = static_cast<D>(-2.0 * (rf.s * grx + gn * dx));
+      gdp[3 * i + 1] = static_cast<D>(-2.0 * (rf.s * gry + gn * dy));
+      gdp[3 * i + 2] = static_cast<D>(-2.0 * (rf.s * grz + gn * dz));
+    }
   }
 }
 
@@ -774,6 +843,8 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
   const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
   const int64_t total = a.N * P, chunks = static_cast<int64_t>(gtabs.size());
   const bool geo = gdp != nullptr;  // directions and exponents together (their grads share the work)
+  const D* vp = a.view.defined() ? a.view.const_data_ptr<D>() : nullptr;
+  const int64_t vs = a.Pv == 1 ? 0 : 3;
   const int nbox = 2 * g.K;
   const double nan = std::numeric_limits<double>::quiet_NaN();
   std::vector<double> gc(C), gc1(cp, 0.0), v(cp), q(cp, 0.0), dv(4 * cp);  // gc1: grad at channels 1..C
@@ -787,7 +858,8 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
     for (int64_t qb = total * t / chunks; qb < q1;) {
       const int64_t n = qb / P, s0 = qb % P;
       const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - qb, P - s0}));
-      block_prepare(g, dp + 3 * qb, np + qb, cnt, b);
+      const D* vb = vp ? vp + 3 * n * a.Pv + vs * s0 : nullptr;
+      block_prepare(g, dp + 3 * qb, vb, vs, np + qb, cnt, b);
       block_boxes(g, cnt, b);
       for (int i = 0; i < cnt; ++i) {
         bool any = false;
@@ -873,7 +945,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
         }
         bb.gw[i] = dW[0] - dW[1];
       }
-      if (geo) block_adjoint(g, dp + 3 * qb, np + qb, cnt, b, bb, gdp + 3 * qb, gnp + qb);
+      if (geo) block_adjoint(g, dp + 3 * qb, vb, vs, np + qb, cnt, b, bb, gdp + 3 * qb, gnp + qb);
       qb += cnt;
     }
   }
@@ -932,9 +1004,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
     const at::Tensor& grad_in, const at::Tensor& faces, const at::Tensor& table, const at::Tensor& solid_angle,
     const at::Tensor& directions, const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
     double max_half_angle, double min_den, at::ArrayRef<double> widths, at::ArrayRef<double> weights,
-    std::array<bool, 3> mask) {
+    const c10::optional<at::Tensor>& view, std::array<bool, 3> mask) {
   Args a = check_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
-                      min_den, widths, weights, "_glossy_lookup_backward");
+                      min_den, widths, weights, view, "_glossy_lookup_backward");
   const int64_t S = a.g.S;
   TORCH_CHECK(grad_in.dim() == 3 && grad_in.size(0) == a.N && grad_in.size(1) == a.C && grad_in.size(2) == a.P,
               "_glossy_lookup_backward(): expected grad of shape (N, C, P) = (", a.N, ", ", a.C, ", ", a.P,
