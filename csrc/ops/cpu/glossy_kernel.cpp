@@ -475,12 +475,12 @@ struct Reflected {
   double vx, vy, vz, nn, s;
 };
 
-template <typename D>
+template <bool kView, typename D>
 TS_INLINE void lookup_dir(const D* __restrict dp, const D* __restrict vp, int64_t vs, int i, double& rx, double& ry,
                           double& rz, Reflected& rf) {
   const double nx = static_cast<double>(dp[3 * i]), ny = static_cast<double>(dp[3 * i + 1]),
                nz = static_cast<double>(dp[3 * i + 2]);
-  if (vp == nullptr) {
+  if constexpr (!kView) {
     rx = nx;
     ry = ny;
     rz = nz;
@@ -501,15 +501,15 @@ TS_INLINE void lookup_dir(const D* __restrict dp, const D* __restrict vp, int64_
   rz = rf.vz - 2.0 * rf.s * nz;
 }
 
-template <typename D>
-TS_INLINE void block_prepare(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
-                             const D* __restrict np, int cnt, ForwardBlock& b) {
+template <bool kView, typename D>
+TS_INLINE void block_prepare_t(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
+                               const D* __restrict np, int cnt, ForwardBlock& b) {
   const bool seam = g.beta > 0.0;
   const double ib = seam ? 0.5 / g.beta : 0.0;
   for (int i = 0; i < cnt; ++i) {
     double dx, dy, dz;
     Reflected rf;
-    lookup_dir(dp, vp, vs, i, dx, dy, dz, rf);
+    lookup_dir<kView>(dp, vp, vs, i, dx, dy, dz, rf);
     const double n = static_cast<double>(np[i]);
     const double r = std::sqrt(dx * dx + dy * dy + dz * dz);
     const double inv = 1.0 / (r < 1e-30 ? 1e-30 : r);
@@ -523,6 +523,14 @@ TS_INLINE void block_prepare(const Geometry& g, const D* __restrict dp, const D*
     u = u < 0.0 ? 0.0 : (u > 1.0 ? 1.0 : u);
     b.w_own[i] = seam ? u * u * (3.0 - 2.0 * u) : 1.0;
   }
+}
+
+// The loops are compiled separately with and without a view (so that each vectorises).
+template <typename D>
+TS_INLINE void block_prepare(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
+                             const D* __restrict np, int cnt, ForwardBlock& b) {
+  if (vp != nullptr) block_prepare_t<true>(g, dp, vp, vs, np, cnt, b);
+  else block_prepare_t<false>(g, dp, vp, vs, np, cnt, b);
 }
 
 TS_INLINE void block_axis(const double* __restrict e0, const double* __restrict e1, int cnt, int32_t S,
@@ -742,10 +750,10 @@ struct BackwardBlock {
 // Reverse mode through block_prepare and block_boxes (the same arithmetic, recomputed): the
 // gradients of the directions (before normalisation) and of the exponents. torch.clamp's
 // convention: a value equal to a bound keeps its derivative.
-template <typename D>
-TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
-                             const D* __restrict np, int cnt, const ForwardBlock& b, const BackwardBlock& bb,
-                             D* __restrict gdp, D* __restrict gnp) {
+template <bool kView, typename D>
+TS_INLINE void block_adjoint_t(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
+                               const D* __restrict np, int cnt, const ForwardBlock& b, const BackwardBlock& bb,
+                               D* __restrict gdp, D* __restrict gnp) {
   const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
   const bool seam = g.beta > 0.0;
   const double ib = seam ? 0.5 / g.beta : 0.0;
@@ -807,7 +815,7 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
   for (int i = 0; i < cnt; ++i) {
     double dx, dy, dz;
     Reflected rf;
-    lookup_dir(dp, vp, vs, i, dx, dy, dz, rf);
+    lookup_dir<kView>(dp, vp, vs, i, dx, dy, dz, rf);
     const double n = static_cast<double>(np[i]);
     const double nc = n < g.min_exp ? g.min_exp : n;
     gnp[i] = static_cast<D>(n >= g.min_exp ? ga[i] * (-0.5 * b.a[i] / (nc + 2.0)) : 0.0);
@@ -820,7 +828,7 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
     const double inv = 1.0 / (big ? r : 1e-30);
     const double grx = (gx[i] - b.x[i] * dot) * inv, gry = (gy[i] - b.y[i] * dot) * inv,
                  grz = (gz - z * dot) * inv;
-    if (vp == nullptr) {
+    if constexpr (!kView) {
       gdp[3 * i] = static_cast<D>(grx);
       gdp[3 * i + 1] = static_cast<D>(gry);
       gdp[3 * i + 2] = static_cast<D>(grz);
@@ -834,6 +842,14 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
       gdp[3 * i + 2] = static_cast<D>(-2.0 * (rf.s * grz + gn * dz));
     }
   }
+}
+
+template <typename D>
+TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D* __restrict vp, int64_t vs,
+                             const D* __restrict np, int cnt, const ForwardBlock& b, const BackwardBlock& bb,
+                             D* __restrict gdp, D* __restrict gnp) {
+  if (vp != nullptr) block_adjoint_t<true>(g, dp, vp, vs, np, cnt, b, bb, gdp, gnp);
+  else block_adjoint_t<false>(g, dp, vp, vs, np, cnt, b, bb, gdp, gnp);
 }
 
 template <int G, typename D>
