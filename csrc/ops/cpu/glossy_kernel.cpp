@@ -698,8 +698,6 @@ void forward_range_base(const Args& a, const double* tab, const D* dp, const D* 
   forward_range<G>(a, tab, dp, np, op, q0, q1);
 }
 
-inline bool use_avx2() { return TORCHSAT_GLOSSY_AVX2 && simd_level() != Simd::Scalar; }
-
 template <int G, typename D, typename F>
 void lookups_forward(const Args& a, const double* tab, const D* dp, const D* np, F* op) {
   const Simd level = TORCHSAT_GLOSSY_AVX2 ? simd_level() : Simd::Scalar;
@@ -974,6 +972,12 @@ TS_AVX2 void backward_chunks_avx2(const Args& a, const double* tab, const double
 }
 
 template <int G, typename D>
+TS_AVX512 void backward_chunks_avx512(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
+                                      const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
+  backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+}
+
+template <int G, typename D>
 void backward_chunks_base(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                           const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
   backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
@@ -982,9 +986,10 @@ void backward_chunks_base(const Args& a, const double* tab, const double* gp, co
 template <int G, typename D>
 void lookups_backward(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                       const std::vector<double*>& gtabs, D* gdp, D* gnp) {
-  const bool avx2 = use_avx2();
+  const Simd level = TORCHSAT_GLOSSY_AVX2 ? simd_level() : Simd::Scalar;
   at::parallel_for(0, static_cast<int64_t>(gtabs.size()), 1, [&](int64_t t0, int64_t t1) {
-    if (avx2) backward_chunks_avx2<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+    if (level == Simd::Avx512) backward_chunks_avx512<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+    else if (level == Simd::Avx2) backward_chunks_avx2<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
     else backward_chunks_base<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
   });
 }
