@@ -1163,8 +1163,11 @@ def render_glossy(
     r"""Render glossy reflections of the environment on surfaces given per pixel by their normals.
 
     ``glossy_lookup(faces, reflect(view_dirs, normals), exponent)``: one SAT rebuild of both faces
-    and one box lookup per pixel. Differentiable with respect to ``faces``, ``normals`` (e.g. a
-    normal map) and ``exponent`` (per pixel; use :func:`roughness_to_exponent` for a roughness).
+    and one box lookup per pixel. On the CPU the reflection is computed inside the fused lookup
+    operator (the same arithmetic as :func:`reflect`, and its adjoint for the normals), unless
+    ``view_dirs`` requires a gradient: then :func:`reflect` runs as tensor ops first.
+    Differentiable with respect to ``faces``, ``normals`` (e.g. a normal map), ``exponent`` (per
+    pixel; use :func:`roughness_to_exponent` for a roughness) and ``view_dirs``.
 
     Args:
         faces: dual-paraboloid environment.

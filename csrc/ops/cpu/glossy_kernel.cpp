@@ -22,21 +22,11 @@
 #include <vector>
 
 #include "ops/common.h"
-#include "ops/cpu/scan.h"
+#include "ops/cpu/clones.h"
 
-// The lookups are compiled twice: for the baseline x86-64 target and for AVX2 + FMA (picked at
-// run time by simd_level()); FMA contraction is allowed in this file.
+// The lookups are compiled for the baseline x86-64 target and for AVX2 / AVX-512 (clones.h);
+// FMA contraction is allowed in this file.
 #pragma GCC optimize("fp-contract=fast")
-#if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
-#define TORCHSAT_GLOSSY_AVX2 1
-#define TS_AVX2 __attribute__((target("avx2,fma")))
-#define TS_AVX512 __attribute__((target("avx512f,avx2,fma")))
-#else
-#define TS_AVX512
-#define TORCHSAT_GLOSSY_AVX2 0
-#define TS_AVX2
-#endif
-#define TS_INLINE inline __attribute__((always_inline))
 
 namespace torchsat {
 namespace cpu {
@@ -700,7 +690,7 @@ void forward_range_base(const Args& a, const double* tab, const D* dp, const D* 
 
 template <int G, typename D, typename F>
 void lookups_forward(const Args& a, const double* tab, const D* dp, const D* np, F* op) {
-  const Simd level = TORCHSAT_GLOSSY_AVX2 ? simd_level() : Simd::Scalar;
+  const Simd level = clone_level();
   at::parallel_for(0, a.N * a.P, 256, [&](int64_t q0, int64_t q1) {
     if (level == Simd::Avx512) forward_range_avx512<G>(a, tab, dp, np, op, q0, q1);
     else if (level == Simd::Avx2) forward_range_avx2<G>(a, tab, dp, np, op, q0, q1);
@@ -986,7 +976,7 @@ void backward_chunks_base(const Args& a, const double* tab, const double* gp, co
 template <int G, typename D>
 void lookups_backward(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                       const std::vector<double*>& gtabs, D* gdp, D* gnp) {
-  const Simd level = TORCHSAT_GLOSSY_AVX2 ? simd_level() : Simd::Scalar;
+  const Simd level = clone_level();
   at::parallel_for(0, static_cast<int64_t>(gtabs.size()), 1, [&](int64_t t0, int64_t t1) {
     if (level == Simd::Avx512) backward_chunks_avx512<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
     else if (level == Simd::Avx2) backward_chunks_avx2<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
