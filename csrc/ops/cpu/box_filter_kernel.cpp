@@ -29,6 +29,7 @@
 
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
+#include "ops/cpu/clones.h"
 #include "ops/cpu/sat_kernel.h"
 #include "ops/cpu/vec.h"
 
@@ -286,12 +287,111 @@ void emit_row(out_t* orow, const double* R, const std::vector<Axis>& xaxes, int6
   }
 }
 
+// One output row of a per-pixel-radius filter with finite tables, in blocks of columns: first the
+// box edges, cells and weights of every pixel of the block (branch-free, vectorised), then 16
+// table reads per pixel whose box lies inside the image (four independent row sums, the
+// InteriorBox arithmetic); the other pixels take the border-aware path.
+constexpr int kRowBlock = 64;
+
+template <typename table_t, typename out_t>
+TS_INLINE void per_pixel_row(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv,
+                             const View4& rxv, int64_t n, int64_t c, int64_t i, Border border, const double* off,
+                             double o, out_t* orow) {
+  double wx[4][kRowBlock], wy[4][kRowBlock], inv_area[kRowBlock];
+  int64_t cx0[kRowBlock], cx1[kRowBlock], cy0[kRowBlock], cy1[kRowBlock];
+  bool inside[kRowBlock];
+  const double Wd = static_cast<double>(W), Hd = static_cast<double>(H), cy = static_cast<double>(i) + 0.5;
+  const double add = off ? o : 0.0;
+  for (int64_t jb = 0; jb < W; jb += kRowBlock) {
+    const int cnt = static_cast<int>(std::min<int64_t>(kRowBlock, W - jb));
+    for (int k = 0; k < cnt; ++k) {
+      const double rx = rxv(n, c, i, jb + k), ry = ryv(n, c, i, jb + k);
+      const double cx = static_cast<double>(jb + k) + 0.5;
+      double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
+      const bool in = rx > 0.0 && ry > 0.0 && x0 >= 0.0 && y0 >= 0.0 && x1 <= Wd && y1 <= Hd;
+      inside[k] = in;
+      x0 = in ? x0 : 0.0;
+      x1 = in ? x1 : 1.0;
+      y0 = in ? y0 : 0.0;
+      y1 = in ? y1 : 1.0;
+      inv_area[k] = 1.0 / ((x1 - x0) * (y1 - y0));
+      // cells i1, i1 + 1, i0, i0 + 1 of each axis and their weights (see InteriorBox::axis)
+      int64_t i0 = static_cast<int64_t>(x0), i1 = static_cast<int64_t>(x1);
+      i0 = i0 > W - 1 ? W - 1 : i0;
+      i1 = i1 > W - 1 ? W - 1 : i1;
+      double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
+      bool same = i0 == i1;
+      cx0[k] = i0;
+      cx1[k] = i1;
+      wx[0][k] = same ? x0 - x1 : 1.0 - f1;
+      wx[1][k] = same ? x1 - x0 : f1;
+      wx[2][k] = same ? 0.0 : f0 - 1.0;
+      wx[3][k] = same ? 0.0 : -f0;
+      i0 = static_cast<int64_t>(y0);
+      i1 = static_cast<int64_t>(y1);
+      i0 = i0 > H - 1 ? H - 1 : i0;
+      i1 = i1 > H - 1 ? H - 1 : i1;
+      f0 = y0 - static_cast<double>(i0);
+      f1 = y1 - static_cast<double>(i1);
+      same = i0 == i1;
+      cy0[k] = i0 * ld;
+      cy1[k] = i1 * ld;
+      wy[0][k] = same ? y0 - y1 : 1.0 - f1;
+      wy[1][k] = same ? y1 - y0 : f1;
+      wy[2][k] = same ? 0.0 : f0 - 1.0;
+      wy[3][k] = same ? 0.0 : -f0;
+    }
+    for (int k = 0; k < cnt; ++k) {
+      const int64_t j = jb + k;
+      if (inside[k]) {
+        const table_t* rows[4] = {Tp + cy1[k], Tp + cy1[k] + ld, Tp + cy0[k], Tp + cy0[k] + ld};
+        const int64_t a0 = cx1[k], a2 = cx0[k];
+        double r[4];
+        for (int b = 0; b < 4; ++b) {
+          const table_t* row = rows[b];
+          r[b] = (wx[0][k] * static_cast<double>(row[a0]) + wx[1][k] * static_cast<double>(row[a0 + 1])) +
+                 (wx[2][k] * static_cast<double>(row[a2]) + wx[3][k] * static_cast<double>(row[a2 + 1]));
+        }
+        const double B = (wy[0][k] * r[0] + wy[1][k] * r[1]) + (wy[2][k] * r[2] + wy[3][k] * r[3]);
+        orow[j] = static_cast<out_t>(B * inv_area[k] + add);
+        continue;
+      }
+      Axis ax, ay;
+      const bool ok = make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, false) &&
+                      make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, false);
+      orow[j] = static_cast<out_t>(ok ? box_mean(ax, ay, contract(Tp, ld, ay.D, ax.D), border, off, o)
+                                      : std::numeric_limits<double>::quiet_NaN());
+    }
+  }
+}
+
+template <typename table_t, typename out_t>
+TS_AVX512 void per_pixel_row_avx512(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv,
+                                    const View4& rxv, int64_t n, int64_t c, int64_t i, Border border,
+                                    const double* off, double o, out_t* orow) {
+  per_pixel_row(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
+}
+
+template <typename table_t, typename out_t>
+TS_AVX2 void per_pixel_row_avx2(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv,
+                                const View4& rxv, int64_t n, int64_t c, int64_t i, Border border, const double* off,
+                                double o, out_t* orow) {
+  per_pixel_row(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
+}
+
+template <typename table_t, typename out_t>
+void per_pixel_row_base(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv, const View4& rxv,
+                        int64_t n, int64_t c, int64_t i, Border border, const double* off, double o, out_t* orow) {
+  per_pixel_row(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
+}
+
 template <typename table_t, typename out_t>
 void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
   const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
   const table_t* T = tabs.value.const_data_ptr<table_t>();
   const View4 ryv(a.ry), rxv(a.rx);
   const bool fast = a.per_plane && !tabs.nonfinite;
+  const Simd level = clone_level();
   at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
     std::vector<Axis> xaxes;
     std::vector<double> R, bottom, top, carried;
@@ -344,16 +444,13 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
         emit_row(orow, R.data(), xaxes, W, interior_lo, interior_hi, ay, border, off, o);
         continue;
       }
+      if (!tabs.nonfinite) {
+        if (level == Simd::Avx512) per_pixel_row_avx512(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
+        else if (level == Simd::Avx2) per_pixel_row_avx2(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
+        else per_pixel_row_base(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
+        continue;
+      }
       for (int64_t j = 0; j < W; ++j) {
-        if (!tabs.nonfinite) {
-          double v;
-          InteriorBox ib;
-          if (ib.init(W, H, j + 0.5, rxv(n, c, i, j), i + 0.5, ryv(n, c, i, j))) {
-            v = ib.mean(Tp, ld) + (off ? o : 0.0);
-            orow[j] = static_cast<out_t>(v);
-            continue;
-          }
-        }
         const bool ok = make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, false) &&
                         make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, false);
         double v = ok ? box_mean(ax, ay, contract(Tp, ld, ay.D, ax.D), border, off, o)
