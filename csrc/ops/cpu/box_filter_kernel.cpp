@@ -293,17 +293,19 @@ void emit_row(out_t* orow, const double* R, const std::vector<Axis>& xaxes, int6
 // InteriorBox arithmetic); the other pixels take the border-aware path.
 constexpr int kRowBlock = 64;
 
+// `planes` planes c, c + 1, ... that share their radii (a radius map broadcast over channels) are
+// done together: the geometry once, then the reads of each plane (table Tp + k * tplane, output
+// orow + k * oplane, offset off[k] when off is set).
 template <typename table_t, typename out_t>
-TS_INLINE void per_pixel_row(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv,
-                             const View4& rxv, int64_t n, int64_t c, int64_t i, Border border, const double* off,
-                             double o, out_t* orow) {
+TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int64_t W, int64_t H, const View4& ryv,
+                             const View4& rxv, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0,
+                             int64_t j1, Border border, const double* off, out_t* orow, int64_t oplane) {
   double wx[4][kRowBlock], wy[4][kRowBlock], inv_area[kRowBlock];
   int64_t cx0[kRowBlock], cx1[kRowBlock], cy0[kRowBlock], cy1[kRowBlock];
   bool inside[kRowBlock];
   const double Wd = static_cast<double>(W), Hd = static_cast<double>(H), cy = static_cast<double>(i) + 0.5;
-  const double add = off ? o : 0.0;
-  for (int64_t jb = 0; jb < W; jb += kRowBlock) {
-    const int cnt = static_cast<int>(std::min<int64_t>(kRowBlock, W - jb));
+  for (int64_t jb = j0; jb < j1; jb += kRowBlock) {
+    const int cnt = static_cast<int>(std::min<int64_t>(kRowBlock, j1 - jb));
     for (int k = 0; k < cnt; ++k) {
       const double rx = rxv(n, c, i, jb + k), ry = ryv(n, c, i, jb + k);
       const double cx = static_cast<double>(jb + k) + 0.5;
@@ -341,49 +343,46 @@ TS_INLINE void per_pixel_row(const table_t* Tp, int64_t ld, int64_t W, int64_t H
       wy[2][k] = same ? 0.0 : f0 - 1.0;
       wy[3][k] = same ? 0.0 : -f0;
     }
-    for (int k = 0; k < cnt; ++k) {
-      const int64_t j = jb + k;
-      if (inside[k]) {
-        const table_t* rows[4] = {Tp + cy1[k], Tp + cy1[k] + ld, Tp + cy0[k], Tp + cy0[k] + ld};
-        const int64_t a0 = cx1[k], a2 = cx0[k];
-        double r[4];
-        for (int b = 0; b < 4; ++b) {
-          const table_t* row = rows[b];
-          r[b] = (wx[0][k] * static_cast<double>(row[a0]) + wx[1][k] * static_cast<double>(row[a0 + 1])) +
-                 (wx[2][k] * static_cast<double>(row[a2]) + wx[3][k] * static_cast<double>(row[a2 + 1]));
+    for (int64_t pl = 0; pl < planes; ++pl) {
+      const table_t* T = Tp + pl * tplane;
+      out_t* orw = orow + pl * oplane;
+      const double o = off ? off[pl] : 0.0;
+      for (int k = 0; k < cnt; ++k) {
+        const int64_t j = jb + k;
+        if (inside[k]) {
+          const table_t* rows[4] = {T + cy1[k], T + cy1[k] + ld, T + cy0[k], T + cy0[k] + ld};
+          const int64_t a0 = cx1[k], a2 = cx0[k];
+          double r[4];
+          for (int b = 0; b < 4; ++b) {
+            const table_t* row = rows[b];
+            r[b] = (wx[0][k] * static_cast<double>(row[a0]) + wx[1][k] * static_cast<double>(row[a0 + 1])) +
+                   (wx[2][k] * static_cast<double>(row[a2]) + wx[3][k] * static_cast<double>(row[a2 + 1]));
+          }
+          const double B = (wy[0][k] * r[0] + wy[1][k] * r[1]) + (wy[2][k] * r[2] + wy[3][k] * r[3]);
+          orw[j] = static_cast<out_t>(B * inv_area[k] + o);
+          continue;
         }
-        const double B = (wy[0][k] * r[0] + wy[1][k] * r[1]) + (wy[2][k] * r[2] + wy[3][k] * r[3]);
-        orow[j] = static_cast<out_t>(B * inv_area[k] + add);
-        continue;
+        Axis ax, ay;
+        const bool ok = make_axis(ax, j + 0.5, rxv(n, c + pl, i, j), W, border, false) &&
+                        make_axis(ay, i + 0.5, ryv(n, c + pl, i, j), H, border, false);
+        orw[j] = static_cast<out_t>(ok ? box_mean(ax, ay, contract(T, ld, ay.D, ax.D), border, off ? off + pl : off, o)
+                                       : std::numeric_limits<double>::quiet_NaN());
       }
-      Axis ax, ay;
-      const bool ok = make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, false) &&
-                      make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, false);
-      orow[j] = static_cast<out_t>(ok ? box_mean(ax, ay, contract(Tp, ld, ay.D, ax.D), border, off, o)
-                                      : std::numeric_limits<double>::quiet_NaN());
     }
   }
 }
 
-template <typename table_t, typename out_t>
-TS_AVX512 void per_pixel_row_avx512(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv,
-                                    const View4& rxv, int64_t n, int64_t c, int64_t i, Border border,
-                                    const double* off, double o, out_t* orow) {
-  per_pixel_row(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
-}
-
-template <typename table_t, typename out_t>
-TS_AVX2 void per_pixel_row_avx2(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv,
-                                const View4& rxv, int64_t n, int64_t c, int64_t i, Border border, const double* off,
-                                double o, out_t* orow) {
-  per_pixel_row(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
-}
-
-template <typename table_t, typename out_t>
-void per_pixel_row_base(const table_t* Tp, int64_t ld, int64_t W, int64_t H, const View4& ryv, const View4& rxv,
-                        int64_t n, int64_t c, int64_t i, Border border, const double* off, double o, out_t* orow) {
-  per_pixel_row(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
-}
+#define TORCHSAT_PER_PIXEL_ROW(NAME, ATTR)                                                                    \
+  template <typename table_t, typename out_t>                                                                 \
+  ATTR void NAME(const table_t* Tp, int64_t tplane, int64_t ld, int64_t W, int64_t H, const View4& ryv,       \
+                 const View4& rxv, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0, int64_t j1,   \
+                 Border border, const double* off, out_t* orow, int64_t oplane) {                             \
+    per_pixel_row(Tp, tplane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, off, orow, oplane);       \
+  }
+TORCHSAT_PER_PIXEL_ROW(per_pixel_row_avx512, TS_AVX512)
+TORCHSAT_PER_PIXEL_ROW(per_pixel_row_avx2, TS_AVX2)
+TORCHSAT_PER_PIXEL_ROW(per_pixel_row_base, )
+#undef TORCHSAT_PER_PIXEL_ROW
 
 template <typename table_t, typename out_t>
 void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
@@ -392,6 +391,32 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
   const View4 ryv(a.ry), rxv(a.rx);
   const bool fast = a.per_plane && !tabs.nonfinite;
   const Simd level = clone_level();
+  auto pixel_rows = [&](const table_t* Tp, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0, int64_t j1,
+                        const double* po, out_t* orow) {
+    if (level == Simd::Avx512)
+      per_pixel_row_avx512(Tp, plane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, po, orow, H * W);
+    else if (level == Simd::Avx2)
+      per_pixel_row_avx2(Tp, plane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, po, orow, H * W);
+    else
+      per_pixel_row_base(Tp, plane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, po, orow, H * W);
+  };
+  if (!a.per_plane && !tabs.nonfinite) {
+    // Per-pixel radii: column strips of kStrip pixels, all rows of a strip in turn, so that the
+    // table rows a strip's boxes read stay in cache from one row to the next. Radii shared by the
+    // channels (a map broadcast over C) have each row's geometry computed once for the C planes.
+    constexpr int64_t kStrip = 64;
+    const bool shared = a.ry.stride(1) == 0 && a.rx.stride(1) == 0;
+    const int64_t groups = shared ? a.N : P, planes = shared ? a.C : 1, strips = (W + kStrip - 1) / kStrip;
+    at::parallel_for(0, groups * strips, 1, [&](int64_t t0, int64_t t1) {
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t p0 = (t / strips) * planes, j0 = (t % strips) * kStrip, j1 = std::min(W, j0 + kStrip);
+        const int64_t n = p0 / a.C, c = p0 % a.C;
+        for (int64_t i = 0; i < H; ++i)
+          pixel_rows(T + p0 * plane, n, c, planes, i, j0, j1, off ? off + p0 : nullptr, out + p0 * H * W + i * W);
+      }
+    });
+    return;
+  }
   at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
     std::vector<Axis> xaxes;
     std::vector<double> R, bottom, top, carried;
@@ -442,12 +467,6 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
           for (int b = 0; b < ay.D.n; ++b) axpy(R.data(), Tp + ay.D.idx[b] * ld, ay.D.w[b], ld, b > 0);
         }
         emit_row(orow, R.data(), xaxes, W, interior_lo, interior_hi, ay, border, off, o);
-        continue;
-      }
-      if (!tabs.nonfinite) {
-        if (level == Simd::Avx512) per_pixel_row_avx512(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
-        else if (level == Simd::Avx2) per_pixel_row_avx2(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
-        else per_pixel_row_base(Tp, ld, W, H, ryv, rxv, n, c, i, border, off, o, orow);
         continue;
       }
       for (int64_t j = 0; j < W; ++j) {
