@@ -296,16 +296,26 @@ constexpr int kRowBlock = 64;
 // `planes` planes c, c + 1, ... that share their radii (a radius map broadcast over channels) are
 // done together: the geometry once, then the reads of each plane (table Tp + k * tplane, output
 // orow + k * oplane, offset off[k] when off is set).
-template <typename table_t, typename out_t>
-TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int64_t W, int64_t H, const View4& ryv,
-                             const View4& rxv, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0,
-                             int64_t j1, Border border, const double* off, out_t* orow, int64_t oplane) {
-  double wx[4][kRowBlock], wy[4][kRowBlock], inv_area[kRowBlock];
+// Box geometry of up to kRowBlock pixels of a row: inside the image or not, 1 / area, box sides,
+// the table cells (column indices, row offsets) and weights of each axis (InteriorBox::axis).
+struct PixelBlock {
+  double wx[4][kRowBlock], wy[4][kRowBlock], inv_area[kRowBlock], Lx[kRowBlock], Ly[kRowBlock];
   int64_t cx0[kRowBlock], cx1[kRowBlock], cy0[kRowBlock], cy1[kRowBlock];
   bool inside[kRowBlock];
+};
+
+TS_INLINE void pixel_block(const View4& ryv, const View4& rxv, int64_t n, int64_t c, int64_t i, int64_t jb, int cnt,
+                           int64_t W, int64_t H, int64_t ld, PixelBlock& pb) {
   const double Wd = static_cast<double>(W), Hd = static_cast<double>(H), cy = static_cast<double>(i) + 0.5;
-  for (int64_t jb = j0; jb < j1; jb += kRowBlock) {
-    const int cnt = static_cast<int>(std::min<int64_t>(kRowBlock, j1 - jb));
+  double* __restrict inv_area = pb.inv_area;
+  {
+    double(*__restrict wx)[kRowBlock] = pb.wx;
+    double(*__restrict wy)[kRowBlock] = pb.wy;
+    int64_t* __restrict cx0 = pb.cx0;
+    int64_t* __restrict cx1 = pb.cx1;
+    int64_t* __restrict cy0 = pb.cy0;
+    int64_t* __restrict cy1 = pb.cy1;
+    bool* __restrict inside = pb.inside;
     for (int k = 0; k < cnt; ++k) {
       const double rx = rxv(n, c, i, jb + k), ry = ryv(n, c, i, jb + k);
       const double cx = static_cast<double>(jb + k) + 0.5;
@@ -316,6 +326,8 @@ TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int6
       x1 = in ? x1 : 1.0;
       y0 = in ? y0 : 0.0;
       y1 = in ? y1 : 1.0;
+      pb.Lx[k] = x1 - x0;
+      pb.Ly[k] = y1 - y0;
       inv_area[k] = 1.0 / ((x1 - x0) * (y1 - y0));
       // cells i1, i1 + 1, i0, i0 + 1 of each axis and their weights (see InteriorBox::axis)
       int64_t i0 = static_cast<int64_t>(x0), i1 = static_cast<int64_t>(x1);
@@ -343,13 +355,27 @@ TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int6
       wy[2][k] = same ? 0.0 : f0 - 1.0;
       wy[3][k] = same ? 0.0 : -f0;
     }
+  }
+}
+
+template <typename table_t, typename out_t>
+TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int64_t W, int64_t H, const View4& ryv,
+                             const View4& rxv, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0,
+                             int64_t j1, Border border, const double* off, out_t* orow, int64_t oplane) {
+  PixelBlock pb;
+  const double(&wx)[4][kRowBlock] = pb.wx;
+  const double(&wy)[4][kRowBlock] = pb.wy;
+  const int64_t *cx0 = pb.cx0, *cx1 = pb.cx1, *cy0 = pb.cy0, *cy1 = pb.cy1;
+  for (int64_t jb = j0; jb < j1; jb += kRowBlock) {
+    const int cnt = static_cast<int>(std::min<int64_t>(kRowBlock, j1 - jb));
+    pixel_block(ryv, rxv, n, c, i, jb, cnt, W, H, ld, pb);
     for (int64_t pl = 0; pl < planes; ++pl) {
       const table_t* T = Tp + pl * tplane;
       out_t* orw = orow + pl * oplane;
       const double o = off ? off[pl] : 0.0;
       for (int k = 0; k < cnt; ++k) {
         const int64_t j = jb + k;
-        if (inside[k]) {
+        if (pb.inside[k]) {
           const table_t* rows[4] = {T + cy1[k], T + cy1[k] + ld, T + cy0[k], T + cy0[k] + ld};
           const int64_t a0 = cx1[k], a2 = cx0[k];
           double r[4];
@@ -359,7 +385,7 @@ TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int6
                    (wx[2][k] * static_cast<double>(row[a2]) + wx[3][k] * static_cast<double>(row[a2 + 1]));
           }
           const double B = (wy[0][k] * r[0] + wy[1][k] * r[1]) + (wy[2][k] * r[2] + wy[3][k] * r[3]);
-          orw[j] = static_cast<out_t>(B * inv_area[k] + o);
+          orw[j] = static_cast<out_t>(B * pb.inv_area[k] + o);
           continue;
         }
         Axis ax, ay;
@@ -383,6 +409,63 @@ TORCHSAT_PER_PIXEL_ROW(per_pixel_row_avx512, TS_AVX512)
 TORCHSAT_PER_PIXEL_ROW(per_pixel_row_avx2, TS_AVX2)
 TORCHSAT_PER_PIXEL_ROW(per_pixel_row_base, )
 #undef TORCHSAT_PER_PIXEL_ROW
+
+// Radius gradients of one row of a per-pixel filter with finite tables (float64 table): for boxes
+// inside the image the 16 reads give the box integral B and its derivatives with respect to the
+// edges, dV/drx = (dB/dx1 - dB/dx0 - 2 V Ly) / A (likewise y); the other pixels take the
+// border-aware path.
+TS_INLINE void radius_grad_row(const double* T, int64_t ld, int64_t W, int64_t H, const View4& ryv, const View4& rxv,
+                               int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1, Border border,
+                               const double* g, double* gy, double* gx) {
+  PixelBlock pb;
+  for (int64_t jb = j0; jb < j1; jb += kRowBlock) {
+    const int cnt = static_cast<int>(std::min<int64_t>(kRowBlock, j1 - jb));
+    pixel_block(ryv, rxv, n, c, i, jb, cnt, W, H, ld, pb);
+    for (int k = 0; k < cnt; ++k) {
+      const int64_t j = jb + k;
+      const double gk = g[j];
+      if (gk == 0.0) continue;
+      if (pb.inside[k]) {
+        const double* rows[4] = {T + pb.cy1[k], T + pb.cy1[k] + ld, T + pb.cy0[k], T + pb.cy0[k] + ld};
+        const int64_t a0 = pb.cx1[k], a2 = pb.cx0[k];
+        double t[4], d1 = 0.0, d0 = 0.0;
+        for (int b = 0; b < 4; ++b) {
+          const double* row = rows[b];
+          const double p0 = row[a0], p1 = row[a0 + 1], p2 = row[a2], p3 = row[a2 + 1];
+          t[b] = (pb.wx[0][k] * p0 + pb.wx[1][k] * p1) + (pb.wx[2][k] * p2 + pb.wx[3][k] * p3);
+          d1 += pb.wy[b][k] * (p1 - p0);  // dB/dx1
+          d0 += pb.wy[b][k] * (p2 - p3);  // dB/dx0
+        }
+        const double B = (pb.wy[0][k] * t[0] + pb.wy[1][k] * t[1]) + (pb.wy[2][k] * t[2] + pb.wy[3][k] * t[3]);
+        const double inv = pb.inv_area[k], V = B * inv;
+        gx[j] = gk * (d1 - d0 - 2.0 * V * pb.Ly[k]) * inv;
+        gy[j] = gk * ((t[1] - t[0]) - (t[2] - t[3]) - 2.0 * V * pb.Lx[k]) * inv;
+        continue;
+      }
+      Axis ax, ay;
+      if (!make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, true) ||
+          !make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, true))
+        continue;
+      const double A = ax.L * ay.L;
+      if (!(A > 0.0)) continue;
+      const double B = contract(T, ld, ay.D, ax.D);
+      const BoxGrad bg = box_grad(T, ld, ax, ay, B, B / A);
+      gy[j] = gk * bg.dr_y;
+      gx[j] = gk * bg.dr_x;
+    }
+  }
+}
+
+#define TORCHSAT_RADIUS_GRAD_ROW(NAME, ATTR)                                                                 \
+  ATTR void NAME(const double* T, int64_t ld, int64_t W, int64_t H, const View4& ryv, const View4& rxv,      \
+                 int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1, Border border, const double* g,     \
+                 double* gy, double* gx) {                                                                   \
+    radius_grad_row(T, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, g, gy, gx);                             \
+  }
+TORCHSAT_RADIUS_GRAD_ROW(radius_grad_row_avx512, TS_AVX512)
+TORCHSAT_RADIUS_GRAD_ROW(radius_grad_row_avx2, TS_AVX2)
+TORCHSAT_RADIUS_GRAD_ROW(radius_grad_row_base, )
+#undef TORCHSAT_RADIUS_GRAD_ROW
 
 template <typename table_t, typename out_t>
 void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
@@ -606,6 +689,30 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       const double* T = tabs.value.const_data_ptr<double>();
       double* gyp = gy.mutable_data_ptr<double>();
       double* gxp = gx.mutable_data_ptr<double>();
+      if (!tabs.nonfinite) {
+        // column strips as in the forward pass (the rows a strip reads stay in cache)
+        constexpr int64_t kStrip = 64;
+        const int64_t strips = (W + kStrip - 1) / kStrip;
+        const Simd level = clone_level();
+        at::parallel_for(0, P * strips, 1, [&](int64_t t0, int64_t t1) {
+          for (int64_t t = t0; t < t1; ++t) {
+            const int64_t p = t / strips, j0 = (t % strips) * kStrip, j1 = std::min(W, j0 + kStrip);
+            const int64_t n = p / a.C, c = p % a.C;
+            for (int64_t i = 0; i < H; ++i) {
+              const int64_t q = p * H * W + i * W;
+              if (level == Simd::Avx512)
+                radius_grad_row_avx512(T + p * plane, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, gp + q, gyp + q,
+                                       gxp + q);
+              else if (level == Simd::Avx2)
+                radius_grad_row_avx2(T + p * plane, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, gp + q, gyp + q,
+                                     gxp + q);
+              else
+                radius_grad_row_base(T + p * plane, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, gp + q, gyp + q,
+                                     gxp + q);
+            }
+          }
+        });
+      } else
       at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
         Axis ax, ay;
         InteriorBox ib;
