@@ -653,6 +653,15 @@ def main(argv: list[str] | None = None) -> int:
         "timings": [],
     }
     with num_threads(args.threads):
+        if not args.memory_only and torchsat is not None:
+            # The process's first large allocations are slow to fault in (the kernel is still
+            # assembling huge pages): 20 untimed calls settle it, so that the first timed case
+            # is not penalised (measured: 28 ms for the first 7 calls at r=7, 12 ms afterwards).
+            x_warm = make_inputs(size)[0]
+            with torch.no_grad():
+                for _ in range(20):
+                    torchsat.box_filter(x_warm, 7.5)
+            del x_warm
         for case in progress([] if args.memory_only else CASES, desc="bench_box_filter"):
             data["timings"] += time_case(
                 case, size, warmup=warmup, repeats=repeats, budget=budget, skip_slow=args.skip_slow
