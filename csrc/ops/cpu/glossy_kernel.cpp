@@ -1,15 +1,15 @@
 // CPU kernels of torchsat::_glossy_lookup and torchsat::_glossy_lookup_backward.
 //
-// The forward op builds the float64 SAT of [dw, L dw] of the two faces side by side, with the
-// channels interleaved (table (N, S+1, 2S+1, CP), channel 0 = dw, CP a multiple of the group
-// width 4 or 8), then does per lookup direction what envmap._glossy_lookup_composite does with
+// The forward op builds the float64 SATs of [dw, L dw] of the two faces, with the channels
+// interleaved (table (N, 2, S+1, S+1, CP), channel 0 = dw, CP a multiple of the group width 4 or
+// 8), then does per lookup direction what envmap._glossy_lookup_composite does with
 // ~40 tensor ops: normalise the direction, pick its face, turn the Phong exponent into the lobe's
 // cone, bound the cone's image on the face by a square (clipped to the face), read the box
 // integrals of dw and L dw (16 table cells, every channel of a cell in one vector), and blend
-// with the other face's lookup within the seam band. The backward pass runs the same geometry on
-// dual numbers (forward-mode derivatives with respect to the direction's three components and
-// the exponent), so the gradients are the exact derivatives of the forward arithmetic; the
-// table gradient is a scatter onto the same 16 cells followed by a reverse SAT.
+// with the other face's lookup within the seam band. The geometry is vectorised across blocks of
+// directions; the backward pass is its hand-written adjoint (the exact derivatives of the forward
+// arithmetic), and the table gradient is a scatter onto the same 16 cells followed by a reverse
+// SAT.
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
@@ -18,7 +18,6 @@
 #include <cmath>
 #include <limits>
 #include <memory>
-#include <type_traits>
 #include <vector>
 
 #include "ops/common.h"
@@ -33,74 +32,10 @@ namespace cpu {
 
 namespace {
 
-// A value and its derivatives with respect to (dx, dy, dz, n).
-struct Dual {
-  double v;
-  double d[4];
-  Dual(double x = 0.0) : v(x), d{0.0, 0.0, 0.0, 0.0} {}  // NOLINT: implicit from a constant
-};
-
-TS_INLINE Dual operator+(const Dual& a, const Dual& b) {
-  Dual r(a.v + b.v);
-  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] + b.d[j];
-  return r;
-}
-TS_INLINE Dual operator-(const Dual& a, const Dual& b) {
-  Dual r(a.v - b.v);
-  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] - b.d[j];
-  return r;
-}
-TS_INLINE Dual operator-(const Dual& a) {
-  Dual r(-a.v);
-  for (int j = 0; j < 4; ++j) r.d[j] = -a.d[j];
-  return r;
-}
-TS_INLINE Dual operator*(const Dual& a, const Dual& b) {
-  Dual r(a.v * b.v);
-  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] * b.v + a.v * b.d[j];
-  return r;
-}
-TS_INLINE Dual operator/(const Dual& a, const Dual& b) {
-  const double inv = 1.0 / b.v, q = a.v * inv;
-  Dual r(q);
-  for (int j = 0; j < 4; ++j) r.d[j] = (a.d[j] - q * b.d[j]) * inv;
-  return r;
-}
-TS_INLINE Dual operator+(const Dual& a, double b) { return a + Dual(b); }
-TS_INLINE Dual operator-(const Dual& a, double b) { return a - Dual(b); }
-TS_INLINE Dual operator*(const Dual& a, double b) {
-  Dual r(a.v * b);
-  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] * b;
-  return r;
-}
-TS_INLINE Dual operator*(double a, const Dual& b) { return b * a; }
-TS_INLINE Dual operator/(double a, const Dual& b) { return Dual(a) / b; }
-TS_INLINE Dual operator-(double a, const Dual& b) { return Dual(a) - b; }
-TS_INLINE Dual sqrt(const Dual& a) {
-  const double s = std::sqrt(a.v);
-  Dual r(s);
-  const double h = s > 0.0 ? 0.5 / s : 0.0;  // sqrt(0): derivative taken as 0 (a zero direction)
-  for (int j = 0; j < 4; ++j) r.d[j] = a.d[j] * h;
-  return r;
-}
-
-TS_INLINE double val(double x) { return x; }
-TS_INLINE double val(const Dual& x) { return x.v; }
-// torch.clamp's convention: a value equal to the bound keeps its derivative.
-template <class T>
-TS_INLINE T at_least(const T& x, double lo) {
-  return val(x) < lo ? T(lo) : x;
-}
-template <class T>
-TS_INLINE T at_most(const T& x, double hi) {
-  return val(x) > hi ? T(hi) : x;
-}
-
 // sin and cos by their Taylor series (|a| <= max_half_angle <= pi / 2, so the truncation error is
-// below 1e-16): vectorisable, and exact derivatives on dual numbers.
-template <class T>
-TS_INLINE void sin_cos(const T& a, T& s, T& c) {
-  const T a2 = a * a;
+// below 1e-16): vectorisable.
+TS_INLINE void sin_cos(double a, double& s, double& c) {
+  const double a2 = a * a;
   // coefficients (-1)^k / (2k + 1)! and (-1)^k / (2k)!, highest first
   static constexpr double sc[] = {-8.22063524662432971696e-18, 2.81145725434552076319e-15,
                                   -7.64716373181981647590e-13, 1.60590438368216145994e-10,
@@ -112,10 +47,10 @@ TS_INLINE void sin_cos(const T& a, T& s, T& c) {
                                   2.08767569878680989792e-09, -2.75573192239858906526e-07,
                                   2.48015873015873015873e-05, -1.38888888888888888889e-03,
                                   4.16666666666666666667e-02, -0.5, 1.0};
-  T ps(sc[0]);
+  double ps = sc[0];
 #pragma GCC unroll 16
   for (int k = 1; k < 10; ++k) ps = ps * a2 + sc[k];
-  T pc(cc[0]);
+  double pc = cc[0];
 #pragma GCC unroll 16
   for (int k = 1; k < 11; ++k) pc = pc * a2 + cc[k];
   s = a * ps;
@@ -133,60 +68,6 @@ struct Geometry {
   double wid[3], wt[3];
 };
 
-template <class T>
-struct Prepared {
-  T x, y, az, w_own;
-  T ca[3], sa[3];
-  int own;     // face of the direction (0: z >= 0, 1: z < 0)
-  bool other;  // within the seam band: also looked up in the other face
-};
-
-template <class T>
-TS_INLINE void prepare(const Geometry& g, const T& dx, const T& dy, const T& dz, const T& n, Prepared<T>& p) {
-  using std::sqrt;
-  const T inv = 1.0 / at_least(sqrt(dx * dx + dy * dy + dz * dz), 1e-30);  // F.normalize(eps=1e-30)
-  p.x = dx * inv;
-  p.y = dy * inv;
-  const T z = dz * inv;
-  p.own = val(z) < 0.0 ? 1 : 0;
-  p.az = p.own ? -z : (val(z) > 0.0 ? z : z * 0.0);  // |z|, with torch's derivative 0 at z = 0
-  const T a = sqrt(3.0 / (at_least(n, g.min_exp) + 2.0));
-  for (int k = 0; k < g.K; ++k) {
-    const T ak = g.wid[k] == 1.0 ? a : at_most(a * g.wid[k], g.max_half);
-    sin_cos(ak, p.sa[k], p.ca[k]);
-  }
-  if (g.beta > 0.0) {
-    const T u = at_most(at_least((p.az + g.beta) * (0.5 / g.beta), 0.0), 1.0);
-    p.w_own = u * u * (3.0 - 2.0 * u);
-    p.other = val(u) < 1.0;
-  } else {
-    p.w_own = T(1.0);
-    p.other = false;
-  }
-}
-
-
-// Edges (x0, x1, y0, y1), in texels of the face's table, of the bounding square of the cone (axis
-// (x, y, zf) in the coordinates of the face, half-angle with cos ca and sin sa), clipped to the
-// face; false when the square misses the face or a coordinate is NaN.
-template <class T>
-TS_INLINE bool box_edges(const Geometry& g, const T& x, const T& y, const T& zf, const T& ca, const T& sa, T e[4]) {
-  using std::sqrt;
-  const T inv = 1.0 / at_least(zf + ca, g.min_den);
-  const T cs = x * inv, ct = y * inv;
-  T h = sa * inv;
-  h = sqrt(at_least(h * h - g.texel2_4, g.hmin2));
-  const T slo = at_least(cs - h, -g.ext), shi = at_most(cs + h, g.ext);
-  const T tlo = at_least(ct - h, -g.ext), thi = at_most(ct + h, g.ext);
-  if (!(val(shi) > val(slo) && val(thi) > val(tlo))) return false;
-  const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
-  e[0] = at_most(at_least(slo * g.k + half, 0.0), Sd);
-  e[1] = at_most(at_least(shi * g.k + half, 0.0), Sd);
-  e[2] = at_most(at_least(half - thi * g.k, 0.0), Sd);
-  e[3] = at_most(at_least(half - tlo * g.k, 0.0), Sd);
-  return val(e[1]) > val(e[0]) && val(e[3]) > val(e[2]);
-}
-
 // The table cells read along one axis, i1, i1 + 1, i0, i0 + 1 (i0, i1 the cells of the edges
 // x0 < x1 in [0, n]), and their weights: sum w F = F(x1) - F(x0) for the linear interpolation F of
 // the table. When both edges are in one cell the weights are (x0 - x1, x1 - x0, 0, 0) on
@@ -197,20 +78,6 @@ struct AxisCells {
   double w[4];
 };
 
-TS_INLINE void axis_cells(double x0, double x1, int64_t n, AxisCells& a) {
-  const int64_t i0 = std::min<int64_t>(static_cast<int64_t>(x0), n - 1);
-  const int64_t i1 = std::min<int64_t>(static_cast<int64_t>(x1), n - 1);
-  const double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
-  const bool same = i0 == i1;
-  a.i[0] = i1;
-  a.i[1] = i1 + 1;
-  a.i[2] = i0;
-  a.i[3] = i0 + 1;
-  a.w[0] = same ? x0 - x1 : 1.0 - f1;
-  a.w[1] = same ? x1 - x0 : f1;
-  a.w[2] = same ? 0.0 : f0 - 1.0;
-  a.w[3] = same ? 0.0 : -f0;
-}
 
 // Four doubles (one table cell of 4 channels): GCC vector extensions, so that the same code is
 // one AVX register in the AVX2 / AVX-512 clones and two SSE2 registers in the baseline build.
@@ -401,13 +268,6 @@ Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at
     g.wt[k] = weights[k];
   }
   return a;
-}
-
-// Face (0 or 1) and z in that face's coordinates of lookup `which` (0: own face, 1: other face).
-template <class T>
-TS_INLINE void face_of(const Prepared<T>& p, int which, int& face, T& zf) {
-  face = which == 0 ? p.own : 1 - p.own;
-  zf = which == 0 ? p.az : -p.az;
 }
 
 // tab (N, 2, S+1, S+1, cp): the padded SAT of x = (dw, L_0 dw, ..., L_{C-1} dw, 0...) per face.
