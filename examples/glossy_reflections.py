@@ -130,14 +130,26 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     )
 
     image = render(faces, env, sc, args.margin, boxes=args.boxes)
-    times = []
+    # the glossy part of a frame: SAT rebuild of both faces + one lookup per sphere pixel
+    hit = sc["hit"]
+    normals, rays = sc["normals"][hit][None, None], sc["rays"][hit][None, None]
+    exponent = sc["exponent"][hit][None, None]
+    times, frame_times = [], []
     for _ in tqdm(range(args.frames + 1), desc="frames", leave=False, disable=args.frames < 5):
         t0 = time.perf_counter()
+        envmap.render_glossy(faces, normals, rays, exponent, margin=args.margin, boxes=args.boxes)
+        t1 = time.perf_counter()
         render(faces, env, sc, args.margin, boxes=args.boxes)
-        times.append(time.perf_counter() - t0)
-    # frame = SAT rebuild of both faces + all lookups (+ the background lookup); first one is warm-up
+        times.append(t1 - t0)
+        frame_times.append(time.perf_counter() - t1)
+    # the first of each is a warm-up
     frame_s = statistics.median(times[1:] if len(times) > 1 else times)
+    whole_s = statistics.median(frame_times[1:] if len(frame_times) > 1 else frame_times)
     print(f"SAT rebuild + lookups: {1e3 * frame_s:.1f} ms per frame ({1 / frame_s:.1f} fps, median of {args.frames})")
+    print(
+        f"whole frame with the background and the pixel gathers of this script: {1e3 * whole_s:.1f} ms "
+        f"({1 / whole_s:.1f} fps)"
+    )
 
     args.out.mkdir(parents=True, exist_ok=True)
     exr = write_image(args.out / "glossy_spheres.exr", image)
