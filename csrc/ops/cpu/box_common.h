@@ -20,6 +20,7 @@
 #include <atomic>
 
 #include "ops/common.h"
+#include "ops/cpu/clones.h"
 
 namespace torchsat {
 namespace cpu {
@@ -47,6 +48,27 @@ inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const
                 d.min().item<double>());
   }
   return d;
+}
+
+// The table cells of one axis of a box [x0, x1] inside [0, n] (x0 < x1): i0, i1 (the cells of
+// the edges) and the weights w of cells i1, i1 + 1, i0, i0 + 1, so that sum w F = F(x1) - F(x0)
+// for the linear interpolation F of a table row. When both edges are in one cell the weights are
+// (x0 - x1, x1 - x0, 0, 0): the same value without the cancellation of two interpolations (the
+// InteriorBox arithmetic). Either way dw/dx1 = (-1, 1, 0, 0) and dw/dx0 = (0, 0, 1, -1).
+// Branch-free, for loops that vectorise.
+template <typename I>
+TS_INLINE void axis_cell_weights(double x0, double x1, I n, I& i0, I& i1, double& w0, double& w1, double& w2,
+                                 double& w3) {
+  i0 = static_cast<I>(x0);
+  i1 = static_cast<I>(x1);
+  i0 = i0 > n - 1 ? n - 1 : i0;
+  i1 = i1 > n - 1 ? n - 1 : i1;
+  const double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
+  const bool same = i0 == i1;
+  w0 = same ? x0 - x1 : 1.0 - f1;
+  w1 = same ? x1 - x0 : f1;
+  w2 = same ? 0.0 : f0 - 1.0;
+  w3 = same ? 0.0 : -f0;
 }
 
 constexpr int kMaxTerms = 8;

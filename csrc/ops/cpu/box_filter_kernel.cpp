@@ -329,31 +329,13 @@ TS_INLINE void pixel_block(const View4& ryv, const View4& rxv, int64_t n, int64_
       pb.Lx[k] = x1 - x0;
       pb.Ly[k] = y1 - y0;
       inv_area[k] = 1.0 / ((x1 - x0) * (y1 - y0));
-      // cells i1, i1 + 1, i0, i0 + 1 of each axis and their weights (see InteriorBox::axis)
-      int64_t i0 = static_cast<int64_t>(x0), i1 = static_cast<int64_t>(x1);
-      i0 = i0 > W - 1 ? W - 1 : i0;
-      i1 = i1 > W - 1 ? W - 1 : i1;
-      double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
-      bool same = i0 == i1;
+      int64_t i0, i1;
+      axis_cell_weights(x0, x1, W, i0, i1, wx[0][k], wx[1][k], wx[2][k], wx[3][k]);
       cx0[k] = i0;
       cx1[k] = i1;
-      wx[0][k] = same ? x0 - x1 : 1.0 - f1;
-      wx[1][k] = same ? x1 - x0 : f1;
-      wx[2][k] = same ? 0.0 : f0 - 1.0;
-      wx[3][k] = same ? 0.0 : -f0;
-      i0 = static_cast<int64_t>(y0);
-      i1 = static_cast<int64_t>(y1);
-      i0 = i0 > H - 1 ? H - 1 : i0;
-      i1 = i1 > H - 1 ? H - 1 : i1;
-      f0 = y0 - static_cast<double>(i0);
-      f1 = y1 - static_cast<double>(i1);
-      same = i0 == i1;
+      axis_cell_weights(y0, y1, H, i0, i1, wy[0][k], wy[1][k], wy[2][k], wy[3][k]);
       cy0[k] = i0 * ld;
       cy1[k] = i1 * ld;
-      wy[0][k] = same ? y0 - y1 : 1.0 - f1;
-      wy[1][k] = same ? y1 - y0 : f1;
-      wy[2][k] = same ? 0.0 : f0 - 1.0;
-      wy[3][k] = same ? 0.0 : -f0;
     }
   }
 }

@@ -21,6 +21,7 @@
 #include <vector>
 
 #include "ops/common.h"
+#include "ops/cpu/box_common.h"
 #include "ops/cpu/clones.h"
 
 // The lookups are compiled for the baseline x86-64 target and for AVX2 / AVX-512 (clones.h);
@@ -68,16 +69,12 @@ struct Geometry {
   double wid[3], wt[3];
 };
 
-// The table cells read along one axis, i1, i1 + 1, i0, i0 + 1 (i0, i1 the cells of the edges
-// x0 < x1 in [0, n]), and their weights: sum w F = F(x1) - F(x0) for the linear interpolation F of
-// the table. When both edges are in one cell the weights are (x0 - x1, x1 - x0, 0, 0) on
-// (i0, i0 + 1): the same value without the cancellation of two interpolations. Either way
-// dw/dx1 = (-1, 1, 0, 0) and dw/dx0 = (0, 0, 1, -1).
+// The table cells read along one axis, i1, i1 + 1, i0, i0 + 1, and their weights (see
+// axis_cell_weights in box_common.h).
 struct AxisCells {
   int64_t i[4];
   double w[4];
 };
-
 
 // Four doubles (one table cell of 4 channels): GCC vector extensions, so that the same code is
 // one AVX register in the AVX2 / AVX-512 clones and two SSE2 registers in the baseline build.
@@ -86,61 +83,9 @@ typedef double v4du __attribute__((vector_size(32), aligned(8), may_alias));
 TS_INLINE v4d load4(const double* p) { return *reinterpret_cast<const v4du*>(p); }
 TS_INLINE void store4(double* p, v4d v) { *reinterpret_cast<v4du*>(p) = v; }
 
-// v[c] = box integral of channels [0, G) of a face table (row stride ldc, cell stride cp).
-template <int G>
-TS_INLINE void box_read(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
-                        double* __restrict v) {
-  for (int q = 0; q < G / 4; ++q) {
-    v4d t[4];
-    for (int b = 0; b < 4; ++b) {
-      const double* row = tab + ay.i[b] * ldc + 4 * q;
-      t[b] = (ax.w[0] * load4(row + ax.i[0] * cp) + ax.w[1] * load4(row + ax.i[1] * cp)) +
-             (ax.w[2] * load4(row + ax.i[2] * cp) + ax.w[3] * load4(row + ax.i[3] * cp));
-    }
-    store4(v + 4 * q, (ay.w[0] * t[0] + ay.w[1] * t[1]) + (ay.w[2] * t[2] + ay.w[3] * t[3]));
-  }
-}
-
-// box_read plus the derivatives of v with respect to the edges x0, x1, y0, y1 (d[0..3][c]):
-// dw/dx1 = (-1, 1, 0, 0) and dw/dx0 = (0, 0, 1, -1) along each axis (see AxisCells).
-template <int G>
-TS_INLINE void box_read_grad(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
-                             double* __restrict v, double (*__restrict d)[G]) {
-  for (int q = 0; q < G / 4; ++q) {
-    v4d t[4], dx0 = {}, dx1 = {};
-    for (int b = 0; b < 4; ++b) {
-      const double* row = tab + ay.i[b] * ldc + 4 * q;
-      const v4d p0 = load4(row + ax.i[0] * cp), p1 = load4(row + ax.i[1] * cp);
-      const v4d p2 = load4(row + ax.i[2] * cp), p3 = load4(row + ax.i[3] * cp);
-      t[b] = (ax.w[0] * p0 + ax.w[1] * p1) + (ax.w[2] * p2 + ax.w[3] * p3);
-      dx0 += ay.w[b] * (p2 - p3);
-      dx1 += ay.w[b] * (p1 - p0);
-    }
-    store4(v + 4 * q, (ay.w[0] * t[0] + ay.w[1] * t[1]) + (ay.w[2] * t[2] + ay.w[3] * t[3]));
-    store4(d[0] + 4 * q, dx0);
-    store4(d[1] + 4 * q, dx1);
-    store4(d[2] + 4 * q, t[2] - t[3]);
-    store4(d[3] + 4 * q, t[1] - t[0]);
-  }
-}
-
-// The adjoint of box_read: add q[c] * dv[c]/d(table) into a face-table-shaped buffer.
-template <int G>
-TS_INLINE void box_scatter(double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
-                           const double* __restrict q) {
-  v4d qv[G / 4];
-  for (int k = 0; k < G / 4; ++k) qv[k] = load4(q + 4 * k);
-  for (int b = 0; b < 4; ++b) {
-    double* row = tab + ay.i[b] * ldc;
-    for (int a = 0; a < 4; ++a) {
-      const double w = ay.w[b] * ax.w[a];
-      double* p = row + ax.i[a] * cp;
-      for (int k = 0; k < G / 4; ++k) store4(p + 4 * k, load4(p + 4 * k) + w * qv[k]);
-    }
-  }
-}
-
-// box_read_grad and box_scatter on cells of NV * 4 channels held in registers.
+// The box integral of NV * 4 channels (all of a cell's channels in registers) and, with grads, its
+// derivatives with respect to the edges x0, x1, y0, y1 (d[0..3]): dw/dx1 = (-1, 1, 0, 0) and
+// dw/dx0 = (0, 0, 1, -1) along each axis (axis_cell_weights).
 template <int NV>
 TS_INLINE void box_read_grad_v(const double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
                                v4d* __restrict v, v4d (*__restrict d)[NV], bool grads) {
@@ -164,6 +109,7 @@ TS_INLINE void box_read_grad_v(const double* tab, int64_t ldc, int64_t cp, const
   }
 }
 
+// The adjoint of the box integral: add q times its derivative with respect to the table.
 template <int NV>
 TS_INLINE void box_scatter_v(double* tab, int64_t ldc, int64_t cp, const AxisCells& ax, const AxisCells& ay,
                              const v4d* __restrict qv) {
@@ -385,19 +331,19 @@ TS_INLINE void block_prepare(const Geometry& g, const D* __restrict dp, const D*
 
 TS_INLINE void block_axis(const double* __restrict e0, const double* __restrict e1, int cnt, int32_t S,
                           int32_t* __restrict i0s, int32_t* __restrict i1s, double (*__restrict w)[kBlock]) {
+  for (int i = 0; i < cnt; ++i) axis_cell_weights(e0[i], e1[i], S, i0s[i], i1s[i], w[0][i], w[1][i], w[2][i], w[3][i]);
+}
+
+// sin and cos of the half-angle of box k of a block: the lobe's, times the box's width factor,
+// capped at max_half_angle (the single box of width 1 is not capped).
+TS_INLINE void block_half_angle(const Geometry& g, int k, const ForwardBlock& b, int cnt, double* __restrict sa,
+                                double* __restrict ca) {
+  const double wid = g.wid[k];
+  const double cap = wid == 1.0 ? std::numeric_limits<double>::infinity() : g.max_half;
   for (int i = 0; i < cnt; ++i) {
-    const double x0 = e0[i], x1 = e1[i];
-    int32_t i0 = static_cast<int32_t>(x0), i1 = static_cast<int32_t>(x1);
-    i0 = i0 > S - 1 ? S - 1 : i0;
-    i1 = i1 > S - 1 ? S - 1 : i1;
-    const double f0 = x0 - static_cast<double>(i0), f1 = x1 - static_cast<double>(i1);
-    const bool same = i0 == i1;
-    i0s[i] = i0;
-    i1s[i] = i1;
-    w[0][i] = same ? x0 - x1 : 1.0 - f1;
-    w[1][i] = same ? x1 - x0 : f1;
-    w[2][i] = same ? 0.0 : f0 - 1.0;
-    w[3][i] = same ? 0.0 : -f0;
+    double ak = b.a[i] * wid;
+    ak = ak > cap ? cap : ak;
+    sin_cos(ak, sa[i], ca[i]);
   }
 }
 
@@ -406,17 +352,8 @@ TS_INLINE void block_boxes(const Geometry& g, int cnt, ForwardBlock& b) {
   const double nan = std::numeric_limits<double>::quiet_NaN();
   double e[4][kBlock];
   for (int k = 0; k < g.K; ++k) {
-    const double wid = g.wid[k];
-    const double cap = wid == 1.0 ? std::numeric_limits<double>::infinity() : g.max_half;
     double ca[kBlock], sa[kBlock];
-    for (int i = 0; i < cnt; ++i) {
-      double ak = b.a[i] * wid;
-      ak = ak > cap ? cap : ak;
-      double s, c;
-      sin_cos(ak, s, c);
-      sa[i] = s;
-      ca[i] = c;
-    }
+    block_half_angle(g, k, b, cnt, sa, ca);
     for (int which = 0; which < 2; ++which) {
       const int j = which * g.K + k;
       // own face (which 0): z, w_own, face own; other face: -z, 1 - w_own, face 1 - own
@@ -615,16 +552,8 @@ TS_INLINE void block_adjoint_t(const Geometry& g, const D* __restrict dp, const 
   for (int k = 0; k < g.K; ++k) {
     const double wid = g.wid[k];
     const double cap = wid == 1.0 ? std::numeric_limits<double>::infinity() : g.max_half;
-    double ca[kBlock], sa[kBlock], gak[kBlock];
-    for (int i = 0; i < cnt; ++i) {
-      double ak = b.a[i] * wid;
-      ak = ak > cap ? cap : ak;
-      double s, c;
-      sin_cos(ak, s, c);
-      sa[i] = s;
-      ca[i] = c;
-      gak[i] = 0.0;
-    }
+    double ca[kBlock], sa[kBlock], gak[kBlock] = {};
+    block_half_angle(g, k, b, cnt, sa, ca);
     for (int which = 0; which < 2; ++which) {
       const int j = which * g.K + k;
       const double sign = which == 0 ? 1.0 : -1.0;
@@ -779,14 +708,13 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
             }
             continue;
           }
+          constexpr int NV = G / 4;
           for (int64_t c0 = 0; c0 < cp; c0 += G) {
-            if (geo) {
-              double d[4][G];
-              box_read_grad<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0, d);
-              for (int e = 0; e < 4; ++e)
-                for (int c = 0; c < G; ++c) dv[e * cp + c0 + c] = d[e][c];
-            } else {
-              box_read<G>(tab + fo + c0, ldc, cp, ax, ay, v.data() + c0);
+            v4d val[NV], dd[4][NV];
+            box_read_grad_v<NV>(tab + fo + c0, ldc, cp, ax, ay, val, dd, geo);
+            for (int kk = 0; kk < NV; ++kk) {
+              store4(v.data() + c0 + 4 * kk, val[kk]);
+              for (int e = 0; e < 4; ++e) store4(dv.data() + e * cp + c0 + 4 * kk, dd[e][kk]);
             }
           }
           const double Iw = v[0];
@@ -798,7 +726,11 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
           q[0] = -f * dot / Iw;
           for (int64_t c = 0; c < C; ++c) q[1 + c] = f * gc[c];
           if (Gt)
-            for (int64_t c0 = 0; c0 < cp; c0 += G) box_scatter<G>(Gt + fo + c0, ldc, cp, ax, ay, q.data() + c0);
+            for (int64_t c0 = 0; c0 < cp; c0 += G) {
+              v4d qv[NV];
+              for (int kk = 0; kk < NV; ++kk) qv[kk] = load4(q.data() + c0 + 4 * kk);
+              box_scatter_v<NV>(Gt + fo + c0, ldc, cp, ax, ay, qv);
+            }
           if (geo) {
             for (int e = 0; e < 4; ++e) {
               double s = 0.0;
