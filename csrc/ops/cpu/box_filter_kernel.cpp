@@ -287,17 +287,11 @@ void emit_row(out_t* orow, const double* R, const std::vector<Axis>& xaxes, int6
   }
 }
 
-// One output row of a per-pixel-radius filter with finite tables, in blocks of columns: first the
-// box edges, cells and weights of every pixel of the block (branch-free, vectorised), then 16
-// table reads per pixel whose box lies inside the image (four independent row sums, the
-// InteriorBox arithmetic); the other pixels take the border-aware path.
-constexpr int kRowBlock = 64;
+constexpr int kRowBlock = 64;   // pixels whose box geometry is computed together
+constexpr int64_t kStrip = 64;  // column strip width of the per-pixel passes
 
-// `planes` planes c, c + 1, ... that share their radii (a radius map broadcast over channels) are
-// done together: the geometry once, then the reads of each plane (table Tp + k * tplane, output
-// orow + k * oplane, offset off[k] when off is set).
 // Box geometry of up to kRowBlock pixels of a row: inside the image or not, 1 / area, box sides,
-// the table cells (column indices, row offsets) and weights of each axis (InteriorBox::axis).
+// the table cells (column indices, row offsets) and weights of each axis (axis_cell_weights).
 struct PixelBlock {
   double wx[4][kRowBlock], wy[4][kRowBlock], inv_area[kRowBlock], Lx[kRowBlock], Ly[kRowBlock];
   int64_t cx0[kRowBlock], cx1[kRowBlock], cy0[kRowBlock], cy1[kRowBlock];
@@ -308,38 +302,43 @@ TS_INLINE void pixel_block(const View4& ryv, const View4& rxv, int64_t n, int64_
                            int64_t W, int64_t H, int64_t ld, PixelBlock& pb) {
   const double Wd = static_cast<double>(W), Hd = static_cast<double>(H), cy = static_cast<double>(i) + 0.5;
   double* __restrict inv_area = pb.inv_area;
-  {
-    double(*__restrict wx)[kRowBlock] = pb.wx;
-    double(*__restrict wy)[kRowBlock] = pb.wy;
-    int64_t* __restrict cx0 = pb.cx0;
-    int64_t* __restrict cx1 = pb.cx1;
-    int64_t* __restrict cy0 = pb.cy0;
-    int64_t* __restrict cy1 = pb.cy1;
-    bool* __restrict inside = pb.inside;
-    for (int k = 0; k < cnt; ++k) {
-      const double rx = rxv(n, c, i, jb + k), ry = ryv(n, c, i, jb + k);
-      const double cx = static_cast<double>(jb + k) + 0.5;
-      double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
-      const bool in = rx > 0.0 && ry > 0.0 && x0 >= 0.0 && y0 >= 0.0 && x1 <= Wd && y1 <= Hd;
-      inside[k] = in;
-      x0 = in ? x0 : 0.0;
-      x1 = in ? x1 : 1.0;
-      y0 = in ? y0 : 0.0;
-      y1 = in ? y1 : 1.0;
-      pb.Lx[k] = x1 - x0;
-      pb.Ly[k] = y1 - y0;
-      inv_area[k] = 1.0 / ((x1 - x0) * (y1 - y0));
-      int64_t i0, i1;
-      axis_cell_weights(x0, x1, W, i0, i1, wx[0][k], wx[1][k], wx[2][k], wx[3][k]);
-      cx0[k] = i0;
-      cx1[k] = i1;
-      axis_cell_weights(y0, y1, H, i0, i1, wy[0][k], wy[1][k], wy[2][k], wy[3][k]);
-      cy0[k] = i0 * ld;
-      cy1[k] = i1 * ld;
-    }
+  double(*__restrict wx)[kRowBlock] = pb.wx;
+  double(*__restrict wy)[kRowBlock] = pb.wy;
+  int64_t* __restrict cx0 = pb.cx0;
+  int64_t* __restrict cx1 = pb.cx1;
+  int64_t* __restrict cy0 = pb.cy0;
+  int64_t* __restrict cy1 = pb.cy1;
+  bool* __restrict inside = pb.inside;
+  for (int k = 0; k < cnt; ++k) {
+    const double rx = rxv(n, c, i, jb + k), ry = ryv(n, c, i, jb + k);
+    const double cx = static_cast<double>(jb + k) + 0.5;
+    double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
+    const bool in = rx > 0.0 && ry > 0.0 && x0 >= 0.0 && y0 >= 0.0 && x1 <= Wd && y1 <= Hd;
+    inside[k] = in;
+    x0 = in ? x0 : 0.0;
+    x1 = in ? x1 : 1.0;
+    y0 = in ? y0 : 0.0;
+    y1 = in ? y1 : 1.0;
+    pb.Lx[k] = x1 - x0;
+    pb.Ly[k] = y1 - y0;
+    inv_area[k] = 1.0 / ((x1 - x0) * (y1 - y0));
+    int64_t i0, i1;
+    axis_cell_weights(x0, x1, W, i0, i1, wx[0][k], wx[1][k], wx[2][k], wx[3][k]);
+    cx0[k] = i0;
+    cx1[k] = i1;
+    axis_cell_weights(y0, y1, H, i0, i1, wy[0][k], wy[1][k], wy[2][k], wy[3][k]);
+    cy0[k] = i0 * ld;
+    cy1[k] = i1 * ld;
   }
 }
 
+// One output row of a per-pixel-radius filter with finite tables, in blocks of columns: first the
+// box edges, cells and weights of every pixel of the block (pixel_block: branch-free,
+// vectorised), then 16 table reads per pixel whose box lies inside the image (four independent
+// row sums, the InteriorBox arithmetic); the other pixels take the border-aware path. `planes`
+// planes c, c + 1, ... that share their radii (a radius map broadcast over channels) are done
+// together: the geometry once, then the reads of each plane (table Tp + k * tplane, output
+// orow + k * oplane, offset off[k] when off is set).
 template <typename table_t, typename out_t>
 TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int64_t W, int64_t H, const View4& ryv,
                              const View4& rxv, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0,
@@ -469,7 +468,6 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
     // Per-pixel radii: column strips of kStrip pixels, all rows of a strip in turn, so that the
     // table rows a strip's boxes read stay in cache from one row to the next. Radii shared by the
     // channels (a map broadcast over C) have each row's geometry computed once for the C planes.
-    constexpr int64_t kStrip = 64;
     const bool shared = a.ry.stride(1) == 0 && a.rx.stride(1) == 0;
     const int64_t groups = shared ? a.N : P, planes = shared ? a.C : 1, strips = (W + kStrip - 1) / kStrip;
     at::parallel_for(0, groups * strips, 1, [&](int64_t t0, int64_t t1) {
@@ -673,7 +671,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       double* gxp = gx.mutable_data_ptr<double>();
       if (!tabs.nonfinite) {
         // column strips as in the forward pass (the rows a strip reads stay in cache)
-        constexpr int64_t kStrip = 64;
         const int64_t strips = (W + kStrip - 1) / kStrip;
         const Simd level = clone_level();
         at::parallel_for(0, P * strips, 1, [&](int64_t t0, int64_t t1) {
@@ -694,36 +691,31 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
             }
           }
         });
-      } else
-      at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
-        Axis ax, ay;
-        InteriorBox ib;
-        for (int64_t r = r0; r < r1; ++r) {
-          const int64_t p = r / H, i = r % H, n = p / a.C, c = p % a.C;
-          const double* Tp = T + p * plane;
-          for (int64_t j = 0; j < W; ++j) {
-            const int64_t q = p * H * W + i * W + j;
-            const double g = gp[q];
-            if (g == 0.0) continue;
-            if (!tabs.nonfinite && ib.init(W, H, j + 0.5, rxv(n, c, i, j), i + 0.5, ryv(n, c, i, j))) {
-              const BoxGrad bg = ib.grad(Tp, ld);
+      } else {
+        // non-finite input: the border-aware path for every box, and no gradient where it is not finite
+        at::parallel_for(0, P * H, 8, [&](int64_t r0, int64_t r1) {
+          Axis ax, ay;
+          for (int64_t r = r0; r < r1; ++r) {
+            const int64_t p = r / H, i = r % H, n = p / a.C, c = p % a.C;
+            const double* Tp = T + p * plane;
+            for (int64_t j = 0; j < W; ++j) {
+              const int64_t q = p * H * W + i * W + j;
+              const double g = gp[q];
+              if (g == 0.0) continue;
+              if (!make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, true) ||
+                  !make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, true))
+                continue;
+              const double A = ax.L * ay.L;
+              if (!(A > 0.0)) continue;
+              if (!std::isfinite(nonfinite_value(tabs, p, ld, plane, ax, ay, 0.0))) continue;
+              const double B = contract(Tp, ld, ay.D, ax.D);
+              const BoxGrad bg = box_grad(Tp, ld, ax, ay, B, B / A);
               gyp[q] = g * bg.dr_y;
               gxp[q] = g * bg.dr_x;
-              continue;
             }
-            if (!make_axis(ax, j + 0.5, rxv(n, c, i, j), W, border, true) ||
-                !make_axis(ay, i + 0.5, ryv(n, c, i, j), H, border, true))
-              continue;
-            const double A = ax.L * ay.L;
-            if (!(A > 0.0)) continue;
-            const double B = contract(Tp, ld, ay.D, ax.D);
-            if (tabs.nonfinite && !std::isfinite(nonfinite_value(tabs, p, ld, plane, ax, ay, 0.0))) continue;
-            const BoxGrad bg = box_grad(Tp, ld, ax, ay, B, B / A);
-            gyp[q] = g * bg.dr_y;
-            gxp[q] = g * bg.dr_x;
           }
-        }
-      });
+        });
+      }
     }
     if (mask[1]) g_ry = gy.view(grad_in.sizes()).to(radius_y.scalar_type());
     if (mask[2]) g_rx = gx.view(grad_in.sizes()).to(radius_x.scalar_type());

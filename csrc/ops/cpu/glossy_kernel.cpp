@@ -640,7 +640,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
   const int64_t vs = a.Pv == 1 ? 0 : 3;
   const int nbox = 2 * g.K;
   const double nan = std::numeric_limits<double>::quiet_NaN();
-  std::vector<double> gc(C), gc1(cp, 0.0), v(cp), q(cp, 0.0), dv(4 * cp);  // gc1: grad at channels 1..C
+  std::vector<double> gc(cp, 0.0), v(cp), q(cp, 0.0), dv(4 * cp);  // gc: the output gradient at channels 1..C
   std::unique_ptr<ForwardBlock> blk(new ForwardBlock);
   std::unique_ptr<BackwardBlock> bblk(new BackwardBlock);
   ForwardBlock& b = *blk;
@@ -657,8 +657,8 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
       for (int i = 0; i < cnt; ++i) {
         bool any = false;
         for (int64_t c = 0; c < C; ++c) {
-          gc[c] = gc1[1 + c] = gp[(n * C + c) * P + s0 + i];
-          any |= gc[c] != 0.0;
+          gc[1 + c] = gp[(n * C + c) * P + s0 + i];
+          any |= gc[1 + c] != 0.0;
         }
         double dW[2] = {0.0, 0.0};
         for (int j = 0; j < nbox; ++j) {
@@ -687,7 +687,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
           if (cp == G) {  // one group: everything in registers
             constexpr int NV = G / 4;
             v4d val[NV], dd[4][NV], gv[NV], qv[NV];
-            for (int kk = 0; kk < NV; ++kk) gv[kk] = load4(gc1.data() + 4 * kk);
+            for (int kk = 0; kk < NV; ++kk) gv[kk] = load4(gc.data() + 4 * kk);
             box_read_grad_v<NV>(tab + fo, ldc, cp, ax, ay, val, dd, geo);
             const double Iw = val[0][0];
             if (!(Iw > 0.0)) continue;
@@ -721,10 +721,10 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
           if (!(Iw > 0.0)) continue;
           const double f = w / Iw;
           double dot = 0.0;
-          for (int64_t c = 0; c < C; ++c) dot += gc[c] * v[1 + c];
+          for (int64_t c = 1; c <= C; ++c) dot += gc[c] * v[c];
           dW[which] += g.wt[k] * dot / Iw;
           q[0] = -f * dot / Iw;
-          for (int64_t c = 0; c < C; ++c) q[1 + c] = f * gc[c];
+          for (int64_t c = 1; c <= C; ++c) q[c] = f * gc[c];
           if (Gt)
             for (int64_t c0 = 0; c0 < cp; c0 += G) {
               v4d qv[NV];
