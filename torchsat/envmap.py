@@ -216,6 +216,28 @@ def _exponent_tensor(exponent: Tensor | float, batch_shape: torch.Size, like: Te
         ) from None
 
 
+def _checked_lookup_args(
+    faces: Tensor,
+    directions: Tensor,
+    exponent: Tensor | float,
+    margin: float,
+    boxes: int,
+    name: str,
+    finite_checked: bool = False,
+) -> Tensor:
+    """The checks of :func:`glossy_lookup`'s arguments; returns the exponents broadcast to the lookups."""
+    _check_faces(faces)
+    _check_margin(margin)
+    _check_directions(name, directions, min_ndim=2)
+    _check_same_device("faces", faces, name, directions)
+    _split_batch(faces.shape[0], directions)
+    if boxes not in BOX_MIXTURES:
+        raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
+    if not finite_checked:
+        _check_finite_directions(name, directions)
+    return _exponent_tensor(exponent, directions.shape[:-1], directions)
+
+
 def _split_batch(faces_n: int, directions: Tensor) -> None:
     if directions.ndim < 2 or directions.shape[0] != faces_n:
         raise ValueError(
@@ -754,15 +776,7 @@ def glossy_lookup(
         >>> torch.allclose(glossy_lookup(faces, d, 50.0, boxes=3), torch.full((1, 3, 5), 2.5))
         True
     """
-    _check_faces(faces)
-    _check_margin(margin)
-    _check_directions("directions", directions, min_ndim=2)
-    _check_same_device("faces", faces, "directions", directions)
-    _split_batch(faces.shape[0], directions)
-    if boxes not in BOX_MIXTURES:
-        raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
-    _check_finite_directions("directions", directions)
-    n = _exponent_tensor(exponent, directions.shape[:-1], directions)
+    n = _checked_lookup_args(faces, directions, exponent, margin, boxes, "directions")
     # torch.compile cannot trace the data-dependent gather of the seam band: look up every
     # direction in both faces there (the same values, about twice the box lookups)
     return _glossy_lookup(faces, directions, n, margin, boxes, both_faces=torch.compiler.is_compiling())
@@ -1208,13 +1222,7 @@ def render_glossy(
     if faces.device.type != "cpu" or (view_dirs.requires_grad and torch.is_grad_enabled()):
         return glossy_lookup(faces, reflect(view_dirs, normals), exponent, margin=margin, boxes=boxes)
     # CPU: the reflection is computed inside the fused lookup operator (same arithmetic as reflect)
-    _check_faces(faces)
-    _check_margin(margin)
-    _check_same_device("faces", faces, "normals", normals)
-    _split_batch(faces.shape[0], normals)
-    if boxes not in BOX_MIXTURES:
-        raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
-    n = _exponent_tensor(exponent, normals.shape[:-1], normals)
+    n = _checked_lookup_args(faces, normals, exponent, margin, boxes, "normals", finite_checked=True)
     v = torch.broadcast_to(view_dirs, normals.shape)
     one_view = v.stride(1) == 0 and v.stride(2) == 0
     v = v[:, :1, :1].reshape(v.shape[0], 1, 3) if one_view else v.reshape(v.shape[0], -1, 3)
