@@ -79,6 +79,17 @@ def restore_threads() -> Iterator[None]:
         torch.set_num_threads(n)
 
 
+def assert_deterministic(run) -> None:
+    """``run()`` (a tuple of tensors) twice with 2 threads gives bitwise the same tensors, and with
+    1 thread the same first tensor (the forward result). Use with the ``restore_threads`` fixture."""
+    torch.set_num_threads(2)
+    a, b = run(), run()
+    for u, v in zip(a, b):
+        assert torch.equal(u, v)
+    torch.set_num_threads(1)
+    assert torch.equal(a[0], run()[0])
+
+
 def capture_calls(target: torch._ops.OpOverload, fn) -> list:
     """Run ``fn()`` and record (args, kwargs) of every call of ``target`` (e.g. inside a backward)."""
     seen: list = []

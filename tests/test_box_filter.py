@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 import torch
-from conftest import TOLERANCES, capture_calls
+from conftest import TOLERANCES, assert_deterministic, capture_calls
 from reference import BORDERS, box_filter_ref
 from torch.autograd import gradcheck, gradgradcheck
 
@@ -332,13 +332,7 @@ def test_determinism(gen: torch.Generator) -> None:
         out = torchsat.box_filter(x, r, border="reflect")
         return (out, *torch.autograd.grad((out * g).sum(), (x, r)))
 
-    torch.set_num_threads(2)
-    a, b = run(), run()
-    for u, v in zip(a, b):
-        assert torch.equal(u, v)
-    torch.set_num_threads(1)
-    c = run()
-    assert torch.equal(a[0], c[0])
+    assert_deterministic(run)
 
 
 # ----------------------------------------------------------------------------- op registration

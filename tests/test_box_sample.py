@@ -6,7 +6,7 @@ import pytest
 import scipy.ndimage as ndi
 import torch
 import torch.nn.functional as F
-from conftest import capture_calls
+from conftest import assert_deterministic, capture_calls
 from reference import BORDERS, box_sample_ref
 from torch.autograd import gradcheck, gradgradcheck
 
@@ -298,13 +298,7 @@ def test_determinism(gen: torch.Generator) -> None:
         out = torchsat.box_sample(table, grid, half, border="reflect")
         return (out, *torch.autograd.grad((out * g).sum(), (table, grid, half)))
 
-    torch.set_num_threads(2)
-    a, b = run(), run()
-    for u, v in zip(a, b):
-        assert torch.equal(u, v)
-    torch.set_num_threads(1)
-    c = run()
-    assert torch.equal(a[0], c[0])
+    assert_deterministic(run)
 
 
 # ----------------------------------------------------------------------------- op registration
