@@ -5,6 +5,7 @@
 
 #include <string>
 
+#include "ops/cpu/box_filter_local.h"
 #include "ops/cpu/scan.h"
 
 TORCH_LIBRARY(torchsat, m) {}
@@ -41,4 +42,7 @@ PYBIND11_MODULE(_C, m) {
   m.def("build_config", &build_config, "Version, torch version, OpenMP, SIMD path chosen at run time.");
   m.def("set_simd", &set_simd, pybind11::arg("name"),
         "Force the SIMD path ('scalar', 'avx2', 'avx512f'); returns the previous one.");
+  m.def("set_local_tables", &torchsat::cpu::set_local_tables, pybind11::arg("enabled"),
+        "Let box_filter use strip-local tables where it can (the default) or always the image-sized "
+        "table (for tests and benchmarks); returns the previous setting.");
 }

@@ -26,22 +26,30 @@ namespace torchsat {
 namespace cpu {
 
 // Converts a radius or half size to float64 (its own shape) and checks in one pass that it is
-// finite and >= 0.
-inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const char* name) {
+// finite and >= 0; *max_out (when given) receives its maximum (0 when empty).
+inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const char* name,
+                                      double* max_out = nullptr) {
   TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
               " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
   at::Tensor d = r.to(at::kDouble).contiguous();
   const double* p = d.const_data_ptr<double>();
   std::atomic<bool> nonfinite{false}, negative{false};
+  std::atomic<double> maximum{0.0};
   at::parallel_for(0, d.numel(), 1 << 16, [&](int64_t b, int64_t e) {
     bool nf = false, ng = false;
+    double mx = 0.0;
     for (int64_t k = b; k < e; ++k) {
       nf |= !std::isfinite(p[k]);
       ng |= p[k] < 0.0;
+      mx = p[k] > mx ? p[k] : mx;
     }
     if (nf) nonfinite = true;
     if (ng) negative = true;
+    double seen = maximum.load();
+    while (mx > seen && !maximum.compare_exchange_weak(seen, mx)) {
+    }
   });
+  if (max_out) *max_out = maximum.load();
   TORCH_CHECK(!nonfinite, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
   if (negative) {
     TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ",
@@ -181,7 +189,7 @@ inline void add_dG(Terms& t, double x, double s, int64_t n, Border b) {
       break;
     case Border::Wrap: {
       double k;
-      add_dF(t, reduce(x, nd, &k), s, n);
+      add_dF(t, x == nd ? nd : reduce(x, nd, &k), s, n);  // x == n: the left one, as inside the image
       break;
     }
     case Border::Reflect: {

@@ -29,6 +29,7 @@
 
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
+#include "ops/cpu/box_filter_local.h"
 #include "ops/cpu/clones.h"
 #include "ops/cpu/sat_kernel.h"
 #include "ops/cpu/vec.h"
@@ -55,6 +56,7 @@ struct FilterArgs {
   at::Tensor x;       // (N, C, H, W)
   at::Tensor ry, rx;  // float64, expanded to (N, C, H, W)
   int64_t N = 0, C = 0, H = 0, W = 0;
+  double ry_max = 0.0, rx_max = 0.0;
   bool per_plane = false;  // radii constant over each plane
 };
 
@@ -79,8 +81,10 @@ FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y
   a.H = a.x.size(2);
   a.W = a.x.size(3);
   // The same tensor for both axes (an isotropic radius) is converted and checked once.
-  const at::Tensor ry = checked_nonnegative(radius_y, fn, "radius_y");
-  const at::Tensor rx = radius_x.is_same(radius_y) ? ry : checked_nonnegative(radius_x, fn, "radius_x");
+  const at::Tensor ry = checked_nonnegative(radius_y, fn, "radius_y", &a.ry_max);
+  a.rx_max = a.ry_max;
+  const at::Tensor rx =
+      radius_x.is_same(radius_y) ? ry : checked_nonnegative(radius_x, fn, "radius_x", &a.rx_max);
   a.ry = to4d(ry.expand(input.sizes()));
   a.rx = to4d(rx.expand(input.sizes()));
   a.per_plane = a.ry.stride(2) == 0 && a.ry.stride(3) == 0 && a.rx.stride(2) == 0 && a.rx.stride(3) == 0;
@@ -97,6 +101,26 @@ struct View4 {
     return p[n * s0 + c * s1 + i * s2 + j * s3];
   }
 };
+
+// The radii and shape of a filter for the strip-local tables of box_filter_local.h.
+LocalFilter local_filter(const FilterArgs& a, Border border) {
+  LocalFilter f;
+  f.N = a.N;
+  f.C = a.C;
+  f.H = a.H;
+  f.W = a.W;
+  f.border = border;
+  for (auto [m, r, mx] : {std::tuple<RadiusMap*, const at::Tensor*, double>{&f.ry, &a.ry, a.ry_max},
+                          std::tuple<RadiusMap*, const at::Tensor*, double>{&f.rx, &a.rx, a.rx_max}}) {
+    m->p = r->const_data_ptr<double>();
+    m->s0 = r->stride(0);
+    m->s1 = r->stride(1);
+    m->s2 = r->stride(2);
+    m->s3 = r->stride(3);
+    m->max = mx;
+  }
+  return f;
+}
 
 // True when every value is finite: one vectorisable pass (x * 0 is NaN exactly for NaN/Inf).
 bool all_finite(const at::Tensor& x_in) {
@@ -570,6 +594,13 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
   advise_huge_pages(out);
+  if (tdt == at::kDouble && !offset.has_value()) {
+    const LocalFilter lf = local_filter(a, border);
+    if (local_filter_applies(lf)) {
+      at::Tensor out4 = to4d(out);
+      if (local_filter_forward(lf, a.x.contiguous(), out4)) return out;
+    }
+  }
   const Tables tabs = build_tables(a, tdt, offset, off4);
   const double* off = offset.has_value() ? offp.const_data_ptr<double>() : nullptr;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "box_filter_cpu", [&] {
@@ -596,6 +627,28 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
   }
   // The output gradient stands in for the input when only the image gradient is needed.
   FilterArgs a = check_filter_args(input.has_value() ? *input : grad_in, radius_y, radius_x, fn);
+  const bool want_r = mask[1] || mask[2];
+  const auto gdt = grad_in.scalar_type();
+  if ((gdt == at::kFloat || gdt == at::kDouble) && (!want_r || input->scalar_type() == gdt) &&
+      (mask[0] || want_r) && grad_in.numel() > 0) {
+    const LocalFilter lf = local_filter(a, border);
+    if (local_filter_applies(lf)) {
+      const bool rg_float = (!mask[1] || radius_y.scalar_type() == at::kFloat) &&
+                            (!mask[2] || radius_x.scalar_type() == at::kFloat);
+      const auto ropt = grad_in.options().dtype(rg_float ? at::kFloat : at::kDouble);
+      at::Tensor gi = mask[0] ? at::empty(grad_in.sizes(), grad_in.options()) : at::Tensor();
+      at::Tensor gy = mask[1] ? at::empty(grad_in.sizes(), ropt) : at::Tensor();
+      at::Tensor gx = mask[2] ? at::empty(grad_in.sizes(), ropt) : at::Tensor();
+      at::Tensor gi4 = mask[0] ? to4d(gi) : gi, gy4 = mask[1] ? to4d(gy) : gy, gx4 = mask[2] ? to4d(gx) : gx;
+      const at::Tensor x4 = want_r ? a.x.contiguous() : at::Tensor();
+      if (local_filter_backward(lf, x4, to4d(grad_in).contiguous(), mask[0] ? &gi4 : nullptr,
+                                mask[1] ? &gy4 : nullptr, mask[2] ? &gx4 : nullptr)) {
+        auto none = [&](at::ScalarType t) { return at::empty({0}, grad_in.options().dtype(t)); };
+        return {mask[0] ? gi : none(gdt), mask[1] ? gy.to(radius_y.scalar_type()) : none(radius_y.scalar_type()),
+                mask[2] ? gx.to(radius_x.scalar_type()) : none(radius_x.scalar_type())};
+      }
+    }
+  }
   const at::Tensor g4 = to4d(grad_in.to(at::kDouble)).contiguous();
   const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
   const double* gp = g4.const_data_ptr<double>();

@@ -15,6 +15,7 @@
 #define TS_AVX512
 #endif
 #define TS_INLINE inline __attribute__((always_inline))
+#define TS_INLINE_LAMBDA __attribute__((always_inline))
 
 namespace torchsat {
 namespace cpu {

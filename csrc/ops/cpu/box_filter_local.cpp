@@ -1,0 +1,700 @@
+// box_filter with strip-local summed-area tables: see box_filter_local.h.
+#include "ops/cpu/box_filter_local.h"
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <vector>
+
+#include "ops/cpu/box_common.h"
+#include "ops/cpu/clones.h"
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+constexpr double kMaxLocalRadius = 128.0;
+constexpr int kBlk = 64;       // pixels whose box geometry is computed together
+constexpr int64_t kAhead = 6;  // input rows prefetched ahead of the table rows
+
+// CL doubles: the channels of one table cell (CL = 1, 2 or 4).
+template <int CL>
+struct Lanes {
+  typedef double v __attribute__((vector_size(8 * CL)));
+  typedef double vu __attribute__((vector_size(8 * CL), aligned(8), may_alias));
+};
+template <int CL>
+using vec_t = typename Lanes<CL>::v;
+template <int CL>
+TS_INLINE vec_t<CL> vload(const double* p) {
+  return *reinterpret_cast<const typename Lanes<CL>::vu*>(p);
+}
+template <int CL>
+TS_INLINE void vstore(double* p, vec_t<CL> v) {
+  *reinterpret_cast<typename Lanes<CL>::vu*>(p) = v;
+}
+
+// Index of virtual pixel m of the border-extended axis of n pixels (-1: zero outside).
+inline int64_t border_index(int64_t m, int64_t n, Border b) {
+  if (m >= 0 && m < n) return m;
+  switch (b) {
+    case Border::Zero:
+    case Border::Normalize:
+      return -1;
+    case Border::Replicate:
+      return m < 0 ? 0 : n - 1;
+    case Border::Wrap: {
+      const int64_t r = m % n;
+      return r < 0 ? r + n : r;
+    }
+    case Border::Reflect: {
+      int64_t r = m % (2 * n);
+      if (r < 0) r += 2 * n;
+      return r < n ? r : 2 * n - 1 - r;
+    }
+  }
+  return -1;
+}
+
+// How the work is cut: strips of S columns, bands of B rows, a ring of M >= 2 Ry + 2 table rows.
+struct Plan {
+  int64_t Rx = 0, Ry = 0, S = 0, B = 0, M = 0;
+  explicit Plan(const LocalFilter& f) {
+    Rx = static_cast<int64_t>(std::ceil(f.rx.max));
+    Ry = static_cast<int64_t>(std::ceil(f.ry.max));
+    S = std::min<int64_t>(std::max<int64_t>(128, (8 * Rx + 63) / 64 * 64), 512);
+    B = std::max<int64_t>(256, 8 * (2 * Ry + 2));
+    M = 1;
+    while (M < 2 * Ry + 2) M *= 2;
+  }
+};
+
+// Box geometry of up to kBlk pixels of a row in a task's local coordinates: the cells and weights
+// of each axis (axis_cell_weights), as offsets into the ring (rows) and a table row (columns),
+// and 1 / area.
+struct Block {
+  double wx[4][kBlk], wy[4][kBlk], inv[kBlk], rx[kBlk], ry[kBlk], cx[kBlk];
+  int32_t ox0[kBlk], ox1[kBlk], oy[4][kBlk];
+};
+
+// Local coordinates: table column u is virtual column ox + u, ring slot (t - oy) & mask holds
+// table row t (the integral of the extended image over rows < t).
+struct Frame {
+  int64_t ox, oy, npx, mask, ld;
+  int CL;
+};
+
+TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, int64_t c, int64_t i, int64_t jb,
+                              int cnt, Block& b) {
+  const RadiusMap &rxm = f.rx, &rym = f.ry;
+  {
+    const double* px = rxm.p + n * rxm.s0 + c * rxm.s1 + i * rxm.s2 + jb * rxm.s3;
+    const double* py = rym.p + n * rym.s0 + c * rym.s1 + i * rym.s2 + jb * rym.s3;
+    for (int k = 0; k < cnt; ++k) {
+      b.rx[k] = px[k * rxm.s3];
+      b.ry[k] = py[k * rym.s3];
+    }
+  }
+  const bool norm = f.border == Border::Normalize;
+  const double xlo = static_cast<double>(-fr.ox), xhi = static_cast<double>(f.W - fr.ox);
+  const double ylo = static_cast<double>(-fr.oy), yhi = static_cast<double>(f.H - fr.oy);
+  const double cy = static_cast<double>(i - fr.oy) + 0.5, cx0 = static_cast<double>(jb - fr.ox) + 0.5;
+  const int32_t npx = static_cast<int32_t>(fr.npx), mask = static_cast<int32_t>(fr.mask);
+  const int32_t ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
+  for (int k = 0; k < cnt; ++k) {
+    // r = 0 is the limit r -> 0: the pixel itself, i.e. the box of r = 0.5
+    const double dx = b.rx[k] > 0.0 ? b.rx[k] : 0.5, dy = b.ry[k] > 0.0 ? b.ry[k] : 0.5;
+    const double cx = cx0 + static_cast<double>(k);
+    b.cx[k] = static_cast<double>(jb + k) + 0.5;
+    const double x0 = cx - dx, x1 = cx + dx, y0 = cy - dy, y1 = cy + dy;
+    const double Lx = norm ? std::min(x1, xhi) - std::max(x0, xlo) : x1 - x0;
+    const double Ly = norm ? std::min(y1, yhi) - std::max(y0, ylo) : y1 - y0;
+    b.inv[k] = 1.0 / (Lx * Ly);
+    int32_t a0, a1;
+    axis_cell_weights(x0, x1, npx, a0, a1, b.wx[0][k], b.wx[1][k], b.wx[2][k], b.wx[3][k]);
+    b.ox0[k] = a0 * CL;
+    b.ox1[k] = a1 * CL;
+    axis_cell_weights(y0, y1, int32_t(1 << 30), a0, a1, b.wy[0][k], b.wy[1][k], b.wy[2][k], b.wy[3][k]);
+    b.oy[0][k] = (a1 & mask) * ld;
+    b.oy[1][k] = ((a1 + 1) & mask) * ld;
+    b.oy[2][k] = (a0 & mask) * ld;
+    b.oy[3][k] = ((a0 + 1) & mask) * ld;
+  }
+}
+
+// The box integral of pixel k of a block (all CL channels).
+template <int CL>
+TS_INLINE vec_t<CL> box_read(const double* ring, const Block& b, int k) {
+  vec_t<CL> r[4];
+  const int32_t a1 = b.ox1[k], a0 = b.ox0[k];
+  for (int q = 0; q < 4; ++q) {
+    const double* row = ring + b.oy[q][k];
+    r[q] = (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
+           (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
+  }
+  return (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
+}
+
+// Per-task buffers, reused from task to task of a thread.
+struct Scratch {
+  std::vector<double> ring, ext, vals;
+  std::vector<int64_t> cols;
+  Block blk;
+};
+
+// The rows of the extended image a task reads: sources of up to four planes sharing radii.
+template <typename T>
+struct Planes {
+  const T* p[4];
+  int cl;
+};
+
+// Table row t = table row t - 1 + the prefix sums of extended row t - 1 (all lanes at once).
+template <int CL, typename T>
+TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64_t W, Border border,
+                         const int64_t* cols, double* ext, double* ring, int64_t t, int64_t dir) {
+  const double* prev = ring + ((t - dir - fr.oy) & fr.mask) * fr.ld;
+  double* cur = ring + ((t - fr.oy) & fr.mask) * fr.ld;
+  const int64_t ys = border_index(dir > 0 ? t - 1 : t, H, border);
+  const int64_t npx = fr.npx;
+  // The input rows are read in short runs, which the hardware prefetchers do not follow: fetch
+  // the row needed kAhead rows later now.
+  const int64_t yp = border_index(dir > 0 ? t - 1 + kAhead : t - kAhead, H, border);
+  if (yp >= 0) {
+    const int64_t lo = std::max<int64_t>(fr.ox, 0), hi = std::min<int64_t>(fr.ox + npx, W);
+    for (int c = 0; c < src.cl; ++c)
+      for (int64_t m = lo; m < hi; m += 64 / static_cast<int64_t>(sizeof(T)))
+        __builtin_prefetch(src.p[c] + yp * W + m);
+  }
+  if (ys < 0) {
+    std::copy(prev, prev + fr.ld, cur);
+    return;
+  }
+  for (int c = 0; c < src.cl; ++c) {
+    const T* row = src.p[c] + ys * W;
+    for (int64_t u = 0; u < npx; ++u) {
+      const int64_t m = cols[u];
+      ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
+    }
+  }
+  vec_t<CL> acc = {};
+  vstore<CL>(cur, acc);
+  if (dir > 0) {
+    for (int64_t u = 0; u < npx; ++u) {
+      acc += vload<CL>(ext + u * CL);
+      vstore<CL>(cur + (u + 1) * CL, vload<CL>(prev + (u + 1) * CL) + acc);
+    }
+  } else {
+    for (int64_t u = 0; u < npx; ++u) {
+      acc += vload<CL>(ext + u * CL);
+      vstore<CL>(cur + (u + 1) * CL, vload<CL>(prev + (u + 1) * CL) - acc);
+    }
+  }
+}
+
+// One forward task: channels c0 .. c0 + cl - 1 of item n, columns [j0, j1), rows [i0, i1).
+// Returns false when the task's table total is not finite.
+template <int CL, typename T>
+TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T* out, int64_t n, int64_t c0, int cl,
+                            int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
+  const int64_t H = f.H, W = f.W, C = f.C;
+  Frame fr;
+  fr.ox = j0 - pl.Rx;
+  fr.oy = i0 - pl.Ry;
+  fr.npx = (j1 - j0) + 2 * pl.Rx;
+  fr.mask = pl.M - 1;
+  fr.ld = (fr.npx + 1) * CL;
+  fr.CL = CL;
+  s.ring.resize(static_cast<size_t>(pl.M * fr.ld));
+  s.ext.assign(static_cast<size_t>(fr.npx * CL), 0.0);
+  s.vals.resize(static_cast<size_t>(kBlk * CL));
+  s.cols.resize(static_cast<size_t>(fr.npx));
+  for (int64_t u = 0; u < fr.npx; ++u) s.cols[u] = border_index(fr.ox + u, W, f.border);
+  Planes<T> src;
+  src.cl = cl;
+  for (int c = 0; c < cl; ++c) src.p[c] = x + (n * C + c0 + c) * H * W;
+  double* ring = s.ring.data();
+  std::fill(ring, ring + fr.ld, 0.0);  // table row oy: the origin
+  int64_t built = fr.oy;
+  auto build_to = [&](int64_t t) {
+    for (; built < t; ++built)
+      build_row<CL, T>(fr, src, H, W, f.border, s.cols.data(), s.ext.data(), ring, built + 1, 1);
+  };
+  Block& b = s.blk;
+  double* vals = s.vals.data();
+  for (int64_t i = i0; i < i1; ++i) {
+    build_to(i + pl.Ry + 1);  // the rows boxes of row i read: i - Ry .. i + Ry + 1
+    for (int64_t jb = j0; jb < j1; jb += kBlk) {
+      const int cnt = static_cast<int>(std::min<int64_t>(kBlk, j1 - jb));
+      block_geometry(f, fr, n, c0, i, jb, cnt, b);
+      for (int k = 0; k < cnt; ++k) vstore<CL>(vals + k * CL, box_read<CL>(ring, b, k) * b.inv[k]);
+      for (int c = 0; c < cl; ++c) {
+        T* o = out + ((n * C + c0 + c) * H + i) * W + jb;
+        for (int k = 0; k < cnt; ++k) o[k] = static_cast<T>(vals[k * CL + c]);
+      }
+    }
+  }
+  const double* last = ring + ((built - fr.oy) & fr.mask) * fr.ld + fr.npx * CL;
+  bool ok = true;
+  for (int c = 0; c < cl; ++c) ok &= std::isfinite(last[c]);
+  return ok;
+}
+
+#define TORCHSAT_FORWARD_TASK(NAME, ATTR)                                                                      \
+  template <int CL, typename T>                                                                                \
+  ATTR bool NAME(const LocalFilter& f, const Plan& pl, const T* x, T* out, int64_t n, int64_t c0, int cl,      \
+                 int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {                                \
+    return forward_task<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);                                  \
+  }
+TORCHSAT_FORWARD_TASK(forward_task_avx512, TS_AVX512)
+TORCHSAT_FORWARD_TASK(forward_task_avx2, TS_AVX2)
+TORCHSAT_FORWARD_TASK(forward_task_base, )
+#undef TORCHSAT_FORWARD_TASK
+
+template <int CL, typename T>
+bool run_forward_task(Simd level, const LocalFilter& f, const Plan& pl, const T* x, T* out, int64_t n, int64_t c0,
+                      int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
+  if (level == Simd::Avx512) return forward_task_avx512<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);
+  if (level == Simd::Avx2) return forward_task_avx2<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);
+  return forward_task_base<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Backward.
+//
+// A task owns the strip's virtual columns [j0, j1) (the first and last strips also the virtual
+// columns beyond the image) and processes every output pixel whose box can reach them, so that
+// the image gradient of its columns is complete when the task ends. Rows go from the bottom up:
+// after output row i, no box reaches table-gradient row i + Ry + 1 any more, so it joins the
+// column sums (the reverse SAT along y), and their suffix sums along x are the gradient of
+// virtual row i + Ry. Virtual rows and columns outside the image fold back onto the image under
+// replicate/reflect/wrap: rows inside the task (the frame rows, accumulated in task order),
+// columns across tasks through a buffer with one slot per virtual frame column, summed in slot
+// order afterwards. The result is independent of the thread count.
+
+// Rows (or columns) within reach of the virtual ones outside the image: [0, lo) and [hi, n).
+struct Edge {
+  bool on = false;
+  int64_t n = 0, R = 0, lo = 0, hi = 0;
+  Edge(int64_t n_, int64_t R_, Border b) : n(n_), R(R_) {
+    on = b != Border::Zero && b != Border::Normalize;
+    lo = std::min(n, R + 1);
+    hi = std::max(lo, n - R - 1);
+  }
+  bool real(int64_t p) const { return on && (p < lo || p >= hi); }
+  // position of edge row/column p among the edge ones
+  int64_t index(int64_t p) const { return p < lo ? p : lo + (p - hi); }
+  int64_t count() const { return on ? lo + (n - hi) : 0; }
+  // slots of the virtual columns m in [-R, lo) and [hi, n + R)
+  bool virt(int64_t m) const { return on && (m < lo || m >= hi); }
+  int64_t slot(int64_t m) const { return m < lo ? m + R : (lo + R) + (m - hi); }
+  int64_t slots() const { return on ? (lo + R) + (n + R - hi) : 0; }
+};
+
+struct BwdOut {
+  void* gin = nullptr;                // T (N, C, H, W) or null
+  void* gry = nullptr;                // RG (N, C, H, W) or null
+  void* grx = nullptr;                // RG (N, C, H, W) or null
+  double* frame = nullptr;            // (N * C, H, slots) for the edge columns
+};
+
+// Derivative cells of the box edges (a box edge on a kink of the extension takes the one-sided
+// derivative box_common.h's add_dG takes) and dL/dedge.
+struct GradBlock {
+  int32_t dx0[kBlk], dx1[kBlk], dy0[2][kBlk], dy1[2][kBlk];
+  double dLx0[kBlk], dLx1[kBlk], dLy0[kBlk], dLy1[kBlk], Lx[kBlk], Ly[kBlk], mx[kBlk], my[kBlk];
+};
+
+// The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)).
+TS_INLINE int32_t deriv_cell(double xg, int32_t a, int64_t n, Border b) {
+  const double nd = static_cast<double>(n);
+  const bool integral = xg == std::floor(xg);
+  bool left;
+  if (b == Border::Reflect) {
+    const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
+    left = integral && r >= nd;
+  } else {
+    left = b != Border::Replicate && xg == nd;
+  }
+  return left ? a - 1 : a;
+}
+
+TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
+                             GradBlock& gb) {
+  const bool norm = f.border == Border::Normalize;
+  const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
+  const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
+  const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
+  const double cy = static_cast<double>(i) + 0.5;
+  for (int k = 0; k < cnt; ++k) {
+    const double dx = b.rx[k] > 0.0 ? b.rx[k] : 0.5, dy = b.ry[k] > 0.0 ? b.ry[k] : 0.5;
+    gb.mx[k] = b.rx[k] > 0.0 ? 1.0 : 0.0;
+    gb.my[k] = b.ry[k] > 0.0 ? 1.0 : 0.0;
+    // global edges (as box_common.h computes them) for the kink and normalize tests
+    const double cx = b.cx[k];
+    const double x0 = cx - dx, x1 = cx + dx, y0 = cy - dy, y1 = cy + dy;
+    gb.Lx[k] = norm ? std::min(x1, Wd) - std::max(x0, 0.0) : x1 - x0;
+    gb.Ly[k] = norm ? std::min(y1, Hd) - std::max(y0, 0.0) : y1 - y0;
+    gb.dLx1[k] = norm ? (x1 >= 0.0 && x1 <= Wd ? 1.0 : 0.0) : 1.0;
+    gb.dLx0[k] = norm ? (x0 >= 0.0 && x0 <= Wd ? -1.0 : 0.0) : -1.0;
+    gb.dLy1[k] = norm ? (y1 >= 0.0 && y1 <= Hd ? 1.0 : 0.0) : 1.0;
+    gb.dLy0[k] = norm ? (y0 >= 0.0 && y0 <= Hd ? -1.0 : 0.0) : -1.0;
+    const int32_t ax1 = static_cast<int32_t>(std::floor(x1 - oxd)), ax0 = static_cast<int32_t>(std::floor(x0 - oxd));
+    const int32_t ay1 = static_cast<int32_t>(std::floor(y1 - oyd)), ay0 = static_cast<int32_t>(std::floor(y0 - oyd));
+    gb.dx1[k] = deriv_cell(x1, ax1, f.W, f.border) * CL;
+    gb.dx0[k] = deriv_cell(x0, ax0, f.W, f.border) * CL;
+    const int32_t ry1 = deriv_cell(y1, ay1, f.H, f.border), ry0 = deriv_cell(y0, ay0, f.H, f.border);
+    gb.dy1[0][k] = (ry1 & mask) * ld;
+    gb.dy1[1][k] = ((ry1 + 1) & mask) * ld;
+    gb.dy0[0][k] = (ry0 & mask) * ld;
+    gb.dy0[1][k] = ((ry0 + 1) & mask) * ld;
+  }
+}
+
+// Radius gradients (per lane) of pixel k: g * dV/dry and g * dV/drx.
+template <int CL>
+TS_INLINE void radius_grads(const double* ring, const Block& b, const GradBlock& gb, int k, vec_t<CL> g,
+                            vec_t<CL>& gy, vec_t<CL>& gx) {
+  vec_t<CL> r[4], px1 = {}, px0 = {};
+  const int32_t a1 = b.ox1[k], a0 = b.ox0[k], d1 = gb.dx1[k], d0 = gb.dx0[k];
+  for (int q = 0; q < 4; ++q) {
+    const double* row = ring + b.oy[q][k];
+    r[q] = (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
+           (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
+    px1 += b.wy[q][k] * (vload<CL>(row + d1 + CL) - vload<CL>(row + d1));
+    px0 += b.wy[q][k] * (vload<CL>(row + d0 + CL) - vload<CL>(row + d0));
+  }
+  const vec_t<CL> B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
+  auto xsum = [&](const double* row) {
+    return (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
+           (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
+  };
+  const vec_t<CL> py1 = xsum(ring + gb.dy1[1][k]) - xsum(ring + gb.dy1[0][k]);
+  const vec_t<CL> py0 = xsum(ring + gb.dy0[1][k]) - xsum(ring + gb.dy0[0][k]);
+  const double inv = b.inv[k];
+  const vec_t<CL> V = B * inv;
+  const vec_t<CL> dx1 = (px1 - V * (gb.Ly[k] * gb.dLx1[k])) * inv, dx0 = (-px0 - V * (gb.Ly[k] * gb.dLx0[k])) * inv;
+  const vec_t<CL> dy1 = (py1 - V * (gb.Lx[k] * gb.dLy1[k])) * inv, dy0 = (-py0 - V * (gb.Lx[k] * gb.dLy0[k])) * inv;
+  gx = g * ((dx1 - dx0) * gb.mx[k]);
+  gy = g * ((dy1 - dy0) * gb.my[k]);
+}
+
+// The adjoint of box_read: add s * d(box integral)/d(table) to the table-gradient ring.
+template <int CL>
+TS_INLINE void box_scatter(double* G, const Block& b, int k, vec_t<CL> s) {
+  const int32_t a1 = b.ox1[k], a0 = b.ox0[k];
+  for (int q = 0; q < 4; ++q) {
+    double* row = G + b.oy[q][k];
+    const vec_t<CL> sq = s * b.wy[q][k];
+    vstore<CL>(row + a1, vload<CL>(row + a1) + sq * b.wx[0][k]);
+    vstore<CL>(row + a1 + CL, vload<CL>(row + a1 + CL) + sq * b.wx[1][k]);
+    vstore<CL>(row + a0, vload<CL>(row + a0) + sq * b.wx[2][k]);
+    vstore<CL>(row + a0 + CL, vload<CL>(row + a0 + CL) + sq * b.wx[3][k]);
+  }
+}
+
+struct BwdScratch {
+  std::vector<double> grad, colsum, suffix, rows;
+};
+
+template <int CL, typename T, typename RG>
+TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o,
+                             int64_t n, int64_t c0, int cl, int64_t j0, int64_t j1, Scratch& s, BwdScratch& bs) {
+  const int64_t H = f.H, W = f.W, C = f.C, Rx = pl.Rx, Ry = pl.Ry;
+  const bool want_gin = o.gin != nullptr, want_r = o.gry != nullptr || o.grx != nullptr;
+  const int64_t qa = std::max<int64_t>(0, j0 - Rx - 1), qb = std::min<int64_t>(W, j1 + Rx + 1);
+  Frame fr;
+  fr.ox = qa - Rx;
+  fr.oy = -Ry - 1;
+  fr.npx = (qb - qa) + 2 * Rx;
+  fr.mask = pl.M - 1;
+  fr.ld = (fr.npx + 1) * CL;
+  fr.CL = CL;
+  const int64_t ring_size = pl.M * fr.ld;
+  s.cols.resize(static_cast<size_t>(fr.npx));
+  for (int64_t u = 0; u < fr.npx; ++u) s.cols[u] = border_index(fr.ox + u, W, f.border);
+  s.vals.resize(static_cast<size_t>(kBlk * CL));
+  Planes<T> src;
+  src.cl = cl;
+  for (int c = 0; c < cl; ++c) src.p[c] = x ? x + (n * C + c0 + c) * H * W : nullptr;
+  const T* gp[4];
+  for (int c = 0; c < cl; ++c) gp[c] = g + (n * C + c0 + c) * H * W;
+  double* ring = nullptr;
+  int64_t built = H + Ry;  // table row H + Ry: the origin of a table summed from the bottom
+  if (want_r) {
+    s.ring.resize(static_cast<size_t>(ring_size));
+    s.ext.assign(static_cast<size_t>(fr.npx * CL), 0.0);
+    ring = s.ring.data();
+    double* origin = ring + ((built - fr.oy) & fr.mask) * fr.ld;
+    std::fill(origin, origin + fr.ld, 0.0);
+  }
+  const Edge er(H, Ry, f.border), ec(W, Rx, f.border);
+  double* G = nullptr;
+  if (want_gin) {
+    bs.grad.assign(static_cast<size_t>(ring_size), 0.0);
+    bs.colsum.assign(static_cast<size_t>(fr.ld), 0.0);
+    bs.suffix.resize(static_cast<size_t>(fr.ld));
+    bs.rows.assign(static_cast<size_t>(er.count() * fr.npx * CL), 0.0);
+    G = bs.grad.data();
+  }
+  // owned virtual columns: [ma, mb) (in local cells: ma - ox ...)
+  const int64_t ma = j0 == 0 ? fr.ox : j0, mb = j1 == W ? fr.ox + fr.npx : j1;
+  auto emit = [&](int64_t py, const double* vals) TS_INLINE_LAMBDA {
+    T* gin = static_cast<T*>(o.gin);
+    for (int64_t m = ma; m < mb; ++m) {
+      const int64_t u = m - fr.ox, px = s.cols[u];
+      if (px < 0) continue;
+      const double* v = vals + u * CL;
+      if (ec.virt(m)) {
+        for (int c = 0; c < cl; ++c) o.frame[((n * C + c0 + c) * H + py) * ec.slots() + ec.slot(m)] = v[c];
+      } else {
+        for (int c = 0; c < cl; ++c) gin[((n * C + c0 + c) * H + py) * W + px] = static_cast<T>(v[c]);
+      }
+    }
+  };
+  auto finalize = [&](int64_t t) TS_INLINE_LAMBDA {
+    double* Gt = G + ((t - fr.oy) & fr.mask) * fr.ld;
+    double* cs = bs.colsum.data();
+    for (int64_t k = 0; k < fr.ld; ++k) {
+      cs[k] += Gt[k];
+      Gt[k] = 0.0;
+    }
+    // gradient of virtual pixel (t - 1, ox + u): the sum of cs over cells > u
+    double* suf = bs.suffix.data();
+    vec_t<CL> acc = {};
+    for (int64_t u = fr.npx; u >= 1; --u) {
+      acc += vload<CL>(cs + u * CL);
+      vstore<CL>(suf + (u - 1) * CL, acc);
+    }
+    const int64_t py = border_index(t - 1, H, f.border);
+    if (py < 0) return;
+    if (er.real(py)) {
+      double* acc_row = bs.rows.data() + er.index(py) * fr.npx * CL;
+      for (int64_t k = 0; k < fr.npx * CL; ++k) acc_row[k] += suf[k];
+    } else {
+      emit(py, suf);
+    }
+  };
+  Block& b = s.blk;
+  GradBlock gb;
+  double gbuf[kBlk * 4] = {};
+  RG* gyo = static_cast<RG*>(o.gry);
+  RG* gxo = static_cast<RG*>(o.grx);
+  for (int64_t i = H - 1; i >= 0; --i) {
+    if (want_r)
+      for (; built > i - Ry; --built)
+        build_row<CL, T>(fr, src, H, W, f.border, s.cols.data(), s.ext.data(), ring, built - 1, -1);
+    const int64_t pa = want_gin ? qa : j0, pb = want_gin ? qb : j1;
+    if (i >= kAhead)
+      for (int c = 0; c < cl; ++c)
+        for (int64_t m = pa; m < pb; m += 64 / static_cast<int64_t>(sizeof(T)))
+          __builtin_prefetch(gp[c] + (i - kAhead) * W + m);
+    for (int64_t jb = pa; jb < pb; jb += kBlk) {
+      const int cnt = static_cast<int>(std::min<int64_t>(kBlk, pb - jb));
+      block_geometry(f, fr, n, c0, i, jb, cnt, b);
+      for (int c = 0; c < cl; ++c) {
+        const T* gr = gp[c] + i * W + jb;
+        for (int k = 0; k < cnt; ++k) gbuf[k * CL + c] = static_cast<double>(gr[k]);
+      }
+      if (want_gin)
+        for (int k = 0; k < cnt; ++k) box_scatter<CL>(G, b, k, vload<CL>(gbuf + k * CL) * b.inv[k]);
+      if (!want_r) continue;
+      const int k0 = static_cast<int>(std::max<int64_t>(j0 - jb, 0)), k1 = static_cast<int>(std::min<int64_t>(j1 - jb, cnt));
+      if (k1 <= k0) continue;
+      grad_geometry(f, fr, i, cnt, b, gb);
+      double* gyv = s.vals.data();
+      for (int k = k0; k < k1; ++k) {
+        vec_t<CL> gy, gx;
+        radius_grads<CL>(ring, b, gb, k, vload<CL>(gbuf + k * CL), gy, gx);
+        vstore<CL>(gyv + k * CL, gy);
+        vstore<CL>(gbuf + k * CL, gx);
+      }
+      for (int c = 0; c < cl; ++c) {
+        const int64_t off = ((n * C + c0 + c) * H + i) * W + jb;
+        for (int k = k0; k < k1; ++k) {
+          if (gyo) gyo[off + k] = static_cast<RG>(gyv[k * CL + c]);
+          if (gxo) gxo[off + k] = static_cast<RG>(gbuf[k * CL + c]);
+        }
+      }
+    }
+    if (want_gin) finalize(i + Ry + 1);
+  }
+  if (!want_gin) return;
+  for (int64_t t = Ry; t > -Ry; --t) finalize(t);
+  for (int64_t e = 0; e < er.count(); ++e) {
+    const int64_t py = e < er.lo ? e : er.hi + (e - er.lo);
+    emit(py, bs.rows.data() + e * fr.npx * CL);
+  }
+}
+
+#define TORCHSAT_BACKWARD_TASK(NAME, ATTR)                                                                     \
+  template <int CL, typename T, typename RG>                                                                   \
+  ATTR void NAME(const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o, int64_t n,     \
+                 int64_t c0, int cl, int64_t j0, int64_t j1, Scratch& s, BwdScratch& bs) {                    \
+    backward_task<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);                                       \
+  }
+TORCHSAT_BACKWARD_TASK(backward_task_avx512, TS_AVX512)
+TORCHSAT_BACKWARD_TASK(backward_task_avx2, TS_AVX2)
+TORCHSAT_BACKWARD_TASK(backward_task_base, )
+#undef TORCHSAT_BACKWARD_TASK
+
+template <int CL, typename T, typename RG>
+void run_backward_task(Simd level, const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o,
+                       int64_t n, int64_t c0, int cl, int64_t j0, int64_t j1, Scratch& s, BwdScratch& bs) {
+  if (level == Simd::Avx512)
+    backward_task_avx512<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
+  else if (level == Simd::Avx2)
+    backward_task_avx2<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
+  else
+    backward_task_base<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
+}
+
+// Channel groups: radii shared by the channels give chunks of up to four channels per task.
+struct Groups {
+  int64_t count = 0, per_item = 0;
+  bool shared = false;
+  Groups(const LocalFilter& f) {
+    shared = f.ry.s1 == 0 && f.rx.s1 == 0;
+    per_item = shared ? (f.C + 3) / 4 : f.C;
+    count = f.N * per_item;
+  }
+  // item n, first channel c0 and channel count cl of group g
+  void get(const LocalFilter& f, int64_t g, int64_t& n, int64_t& c0, int& cl) const {
+    n = g / per_item;
+    const int64_t k = g % per_item;
+    c0 = shared ? 4 * k : k;
+    cl = shared ? static_cast<int>(std::min<int64_t>(4, f.C - c0)) : 1;
+  }
+};
+
+}  // namespace
+
+namespace {
+std::atomic<bool> g_local_tables{true};
+}  // namespace
+
+bool set_local_tables(bool enabled) { return g_local_tables.exchange(enabled); }
+
+bool local_filter_applies(const LocalFilter& f) {
+  return g_local_tables.load() && f.rx.max <= kMaxLocalRadius && f.ry.max <= kMaxLocalRadius && f.H > 0 && f.W > 0;
+}
+
+bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
+  const Plan pl(f);
+  const Groups gr(f);
+  const int64_t strips = (f.W + pl.S - 1) / pl.S, bands = (f.H + pl.B - 1) / pl.B;
+  const int64_t tasks = gr.count * strips * bands;
+  const Simd level = clone_level();
+  std::atomic<bool> finite{true};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "box_filter_local", [&] {
+    const scalar_t* xp = x.const_data_ptr<scalar_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
+      Scratch s;
+      for (int64_t t = t0; t < t1 && finite; ++t) {
+        const int64_t g = t / (strips * bands), st = (t / bands) % strips, bd = t % bands;
+        int64_t n, c0;
+        int cl;
+        gr.get(f, g, n, c0, cl);
+        const int64_t j0 = st * pl.S, j1 = std::min(f.W, j0 + pl.S);
+        const int64_t i0 = bd * pl.B, i1 = std::min(f.H, i0 + pl.B);
+        bool ok;
+        if (cl == 1)
+          ok = run_forward_task<1, scalar_t>(level, f, pl, xp, op, n, c0, cl, j0, j1, i0, i1, s);
+        else if (cl == 2)
+          ok = run_forward_task<2, scalar_t>(level, f, pl, xp, op, n, c0, cl, j0, j1, i0, i1, s);
+        else
+          ok = run_forward_task<4, scalar_t>(level, f, pl, xp, op, n, c0, cl, j0, j1, i0, i1, s);
+        if (!ok) finite = false;
+      }
+    });
+  });
+  return finite;
+}
+
+bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::Tensor& g, at::Tensor* gin,
+                           at::Tensor* gry, at::Tensor* grx) {
+  const Plan pl(f);
+  const Groups gr(f);
+  const int64_t strips = (f.W + pl.S - 1) / pl.S, tasks = gr.count * strips;
+  const Simd level = clone_level();
+  const Edge ec(f.W, pl.Rx, f.border);
+  at::Tensor frame;
+  if (gin && ec.on) frame = at::zeros({f.N * f.C, f.H, ec.slots()}, g.options().dtype(at::kDouble));
+  const bool want_r = gry || grx;
+  // the table totals reveal non-finite inputs (the caller then takes the path that handles them)
+  std::atomic<bool> finite{true};
+  AT_DISPATCH_FLOATING_TYPES(g.scalar_type(), "box_filter_local_backward", [&] {
+    using T = scalar_t;
+    auto run = [&](auto rg_tag) {
+      using RG = decltype(rg_tag);
+      BwdOut o;
+      o.gin = gin ? gin->mutable_data_ptr<T>() : nullptr;
+      o.gry = gry ? gry->mutable_data_ptr<RG>() : nullptr;
+      o.grx = grx ? grx->mutable_data_ptr<RG>() : nullptr;
+      o.frame = frame.defined() ? frame.mutable_data_ptr<double>() : nullptr;
+      const T* xp = want_r ? x.const_data_ptr<T>() : nullptr;
+      const T* gp = g.const_data_ptr<T>();
+      at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
+        Scratch s;
+        BwdScratch bs;
+        for (int64_t t = t0; t < t1; ++t) {
+          const int64_t gi = t / strips, st = t % strips;
+          int64_t n, c0;
+          int cl;
+          gr.get(f, gi, n, c0, cl);
+          const int64_t j0 = st * pl.S, j1 = std::min(f.W, j0 + pl.S);
+          if (cl == 1)
+            run_backward_task<1, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+          else if (cl == 2)
+            run_backward_task<2, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+          else
+            run_backward_task<4, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+          if (want_r) {
+            // the last table row built is the top one: its last cell sums the task's window
+            const int64_t CL = cl == 1 ? 1 : cl == 2 ? 2 : 4;
+            const int64_t npx = (std::min<int64_t>(f.W, j1 + pl.Rx + 1) - std::max<int64_t>(0, j0 - pl.Rx - 1)) +
+                                2 * pl.Rx;
+            const int64_t ld = (npx + 1) * CL, top = -pl.Ry, oy = -pl.Ry - 1;
+            const double* last = s.ring.data() + ((top - oy) & (pl.M - 1)) * ld + npx * CL;
+            for (int c = 0; c < cl; ++c)
+              if (!std::isfinite(last[c])) finite = false;
+          }
+        }
+      });
+    };
+    if (!gry && !grx)
+      run(double{});
+    else if ((gry ? gry->scalar_type() : grx->scalar_type()) == at::kFloat)
+      run(float{});
+    else
+      run(double{});
+    if (!frame.defined()) return;
+    // the edge columns: the sum of their virtual columns' slots, in slot order
+    std::vector<std::vector<int64_t>> from(static_cast<size_t>(f.W));
+    for (int64_t m = -pl.Rx; m < f.W + pl.Rx; ++m)
+      if (ec.virt(m)) from[border_index(m, f.W, f.border)].push_back(ec.slot(m));
+    const double* fp = frame.const_data_ptr<double>();
+    T* gi = gin->mutable_data_ptr<T>();
+    const int64_t slots = ec.slots();
+    at::parallel_for(0, f.N * f.C * f.H, 64, [&](int64_t r0, int64_t r1) {
+      for (int64_t r = r0; r < r1; ++r) {
+        const double* row = fp + r * slots;
+        for (int64_t px = 0; px < f.W; ++px) {
+          if (!ec.real(px)) continue;
+          double v = 0.0;
+          for (const int64_t sl : from[px]) v += row[sl];
+          gi[r * f.W + px] = static_cast<T>(v);
+        }
+      }
+    });
+  });
+  return finite;
+}
+
+}  // namespace cpu
+}  // namespace torchsat

@@ -1,0 +1,61 @@
+// box_filter with strip-local summed-area tables (the fast path of box_filter_kernel.cpp).
+//
+// A box of radius r <= R around pixel j reads table columns j - R .. j + R + 1 and rows likewise,
+// and a box sum is a difference of table entries, so any origin will do: the table of a column
+// strip [j0, j1) can start at column j0 - R, and only the 2R + 2 rows a row of boxes reads need to
+// exist at a time. Each task (a strip, a band of rows, up to four channels that share their radii)
+// keeps those rows in a ring, built one row ahead from the border-extended image (zero, replicate,
+// reflect, wrap: the index maps of the extension, so boxes reaching outside the image need no
+// border logic at all), with all channels of a cell in one vector. No image-sized table is ever
+// written: the input and radii are read once and the output written once.
+//
+// The backward pass does the same from the bottom up: the table rows for the radius gradients,
+// and a ring of table-gradient rows that the boxes' adjoints scatter into and that a reverse SAT
+// turns into image-gradient rows as soon as no box can reach them any more.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include "ops/common.h"
+
+namespace torchsat {
+namespace cpu {
+
+// A strided (N, C, H, W) float64 radius map and its maximum.
+struct RadiusMap {
+  const double* p = nullptr;
+  int64_t s0 = 0, s1 = 0, s2 = 0, s3 = 0;
+  double max = 0.0;
+  inline double operator()(int64_t n, int64_t c, int64_t i, int64_t j) const {
+    return p[n * s0 + c * s1 + i * s2 + j * s3];
+  }
+};
+
+struct LocalFilter {
+  int64_t N = 0, C = 0, H = 0, W = 0;
+  RadiusMap ry, rx;
+  Border border = Border::Normalize;
+};
+
+// Whether box_filter may use the local tables (default true; false forces the image-sized table,
+// for tests and benchmarks). Returns the previous setting.
+bool set_local_tables(bool enabled);
+
+// True when local tables are enabled and the radii are small enough for the local tables (the ring of table rows stays a few
+// hundred kilobytes per task); larger boxes take the image-sized table.
+bool local_filter_applies(const LocalFilter& f);
+
+// out = box_filter(x) for x (N, C, H, W) contiguous and out of its dtype and shape. Returns false
+// when an input is not finite (or a float64 sum overflowed): out is then incomplete and the caller
+// takes the path that keeps non-finite values local.
+bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out);
+
+// The gradients of box_filter for x and g (N, C, H, W) contiguous of one dtype, float32 or float64
+// (x is only read for the radius gradients): gin (g's dtype) and gry, grx (float32 or float64),
+// each (N, C, H, W) contiguous or null when not wanted. Returns false when an input is not finite:
+// the outputs are then incomplete.
+bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::Tensor& g, at::Tensor* gin,
+                           at::Tensor* gry, at::Tensor* grx);
+
+}  // namespace cpu
+}  // namespace torchsat
