@@ -15,7 +15,9 @@ Peers (each with its own default border; timing does not depend on it materially
 same "normalize" border as torchsat's default), ``scipy.ndimage.uniform_filter`` (CHW,
 size (1, k, k), reflect) and :func:`box_filter_cumsum_gather`, the cumsum + gather code a user
 writes by hand for fractional per-pixel boxes. OpenCV and scipy have no autograd, so they
-appear in the forward columns only.
+appear in the forward columns only. ``torchsat, image table`` (per-pixel case) is the same call
+forced onto the image-sized float64 table (``torchsat._C.set_local_tables(False)``), the path
+per-pixel radii took before the strip-local tables.
 
 Forward+backward: ``out.backward(g)`` with a fixed random ``g``, gradients for the image (and
 for the radius map in the per-pixel case).
@@ -86,7 +88,7 @@ except Exception as exc:  # noqa: BLE001 - report the peers without torchsat
 else:
     TORCHSAT_ERROR = ""
 
-METHODS = ["torchsat", "cumsum+gather", "cv2", "kornia", "avg_pool2d", "scipy"]
+METHODS = ["torchsat", "torchsat, image table", "cumsum+gather", "cv2", "kornia", "avg_pool2d", "scipy"]
 CASES = ["r=7", "r=31", "per-pixel r∈[0,31]"]
 R_MAX = 31.0
 
@@ -243,7 +245,15 @@ def forward_fns(
     has_ts = torchsat is not None and hasattr(torchsat, "box_filter")
     if case == "per-pixel r∈[0,31]":
         if has_ts:
-            fns["torchsat"] = lambda xx, rr: torchsat.box_filter(xx, rr)
+            # Each call picks its path (the backward pass that follows uses the same one): the
+            # default strip-local tables, or the image-sized float64 table they replaced.
+            def ts(xx: torch.Tensor, rr: torch.Tensor, local: bool) -> torch.Tensor:
+                torchsat._C.set_local_tables(local)
+                return torchsat.box_filter(xx, rr)
+
+            fns["torchsat"] = lambda xx, rr: ts(xx, rr, True)
+            if hasattr(torchsat._C, "set_local_tables"):
+                fns["torchsat, image table"] = lambda xx, rr: ts(xx, rr, False)
         fns["cumsum+gather"] = box_filter_cumsum_gather
         return fns
     k = int(case.split("=")[1])
@@ -263,7 +273,7 @@ def forward_fns(
     return fns
 
 
-AUTOGRAD = {"torchsat", "cumsum+gather", "kornia", "avg_pool2d"}
+AUTOGRAD = {"torchsat", "torchsat, image table", "cumsum+gather", "kornia", "avg_pool2d"}
 
 
 def time_case(

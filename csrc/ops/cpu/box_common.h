@@ -21,6 +21,7 @@
 
 #include "ops/common.h"
 #include "ops/cpu/clones.h"
+#include "ops/cpu/sat_kernel.h"
 
 namespace torchsat {
 namespace cpu {
@@ -31,7 +32,12 @@ inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const
                                       double* max_out = nullptr) {
   TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
               " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
-  at::Tensor d = r.to(at::kDouble).contiguous();
+  at::Tensor d = r;
+  if (r.scalar_type() != at::kDouble || !r.is_contiguous()) {
+    d = at::empty(r.sizes(), r.options().dtype(at::kDouble));
+    advise_huge_pages(d);  // a per-pixel map is large: fewer first-touch faults
+    d.copy_(r);
+  }
   const double* p = d.const_data_ptr<double>();
   std::atomic<bool> nonfinite{false}, negative{false};
   std::atomic<double> maximum{0.0};

@@ -1,5 +1,9 @@
 // CPU kernels of torchsat::box_filter and torchsat::_box_filter_backward.
 //
+// Per-pixel radii up to 128 with finite inputs and the default float64 tables take the
+// strip-local tables of box_filter_local.h (forward and backward; radii constant over a plane
+// only backward): no image-sized table is written. Otherwise:
+//
 // Forward: a float64 SAT of every plane (sat_planes), then every pixel's box mean read from it
 // through the exact box functionals of box_common.h.
 // - Radius constant over a plane: the y-part of a box is combined once per row
@@ -594,7 +598,9 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
   advise_huge_pages(out);
-  if (tdt == at::kDouble && !offset.has_value()) {
+  // Radii constant over each plane keep the image-sized table (its row-combined reads are faster
+  // there); per-pixel radii take the local tables.
+  if (tdt == at::kDouble && !offset.has_value() && !a.per_plane) {
     const LocalFilter lf = local_filter(a, border);
     if (local_filter_applies(lf)) {
       at::Tensor out4 = to4d(out);
@@ -639,6 +645,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       at::Tensor gi = mask[0] ? at::empty(grad_in.sizes(), grad_in.options()) : at::Tensor();
       at::Tensor gy = mask[1] ? at::empty(grad_in.sizes(), ropt) : at::Tensor();
       at::Tensor gx = mask[2] ? at::empty(grad_in.sizes(), ropt) : at::Tensor();
+      for (const at::Tensor* t : {&gi, &gy, &gx})
+        if (t->defined()) advise_huge_pages(*t);
       at::Tensor gi4 = mask[0] ? to4d(gi) : gi, gy4 = mask[1] ? to4d(gy) : gy, gx4 = mask[2] ? to4d(gx) : gx;
       const at::Tensor x4 = want_r ? a.x.contiguous() : at::Tensor();
       if (local_filter_backward(lf, x4, to4d(grad_in).contiguous(), mask[0] ? &gi4 : nullptr,

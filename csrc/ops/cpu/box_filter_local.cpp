@@ -7,6 +7,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <type_traits>
 #include <vector>
 
 #include "ops/cpu/box_common.h"
@@ -77,7 +78,7 @@ struct Plan {
 // of each axis (axis_cell_weights), as offsets into the ring (rows) and a table row (columns),
 // and 1 / area.
 struct Block {
-  double wx[4][kBlk], wy[4][kBlk], inv[kBlk], rx[kBlk], ry[kBlk], cx[kBlk];
+  double wx[4][kBlk], wy[4][kBlk], inv[kBlk], rx[kBlk], ry[kBlk], cx[kBlk], Lx[kBlk], Ly[kBlk];
   int32_t ox0[kBlk], ox1[kBlk], oy[4][kBlk];
 };
 
@@ -113,6 +114,8 @@ TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, 
     const double x0 = cx - dx, x1 = cx + dx, y0 = cy - dy, y1 = cy + dy;
     const double Lx = norm ? std::min(x1, xhi) - std::max(x0, xlo) : x1 - x0;
     const double Ly = norm ? std::min(y1, yhi) - std::max(y0, ylo) : y1 - y0;
+    b.Lx[k] = Lx;
+    b.Ly[k] = Ly;
     b.inv[k] = 1.0 / (Lx * Ly);
     int32_t a0, a1;
     axis_cell_weights(x0, x1, npx, a0, a1, b.wx[0][k], b.wx[1][k], b.wx[2][k], b.wx[3][k]);
@@ -137,6 +140,15 @@ TS_INLINE vec_t<CL> box_read(const double* ring, const Block& b, int k) {
            (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
   }
   return (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
+}
+
+// Fetch a row of the radius maps ahead of use (they are read in runs the prefetchers miss).
+inline void prefetch_radii(const LocalFilter& f, int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1) {
+  for (const RadiusMap* m : {&f.ry, &f.rx}) {
+    if (m->s3 != 1 || (m == &f.rx && f.rx.p == f.ry.p)) continue;
+    const double* p = m->p + n * m->s0 + c * m->s1 + i * m->s2;
+    for (int64_t j = j0; j < j1; j += 8) __builtin_prefetch(p + j);
+  }
 }
 
 // Per-task buffers, reused from task to task of a thread.
@@ -174,9 +186,42 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
     std::copy(prev, prev + fr.ld, cur);
     return;
   }
+  // inside the image the extended row is the row itself: [ua, ub) in local columns
+  const int64_t ua = std::min(std::max<int64_t>(-fr.ox, 0), npx), ub = std::max(std::min(W - fr.ox, npx), ua);
+  int64_t done = ua;
+  if constexpr (CL == 4 && std::is_same_v<T, float>) {
+    // eight cells at a time: convert each channel's run and interleave it in registers
+    typedef double v8d __attribute__((vector_size(64)));
+    typedef float v8f __attribute__((vector_size(32), aligned(4), may_alias));
+    typedef int64_t v8i __attribute__((vector_size(64)));
+    const float* r[4];
+    for (int c = 0; c < 4; ++c) r[c] = c < src.cl ? src.p[c] + ys * W + fr.ox : nullptr;
+    const v8d z = {};
+    for (; done + 8 <= ub; done += 8) {
+      v8d ch[4];
+      for (int c = 0; c < 4; ++c)
+        ch[c] = r[c] ? __builtin_convertvector(*reinterpret_cast<const v8f*>(r[c] + done), v8d) : z;
+      const v8i lo = {0, 8, 1, 9, 2, 10, 3, 11}, hi = {4, 12, 5, 13, 6, 14, 7, 15};
+      const v8i c01 = {0, 1, 8, 9, 2, 3, 10, 11}, c23 = {4, 5, 12, 13, 6, 7, 14, 15};
+      const v8d ab0 = __builtin_shuffle(ch[0], ch[1], lo), ab1 = __builtin_shuffle(ch[0], ch[1], hi);
+      const v8d cd0 = __builtin_shuffle(ch[2], ch[3], lo), cd1 = __builtin_shuffle(ch[2], ch[3], hi);
+      v8d* e = reinterpret_cast<v8d*>(ext + done * 4);
+      typedef double v8du __attribute__((vector_size(64), aligned(8), may_alias));
+      v8du* eu = reinterpret_cast<v8du*>(e);
+      eu[0] = __builtin_shuffle(ab0, cd0, c01);
+      eu[1] = __builtin_shuffle(ab0, cd0, c23);
+      eu[2] = __builtin_shuffle(ab1, cd1, c01);
+      eu[3] = __builtin_shuffle(ab1, cd1, c23);
+    }
+  }
   for (int c = 0; c < src.cl; ++c) {
     const T* row = src.p[c] + ys * W;
-    for (int64_t u = 0; u < npx; ++u) {
+    for (int64_t u = 0; u < ua; ++u) {
+      const int64_t m = cols[u];
+      ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
+    }
+    for (int64_t u = done; u < ub; ++u) ext[u * CL + c] = static_cast<double>(row[fr.ox + u]);
+    for (int64_t u = ub; u < npx; ++u) {
       const int64_t m = cols[u];
       ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
     }
@@ -228,6 +273,7 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
   double* vals = s.vals.data();
   for (int64_t i = i0; i < i1; ++i) {
     build_to(i + pl.Ry + 1);  // the rows boxes of row i read: i - Ry .. i + Ry + 1
+    if (i + kAhead < H) prefetch_radii(f, n, c0, i + kAhead, j0, j1);
     for (int64_t jb = j0; jb < j1; jb += kBlk) {
       const int cnt = static_cast<int>(std::min<int64_t>(kBlk, j1 - jb));
       block_geometry(f, fr, n, c0, i, jb, cnt, b);
@@ -306,7 +352,7 @@ struct BwdOut {
 // derivative box_common.h's add_dG takes) and dL/dedge.
 struct GradBlock {
   int32_t dx0[kBlk], dx1[kBlk], dy0[2][kBlk], dy1[2][kBlk];
-  double dLx0[kBlk], dLx1[kBlk], dLy0[kBlk], dLy1[kBlk], Lx[kBlk], Ly[kBlk], mx[kBlk], my[kBlk];
+  double dLx0[kBlk], dLx1[kBlk], dLy0[kBlk], dLy1[kBlk], mx[kBlk], my[kBlk];
 };
 
 // The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)).
@@ -337,8 +383,6 @@ TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
     // global edges (as box_common.h computes them) for the kink and normalize tests
     const double cx = b.cx[k];
     const double x0 = cx - dx, x1 = cx + dx, y0 = cy - dy, y1 = cy + dy;
-    gb.Lx[k] = norm ? std::min(x1, Wd) - std::max(x0, 0.0) : x1 - x0;
-    gb.Ly[k] = norm ? std::min(y1, Hd) - std::max(y0, 0.0) : y1 - y0;
     gb.dLx1[k] = norm ? (x1 >= 0.0 && x1 <= Wd ? 1.0 : 0.0) : 1.0;
     gb.dLx0[k] = norm ? (x0 >= 0.0 && x0 <= Wd ? -1.0 : 0.0) : -1.0;
     gb.dLy1[k] = norm ? (y1 >= 0.0 && y1 <= Hd ? 1.0 : 0.0) : 1.0;
@@ -359,26 +403,39 @@ TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
 template <int CL>
 TS_INLINE void radius_grads(const double* ring, const Block& b, const GradBlock& gb, int k, vec_t<CL> g,
                             vec_t<CL>& gy, vec_t<CL>& gx) {
-  vec_t<CL> r[4], px1 = {}, px0 = {};
+  vec_t<CL> r[4], px1 = {}, px0 = {}, py1, py0;
   const int32_t a1 = b.ox1[k], a0 = b.ox0[k], d1 = gb.dx1[k], d0 = gb.dx0[k];
-  for (int q = 0; q < 4; ++q) {
-    const double* row = ring + b.oy[q][k];
-    r[q] = (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
-           (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
-    px1 += b.wy[q][k] * (vload<CL>(row + d1 + CL) - vload<CL>(row + d1));
-    px0 += b.wy[q][k] * (vload<CL>(row + d0 + CL) - vload<CL>(row + d0));
-  }
-  const vec_t<CL> B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
-  auto xsum = [&](const double* row) {
+  auto xsum = [&](const double* row) TS_INLINE_LAMBDA {
     return (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
            (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
   };
-  const vec_t<CL> py1 = xsum(ring + gb.dy1[1][k]) - xsum(ring + gb.dy1[0][k]);
-  const vec_t<CL> py0 = xsum(ring + gb.dy0[1][k]) - xsum(ring + gb.dy0[0][k]);
+  if (d1 == a1 && d0 == a0 && gb.dy1[0][k] == b.oy[0][k] && gb.dy0[0][k] == b.oy[2][k]) {
+    // the usual case: the derivatives are differences of the 16 cells the value reads
+    for (int q = 0; q < 4; ++q) {
+      const double* row = ring + b.oy[q][k];
+      const vec_t<CL> c0 = vload<CL>(row + a1), c1 = vload<CL>(row + a1 + CL);
+      const vec_t<CL> c2 = vload<CL>(row + a0), c3 = vload<CL>(row + a0 + CL);
+      r[q] = (b.wx[0][k] * c0 + b.wx[1][k] * c1) + (b.wx[2][k] * c2 + b.wx[3][k] * c3);
+      px1 += b.wy[q][k] * (c1 - c0);
+      px0 += b.wy[q][k] * (c3 - c2);
+    }
+    py1 = r[1] - r[0];
+    py0 = r[3] - r[2];
+  } else {
+    for (int q = 0; q < 4; ++q) {
+      const double* row = ring + b.oy[q][k];
+      r[q] = xsum(row);
+      px1 += b.wy[q][k] * (vload<CL>(row + d1 + CL) - vload<CL>(row + d1));
+      px0 += b.wy[q][k] * (vload<CL>(row + d0 + CL) - vload<CL>(row + d0));
+    }
+    py1 = xsum(ring + gb.dy1[1][k]) - xsum(ring + gb.dy1[0][k]);
+    py0 = xsum(ring + gb.dy0[1][k]) - xsum(ring + gb.dy0[0][k]);
+  }
+  const vec_t<CL> B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
   const double inv = b.inv[k];
   const vec_t<CL> V = B * inv;
-  const vec_t<CL> dx1 = (px1 - V * (gb.Ly[k] * gb.dLx1[k])) * inv, dx0 = (-px0 - V * (gb.Ly[k] * gb.dLx0[k])) * inv;
-  const vec_t<CL> dy1 = (py1 - V * (gb.Lx[k] * gb.dLy1[k])) * inv, dy0 = (-py0 - V * (gb.Lx[k] * gb.dLy0[k])) * inv;
+  const vec_t<CL> dx1 = (px1 - V * (b.Ly[k] * gb.dLx1[k])) * inv, dx0 = (-px0 - V * (b.Ly[k] * gb.dLx0[k])) * inv;
+  const vec_t<CL> dy1 = (py1 - V * (b.Lx[k] * gb.dLy1[k])) * inv, dy0 = (-py0 - V * (b.Lx[k] * gb.dLy0[k])) * inv;
   gx = g * ((dx1 - dx0) * gb.mx[k]);
   gy = g * ((dy1 - dy0) * gb.my[k]);
 }
@@ -489,6 +546,7 @@ TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       for (; built > i - Ry; --built)
         build_row<CL, T>(fr, src, H, W, f.border, s.cols.data(), s.ext.data(), ring, built - 1, -1);
     const int64_t pa = want_gin ? qa : j0, pb = want_gin ? qb : j1;
+    if (i >= kAhead) prefetch_radii(f, n, c0, i - kAhead, want_gin ? qa : j0, want_gin ? qb : j1);
     if (i >= kAhead)
       for (int c = 0; c < cl; ++c)
         for (int64_t m = pa; m < pb; m += 64 / static_cast<int64_t>(sizeof(T)))
