@@ -7,6 +7,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <limits>
 #include <type_traits>
 #include <vector>
 
@@ -21,6 +22,8 @@ namespace {
 constexpr double kMaxLocalRadius = 128.0;
 constexpr int kBlk = 64;       // pixels whose box geometry is computed together
 constexpr int64_t kAhead = 6;  // input rows prefetched ahead of the table rows
+
+typedef float v8f_t __attribute__((vector_size(32)));
 
 // CL doubles: the channels of one table cell (CL = 1, 2 or 4).
 template <int CL>
@@ -68,6 +71,7 @@ struct Plan {
     Rx = static_cast<int64_t>(std::ceil(f.rx.max));
     Ry = static_cast<int64_t>(std::ceil(f.ry.max));
     S = std::min<int64_t>(std::max<int64_t>(128, (8 * Rx + 63) / 64 * 64), 512);
+
     B = std::max<int64_t>(256, 8 * (2 * Ry + 2));
     M = 1;
     while (M < 2 * Ry + 2) M *= 2;
@@ -100,32 +104,71 @@ TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, 
       b.ry[k] = py[k * rym.s3];
     }
   }
+  // normalize divides by the part of the box inside the image, the other borders by all of it
+  // (clamps to +-inf rather than a select on the border: the loop then vectorises)
   const bool norm = f.border == Border::Normalize;
-  const double xlo = static_cast<double>(-fr.ox), xhi = static_cast<double>(f.W - fr.ox);
-  const double ylo = static_cast<double>(-fr.oy), yhi = static_cast<double>(f.H - fr.oy);
+  constexpr double inf = std::numeric_limits<double>::infinity();
+  const double xlo = norm ? static_cast<double>(-fr.ox) : -inf, xhi = norm ? static_cast<double>(f.W - fr.ox) : inf;
+  const double ylo = norm ? static_cast<double>(-fr.oy) : -inf, yhi = norm ? static_cast<double>(f.H - fr.oy) : inf;
   const double cy = static_cast<double>(i - fr.oy) + 0.5, cx0 = static_cast<double>(jb - fr.ox) + 0.5;
+  const double cxg = static_cast<double>(jb) + 0.5;  // int64 -> double does not vectorise without AVX512DQ
   const int32_t npx = static_cast<int32_t>(fr.npx), mask = static_cast<int32_t>(fr.mask);
   const int32_t ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
+  const double* __restrict rx = b.rx;
+  const double* __restrict ry = b.ry;
+  double* __restrict gcx = b.cx;
+  double* __restrict gLx = b.Lx;
+  double* __restrict gLy = b.Ly;
+  double* __restrict inv = b.inv;
+  double* __restrict wx0 = b.wx[0];
+  double* __restrict wx1 = b.wx[1];
+  double* __restrict wx2 = b.wx[2];
+  double* __restrict wx3 = b.wx[3];
+  double* __restrict wy0 = b.wy[0];
+  double* __restrict wy1 = b.wy[1];
+  double* __restrict wy2 = b.wy[2];
+  double* __restrict wy3 = b.wy[3];
+  int32_t* __restrict ox0 = b.ox0;
+  int32_t* __restrict ox1 = b.ox1;
+  int32_t* __restrict oy0 = b.oy[0];
+  int32_t* __restrict oy1 = b.oy[1];
+  int32_t* __restrict oy2 = b.oy[2];
+  int32_t* __restrict oy3 = b.oy[3];
+  // two loops (x, then y): one with every store does not vectorise
   for (int k = 0; k < cnt; ++k) {
     // r = 0 is the limit r -> 0: the pixel itself, i.e. the box of r = 0.5
-    const double dx = b.rx[k] > 0.0 ? b.rx[k] : 0.5, dy = b.ry[k] > 0.0 ? b.ry[k] : 0.5;
+    const double dx = rx[k] > 0.0 ? rx[k] : 0.5;
     const double cx = cx0 + static_cast<double>(k);
-    b.cx[k] = static_cast<double>(jb + k) + 0.5;
-    const double x0 = cx - dx, x1 = cx + dx, y0 = cy - dy, y1 = cy + dy;
-    const double Lx = norm ? std::min(x1, xhi) - std::max(x0, xlo) : x1 - x0;
-    const double Ly = norm ? std::min(y1, yhi) - std::max(y0, ylo) : y1 - y0;
-    b.Lx[k] = Lx;
-    b.Ly[k] = Ly;
-    b.inv[k] = 1.0 / (Lx * Ly);
+    gcx[k] = cxg + static_cast<double>(k);
+    const double x0 = cx - dx, x1 = cx + dx;
+    gLx[k] = std::min(x1, xhi) - std::max(x0, xlo);
     int32_t a0, a1;
-    axis_cell_weights(x0, x1, npx, a0, a1, b.wx[0][k], b.wx[1][k], b.wx[2][k], b.wx[3][k]);
-    b.ox0[k] = a0 * CL;
-    b.ox1[k] = a1 * CL;
-    axis_cell_weights(y0, y1, int32_t(1 << 30), a0, a1, b.wy[0][k], b.wy[1][k], b.wy[2][k], b.wy[3][k]);
-    b.oy[0][k] = (a1 & mask) * ld;
-    b.oy[1][k] = ((a1 + 1) & mask) * ld;
-    b.oy[2][k] = (a0 & mask) * ld;
-    b.oy[3][k] = ((a0 + 1) & mask) * ld;
+    double w0, w1, w2, w3;
+    axis_cell_weights(x0, x1, npx, a0, a1, w0, w1, w2, w3);
+    wx0[k] = w0;
+    wx1[k] = w1;
+    wx2[k] = w2;
+    wx3[k] = w3;
+    ox0[k] = a0 * CL;
+    ox1[k] = a1 * CL;
+  }
+  for (int k = 0; k < cnt; ++k) {
+    const double dy = ry[k] > 0.0 ? ry[k] : 0.5;
+    const double y0 = cy - dy, y1 = cy + dy;
+    const double Ly = std::min(y1, yhi) - std::max(y0, ylo);
+    gLy[k] = Ly;
+    inv[k] = 1.0 / (gLx[k] * Ly);
+    int32_t a0, a1;
+    double w0, w1, w2, w3;
+    axis_cell_weights(y0, y1, int32_t(1 << 30), a0, a1, w0, w1, w2, w3);
+    wy0[k] = w0;
+    wy1[k] = w1;
+    wy2[k] = w2;
+    wy3[k] = w3;
+    oy0[k] = (a1 & mask) * ld;
+    oy1[k] = ((a1 + 1) & mask) * ld;
+    oy2[k] = (a0 & mask) * ld;
+    oy3[k] = ((a0 + 1) & mask) * ld;
   }
 }
 
@@ -241,6 +284,36 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
   }
 }
 
+// out[c][k] = vals[k * CL + c] for the cl lanes of cnt cells (eight at a time in registers for
+// float32 and four lanes).
+template <int CL, typename T>
+TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out) {
+  int k = 0;
+  if constexpr (CL == 4 && std::is_same_v<T, float>) {
+    typedef double v8du __attribute__((vector_size(64), aligned(8), may_alias));
+    typedef double v8d __attribute__((vector_size(64)));
+    typedef float v8fu __attribute__((vector_size(32), aligned(4), may_alias));
+    typedef int64_t v8i __attribute__((vector_size(64)));
+    const v8i ev = {0, 4, 8, 12, 2, 6, 10, 14}, od = {1, 5, 9, 13, 3, 7, 11, 15};
+    const v8i lo = {0, 1, 2, 3, 8, 9, 10, 11}, hi = {4, 5, 6, 7, 12, 13, 14, 15};
+    for (; k + 8 <= cnt; k += 8) {
+      const v8du* p = reinterpret_cast<const v8du*>(vals + k * 4);
+      const v8d q0 = p[0], q1 = p[1], q2 = p[2], q3 = p[3];  // cells k..k+1, k+2..k+3, ...
+      // lanes 0/2 and 1/3 of cells k..k+3, then of k+4..k+7
+      const v8d e01 = __builtin_shuffle(q0, q1, ev), o01 = __builtin_shuffle(q0, q1, od);
+      const v8d e23 = __builtin_shuffle(q2, q3, ev), o23 = __builtin_shuffle(q2, q3, od);
+      v8d ch[4];
+      ch[0] = __builtin_shuffle(e01, e23, lo);
+      ch[2] = __builtin_shuffle(e01, e23, hi);
+      ch[1] = __builtin_shuffle(o01, o23, lo);
+      ch[3] = __builtin_shuffle(o01, o23, hi);
+      for (int c = 0; c < cl; ++c) *reinterpret_cast<v8fu*>(out[c] + k) = __builtin_convertvector(ch[c], v8f_t);
+    }
+  }
+  for (int c = 0; c < cl; ++c)
+    for (int kk = k; kk < cnt; ++kk) out[c][kk] = static_cast<T>(vals[kk * CL + c]);
+}
+
 // One forward task: channels c0 .. c0 + cl - 1 of item n, columns [j0, j1), rows [i0, i1).
 // Returns false when the task's table total is not finite.
 template <int CL, typename T>
@@ -265,7 +338,7 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
   double* ring = s.ring.data();
   std::fill(ring, ring + fr.ld, 0.0);  // table row oy: the origin
   int64_t built = fr.oy;
-  auto build_to = [&](int64_t t) {
+  auto build_to = [&](int64_t t) TS_INLINE_LAMBDA {
     for (; built < t; ++built)
       build_row<CL, T>(fr, src, H, W, f.border, s.cols.data(), s.ext.data(), ring, built + 1, 1);
   };
@@ -278,10 +351,9 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
       const int cnt = static_cast<int>(std::min<int64_t>(kBlk, j1 - jb));
       block_geometry(f, fr, n, c0, i, jb, cnt, b);
       for (int k = 0; k < cnt; ++k) vstore<CL>(vals + k * CL, box_read<CL>(ring, b, k) * b.inv[k]);
-      for (int c = 0; c < cl; ++c) {
-        T* o = out + ((n * C + c0 + c) * H + i) * W + jb;
-        for (int k = 0; k < cnt; ++k) o[k] = static_cast<T>(vals[k * CL + c]);
-      }
+      T* o[4];
+      for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + jb;
+      store_lanes<CL, T>(vals, cnt, cl, o);
     }
   }
   const double* last = ring + ((built - fr.oy) & fr.mask) * fr.ld + fr.npx * CL;
@@ -355,47 +427,48 @@ struct GradBlock {
   double dLx0[kBlk], dLx1[kBlk], dLy0[kBlk], dLy1[kBlk], mx[kBlk], my[kBlk];
 };
 
-// The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)).
-TS_INLINE int32_t deriv_cell(double xg, int32_t a, int64_t n, Border b) {
-  const double nd = static_cast<double>(n);
+// The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)): the
+// right derivative, except the left one at x == n (zero, normalize, wrap) and, under reflect, at
+// the integers of the mirrored half periods. Branch-free: the border is passed as flags.
+TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, bool reflect, bool left_at_n) {
   const bool integral = xg == std::floor(xg);
-  bool left;
-  if (b == Border::Reflect) {
-    const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
-    left = integral && r >= nd;
-  } else {
-    left = b != Border::Replicate && xg == nd;
-  }
+  const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
+  const bool left = (reflect && integral && r >= nd) || (left_at_n && xg == nd);
   return left ? a - 1 : a;
 }
 
 TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
                              GradBlock& gb) {
-  const bool norm = f.border == Border::Normalize;
+  const bool norm = f.border == Border::Normalize, reflect = f.border == Border::Reflect;
+  const bool left_at_n = !reflect && f.border != Border::Replicate;
   const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
   const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
   const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
   const double cy = static_cast<double>(i) + 0.5;
+  // the global edges (as box_common.h computes them) for the kink and normalize tests; x, then y
+  // (one loop with every store does not vectorise)
   for (int k = 0; k < cnt; ++k) {
-    const double dx = b.rx[k] > 0.0 ? b.rx[k] : 0.5, dy = b.ry[k] > 0.0 ? b.ry[k] : 0.5;
-    gb.mx[k] = b.rx[k] > 0.0 ? 1.0 : 0.0;
-    gb.my[k] = b.ry[k] > 0.0 ? 1.0 : 0.0;
-    // global edges (as box_common.h computes them) for the kink and normalize tests
-    const double cx = b.cx[k];
-    const double x0 = cx - dx, x1 = cx + dx, y0 = cy - dy, y1 = cy + dy;
-    gb.dLx1[k] = norm ? (x1 >= 0.0 && x1 <= Wd ? 1.0 : 0.0) : 1.0;
-    gb.dLx0[k] = norm ? (x0 >= 0.0 && x0 <= Wd ? -1.0 : 0.0) : -1.0;
-    gb.dLy1[k] = norm ? (y1 >= 0.0 && y1 <= Hd ? 1.0 : 0.0) : 1.0;
-    gb.dLy0[k] = norm ? (y0 >= 0.0 && y0 <= Hd ? -1.0 : 0.0) : -1.0;
-    const int32_t ax1 = static_cast<int32_t>(std::floor(x1 - oxd)), ax0 = static_cast<int32_t>(std::floor(x0 - oxd));
-    const int32_t ay1 = static_cast<int32_t>(std::floor(y1 - oyd)), ay0 = static_cast<int32_t>(std::floor(y0 - oyd));
-    gb.dx1[k] = deriv_cell(x1, ax1, f.W, f.border) * CL;
-    gb.dx0[k] = deriv_cell(x0, ax0, f.W, f.border) * CL;
-    const int32_t ry1 = deriv_cell(y1, ay1, f.H, f.border), ry0 = deriv_cell(y0, ay0, f.H, f.border);
-    gb.dy1[0][k] = (ry1 & mask) * ld;
-    gb.dy1[1][k] = ((ry1 + 1) & mask) * ld;
-    gb.dy0[0][k] = (ry0 & mask) * ld;
-    gb.dy0[1][k] = ((ry0 + 1) & mask) * ld;
+    const double rx = b.rx[k], dx = rx > 0.0 ? rx : 0.5;
+    gb.mx[k] = rx > 0.0 ? 1.0 : 0.0;
+    const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
+    gb.dLx1[k] = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
+    gb.dLx0[k] = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? -1.0 : 0.0;
+    const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
+    gb.dx1[k] = deriv_cell(x1, a1, Wd, reflect, left_at_n) * CL;
+    gb.dx0[k] = deriv_cell(x0, a0, Wd, reflect, left_at_n) * CL;
+  }
+  for (int k = 0; k < cnt; ++k) {
+    const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
+    gb.my[k] = ry > 0.0 ? 1.0 : 0.0;
+    const double y0 = cy - dy, y1 = cy + dy;
+    gb.dLy1[k] = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
+    gb.dLy0[k] = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? -1.0 : 0.0;
+    const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
+    const int32_t r1 = deriv_cell(y1, a1, Hd, reflect, left_at_n), r0 = deriv_cell(y0, a0, Hd, reflect, left_at_n);
+    gb.dy1[0][k] = (r1 & mask) * ld;
+    gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
+    gb.dy0[0][k] = (r0 & mask) * ld;
+    gb.dy0[1][k] = ((r0 + 1) & mask) * ld;
   }
 }
 
