@@ -21,7 +21,7 @@ namespace {
 
 constexpr double kMaxLocalRadius = 128.0;
 constexpr int kBlk = 64;       // pixels whose box geometry is computed together
-constexpr int64_t kAhead = 6;  // input rows prefetched ahead of the table rows
+constexpr int64_t kAhead = 12; // input rows prefetched ahead of the table rows
 
 typedef float v8f_t __attribute__((vector_size(32)));
 
@@ -208,6 +208,36 @@ struct Planes {
   int cl;
 };
 
+// dst[k * CL + c] = src[c][k] for k in [k0, k1) and the cl lanes (eight cells at a time in
+// registers for float32 and four lanes; the other lanes of dst are left as they are).
+template <int CL, typename T>
+TS_INLINE void load_lanes(const T* const* src, int cl, int64_t k0, int64_t k1, double* dst) {
+  int64_t k = k0;
+  if constexpr (CL == 4 && std::is_same_v<T, float>) {
+    typedef double v8d __attribute__((vector_size(64)));
+    typedef double v8du __attribute__((vector_size(64), aligned(8), may_alias));
+    typedef float v8fu __attribute__((vector_size(32), aligned(4), may_alias));
+    typedef int64_t v8i __attribute__((vector_size(64)));
+    const v8d z = {};
+    for (; k + 8 <= k1; k += 8) {
+      v8d ch[4];
+      for (int c = 0; c < 4; ++c)
+        ch[c] = c < cl ? __builtin_convertvector(*reinterpret_cast<const v8fu*>(src[c] + k), v8d) : z;
+      const v8i lo = {0, 8, 1, 9, 2, 10, 3, 11}, hi = {4, 12, 5, 13, 6, 14, 7, 15};
+      const v8i c01 = {0, 1, 8, 9, 2, 3, 10, 11}, c23 = {4, 5, 12, 13, 6, 7, 14, 15};
+      const v8d ab0 = __builtin_shuffle(ch[0], ch[1], lo), ab1 = __builtin_shuffle(ch[0], ch[1], hi);
+      const v8d cd0 = __builtin_shuffle(ch[2], ch[3], lo), cd1 = __builtin_shuffle(ch[2], ch[3], hi);
+      v8du* e = reinterpret_cast<v8du*>(dst + k * 4);
+      e[0] = __builtin_shuffle(ab0, cd0, c01);
+      e[1] = __builtin_shuffle(ab0, cd0, c23);
+      e[2] = __builtin_shuffle(ab1, cd1, c01);
+      e[3] = __builtin_shuffle(ab1, cd1, c23);
+    }
+  }
+  for (int c = 0; c < cl; ++c)
+    for (int64_t kk = k; kk < k1; ++kk) dst[kk * CL + c] = static_cast<double>(src[c][kk]);
+}
+
 // Table row t = table row t - 1 + the prefix sums of extended row t - 1 (all lanes at once).
 template <int CL, typename T>
 TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64_t W, Border border,
@@ -231,39 +261,15 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
   }
   // inside the image the extended row is the row itself: [ua, ub) in local columns
   const int64_t ua = std::min(std::max<int64_t>(-fr.ox, 0), npx), ub = std::max(std::min(W - fr.ox, npx), ua);
-  int64_t done = ua;
-  if constexpr (CL == 4 && std::is_same_v<T, float>) {
-    // eight cells at a time: convert each channel's run and interleave it in registers
-    typedef double v8d __attribute__((vector_size(64)));
-    typedef float v8f __attribute__((vector_size(32), aligned(4), may_alias));
-    typedef int64_t v8i __attribute__((vector_size(64)));
-    const float* r[4];
-    for (int c = 0; c < 4; ++c) r[c] = c < src.cl ? src.p[c] + ys * W + fr.ox : nullptr;
-    const v8d z = {};
-    for (; done + 8 <= ub; done += 8) {
-      v8d ch[4];
-      for (int c = 0; c < 4; ++c)
-        ch[c] = r[c] ? __builtin_convertvector(*reinterpret_cast<const v8f*>(r[c] + done), v8d) : z;
-      const v8i lo = {0, 8, 1, 9, 2, 10, 3, 11}, hi = {4, 12, 5, 13, 6, 14, 7, 15};
-      const v8i c01 = {0, 1, 8, 9, 2, 3, 10, 11}, c23 = {4, 5, 12, 13, 6, 7, 14, 15};
-      const v8d ab0 = __builtin_shuffle(ch[0], ch[1], lo), ab1 = __builtin_shuffle(ch[0], ch[1], hi);
-      const v8d cd0 = __builtin_shuffle(ch[2], ch[3], lo), cd1 = __builtin_shuffle(ch[2], ch[3], hi);
-      v8d* e = reinterpret_cast<v8d*>(ext + done * 4);
-      typedef double v8du __attribute__((vector_size(64), aligned(8), may_alias));
-      v8du* eu = reinterpret_cast<v8du*>(e);
-      eu[0] = __builtin_shuffle(ab0, cd0, c01);
-      eu[1] = __builtin_shuffle(ab0, cd0, c23);
-      eu[2] = __builtin_shuffle(ab1, cd1, c01);
-      eu[3] = __builtin_shuffle(ab1, cd1, c23);
-    }
-  }
+  const T* rows[4];
+  for (int c = 0; c < src.cl; ++c) rows[c] = src.p[c] + ys * W + fr.ox;
+  load_lanes<CL, T>(rows, src.cl, ua, ub, ext);
   for (int c = 0; c < src.cl; ++c) {
     const T* row = src.p[c] + ys * W;
     for (int64_t u = 0; u < ua; ++u) {
       const int64_t m = cols[u];
       ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
     }
-    for (int64_t u = done; u < ub; ++u) ext[u * CL + c] = static_cast<double>(row[fr.ox + u]);
     for (int64_t u = ub; u < npx; ++u) {
       const int64_t m = cols[u];
       ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
@@ -573,9 +579,17 @@ TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   }
   // owned virtual columns: [ma, mb) (in local cells: ma - ox ...)
   const int64_t ma = j0 == 0 ? fr.ox : j0, mb = j1 == W ? fr.ox + fr.npx : j1;
+  // core columns that no virtual column folds onto: written straight from the lanes
+  const int64_t da = ec.on ? std::max(j0, std::min(ec.lo, j1)) : j0;
+  const int64_t db = ec.on ? std::max(da, std::min(j1, ec.hi)) : j1;
   auto emit = [&](int64_t py, const double* vals) TS_INLINE_LAMBDA {
     T* gin = static_cast<T*>(o.gin);
+    T* orow[4];
+    for (int c = 0; c < cl; ++c) orow[c] = gin + ((n * C + c0 + c) * H + py) * W + da;
+    store_lanes<CL, T>(vals + (da - fr.ox) * CL, static_cast<int>(db - da), cl, orow);
     for (int64_t m = ma; m < mb; ++m) {
+      if (m == da) m = db;
+      if (m >= mb) break;
       const int64_t u = m - fr.ox, px = s.cols[u];
       if (px < 0) continue;
       const double* v = vals + u * CL;
@@ -627,10 +641,9 @@ TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
     for (int64_t jb = pa; jb < pb; jb += kBlk) {
       const int cnt = static_cast<int>(std::min<int64_t>(kBlk, pb - jb));
       block_geometry(f, fr, n, c0, i, jb, cnt, b);
-      for (int c = 0; c < cl; ++c) {
-        const T* gr = gp[c] + i * W + jb;
-        for (int k = 0; k < cnt; ++k) gbuf[k * CL + c] = static_cast<double>(gr[k]);
-      }
+      const T* grows[4];
+      for (int c = 0; c < cl; ++c) grows[c] = gp[c] + i * W + jb;
+      load_lanes<CL, T>(grows, cl, 0, cnt, gbuf);
       if (want_gin)
         for (int k = 0; k < cnt; ++k) box_scatter<CL>(G, b, k, vload<CL>(gbuf + k * CL) * b.inv[k]);
       if (!want_r) continue;
@@ -644,13 +657,14 @@ TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
         vstore<CL>(gyv + k * CL, gy);
         vstore<CL>(gbuf + k * CL, gx);
       }
+      RG *oy[4], *ox[4];
       for (int c = 0; c < cl; ++c) {
-        const int64_t off = ((n * C + c0 + c) * H + i) * W + jb;
-        for (int k = k0; k < k1; ++k) {
-          if (gyo) gyo[off + k] = static_cast<RG>(gyv[k * CL + c]);
-          if (gxo) gxo[off + k] = static_cast<RG>(gbuf[k * CL + c]);
-        }
+        const int64_t off = ((n * C + c0 + c) * H + i) * W + jb + k0;
+        oy[c] = gyo ? gyo + off : nullptr;
+        ox[c] = gxo ? gxo + off : nullptr;
       }
+      if (gyo) store_lanes<CL, RG>(gyv + k0 * CL, k1 - k0, cl, oy);
+      if (gxo) store_lanes<CL, RG>(gbuf + k0 * CL, k1 - k0, cl, ox);
     }
     if (want_gin) finalize(i + Ry + 1);
   }
