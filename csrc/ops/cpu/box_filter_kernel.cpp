@@ -114,6 +114,7 @@ LocalFilter local_filter(const FilterArgs& a, Border border) {
   f.H = a.H;
   f.W = a.W;
   f.border = border;
+  f.per_plane = a.per_plane;
   for (auto [m, r, mx] : {std::tuple<RadiusMap*, const at::Tensor*, double>{&f.ry, &a.ry, a.ry_max},
                           std::tuple<RadiusMap*, const at::Tensor*, double>{&f.rx, &a.rx, a.rx_max}}) {
     m->p = r->const_data_ptr<double>();
@@ -598,9 +599,7 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
   advise_huge_pages(out);
-  // Radii constant over each plane keep the image-sized table (its row-combined reads are faster
-  // there); per-pixel radii take the local tables.
-  if (tdt == at::kDouble && !offset.has_value() && !a.per_plane) {
+  if (tdt == at::kDouble && !offset.has_value()) {
     const LocalFilter lf = local_filter(a, border);
     if (local_filter_applies(lf)) {
       at::Tensor out4 = to4d(out);

@@ -3,10 +3,12 @@
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <immintrin.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <cstring>
 #include <limits>
 #include <type_traits>
 #include <vector>
@@ -292,7 +294,7 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
 
 // out[c][k] = vals[k * CL + c] for the cl lanes of cnt cells (eight at a time in registers for
 // float32 and four lanes).
-template <int CL, typename T>
+template <int CL, typename T, bool NT = false>
 TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out) {
   int k = 0;
   if constexpr (CL == 4 && std::is_same_v<T, float>) {
@@ -313,7 +315,17 @@ TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out) {
       ch[2] = __builtin_shuffle(e01, e23, hi);
       ch[1] = __builtin_shuffle(o01, o23, lo);
       ch[3] = __builtin_shuffle(o01, o23, hi);
-      for (int c = 0; c < cl; ++c) *reinterpret_cast<v8fu*>(out[c] + k) = __builtin_convertvector(ch[c], v8f_t);
+      for (int c = 0; c < cl; ++c) {
+        const v8f_t v = __builtin_convertvector(ch[c], v8f_t);
+        // aligned rows (the usual case) bypass the caches: the output is written once, not read
+        if (NT && (reinterpret_cast<uintptr_t>(out[c] + k) & 15) == 0) {
+          __m128 h[2];
+          std::memcpy(h, &v, sizeof(v));
+          _mm_stream_ps(out[c] + k, h[0]);
+          _mm_stream_ps(out[c] + k + 4, h[1]);
+        } else
+          *reinterpret_cast<v8fu*>(out[c] + k) = v;
+      }
     }
   }
   for (int c = 0; c < cl; ++c)
@@ -350,6 +362,57 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
   };
   Block& b = s.blk;
   double* vals = s.vals.data();
+  if (f.per_plane) {
+    // Radii constant over the planes: one set of x-cells and weights for the strip (column jj
+    // reads the cells of column j0 shifted by jj), one set of y-cells and weights per row. Each
+    // row first combines its four table rows, R = sum_q wy_q T_q, then every pixel reads four
+    // cells of R: contiguous vector loops over (cell, lane).
+    const double rx = f.rx(n, c0, 0, 0), ry = f.ry(n, c0, 0, 0);
+    const double dx = rx > 0.0 ? rx : 0.5, dy = ry > 0.0 ? ry : 0.5;
+    const bool norm = f.border == Border::Normalize;
+    const double x0 = static_cast<double>(j0 - fr.ox) + 0.5 - dx, x1 = static_cast<double>(j0 - fr.ox) + 0.5 + dx;
+    int32_t a0, a1;
+    double wx[4];
+    axis_cell_weights(x0, x1, static_cast<int32_t>(fr.npx), a0, a1, wx[0], wx[1], wx[2], wx[3]);
+    const int64_t S = j1 - j0, A0 = a0 * CL, A1 = a1 * CL;
+    s.ext.resize(std::max<size_t>(s.ext.size(), static_cast<size_t>(S * CL + fr.ld)));
+    double* il = s.ext.data() + fr.npx * CL;  // 1 / Lx per (column, lane), after the gather row
+    s.vals.resize(static_cast<size_t>(fr.ld + kBlk * CL));
+    double* R = s.vals.data();
+    vals = R + fr.ld;
+    for (int64_t jj = 0; jj < S; ++jj) {
+      const double lx = norm ? std::min(x1 + static_cast<double>(jj), static_cast<double>(W - fr.ox)) -
+                                   std::max(x0 + static_cast<double>(jj), static_cast<double>(-fr.ox))
+                             : x1 - x0;
+      for (int c = 0; c < CL; ++c) il[jj * CL + c] = 1.0 / lx;
+    }
+    for (int64_t i = i0; i < i1; ++i) {
+      build_to(i + pl.Ry + 1);
+      const double y0 = static_cast<double>(i - fr.oy) + 0.5 - dy, y1 = static_cast<double>(i - fr.oy) + 0.5 + dy;
+      const double ly = norm ? std::min(y1, static_cast<double>(H - fr.oy)) - std::max(y0, static_cast<double>(-fr.oy))
+                             : y1 - y0;
+      int32_t b0, b1;
+      double wy[4];
+      axis_cell_weights(y0, y1, int32_t(1 << 30), b0, b1, wy[0], wy[1], wy[2], wy[3]);
+      const double* T0 = ring + (b1 & fr.mask) * fr.ld;
+      const double* T1 = ring + ((b1 + 1) & fr.mask) * fr.ld;
+      const double* T2 = ring + (b0 & fr.mask) * fr.ld;
+      const double* T3 = ring + ((b0 + 1) & fr.mask) * fr.ld;
+      const double iy = 1.0 / ly;
+      for (int64_t q = 0; q < fr.ld; ++q) R[q] = ((wy[0] * T0[q] + wy[1] * T1[q]) + (wy[2] * T2[q] + wy[3] * T3[q])) * iy;
+      for (int64_t jb = 0; jb < S; jb += kBlk) {
+        const int cnt = static_cast<int>(std::min<int64_t>(kBlk, S - jb));
+        const double* Ra = R + jb * CL;
+        const double* ib = il + jb * CL;
+        for (int64_t q = 0; q < cnt * CL; ++q)
+          vals[q] = ((wx[0] * Ra[A1 + q] + wx[1] * Ra[A1 + CL + q]) + (wx[2] * Ra[A0 + q] + wx[3] * Ra[A0 + CL + q])) * ib[q];
+        T* o[4];
+        for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + j0 + jb;
+        store_lanes<CL, T, true>(vals, cnt, cl, o);
+      }
+    }
+    i0 = i1;  // done: skip the per-pixel loop below
+  }
   for (int64_t i = i0; i < i1; ++i) {
     build_to(i + pl.Ry + 1);  // the rows boxes of row i read: i - Ry .. i + Ry + 1
     if (i + kAhead < H) prefetch_radii(f, n, c0, i + kAhead, j0, j1);
@@ -359,9 +422,10 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
       for (int k = 0; k < cnt; ++k) vstore<CL>(vals + k * CL, box_read<CL>(ring, b, k) * b.inv[k]);
       T* o[4];
       for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + jb;
-      store_lanes<CL, T>(vals, cnt, cl, o);
+      store_lanes<CL, T, true>(vals, cnt, cl, o);
     }
   }
+  _mm_sfence();  // the streaming stores are visible before the task ends
   const double* last = ring + ((built - fr.oy) & fr.mask) * fr.ld + fr.npx * CL;
   bool ok = true;
   for (int c = 0; c < cl; ++c) ok &= std::isfinite(last[c]);

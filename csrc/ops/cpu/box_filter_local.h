@@ -35,6 +35,7 @@ struct LocalFilter {
   int64_t N = 0, C = 0, H = 0, W = 0;
   RadiusMap ry, rx;
   Border border = Border::Normalize;
+  bool per_plane = false;  // radii constant over each plane (strides 0 along H and W)
 };
 
 // Whether box_filter may use the local tables (default true; false forces the image-sized table,
