@@ -72,9 +72,13 @@ struct Plan {
   explicit Plan(const LocalFilter& f) {
     Rx = static_cast<int64_t>(std::ceil(f.rx.max));
     Ry = static_cast<int64_t>(std::ceil(f.ry.max));
-    S = std::min<int64_t>(std::max<int64_t>(128, (8 * Rx + 63) / 64 * 64), 512);
+    // per-pixel boxes want the ring in L2; the row-combined pass of per-plane radii streams
+    // through it and prefers long rows (measured: 512 vs 128 columns, 9.5 vs 10.7 ms at r = 7.5)
+    S = f.per_plane ? 512 : std::min<int64_t>(std::max<int64_t>(128, (8 * Rx + 63) / 64 * 64), 512);
+
 
     B = std::max<int64_t>(256, 8 * (2 * Ry + 2));
+
     M = 1;
     while (M < 2 * Ry + 2) M *= 2;
   }
