@@ -518,6 +518,7 @@ TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
   const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
   const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
   const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
+  const int32_t last = static_cast<int32_t>(fr.npx) - 1;
   const double cy = static_cast<double>(i) + 0.5;
   // the global edges (as box_common.h computes them) for the kink and normalize tests; x, then y
   // (one loop with every store does not vectorise)
@@ -528,8 +529,10 @@ TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
     gb.dLx1[k] = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
     gb.dLx0[k] = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? -1.0 : 0.0;
     const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
-    gb.dx1[k] = deriv_cell(x1, a1, Wd, reflect, left_at_n) * CL;
-    gb.dx0[k] = deriv_cell(x0, a0, Wd, reflect, left_at_n) * CL;
+    // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
+    const int32_t d1 = deriv_cell(x1, a1, Wd, reflect, left_at_n), d0 = deriv_cell(x0, a0, Wd, reflect, left_at_n);
+    gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
+    gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
   }
   for (int k = 0; k < cnt; ++k) {
     const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
@@ -583,8 +586,10 @@ TS_INLINE void radius_grads(const double* ring, const Block& b, const GradBlock&
   const vec_t<CL> V = B * inv;
   const vec_t<CL> dx1 = (px1 - V * (b.Ly[k] * gb.dLx1[k])) * inv, dx0 = (-px0 - V * (b.Ly[k] * gb.dLx0[k])) * inv;
   const vec_t<CL> dy1 = (py1 - V * (b.Lx[k] * gb.dLy1[k])) * inv, dy0 = (-py0 - V * (b.Lx[k] * gb.dLy0[k])) * inv;
-  gx = g * ((dx1 - dx0) * gb.mx[k]);
-  gy = g * ((dy1 - dy0) * gb.my[k]);
+  // r = 0 (the pixel itself): no gradient on that axis (a select: its reads may be stale cells)
+  const vec_t<CL> zero = {};
+  gx = gb.mx[k] != 0.0 ? g * (dx1 - dx0) : zero;
+  gy = gb.my[k] != 0.0 ? g * (dy1 - dy0) : zero;
 }
 
 // The adjoint of box_read: add s * d(box integral)/d(table) to the table-gradient ring.
