@@ -71,7 +71,8 @@ def box_filter(
     Pixel ``(i, j)`` covers ``[j, j+1) x [i, i+1)``; its box spans ``[j + 0.5 - rx, j + 0.5 + rx]``
     by ``[i + 0.5 - ry, i + 0.5 + ry]`` and the result is the exact area-weighted mean of the
     piecewise-constant image over it, partial pixels included, read from a float64 summed-area
-    table built inside the call (the caller never holds it). ``r = 0.5`` is the pixel itself,
+    table built inside the call (the caller never holds it; on the CPU, for radii up to 128, only
+    the table rows a strip of boxes reads exist at a time). ``r = 0.5`` is the pixel itself,
     ``r = k + 0.5`` the ``(2k+1)``-pixel box; as ``r -> 0`` the mean tends to the pixel containing
     the centre, and ``r = 0`` returns exactly that (with zero radius gradient). Gradients: the image
     gradient costs O(1) per pixel whatever the box size (a scatter onto box corners and a reverse
