@@ -309,13 +309,14 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
         raise RuntimeError("_box_filter_backward(): input is required for the radius gradients")
     _check_filter_args(input if input is not None else grad, radius_y, radius_x, "_box_filter_backward")
     g_input = torch.empty(grad.shape, dtype=grad.dtype, device=grad.device) if output_mask[0] else grad.new_empty((0,))
+    # radius gradients come summed to the radii's own shapes
     g_ry = (
-        grad.new_empty(grad.shape, dtype=radius_y.dtype)
+        grad.new_empty(radius_y.shape, dtype=radius_y.dtype)
         if output_mask[1]
         else grad.new_empty((0,), dtype=radius_y.dtype)
     )
     g_rx = (
-        grad.new_empty(grad.shape, dtype=radius_x.dtype)
+        grad.new_empty(radius_x.shape, dtype=radius_x.dtype)
         if output_mask[2]
         else grad.new_empty((0,), dtype=radius_x.dtype)
     )

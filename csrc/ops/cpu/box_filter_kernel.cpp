@@ -23,6 +23,7 @@
 // gradient: O(1) per pixel whatever the box size. Radius gradients are the exact derivatives of
 // the bilinear table lookups.
 #include <ATen/Dispatch.h>
+#include <ATen/ExpandUtils.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -125,6 +126,12 @@ LocalFilter local_filter(const FilterArgs& a, Border border) {
     m->max = mx;
   }
   return f;
+}
+
+// True when the radius maps are broadcast over C <= 4 channels (one channel group per item): the
+// local backward then writes one radius-gradient plane per item, summed over the channels.
+bool lf_channel_sum(const FilterArgs& a) {
+  return a.C > 1 && a.C <= 4 && a.ry.stride(1) == 0 && a.rx.stride(1) == 0;
 }
 
 // True when every value is finite: one vectorisable pass (x * 0 is NaN exactly for NaN/Inf).
@@ -641,18 +648,24 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       const bool rg_float = (!mask[1] || radius_y.scalar_type() == at::kFloat) &&
                             (!mask[2] || radius_x.scalar_type() == at::kFloat);
       const auto ropt = grad_in.options().dtype(rg_float ? at::kFloat : at::kDouble);
+      // Radii shared by up to four channels: the kernel sums their radius gradients itself
+      // (one plane per item instead of C).
+      const bool rsum = lf_channel_sum(a);
+      std::vector<int64_t> rsizes = grad_in.sizes().vec();
+      if (rsum) rsizes[rsizes.size() - 3] = 1;
       at::Tensor gi = mask[0] ? at::empty(grad_in.sizes(), grad_in.options()) : at::Tensor();
-      at::Tensor gy = mask[1] ? at::empty(grad_in.sizes(), ropt) : at::Tensor();
-      at::Tensor gx = mask[2] ? at::empty(grad_in.sizes(), ropt) : at::Tensor();
+      at::Tensor gy = mask[1] ? at::empty(rsizes, ropt) : at::Tensor();
+      at::Tensor gx = mask[2] ? at::empty(rsizes, ropt) : at::Tensor();
       for (const at::Tensor* t : {&gi, &gy, &gx})
         if (t->defined()) advise_huge_pages(*t);
       at::Tensor gi4 = mask[0] ? to4d(gi) : gi, gy4 = mask[1] ? to4d(gy) : gy, gx4 = mask[2] ? to4d(gx) : gx;
       const at::Tensor x4 = want_r ? a.x.contiguous() : at::Tensor();
       if (local_filter_backward(lf, x4, to4d(grad_in).contiguous(), mask[0] ? &gi4 : nullptr,
-                                mask[1] ? &gy4 : nullptr, mask[2] ? &gx4 : nullptr)) {
+                                mask[1] ? &gy4 : nullptr, mask[2] ? &gx4 : nullptr, rsum)) {
         auto none = [&](at::ScalarType t) { return at::empty({0}, grad_in.options().dtype(t)); };
-        return {mask[0] ? gi : none(gdt), mask[1] ? gy.to(radius_y.scalar_type()) : none(radius_y.scalar_type()),
-                mask[2] ? gx.to(radius_x.scalar_type()) : none(radius_x.scalar_type())};
+        return {mask[0] ? gi : none(gdt),
+                mask[1] ? at::sum_to(gy, radius_y.sizes()).to(radius_y.scalar_type()) : none(radius_y.scalar_type()),
+                mask[2] ? at::sum_to(gx, radius_x.sizes()).to(radius_x.scalar_type()) : none(radius_x.scalar_type())};
       }
     }
   }
@@ -777,8 +790,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
         });
       }
     }
-    if (mask[1]) g_ry = gy.view(grad_in.sizes()).to(radius_y.scalar_type());
-    if (mask[2]) g_rx = gx.view(grad_in.sizes()).to(radius_x.scalar_type());
+    if (mask[1]) g_ry = at::sum_to(gy.view(grad_in.sizes()), radius_y.sizes()).to(radius_y.scalar_type());
+    if (mask[2]) g_rx = at::sum_to(gx.view(grad_in.sizes()), radius_x.sizes()).to(radius_x.scalar_type());
   }
   return {g_input, g_ry, g_rx};
 }

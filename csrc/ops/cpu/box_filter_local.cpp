@@ -492,6 +492,7 @@ struct BwdOut {
   void* gry = nullptr;                // RG (N, C, H, W) or null
   void* grx = nullptr;                // RG (N, C, H, W) or null
   double* frame = nullptr;            // (N * C, H, slots) for the edge columns
+  bool rsum = false;                  // gry, grx are (N, 1, H, W): summed over the lanes
 };
 
 // Derivative cells of the box edges (a box edge on a kink of the extension takes the one-sided
@@ -730,6 +731,20 @@ TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
         vstore<CL>(gyv + k * CL, gy);
         vstore<CL>(gbuf + k * CL, gx);
       }
+      if (o.rsum) {
+        // one plane per item: the sum of the lanes (the unused lanes are 0)
+        const int64_t off = (n * H + i) * W + jb;
+        for (int k = k0; k < k1; ++k) {
+          double sy = 0.0, sx = 0.0;
+          for (int c = 0; c < CL; ++c) {
+            sy += gyv[k * CL + c];
+            sx += gbuf[k * CL + c];
+          }
+          if (gyo) gyo[off + k] = static_cast<RG>(sy);
+          if (gxo) gxo[off + k] = static_cast<RG>(sx);
+        }
+        continue;
+      }
       RG *oy[4], *ox[4];
       for (int c = 0; c < cl; ++c) {
         const int64_t off = ((n * C + c0 + c) * H + i) * W + jb + k0;
@@ -835,7 +850,7 @@ bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
 }
 
 bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::Tensor& g, at::Tensor* gin,
-                           at::Tensor* gry, at::Tensor* grx) {
+                           at::Tensor* gry, at::Tensor* grx, bool rsum) {
   const Plan pl(f);
   const Groups gr(f);
   const int64_t strips = (f.W + pl.S - 1) / pl.S, tasks = gr.count * strips;
@@ -855,6 +870,7 @@ bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::
       o.gry = gry ? gry->mutable_data_ptr<RG>() : nullptr;
       o.grx = grx ? grx->mutable_data_ptr<RG>() : nullptr;
       o.frame = frame.defined() ? frame.mutable_data_ptr<double>() : nullptr;
+      o.rsum = rsum;
       const T* xp = want_r ? x.const_data_ptr<T>() : nullptr;
       const T* gp = g.const_data_ptr<T>();
       at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
