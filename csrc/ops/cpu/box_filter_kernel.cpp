@@ -1,8 +1,7 @@
 // CPU kernels of torchsat::box_filter and torchsat::_box_filter_backward.
 //
-// Per-pixel radii up to 128 with finite inputs and the default float64 tables take the
-// strip-local tables of box_filter_local.h (forward and backward; radii constant over a plane
-// only backward): no image-sized table is written. Otherwise:
+// Radii up to 128 with finite inputs and the default float64 tables take the strip-local tables
+// of box_filter_local.h (forward and backward): no image-sized table is written. Otherwise:
 //
 // Forward: a float64 SAT of every plane (sat_planes), then every pixel's box mean read from it
 // through the exact box functionals of box_common.h.
