@@ -7,7 +7,8 @@
 // keeps those rows in a ring, built one row ahead from the border-extended image (zero, replicate,
 // reflect, wrap: the index maps of the extension, so boxes reaching outside the image need no
 // border logic at all), with all channels of a cell in one vector. No image-sized table is ever
-// written: the input and radii are read once and the output written once.
+// written: the input is read once per strip (plus the strip's halo columns), the radii once, and
+// the output written once.
 //
 // The backward pass does the same from the bottom up: the table rows for the radius gradients,
 // and a ring of table-gradient rows that the boxes' adjoints scatter into and that a reverse SAT
