@@ -127,12 +127,6 @@ LocalFilter local_filter(const FilterArgs& a, Border border) {
   return f;
 }
 
-// True when the radius maps are broadcast over C <= 4 channels (one channel group per item): the
-// local backward then writes one radius-gradient plane per item, summed over the channels.
-bool lf_channel_sum(const FilterArgs& a) {
-  return a.C > 1 && a.C <= 4 && a.ry.stride(1) == 0 && a.rx.stride(1) == 0;
-}
-
 // True when every value is finite: one vectorisable pass (x * 0 is NaN exactly for NaN/Inf).
 bool all_finite(const at::Tensor& x_in) {
   const at::Tensor x = x_in.contiguous();
@@ -649,7 +643,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       const auto ropt = grad_in.options().dtype(rg_float ? at::kFloat : at::kDouble);
       // Radii shared by up to four channels: the kernel sums their radius gradients itself
       // (one plane per item instead of C).
-      const bool rsum = lf_channel_sum(a);
+      const bool rsum = local_channel_sum(lf);
       std::vector<int64_t> rsizes = grad_in.sizes().vec();
       if (rsum) rsizes[rsizes.size() - 3] = 1;
       at::Tensor gi = mask[0] ? at::empty(grad_in.sizes(), grad_in.options()) : at::Tensor();

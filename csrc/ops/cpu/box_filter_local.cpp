@@ -11,6 +11,7 @@
 #include <cstring>
 #include <limits>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 #include "ops/cpu/box_common.h"
@@ -336,6 +337,15 @@ TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out) {
     for (int kk = k; kk < cnt; ++kk) out[c][kk] = static_cast<T>(vals[kk * CL + c]);
 }
 
+// True when the last cell of table row t (the sum of the task's whole window, the last row a
+// task builds) is finite in the cl lanes: a non-finite input or an overflow shows there.
+inline bool total_finite(const Frame& fr, const double* ring, int64_t t, int cl) {
+  const double* last = ring + ((t - fr.oy) & fr.mask) * fr.ld + fr.npx * fr.CL;
+  bool ok = true;
+  for (int c = 0; c < cl; ++c) ok &= std::isfinite(last[c]);
+  return ok;
+}
+
 // One forward task: channels c0 .. c0 + cl - 1 of item n, columns [j0, j1), rows [i0, i1).
 // Returns false when the task's table total is not finite.
 template <int CL, typename T>
@@ -430,10 +440,7 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
     }
   }
   _mm_sfence();  // the streaming stores are visible before the task ends
-  const double* last = ring + ((built - fr.oy) & fr.mask) * fr.ld + fr.npx * CL;
-  bool ok = true;
-  for (int c = 0; c < cl; ++c) ok &= std::isfinite(last[c]);
-  return ok;
+  return total_finite(fr, ring, built, cl);
 }
 
 #define TORCHSAT_FORWARD_TASK(NAME, ATTR)                                                                      \
@@ -611,8 +618,9 @@ struct BwdScratch {
   std::vector<double> grad, colsum, suffix, rows;
 };
 
+// Returns false when the task's table total is not finite (radius gradients only).
 template <int CL, typename T, typename RG>
-TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o,
+TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o,
                              int64_t n, int64_t c0, int cl, int64_t j0, int64_t j1, Scratch& s, BwdScratch& bs) {
   const int64_t H = f.H, W = f.W, C = f.C, Rx = pl.Rx, Ry = pl.Ry;
   const bool want_gin = o.gin != nullptr, want_r = o.gry != nullptr || o.grx != nullptr;
@@ -661,16 +669,17 @@ TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
     T* orow[4];
     for (int c = 0; c < cl; ++c) orow[c] = gin + ((n * C + c0 + c) * H + py) * W + da;
     store_lanes<CL, T>(vals + (da - fr.ox) * CL, static_cast<int>(db - da), cl, orow);
-    for (int64_t m = ma; m < mb; ++m) {
-      if (m == da) m = db;
-      if (m >= mb) break;
-      const int64_t u = m - fr.ox, px = s.cols[u];
-      if (px < 0) continue;
-      const double* v = vals + u * CL;
-      if (ec.virt(m)) {
-        for (int c = 0; c < cl; ++c) o.frame[((n * C + c0 + c) * H + py) * ec.slots() + ec.slot(m)] = v[c];
-      } else {
-        for (int c = 0; c < cl; ++c) gin[((n * C + c0 + c) * H + py) * W + px] = static_cast<T>(v[c]);
+    // the other owned columns, one at a time: [ma, da) and [db, mb)
+    for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{ma, da}, std::pair<int64_t, int64_t>{db, mb}}) {
+      for (int64_t m = lo; m < hi; ++m) {
+        const int64_t u = m - fr.ox, px = s.cols[u];
+        if (px < 0) continue;
+        const double* v = vals + u * CL;
+        if (ec.virt(m)) {
+          for (int c = 0; c < cl; ++c) o.frame[((n * C + c0 + c) * H + py) * ec.slots() + ec.slot(m)] = v[c];
+        } else {
+          for (int c = 0; c < cl; ++c) gin[((n * C + c0 + c) * H + py) * W + px] = static_cast<T>(v[c]);
+        }
       }
     }
   };
@@ -756,19 +765,21 @@ TS_INLINE void backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
     }
     if (want_gin) finalize(i + Ry + 1);
   }
-  if (!want_gin) return;
-  for (int64_t t = Ry; t > -Ry; --t) finalize(t);
-  for (int64_t e = 0; e < er.count(); ++e) {
-    const int64_t py = e < er.lo ? e : er.hi + (e - er.lo);
-    emit(py, bs.rows.data() + e * fr.npx * CL);
+  if (want_gin) {
+    for (int64_t t = Ry; t > -Ry; --t) finalize(t);
+    for (int64_t e = 0; e < er.count(); ++e) {
+      const int64_t py = e < er.lo ? e : er.hi + (e - er.lo);
+      emit(py, bs.rows.data() + e * fr.npx * CL);
+    }
   }
+  return !want_r || total_finite(fr, ring, built, cl);  // the top row, built last
 }
 
 #define TORCHSAT_BACKWARD_TASK(NAME, ATTR)                                                                     \
   template <int CL, typename T, typename RG>                                                                   \
-  ATTR void NAME(const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o, int64_t n,     \
+  ATTR bool NAME(const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o, int64_t n,     \
                  int64_t c0, int cl, int64_t j0, int64_t j1, Scratch& s, BwdScratch& bs) {                    \
-    backward_task<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);                                       \
+    return backward_task<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);                                \
   }
 TORCHSAT_BACKWARD_TASK(backward_task_avx512, TS_AVX512)
 TORCHSAT_BACKWARD_TASK(backward_task_avx2, TS_AVX2)
@@ -776,14 +787,11 @@ TORCHSAT_BACKWARD_TASK(backward_task_base, )
 #undef TORCHSAT_BACKWARD_TASK
 
 template <int CL, typename T, typename RG>
-void run_backward_task(Simd level, const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o,
+bool run_backward_task(Simd level, const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o,
                        int64_t n, int64_t c0, int cl, int64_t j0, int64_t j1, Scratch& s, BwdScratch& bs) {
-  if (level == Simd::Avx512)
-    backward_task_avx512<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
-  else if (level == Simd::Avx2)
-    backward_task_avx2<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
-  else
-    backward_task_base<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
+  if (level == Simd::Avx512) return backward_task_avx512<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
+  if (level == Simd::Avx2) return backward_task_avx2<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
+  return backward_task_base<CL, T, RG>(f, pl, x, g, o, n, c0, cl, j0, j1, s, bs);
 }
 
 // Channel groups: radii shared by the channels give chunks of up to four channels per task.
@@ -809,6 +817,11 @@ struct Groups {
 namespace {
 std::atomic<bool> g_local_tables{true};
 }  // namespace
+
+bool local_channel_sum(const LocalFilter& f) {
+  const Groups g(f);
+  return g.shared && g.per_item == 1 && f.C > 1;
+}
 
 bool set_local_tables(bool enabled) { return g_local_tables.exchange(enabled); }
 
@@ -882,22 +895,14 @@ bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::
           int cl;
           gr.get(f, gi, n, c0, cl);
           const int64_t j0 = st * pl.S, j1 = std::min(f.W, j0 + pl.S);
+          bool ok;
           if (cl == 1)
-            run_backward_task<1, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+            ok = run_backward_task<1, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
           else if (cl == 2)
-            run_backward_task<2, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+            ok = run_backward_task<2, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
           else
-            run_backward_task<4, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
-          if (want_r) {
-            // the last table row built is the top one: its last cell sums the task's window
-            const int64_t CL = cl == 1 ? 1 : cl == 2 ? 2 : 4;
-            const int64_t npx = (std::min<int64_t>(f.W, j1 + pl.Rx + 1) - std::max<int64_t>(0, j0 - pl.Rx - 1)) +
-                                2 * pl.Rx;
-            const int64_t ld = (npx + 1) * CL, top = -pl.Ry, oy = -pl.Ry - 1;
-            const double* last = s.ring.data() + ((top - oy) & (pl.M - 1)) * ld + npx * CL;
-            for (int c = 0; c < cl; ++c)
-              if (!std::isfinite(last[c])) finite = false;
-          }
+            ok = run_backward_task<4, T, RG>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+          if (!ok) finite = false;
         }
       });
     };

@@ -56,8 +56,11 @@ bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
 // (x is only read for the radius gradients): gin (g's dtype) and gry, grx (float32 or float64),
 // each (N, C, H, W) contiguous or null when not wanted. Returns false when an input is not finite:
 // the outputs are then incomplete.
-// With rsum (radii shared by all C <= 4 channels), gry and grx are (N, 1, H, W): the sums over the
-// channels.
+// True when the radii are shared by all C (2..4) channels, one channel group per item: the
+// backward can then sum the radius gradients over the channels itself (rsum below).
+bool local_channel_sum(const LocalFilter& f);
+
+// With rsum (local_channel_sum), gry and grx are (N, 1, H, W): the sums over the channels.
 bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::Tensor& g, at::Tensor* gin,
                            at::Tensor* gry, at::Tensor* grx, bool rsum = false);
 
