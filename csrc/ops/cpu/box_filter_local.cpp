@@ -204,6 +204,7 @@ inline void prefetch_radii(const LocalFilter& f, int64_t n, int64_t c, int64_t i
 // Per-task buffers, reused from task to task of a thread.
 struct Scratch {
   std::vector<double> ring, ext, vals;
+  std::vector<double> row, inv_x;  // per-plane radii: the row-combined table row, 1 / Lx per cell
   std::vector<int64_t> cols;
   Block blk;
 };
@@ -389,11 +390,10 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
     double wx[4];
     axis_cell_weights(x0, x1, static_cast<int32_t>(fr.npx), a0, a1, wx[0], wx[1], wx[2], wx[3]);
     const int64_t S = j1 - j0, A0 = a0 * CL, A1 = a1 * CL;
-    s.ext.resize(std::max<size_t>(s.ext.size(), static_cast<size_t>(S * CL + fr.ld)));
-    double* il = s.ext.data() + fr.npx * CL;  // 1 / Lx per (column, lane), after the gather row
-    s.vals.resize(static_cast<size_t>(fr.ld + kBlk * CL));
-    double* R = s.vals.data();
-    vals = R + fr.ld;
+    s.inv_x.resize(static_cast<size_t>(S * CL));
+    s.row.resize(static_cast<size_t>(fr.ld));
+    double* il = s.inv_x.data();  // 1 / Lx per (column, lane)
+    double* R = s.row.data();
     for (int64_t jj = 0; jj < S; ++jj) {
       const double lx = norm ? std::min(x1 + static_cast<double>(jj), static_cast<double>(W - fr.ox)) -
                                    std::max(x0 + static_cast<double>(jj), static_cast<double>(-fr.ox))
