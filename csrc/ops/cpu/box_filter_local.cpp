@@ -71,8 +71,10 @@ inline int64_t border_index(int64_t m, int64_t n, Border b) {
 struct Plan {
   int64_t Rx = 0, Ry = 0, S = 0, B = 0, M = 0;
   explicit Plan(const LocalFilter& f) {
-    Rx = static_cast<int64_t>(std::ceil(f.rx.max));
-    Ry = static_cast<int64_t>(std::ceil(f.ry.max));
+    // at least 1: r = 0 reads the box of r = 0.5, whose cells reach one column past the pixel's
+    // (the per-plane path shifts one set of cells along the strip, so it cannot clamp them)
+    Rx = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.rx.max)));
+    Ry = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.ry.max)));
     // per-pixel boxes want the ring in L2; the row-combined pass of per-plane radii streams
     // through it and prefers long rows (measured: 512 vs 128 columns, 9.5 vs 10.7 ms at r = 7.5)
     S = f.per_plane ? 512 : std::min<int64_t>(std::max<int64_t>(128, (8 * Rx + 63) / 64 * 64), 512);
