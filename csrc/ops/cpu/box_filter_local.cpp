@@ -203,9 +203,36 @@ inline void prefetch_radii(const LocalFilter& f, int64_t n, int64_t c, int64_t i
   }
 }
 
+// A float64 buffer that starts on a cache line: with table rows of whole lines, a cell of 2 or 4
+// lanes never straddles two lines (a plain vector's large blocks start 16 bytes into a page).
+class LineBuf {
+ public:
+  double* resize(size_t n) {
+    v_.resize(n + 7);
+    off_ = (64 - reinterpret_cast<uintptr_t>(v_.data()) % 64) % 64 / sizeof(double);
+    return data();
+  }
+  double* assign(size_t n, double value) {
+    double* p = resize(n);
+    std::fill(p, p + n, value);
+    return p;
+  }
+  double* data() { return v_.data() + off_; }
+
+ private:
+  std::vector<double> v_;
+  size_t off_ = 0;
+};
+
+// The row length of a ring of npx cells of CL lanes: table cells 0 .. npx in an odd number of
+// cache lines (rows a power of two of lines apart would share a few L1 sets: measured 32 against
+// 24 ms for per-pixel boxes of up to 31 at 1280 doubles a row).
+inline int64_t ring_ld(int64_t npx, int CL) { return (((npx + 1) * CL + 7) / 8) * 8; }
+
 // Per-task buffers, reused from task to task of a thread.
 struct Scratch {
-  std::vector<double> ring, ext, vals;
+  LineBuf ring;
+  std::vector<double> ext, vals;
   std::vector<double> row, inv_x;  // per-plane radii: the row-combined table row, 1 / Lx per cell
   std::vector<int64_t> cols;
   Block blk;
@@ -285,19 +312,25 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
       ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
     }
   }
-  vec_t<CL> acc = {};
-  vstore<CL>(cur, acc);
-  if (dir > 0) {
-    for (int64_t u = 0; u < npx; ++u) {
-      acc += vload<CL>(ext + u * CL);
-      vstore<CL>(cur + (u + 1) * CL, vload<CL>(prev + (u + 1) * CL) + acc);
-    }
-  } else {
-    for (int64_t u = 0; u < npx; ++u) {
-      acc += vload<CL>(ext + u * CL);
-      vstore<CL>(cur + (u + 1) * CL, vload<CL>(prev + (u + 1) * CL) - acc);
-    }
+  // The prefix sum is a chain of dependent additions: two chains, over the two halves of the row,
+  // run interleaved, and the second half then adds the first half's total.
+  const vec_t<CL> zero = {};
+  vstore<CL>(cur, zero);
+  const int64_t h = npx / 2;
+  const vec_t<CL> sign = zero + static_cast<double>(dir);
+  vec_t<CL> a0 = zero, a1 = zero;
+  for (int64_t u = 0; u < h; ++u) {
+    a0 += vload<CL>(ext + u * CL);
+    a1 += vload<CL>(ext + (h + u) * CL);
+    vstore<CL>(cur + (u + 1) * CL, vload<CL>(prev + (u + 1) * CL) + sign * a0);
+    vstore<CL>(cur + (h + u + 1) * CL, vload<CL>(prev + (h + u + 1) * CL) + sign * a1);
   }
+  if (npx % 2) {
+    a1 += vload<CL>(ext + (npx - 1) * CL);
+    vstore<CL>(cur + npx * CL, vload<CL>(prev + npx * CL) + sign * a1);
+  }
+  const vec_t<CL> carry = sign * a0;
+  for (int64_t u = h + 1; u <= npx; ++u) vstore<CL>(cur + u * CL, vload<CL>(cur + u * CL) + carry);
 }
 
 // out[c][k] = vals[k * CL + c] for the cl lanes of cnt cells (eight at a time in registers for
@@ -360,9 +393,9 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
   fr.oy = i0 - pl.Ry;
   fr.npx = (j1 - j0) + 2 * pl.Rx;
   fr.mask = pl.M - 1;
-  fr.ld = (fr.npx + 1) * CL;
+  fr.ld = ring_ld(fr.npx, CL);
   fr.CL = CL;
-  s.ring.resize(static_cast<size_t>(pl.M * fr.ld));
+  double* ring = s.ring.resize(static_cast<size_t>(pl.M * fr.ld));
   s.ext.assign(static_cast<size_t>(fr.npx * CL), 0.0);
   s.vals.resize(static_cast<size_t>(kBlk * CL));
   s.cols.resize(static_cast<size_t>(fr.npx));
@@ -370,7 +403,6 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
   Planes<T> src;
   src.cl = cl;
   for (int c = 0; c < cl; ++c) src.p[c] = x + (n * C + c0 + c) * H * W;
-  double* ring = s.ring.data();
   std::fill(ring, ring + fr.ld, 0.0);  // table row oy: the origin
   int64_t built = fr.oy;
   auto build_to = [&](int64_t t) TS_INLINE_LAMBDA {
@@ -415,13 +447,22 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
       const double* T2 = ring + (b0 & fr.mask) * fr.ld;
       const double* T3 = ring + ((b0 + 1) & fr.mask) * fr.ld;
       const double iy = 1.0 / ly;
-      for (int64_t q = 0; q < fr.ld; ++q) R[q] = ((wy[0] * T0[q] + wy[1] * T1[q]) + (wy[2] * T2[q] + wy[3] * T3[q])) * iy;
+      // boxes with integer edges (r = k + 1/2) give weights 1, 0, -1, 0: two rows, two cells
+      if (wy[1] == 0.0 && wy[3] == 0.0)
+        for (int64_t q = 0; q < fr.ld; ++q) R[q] = (wy[0] * T0[q] + wy[2] * T2[q]) * iy;
+      else
+        for (int64_t q = 0; q < fr.ld; ++q)
+          R[q] = ((wy[0] * T0[q] + wy[1] * T1[q]) + (wy[2] * T2[q] + wy[3] * T3[q])) * iy;
       for (int64_t jb = 0; jb < S; jb += kBlk) {
         const int cnt = static_cast<int>(std::min<int64_t>(kBlk, S - jb));
         const double* Ra = R + jb * CL;
         const double* ib = il + jb * CL;
-        for (int64_t q = 0; q < cnt * CL; ++q)
-          vals[q] = ((wx[0] * Ra[A1 + q] + wx[1] * Ra[A1 + CL + q]) + (wx[2] * Ra[A0 + q] + wx[3] * Ra[A0 + CL + q])) * ib[q];
+        if (wx[1] == 0.0 && wx[3] == 0.0)
+          for (int64_t q = 0; q < cnt * CL; ++q) vals[q] = (wx[0] * Ra[A1 + q] + wx[2] * Ra[A0 + q]) * ib[q];
+        else
+          for (int64_t q = 0; q < cnt * CL; ++q)
+            vals[q] = ((wx[0] * Ra[A1 + q] + wx[1] * Ra[A1 + CL + q]) + (wx[2] * Ra[A0 + q] + wx[3] * Ra[A0 + CL + q])) *
+                      ib[q];
         T* o[4];
         for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + j0 + jb;
         store_lanes<CL, T, true>(vals, cnt, cl, o);
@@ -617,7 +658,8 @@ TS_INLINE void box_scatter(double* G, const Block& b, int k, vec_t<CL> s) {
 }
 
 struct BwdScratch {
-  std::vector<double> grad, colsum, suffix, rows;
+  LineBuf grad;
+  std::vector<double> colsum, suffix, rows;
 };
 
 // Returns false when the task's table total is not finite (radius gradients only).
@@ -632,7 +674,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   fr.oy = -Ry - 1;
   fr.npx = (qb - qa) + 2 * Rx;
   fr.mask = pl.M - 1;
-  fr.ld = (fr.npx + 1) * CL;
+  fr.ld = ring_ld(fr.npx, CL);
   fr.CL = CL;
   const int64_t ring_size = pl.M * fr.ld;
   s.cols.resize(static_cast<size_t>(fr.npx));
@@ -646,20 +688,18 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   double* ring = nullptr;
   int64_t built = H + Ry;  // table row H + Ry: the origin of a table summed from the bottom
   if (want_r) {
-    s.ring.resize(static_cast<size_t>(ring_size));
+    ring = s.ring.resize(static_cast<size_t>(ring_size));
     s.ext.assign(static_cast<size_t>(fr.npx * CL), 0.0);
-    ring = s.ring.data();
     double* origin = ring + ((built - fr.oy) & fr.mask) * fr.ld;
     std::fill(origin, origin + fr.ld, 0.0);
   }
   const Edge er(H, Ry, f.border), ec(W, Rx, f.border);
   double* G = nullptr;
   if (want_gin) {
-    bs.grad.assign(static_cast<size_t>(ring_size), 0.0);
+    G = bs.grad.assign(static_cast<size_t>(ring_size), 0.0);
     bs.colsum.assign(static_cast<size_t>(fr.ld), 0.0);
     bs.suffix.resize(static_cast<size_t>(fr.ld));
     bs.rows.assign(static_cast<size_t>(er.count() * fr.npx * CL), 0.0);
-    G = bs.grad.data();
   }
   // owned virtual columns: [ma, mb) (in local cells: ma - ox ...)
   const int64_t ma = j0 == 0 ? fr.ox : j0, mb = j1 == W ? fr.ox + fr.npx : j1;
