@@ -225,9 +225,8 @@ class LineBuf {
 };
 
 // The row length of a ring of npx cells of CL lanes: table cells 0 .. npx in an odd number of
-// cache lines (rows a power of two of lines apart would share a few L1 sets: measured 32 against
-// 24 ms for per-pixel boxes of up to 31 at 1280 doubles a row).
-inline int64_t ring_ld(int64_t npx, int CL) { return (((npx + 1) * CL + 7) / 8) * 8; }
+// cache lines, so that rows never sit a multiple of 4 KiB apart (all in the same L1 sets).
+inline int64_t ring_ld(int64_t npx, int CL) { return (((npx + 1) * CL + 7) / 8 | 1) * 8; }
 
 // Per-task buffers, reused from task to task of a thread.
 struct Scratch {
