@@ -426,3 +426,33 @@ def test_radius_above_128_takes_the_table(border: str, both_paths, gen: torch.Ge
     loc, tab = both_paths(lambda: filter_and_grads(x, (rmap,), border, g))
     for a, b in zip(loc, tab):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("border", BORDERS)
+@pytest.mark.parametrize("kind", ["pixel_shared", "pixel", "pair_maps", "channel"])
+def test_float32_radii_read_as_they_are(border: str, kind: str, gen: torch.Generator) -> None:
+    """Contiguous float32 radius maps are read without a float64 copy: every output and the image
+    gradient equal (bitwise) those of the same values in float64, on the local tables and on the
+    image-sized table they fall back to (radius > 128, non-finite input)."""
+    shape = (2, 3, 19, 41)
+    x = torch.rand(shape, generator=gen, dtype=torch.float64)
+    g = torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1
+    for r64 in radii_for(kind, shape, gen, hi=9.0):
+        r64 = r64 if isinstance(r64, tuple) else (r64,)
+        r64 = tuple(r.float().double() for r in r64)  # values exact in float32
+        r32 = tuple(r.float() for r in r64)
+        big = tuple(r.clone() for r in r32)
+        big[0].view(-1)[0] = 200.0  # one large box: the image-sized table
+        bad = x.clone()
+        bad[0, 0, 3, 5] = float("nan")  # non-finite input: the local tables give up at run time
+        for xx, a32 in ((x, r32), (x, big), (bad, r32)):
+            a64 = tuple(r.double() for r in a32)
+            for dt in (torch.float64, torch.float32):
+                f32 = filter_and_grads(xx.to(dt), a32, border, g.to(dt))
+                f64 = filter_and_grads(xx.to(dt), a64, border, g.to(dt))
+                info = f"border={border} kind={kind} dtype={dt} radius={radius_desc(a32)}"
+                for a, b in zip(f32[:2], f64[:2]):
+                    torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True, msg=info)
+                for a, b in zip(f32[2:], f64[2:]):
+                    assert a.dtype == torch.float32, info
+                    torch.testing.assert_close(a, b.float(), rtol=1e-6, atol=1e-6, equal_nan=True, msg=info)

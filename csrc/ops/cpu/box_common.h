@@ -14,6 +14,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <type_traits>
 
 #include <ATen/Parallel.h>
 
@@ -27,34 +28,42 @@ namespace torchsat {
 namespace cpu {
 
 // Converts a radius or half size to float64 (its own shape) and checks in one pass that it is
-// finite and >= 0; *max_out (when given) receives its maximum (0 when empty).
+// finite and >= 0; *max_out (when given) receives its maximum (0 when empty). With keep_float, a
+// contiguous float32 tensor is checked as it is and returned itself (no float64 copy).
 inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const char* name,
-                                      double* max_out = nullptr) {
+                                      double* max_out = nullptr, bool keep_float = false) {
   TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
               " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
   at::Tensor d = r;
-  if (r.scalar_type() != at::kDouble || !r.is_contiguous()) {
+  const bool as_float = keep_float && r.scalar_type() == at::kFloat && r.is_contiguous();
+  if (!as_float && (r.scalar_type() != at::kDouble || !r.is_contiguous())) {
     d = at::empty(r.sizes(), r.options().dtype(at::kDouble));
     advise_huge_pages(d);  // a per-pixel map is large: fewer first-touch faults
     d.copy_(r);
   }
-  const double* p = d.const_data_ptr<double>();
   std::atomic<bool> nonfinite{false}, negative{false};
   std::atomic<double> maximum{0.0};
-  at::parallel_for(0, d.numel(), 1 << 16, [&](int64_t b, int64_t e) {
-    bool nf = false, ng = false;
-    double mx = 0.0;
-    for (int64_t k = b; k < e; ++k) {
-      nf |= !std::isfinite(p[k]);
-      ng |= p[k] < 0.0;
-      mx = p[k] > mx ? p[k] : mx;
-    }
-    if (nf) nonfinite = true;
-    if (ng) negative = true;
-    double seen = maximum.load();
-    while (mx > seen && !maximum.compare_exchange_weak(seen, mx)) {
-    }
-  });
+  auto scan = [&](auto* p) {
+    using V = std::remove_const_t<std::remove_pointer_t<decltype(p)>>;
+    at::parallel_for(0, d.numel(), 1 << 16, [&](int64_t b, int64_t e) {
+      bool nf = false, ng = false;
+      V mx = 0;
+      for (int64_t k = b; k < e; ++k) {
+        nf |= !std::isfinite(p[k]);
+        ng |= p[k] < V(0);
+        mx = p[k] > mx ? p[k] : mx;
+      }
+      if (nf) nonfinite = true;
+      if (ng) negative = true;
+      double seen = maximum.load();
+      while (static_cast<double>(mx) > seen && !maximum.compare_exchange_weak(seen, static_cast<double>(mx))) {
+      }
+    });
+  };
+  if (as_float)
+    scan(d.const_data_ptr<float>());
+  else
+    scan(d.const_data_ptr<double>());
   if (max_out) *max_out = maximum.load();
   TORCH_CHECK(!nonfinite, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
   if (negative) {

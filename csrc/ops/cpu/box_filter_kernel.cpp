@@ -58,10 +58,25 @@ at::Tensor to4d(const at::Tensor& t) {
 
 struct FilterArgs {
   at::Tensor x;       // (N, C, H, W)
-  at::Tensor ry, rx;  // float64, expanded to (N, C, H, W)
+  at::Tensor ry, rx;  // float64 (or contiguous float32 before to_double), expanded to (N, C, H, W)
   int64_t N = 0, C = 0, H = 0, W = 0;
   double ry_max = 0.0, rx_max = 0.0;
   bool per_plane = false;  // radii constant over each plane
+
+  // The image-sized-table paths read float64 radii: converts float32 ones (before the expansion,
+  // so that a shared map is not copied per channel).
+  void to_double() {
+    const bool same = rx.data_ptr() == ry.data_ptr() && rx.strides() == ry.strides();
+    auto convert = [](const at::Tensor& r) {
+      if (r.scalar_type() == at::kDouble) return r;
+      std::vector<int64_t> own(r.sizes().begin(), r.sizes().end());
+      for (int d = 0; d < 4; ++d)
+        if (r.stride(d) == 0) own[d] = 1;
+      return r.as_strided(own, r.strides()).to(at::kDouble).expand(r.sizes());
+    };
+    ry = convert(ry);
+    rx = same ? ry : convert(rx);
+  }
 };
 
 FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
@@ -85,10 +100,11 @@ FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y
   a.H = a.x.size(2);
   a.W = a.x.size(3);
   // The same tensor for both axes (an isotropic radius) is converted and checked once.
-  const at::Tensor ry = checked_nonnegative(radius_y, fn, "radius_y", &a.ry_max);
+  // Contiguous float32 radii stay float32: the local tables read them as they are.
+  const at::Tensor ry = checked_nonnegative(radius_y, fn, "radius_y", &a.ry_max, true);
   a.rx_max = a.ry_max;
   const at::Tensor rx =
-      radius_x.is_same(radius_y) ? ry : checked_nonnegative(radius_x, fn, "radius_x", &a.rx_max);
+      radius_x.is_same(radius_y) ? ry : checked_nonnegative(radius_x, fn, "radius_x", &a.rx_max, true);
   a.ry = to4d(ry.expand(input.sizes()));
   a.rx = to4d(rx.expand(input.sizes()));
   a.per_plane = a.ry.stride(2) == 0 && a.ry.stride(3) == 0 && a.rx.stride(2) == 0 && a.rx.stride(3) == 0;
@@ -117,7 +133,8 @@ LocalFilter local_filter(const FilterArgs& a, Border border) {
   f.per_plane = a.per_plane;
   for (auto [m, r, mx] : {std::tuple<RadiusMap*, const at::Tensor*, double>{&f.ry, &a.ry, a.ry_max},
                           std::tuple<RadiusMap*, const at::Tensor*, double>{&f.rx, &a.rx, a.rx_max}}) {
-    m->p = r->const_data_ptr<double>();
+    m->f32 = r->scalar_type() == at::kFloat;
+    m->p = r->const_data_ptr();
     m->s0 = r->stride(0);
     m->s1 = r->stride(1);
     m->s2 = r->stride(2);
@@ -606,6 +623,7 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
       if (local_filter_forward(lf, a.x.contiguous(), out4)) return out;
     }
   }
+  a.to_double();
   const Tables tabs = build_tables(a, tdt, offset, off4);
   const double* off = offset.has_value() ? offp.const_data_ptr<double>() : nullptr;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "box_filter_cpu", [&] {
@@ -662,6 +680,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       }
     }
   }
+  a.to_double();
   const at::Tensor g4 = to4d(grad_in.to(at::kDouble)).contiguous();
   const int64_t P = a.N * a.C, H = a.H, W = a.W, ld = W + 1, plane = (H + 1) * ld;
   const double* gp = g4.const_data_ptr<double>();

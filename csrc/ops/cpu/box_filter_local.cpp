@@ -104,13 +104,14 @@ struct Frame {
 
 TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, int64_t c, int64_t i, int64_t jb,
                               int cnt, Block& b) {
-  const RadiusMap &rxm = f.rx, &rym = f.ry;
-  {
-    const double* px = rxm.p + n * rxm.s0 + c * rxm.s1 + i * rxm.s2 + jb * rxm.s3;
-    const double* py = rym.p + n * rym.s0 + c * rym.s1 + i * rym.s2 + jb * rym.s3;
-    for (int k = 0; k < cnt; ++k) {
-      b.rx[k] = px[k * rxm.s3];
-      b.ry[k] = py[k * rym.s3];
+  for (auto [m, dst] : {std::pair<const RadiusMap*, double*>{&f.rx, b.rx}, std::pair<const RadiusMap*, double*>{&f.ry, b.ry}}) {
+    const int64_t o = m->offset(n, c, i, jb), s3 = m->s3;
+    if (m->f32) {
+      const float* p = static_cast<const float*>(m->p) + o;
+      for (int k = 0; k < cnt; ++k) dst[k] = static_cast<double>(p[k * s3]);
+    } else {
+      const double* p = static_cast<const double*>(m->p) + o;
+      for (int k = 0; k < cnt; ++k) dst[k] = p[k * s3];
     }
   }
   // normalize divides by the part of the box inside the image, the other borders by all of it
@@ -198,8 +199,9 @@ TS_INLINE vec_t<CL> box_read(const double* ring, const Block& b, int k) {
 inline void prefetch_radii(const LocalFilter& f, int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1) {
   for (const RadiusMap* m : {&f.ry, &f.rx}) {
     if (m->s3 != 1 || (m == &f.rx && f.rx.p == f.ry.p)) continue;
-    const double* p = m->p + n * m->s0 + c * m->s1 + i * m->s2;
-    for (int64_t j = j0; j < j1; j += 8) __builtin_prefetch(p + j);
+    const int64_t size = m->f32 ? 4 : 8;
+    const char* p = static_cast<const char*>(m->p) + m->offset(n, c, i, 0) * size;
+    for (int64_t j = j0; j < j1; j += 64 / size) __builtin_prefetch(p + j * size);
   }
 }
 

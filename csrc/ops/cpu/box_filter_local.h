@@ -22,13 +22,16 @@
 namespace torchsat {
 namespace cpu {
 
-// A strided (N, C, H, W) float64 radius map and its maximum.
+// A strided (N, C, H, W) float64 or float32 radius map and its maximum.
 struct RadiusMap {
-  const double* p = nullptr;
+  const void* p = nullptr;
+  bool f32 = false;
   int64_t s0 = 0, s1 = 0, s2 = 0, s3 = 0;
   double max = 0.0;
+  inline int64_t offset(int64_t n, int64_t c, int64_t i, int64_t j) const { return n * s0 + c * s1 + i * s2 + j * s3; }
   inline double operator()(int64_t n, int64_t c, int64_t i, int64_t j) const {
-    return p[n * s0 + c * s1 + i * s2 + j * s3];
+    const int64_t o = offset(n, c, i, j);
+    return f32 ? static_cast<double>(static_cast<const float*>(p)[o]) : static_cast<const double*>(p)[o];
   }
 };
 
