@@ -14,7 +14,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <type_traits>
 
 #include <ATen/Parallel.h>
 
@@ -23,6 +22,7 @@
 #include "ops/common.h"
 #include "ops/cpu/clones.h"
 #include "ops/cpu/sat_kernel.h"
+#include "ops/cpu/vec.h"
 
 namespace torchsat {
 namespace cpu {
@@ -44,19 +44,14 @@ inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const
   std::atomic<bool> nonfinite{false}, negative{false};
   std::atomic<double> maximum{0.0};
   auto scan = [&](auto* p) {
-    using V = std::remove_const_t<std::remove_pointer_t<decltype(p)>>;
     at::parallel_for(0, d.numel(), 1 << 16, [&](int64_t b, int64_t e) {
       bool nf = false, ng = false;
-      V mx = 0;
-      for (int64_t k = b; k < e; ++k) {
-        nf |= !std::isfinite(p[k]);
-        ng |= p[k] < V(0);
-        mx = p[k] > mx ? p[k] : mx;
-      }
+      double mx = 0.0;
+      scan_range(p + b, e - b, nf, ng, mx);
       if (nf) nonfinite = true;
       if (ng) negative = true;
       double seen = maximum.load();
-      while (static_cast<double>(mx) > seen && !maximum.compare_exchange_weak(seen, static_cast<double>(mx))) {
+      while (mx > seen && !maximum.compare_exchange_weak(seen, mx)) {
       }
     });
   };

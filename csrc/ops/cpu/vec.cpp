@@ -1,6 +1,8 @@
 // See vec.h.
 #include "ops/cpu/vec.h"
 
+#include <cstring>
+
 #if defined(__GNUC__) && (defined(__x86_64__) || defined(_M_X64)) && !defined(__clang__)
 #define TORCHSAT_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
 #else
@@ -43,7 +45,45 @@ inline void lerp_impl(double* __restrict out, const T* a, const T* b, double f, 
   }
 }
 
+// One cache line of values a step, in vector accumulators (a - a is 0 exactly for finite a, so
+// their sum is NaN exactly when a value is not finite).
+template <typename T>
+inline void scan_range_impl(const T* x, int64_t n, bool& nonfinite, bool& negative, double& max) {
+  constexpr int L = 64 / sizeof(T);
+  typedef T v __attribute__((vector_size(64)));
+  v bad = {}, lo = {}, hi = {};
+  int64_t k = 0;
+  for (; k + L <= n; k += L) {
+    v a;
+    std::memcpy(&a, x + k, sizeof(a));
+    bad += a - a;
+    lo = a < lo ? a : lo;
+    hi = a > hi ? a : hi;
+  }
+  T b = 0, l = 0, h = static_cast<T>(max);
+  for (int i = 0; i < L; ++i) {
+    b += bad[i];
+    l = lo[i] < l ? lo[i] : l;
+    h = hi[i] > h ? hi[i] : h;
+  }
+  for (; k < n; ++k) {
+    b += x[k] - x[k];
+    l = x[k] < l ? x[k] : l;
+    h = x[k] > h ? x[k] : h;
+  }
+  nonfinite |= b != b;
+  negative |= l < 0;
+  max = static_cast<double>(h) > max ? static_cast<double>(h) : max;
+}
+
 }  // namespace
+
+TORCHSAT_CLONES void scan_range(const float* x, int64_t n, bool& nonfinite, bool& negative, double& max) {
+  scan_range_impl(x, n, nonfinite, negative, max);
+}
+TORCHSAT_CLONES void scan_range(const double* x, int64_t n, bool& nonfinite, bool& negative, double& max) {
+  scan_range_impl(x, n, nonfinite, negative, max);
+}
 
 TORCHSAT_CLONES void accumulate(double* __restrict dst, const float* src, int64_t n) {
   for (int64_t k = 0; k < n; ++k) dst[k] += static_cast<double>(src[k]);

@@ -30,5 +30,10 @@ void combine4(float* out, const double* a, const double* b, const double* c, con
 void combine4(double* out, const double* a, const double* b, const double* c, const double* d, double w0,
               double w1, double w2, double w3, double add, int64_t n);
 
+// Over x[0 .. n): nonfinite |= any NaN or +-Inf, negative |= any value < 0, max = the largest of
+// max and the values (meaningful when none is NaN).
+void scan_range(const float* x, int64_t n, bool& nonfinite, bool& negative, double& max);
+void scan_range(const double* x, int64_t n, bool& nonfinite, bool& negative, double& max);
+
 }  // namespace cpu
 }  // namespace torchsat
