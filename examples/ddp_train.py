@@ -157,6 +157,20 @@ def train(rank: int, world_size: int, port: int | None, args: argparse.Namespace
         dist.destroy_process_group()
 
 
+def spawned_train(rank: int, world_size: int, port: int | None, args: argparse.Namespace) -> None:
+    """:func:`train` in a process of ``mp.spawn``, which then exits at once.
+
+    The work is done and the process group destroyed by then; what is left is the interpreter's
+    own teardown, where gloo's threads can still abort the process ("terminate called without an
+    active exception", SIGABRT: measured once in 16 runs on a loaded 2-core machine, always after
+    both ranks had destroyed the group). Exiting without that teardown keeps the exit code honest.
+    """
+    train(rank, world_size, port, args)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=20, help="optimiser steps (default: 20)")
@@ -186,7 +200,7 @@ def main(argv: list[str] | None = None) -> None:
         os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")  # gloo's own connections: loopback only
     store = loopback_store(args.port)  # lives until every rank is done
     print(f"spawning {args.world_size} gloo processes, rendezvous at 127.0.0.1:{store.port}", flush=True)
-    mp.spawn(train, args=(args.world_size, store.port, args), nprocs=args.world_size)
+    mp.spawn(spawned_train, args=(args.world_size, store.port, args), nprocs=args.world_size)
 
 
 if __name__ == "__main__":
