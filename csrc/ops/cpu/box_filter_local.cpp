@@ -334,29 +334,54 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
   for (int64_t u = h + 1; u <= npx; ++u) vstore<CL>(cur + u * CL, vload<CL>(cur + u * CL) + carry);
 }
 
+typedef double v8d_t __attribute__((vector_size(64)));
+
+// ch[c][m] = vals[m * 4 + c]: the four lanes of eight cells, de-interleaved in registers.
+TS_INLINE void deinterleave8(const double* vals, v8d_t ch[4]) {
+  typedef double v8du __attribute__((vector_size(64), aligned(8), may_alias));
+  typedef int64_t v8i __attribute__((vector_size(64)));
+  const v8i ev = {0, 4, 8, 12, 2, 6, 10, 14}, od = {1, 5, 9, 13, 3, 7, 11, 15};
+  const v8i lo = {0, 1, 2, 3, 8, 9, 10, 11}, hi = {4, 5, 6, 7, 12, 13, 14, 15};
+  const v8du* p = reinterpret_cast<const v8du*>(vals);
+  const v8d_t q0 = p[0], q1 = p[1], q2 = p[2], q3 = p[3];  // cells 0..1, 2..3, ...
+  // lanes 0/2 and 1/3 of cells 0..3, then of 4..7
+  const v8d_t e01 = __builtin_shuffle(q0, q1, ev), o01 = __builtin_shuffle(q0, q1, od);
+  const v8d_t e23 = __builtin_shuffle(q2, q3, ev), o23 = __builtin_shuffle(q2, q3, od);
+  ch[0] = __builtin_shuffle(e01, e23, lo);
+  ch[2] = __builtin_shuffle(e01, e23, hi);
+  ch[1] = __builtin_shuffle(o01, o23, lo);
+  ch[3] = __builtin_shuffle(o01, o23, hi);
+}
+
+// out[k] = the sum of the CL lanes of cell k (in lane order), for cnt cells.
+template <int CL, typename T>
+TS_INLINE void store_lane_sums(const double* vals, int cnt, T* out) {
+  int k = 0;
+  if constexpr (CL == 4) {
+    for (; k + 8 <= cnt; k += 8) {
+      v8d_t ch[4];
+      deinterleave8(vals + k * 4, ch);
+      const v8d_t sum = ((ch[0] + ch[1]) + ch[2]) + ch[3];
+      for (int m = 0; m < 8; ++m) out[k + m] = static_cast<T>(sum[m]);
+    }
+  }
+  for (; k < cnt; ++k) {
+    double v = vals[k * CL];
+    for (int c = 1; c < CL; ++c) v += vals[k * CL + c];
+    out[k] = static_cast<T>(v);
+  }
+}
+
 // out[c][k] = vals[k * CL + c] for the cl lanes of cnt cells (eight at a time in registers for
 // float32 and four lanes).
 template <int CL, typename T, bool NT = false>
 TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out) {
   int k = 0;
   if constexpr (CL == 4 && std::is_same_v<T, float>) {
-    typedef double v8du __attribute__((vector_size(64), aligned(8), may_alias));
-    typedef double v8d __attribute__((vector_size(64)));
     typedef float v8fu __attribute__((vector_size(32), aligned(4), may_alias));
-    typedef int64_t v8i __attribute__((vector_size(64)));
-    const v8i ev = {0, 4, 8, 12, 2, 6, 10, 14}, od = {1, 5, 9, 13, 3, 7, 11, 15};
-    const v8i lo = {0, 1, 2, 3, 8, 9, 10, 11}, hi = {4, 5, 6, 7, 12, 13, 14, 15};
     for (; k + 8 <= cnt; k += 8) {
-      const v8du* p = reinterpret_cast<const v8du*>(vals + k * 4);
-      const v8d q0 = p[0], q1 = p[1], q2 = p[2], q3 = p[3];  // cells k..k+1, k+2..k+3, ...
-      // lanes 0/2 and 1/3 of cells k..k+3, then of k+4..k+7
-      const v8d e01 = __builtin_shuffle(q0, q1, ev), o01 = __builtin_shuffle(q0, q1, od);
-      const v8d e23 = __builtin_shuffle(q2, q3, ev), o23 = __builtin_shuffle(q2, q3, od);
-      v8d ch[4];
-      ch[0] = __builtin_shuffle(e01, e23, lo);
-      ch[2] = __builtin_shuffle(e01, e23, hi);
-      ch[1] = __builtin_shuffle(o01, o23, lo);
-      ch[3] = __builtin_shuffle(o01, o23, hi);
+      v8d_t ch[4];
+      deinterleave8(vals + k * 4, ch);
       for (int c = 0; c < cl; ++c) {
         const v8f_t v = __builtin_convertvector(ch[c], v8f_t);
         // aligned rows (the usual case) bypass the caches: the output is written once, not read
@@ -785,16 +810,9 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       }
       if (o.rsum) {
         // one plane per item: the sum of the lanes (the unused lanes are 0)
-        const int64_t off = (n * H + i) * W + jb;
-        for (int k = k0; k < k1; ++k) {
-          double sy = 0.0, sx = 0.0;
-          for (int c = 0; c < CL; ++c) {
-            sy += gyv[k * CL + c];
-            sx += gbuf[k * CL + c];
-          }
-          if (gyo) gyo[off + k] = static_cast<RG>(sy);
-          if (gxo) gxo[off + k] = static_cast<RG>(sx);
-        }
+        const int64_t off = (n * H + i) * W + jb + k0;
+        if (gyo) store_lane_sums<CL, RG>(gyv + k0 * CL, k1 - k0, gyo + off);
+        if (gxo) store_lane_sums<CL, RG>(gbuf + k0 * CL, k1 - k0, gxo + off);
         continue;
       }
       RG *oy[4], *ox[4];
