@@ -580,18 +580,24 @@ struct GradBlock {
 
 // The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)): the
 // right derivative, except the left one at x == n (zero, normalize, wrap) and, under reflect, at
-// the integers of the mirrored half periods. Branch-free: the border is passed as flags.
-TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, bool reflect, bool left_at_n) {
-  const bool integral = xg == std::floor(xg);
-  const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
-  const bool left = (reflect && integral && r >= nd) || (left_at_n && xg == nd);
+// the integers of the mirrored half periods. Branch-free; the reflect test (a division) is only
+// compiled into the reflect instance.
+template <bool Reflect>
+TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, bool left_at_n) {
+  bool left = left_at_n && xg == nd;
+  if constexpr (Reflect) {
+    const bool integral = xg == std::floor(xg);
+    const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
+    left = left || (integral && r >= nd);
+  }
   return left ? a - 1 : a;
 }
 
+template <bool Reflect>
 TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
                              GradBlock& gb) {
-  const bool norm = f.border == Border::Normalize, reflect = f.border == Border::Reflect;
-  const bool left_at_n = !reflect && f.border != Border::Replicate;
+  const bool norm = f.border == Border::Normalize;
+  const bool left_at_n = !Reflect && f.border != Border::Replicate;
   const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
   const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
   const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
@@ -607,7 +613,7 @@ TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
     gb.dLx0[k] = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? -1.0 : 0.0;
     const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
     // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
-    const int32_t d1 = deriv_cell(x1, a1, Wd, reflect, left_at_n), d0 = deriv_cell(x0, a0, Wd, reflect, left_at_n);
+    const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, left_at_n);
     gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
     gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
   }
@@ -618,7 +624,7 @@ TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
     gb.dLy1[k] = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
     gb.dLy0[k] = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? -1.0 : 0.0;
     const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
-    const int32_t r1 = deriv_cell(y1, a1, Hd, reflect, left_at_n), r0 = deriv_cell(y0, a0, Hd, reflect, left_at_n);
+    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);
     gb.dy1[0][k] = (r1 & mask) * ld;
     gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
     gb.dy0[0][k] = (r0 & mask) * ld;
@@ -800,7 +806,10 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       if (!want_r) continue;
       const int k0 = static_cast<int>(std::max<int64_t>(j0 - jb, 0)), k1 = static_cast<int>(std::min<int64_t>(j1 - jb, cnt));
       if (k1 <= k0) continue;
-      grad_geometry(f, fr, i, cnt, b, gb);
+      if (f.border == Border::Reflect)
+        grad_geometry<true>(f, fr, i, cnt, b, gb);
+      else
+        grad_geometry<false>(f, fr, i, cnt, b, gb);
       double* gyv = s.vals.data();
       for (int k = k0; k < k1; ++k) {
         vec_t<CL> gy, gx;

@@ -60,7 +60,7 @@ inline void scan_range_impl(const T* x, int64_t n, bool& nonfinite, bool& negati
     lo = a < lo ? a : lo;
     hi = a > hi ? a : hi;
   }
-  T b = 0, l = 0, h = static_cast<T>(max);
+  T b = 0, l = 0, h = 0;
   for (int i = 0; i < L; ++i) {
     b += bad[i];
     l = lo[i] < l ? lo[i] : l;
