@@ -85,7 +85,10 @@ def box_filter(
         radius: box half-size in pixels: a number, a tensor broadcastable to ``input.shape``
             (per pixel, per channel, per batch, ...; the same radius on both axes), or a pair
             ``(ry, rx)`` whose elements are numbers or tensors broadcastable to ``input.shape``.
-            Must be finite and >= 0. Tensor radii receive gradients.
+            Must be finite and >= 0. Tensor radii receive gradients. On the CPU, contiguous
+            float32 and float64 maps are read as they are (float32 ones are copied to float64
+            only when the call falls back to the image-sized table); other dtypes and strides
+            are copied to float64 once per call.
         border: ``"normalize"`` (mean over the part of the box inside the image), ``"zero"``
             (outside counts as 0, divided by the full box area), ``"replicate"``, ``"reflect"``
             (half-sample symmetric, scipy's ``"reflect"``) or ``"wrap"`` (periodic). Boxes wider
