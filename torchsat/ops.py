@@ -326,7 +326,6 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
 def _box_filter_setup_context(ctx, inputs, output) -> None:
     input, radius_y, radius_x, border, _table_dtype, _offset = inputs
     ctx.border = border
-    ctx.shapes = (radius_y.shape, radius_x.shape)
     needs_r = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
     # The image gradient needs only the radii; the input is kept only for radius gradients.
     ctx.save_for_backward(input if needs_r else None, radius_y, radius_x)
@@ -338,11 +337,12 @@ def _box_filter_backward_formula(ctx, grad: Tensor | None):
     mask = list(ctx.needs_input_grad[:3])
     if grad is None or not any(mask):
         return None, None, None, None, None, None
+    # the radius gradients come back in the radii's own shapes
     g_in, g_ry, g_rx = _lib._box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
     return (
         g_in if mask[0] else None,
-        g_ry.sum_to_size(ctx.shapes[0]) if mask[1] else None,
-        g_rx.sum_to_size(ctx.shapes[1]) if mask[2] else None,
+        g_ry if mask[1] else None,
+        g_rx if mask[2] else None,
         None,
         None,
         None,
@@ -357,7 +357,6 @@ torch.library.register_autograd(
 def _box_filter_bwd_setup_context(ctx, inputs, output) -> None:
     grad, input, radius_y, radius_x, border, mask = inputs
     ctx.border = border
-    ctx.shapes = (radius_y.shape, radius_x.shape)
     ctx.save_for_backward(grad, radius_y, radius_x)
     ctx.set_materialize_grads(False)
 
@@ -380,8 +379,8 @@ def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
         _, d_ry, d_rx = _lib._box_filter_backward(
             grad, gg_input, radius_y, radius_x, ctx.border, [False, needs[2], needs[3]]
         )
-        d_ry = d_ry.sum_to_size(ctx.shapes[0]) if needs[2] else None
-        d_rx = d_rx.sum_to_size(ctx.shapes[1]) if needs[3] else None
+        d_ry = d_ry if needs[2] else None
+        d_rx = d_rx if needs[3] else None
     return d_grad, None, d_ry, d_rx, None, None
 
 

@@ -46,8 +46,8 @@ struct LocalFilter {
 // for tests and benchmarks). Returns the previous setting.
 bool set_local_tables(bool enabled);
 
-// True when local tables are enabled and the radii are small enough for the local tables (the ring of table rows stays a few
-// hundred kilobytes per task); larger boxes take the image-sized table.
+// True when local tables are enabled and the radii are small enough for them (the ring of table
+// rows stays a few hundred kilobytes per task); larger boxes take the image-sized table.
 bool local_filter_applies(const LocalFilter& f);
 
 // out = box_filter(x) for x (N, C, H, W) contiguous and out of its dtype and shape. Returns false
@@ -55,15 +55,14 @@ bool local_filter_applies(const LocalFilter& f);
 // takes the path that keeps non-finite values local.
 bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out);
 
-// The gradients of box_filter for x and g (N, C, H, W) contiguous of one dtype, float32 or float64
-// (x is only read for the radius gradients): gin (g's dtype) and gry, grx (float32 or float64),
-// each (N, C, H, W) contiguous or null when not wanted. Returns false when an input is not finite:
-// the outputs are then incomplete.
 // True when the radii are shared by all C (2..4) channels, one channel group per item: the
 // backward can then sum the radius gradients over the channels itself (rsum below).
 bool local_channel_sum(const LocalFilter& f);
 
-// With rsum (local_channel_sum), gry and grx are (N, 1, H, W): the sums over the channels.
+// The gradients of box_filter for x and g (N, C, H, W) contiguous of one dtype, float32 or float64
+// (x is only read for the radius gradients): gin (g's dtype) and gry, grx (float32 or float64),
+// each (N, C, H, W) contiguous, or (N, 1, H, W) with rsum (the sums over the channels), or null
+// when not wanted. Returns false when an input is not finite: the outputs are then incomplete.
 bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::Tensor& g, at::Tensor* gin,
                            at::Tensor* gry, at::Tensor* grx, bool rsum = false);
 
