@@ -405,11 +405,12 @@ def test_non_finite_input_falls_back(border: str, both_paths, gen: torch.Generat
             assert torch.equal(torch.isnan(loc), cov_nan)
             assert torch.equal(torch.isposinf(loc), cov_inf & ~cov_nan)
             assert torch.equal(torch.isfinite(loc), ~cov_nan & ~cov_inf)
-    # Gradients of a non-finite input take the old path as well.
+    # Gradients of a non-finite input take the old path as well (the image gradient, which does not
+    # depend on the input, may come from the local tables: equal up to the order of the sums).
     g = torch.rand(x.shape, generator=gen, dtype=torch.float64)
     loc, tab = both_paths(lambda: filter_and_grads(x, (rmap,), border, g))
     for name, a, b in zip(("out", "grad_input", "grad_radius"), loc, tab):
-        assert_close(a, b, 0.0, 0.0, f"{name} {border}")
+        assert_close(a, b, 0.0 if name == "out" else 1e-12, 0.0 if name == "out" else 1e-12, f"{name} {border}")
 
 
 @pytest.mark.parametrize("border", BORDERS)

@@ -145,7 +145,16 @@ def box_filter(
         raise TypeError(
             f"box_filter(): expected offset to be None, a number, 'mean' or a tensor, but got {type(offset).__name__}"
         )
+    if off is None and table_dtype is None and torch.is_grad_enabled() and _per_pixel_radius_grad(ry, rx):
+        # a training step: the forward also returns d(output)/d(radius), read from the same table
+        # cells, so that the backward does not read the table again
+        return _lib._box_filter_with_derivs(input, ry, None if rx is ry else rx, border)[0]
     return _lib.box_filter(input, ry, rx, border, table_dtype, off)
+
+
+def _per_pixel_radius_grad(ry: Tensor, rx: Tensor) -> bool:
+    """Whether a radius map that varies over H or W wants a gradient."""
+    return any(r.requires_grad and r.dim() >= 1 and r.shape[-2:].numel() > 1 for r in (ry, rx))
 
 
 def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero") -> Tensor:

@@ -302,10 +302,31 @@ def _box_filter_fake(input, radius_y, radius_x, border="normalize", table_dtype=
     return torch.empty(input.shape, dtype=input.dtype, device=input.device)
 
 
+@torch.library.register_fake("torchsat::_box_filter_with_derivs")
+def _box_filter_with_derivs_fake(input, radius_y, radius_x=None, border="normalize"):
+    _check_border(border, "_box_filter_with_derivs")
+    _check_filter_args(input, radius_y, radius_y if radius_x is None else radius_x, "_box_filter_with_derivs")
+    ddt = torch.float64 if input.dtype == torch.float64 else torch.float32
+    out = torch.empty(input.shape, dtype=input.dtype, device=input.device)
+    deriv_y = torch.empty(input.shape, dtype=ddt, device=input.device)
+    deriv_x = torch.empty((0,) if radius_x is None else input.shape, dtype=ddt, device=input.device)
+    return out, deriv_y, deriv_x
+
+
 @torch.library.register_fake("torchsat::_box_filter_backward")
-def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_mask):
+def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_mask, deriv_y=None, deriv_x=None):
     _check_border(border, "_box_filter_backward")
-    if (output_mask[1] or output_mask[2]) and input is None:
+    if deriv_x is not None and deriv_y is None:
+        raise RuntimeError("_box_filter_backward(): expected deriv_y with deriv_x")
+    if deriv_y is not None and output_mask[2] and deriv_x is None:
+        raise RuntimeError("_box_filter_backward(): expected deriv_x for the radius_x gradient")
+    for d, name in ((deriv_y, "deriv_y"), (deriv_x, "deriv_x")):
+        if d is not None and d.shape != grad.shape:
+            raise RuntimeError(
+                f"_box_filter_backward(): expected {name} of the grad shape {list(grad.shape)}, but got shape "
+                f"{list(d.shape)}"
+            )
+    if (output_mask[1] or output_mask[2]) and input is None and deriv_y is None:
         raise RuntimeError("_box_filter_backward(): input is required for the radius gradients")
     _check_filter_args(input if input is not None else grad, radius_y, radius_x, "_box_filter_backward")
     g_input = torch.empty(grad.shape, dtype=grad.dtype, device=grad.device) if output_mask[0] else grad.new_empty((0,))
@@ -354,8 +375,40 @@ torch.library.register_autograd(
 )
 
 
+def _box_filter_with_derivs_setup_context(ctx, inputs, output) -> None:
+    input, radius_y, radius_x, border = inputs
+    _out, deriv_y, deriv_x = output
+    ctx.border = border
+    ctx.iso = radius_x is None
+    ctx.mark_non_differentiable(deriv_y, deriv_x)
+    # The radius gradients are grad * deriv, with no second pass over a table. The input is only
+    # passed on so that a double backward through them reaches the backward op's clear error.
+    ctx.save_for_backward(input, radius_y, radius_x, deriv_y, None if ctx.iso else deriv_x)
+    ctx.set_materialize_grads(False)
+
+
+def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx):
+    input, radius_y, radius_x, deriv_y, deriv_x = ctx.saved_tensors
+    mask = list(ctx.needs_input_grad[:3])
+    if ctx.iso:
+        radius_x, mask[2] = radius_y, False
+    if grad is None or not any(mask):
+        return None, None, None, None
+    g_in, g_ry, g_rx = _lib._box_filter_backward(
+        grad, input, radius_y, radius_x, ctx.border, mask, deriv_y=deriv_y, deriv_x=deriv_x
+    )
+    return (g_in if mask[0] else None, g_ry if mask[1] else None, g_rx if mask[2] else None, None)
+
+
+torch.library.register_autograd(
+    "torchsat::_box_filter_with_derivs",
+    _box_filter_with_derivs_backward,
+    setup_context=_box_filter_with_derivs_setup_context,
+)
+
+
 def _box_filter_bwd_setup_context(ctx, inputs, output) -> None:
-    grad, input, radius_y, radius_x, border, mask = inputs
+    grad, input, radius_y, radius_x, border, mask, *_derivs = inputs
     ctx.border = border
     ctx.save_for_backward(grad, radius_y, radius_x)
     ctx.set_materialize_grads(False)
@@ -372,7 +425,7 @@ def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
         )
     needs = ctx.needs_input_grad
     if gg_input is None or not (needs[0] or needs[2] or needs[3]):
-        return None, None, None, None, None, None
+        return None, None, None, None, None, None, None, None
     d_grad = _lib.box_filter(gg_input, radius_y, radius_x, ctx.border) if needs[0] else None
     d_ry = d_rx = None
     if needs[2] or needs[3]:
@@ -381,7 +434,7 @@ def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
         )
         d_ry = d_ry if needs[2] else None
         d_rx = d_rx if needs[3] else None
-    return d_grad, None, d_ry, d_rx, None, None
+    return d_grad, None, d_ry, d_rx, None, None, None, None
 
 
 torch.library.register_autograd(

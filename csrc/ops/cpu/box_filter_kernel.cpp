@@ -1,4 +1,4 @@
-// CPU kernels of torchsat::box_filter and torchsat::_box_filter_backward.
+// CPU kernels of torchsat::box_filter, torchsat::_box_filter_with_derivs and torchsat::_box_filter_backward.
 //
 // Radii up to 128 with finite inputs and the default float64 tables take the strip-local tables
 // of box_filter_local.h (forward and backward): no image-sized table is written. Otherwise:
@@ -637,11 +637,86 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   return out;
 }
 
+// sum_to(grad * deriv, radius's shape) in the radius's dtype. A radius of shape (..., [1 or C], H,
+// W) whose leading dimensions are all 1 or all input's (a map per pixel, shared by the channels
+// and perhaps the batch) takes one pass with float64 sums in a fixed order and no temporary.
+at::Tensor radius_grad_from_derivs(const at::Tensor& grad, const at::Tensor& deriv, const at::Tensor& radius) {
+  const int64_t d = grad.dim();
+  std::vector<int64_t> rs(static_cast<size_t>(d), 1);
+  for (int64_t k = 0; k < radius.dim(); ++k) rs[d - radius.dim() + k] = radius.size(k);
+  bool lead_all = true, lead_one = true;
+  for (int64_t k = 0; k + 3 < d; ++k) {
+    lead_all &= rs[k] == grad.size(k);
+    lead_one &= rs[k] == 1;
+  }
+  const bool fast = d >= 3 && rs[d - 1] == grad.size(-1) && rs[d - 2] == grad.size(-2) &&
+                    (rs[d - 3] == 1 || rs[d - 3] == grad.size(-3)) && (lead_all || lead_one) &&
+                    (grad.scalar_type() == at::kFloat || grad.scalar_type() == at::kDouble) &&
+                    deriv.scalar_type() == grad.scalar_type();
+  if (!fast) return at::sum_to(grad.to(deriv.scalar_type()) * deriv, radius.sizes()).to(radius.scalar_type());
+  const at::Tensor g4 = to4d(grad).contiguous(), d4 = to4d(deriv).contiguous();
+  const int64_t N = g4.size(0), C = g4.size(1), HW = g4.size(2) * g4.size(3);
+  const int64_t No = lead_all ? N : 1, Co = rs[d - 3];
+  at::Tensor out = at::empty({No, Co, HW}, radius.options());
+  constexpr int64_t kChunk = 2048;
+  const int64_t chunks = (HW + kChunk - 1) / kChunk;
+  AT_DISPATCH_FLOATING_TYPES(grad.scalar_type(), "box_filter_radius_grad", [&] {
+    const scalar_t* gp = g4.const_data_ptr<scalar_t>();
+    const scalar_t* dp = d4.const_data_ptr<scalar_t>();
+    auto run = [&](auto out_tag) {
+      using R = decltype(out_tag);
+      R* op = out.mutable_data_ptr<R>();
+      at::parallel_for(0, No * Co * chunks, 1, [&](int64_t t0, int64_t t1) {
+        std::vector<double> acc(static_cast<size_t>(kChunk));
+        for (int64_t t = t0; t < t1; ++t) {
+          const int64_t q = t / chunks, p0 = (t % chunks) * kChunk, np = std::min(kChunk, HW - p0);
+          const int64_t no = q / Co, co = q % Co;
+          std::fill(acc.begin(), acc.begin() + np, 0.0);
+          for (int64_t n = (No == 1 ? 0 : no); n < (No == 1 ? N : no + 1); ++n)
+            for (int64_t c = (Co == 1 ? 0 : co); c < (Co == 1 ? C : co + 1); ++c) {
+              const int64_t o = (n * C + c) * HW + p0;
+              for (int64_t k = 0; k < np; ++k)
+                acc[k] += static_cast<double>(gp[o + k]) * static_cast<double>(dp[o + k]);
+            }
+          for (int64_t k = 0; k < np; ++k) op[q * HW + p0 + k] = static_cast<R>(acc[k]);
+        }
+      });
+    };
+    if (radius.scalar_type() == at::kFloat)
+      run(float{});
+    else if (radius.scalar_type() == at::kDouble)
+      run(double{});
+    else
+      TORCH_CHECK(false, "_box_filter_backward(): expected a floating radius, but got ",
+                  dtype_name(radius.scalar_type()));
+  });
+  return out.view(radius.sizes());
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
     const at::Tensor& grad_in, const c10::optional<at::Tensor>& input, const at::Tensor& radius_y,
-    const at::Tensor& radius_x, c10::string_view border_name, std::array<bool, 3> mask) {
+    const at::Tensor& radius_x, c10::string_view border_name, std::array<bool, 3> mask,
+    const c10::optional<at::Tensor>& deriv_y, const c10::optional<at::Tensor>& deriv_x) {
   const char* fn = "_box_filter_backward";
   const Border border = parse_border(border_name, fn);
+  if (deriv_y.has_value() || deriv_x.has_value()) {
+    TORCH_CHECK(deriv_y.has_value(), fn, "(): expected deriv_y with deriv_x");
+    TORCH_CHECK(!mask[2] || deriv_x.has_value(), fn, "(): expected deriv_x for the radius_x gradient");
+    for (const auto& [d, name] : {std::pair<const c10::optional<at::Tensor>&, const char*>{deriv_y, "deriv_y"},
+                                  std::pair<const c10::optional<at::Tensor>&, const char*>{deriv_x, "deriv_x"}}) {
+      if (!d.has_value()) continue;
+      TORCH_CHECK(d->sizes() == grad_in.sizes(), fn, "(): expected ", name, " of the grad shape ", grad_in.sizes(),
+                  ", but got shape ", d->sizes());
+      TORCH_CHECK(d->device() == grad_in.device() && at::isFloatingType(d->scalar_type()), fn, "(): expected ",
+                  name, " to be a floating tensor on the device of grad");
+    }
+    auto none = [&](const at::Tensor& like) { return at::empty({0}, grad_in.options().dtype(like.scalar_type())); };
+    at::Tensor gi = mask[0] ? std::get<0>(box_filter_backward_cpu(grad_in, input, radius_y, radius_x, border_name,
+                                                                  {true, false, false}, c10::nullopt, c10::nullopt))
+                            : none(grad_in);
+    return {gi, mask[1] ? radius_grad_from_derivs(grad_in, *deriv_y, radius_y) : none(radius_y),
+            mask[2] ? radius_grad_from_derivs(grad_in, *deriv_x, radius_x) : none(radius_x)};
+  }
   TORCH_CHECK(!(mask[1] || mask[2]) || input.has_value(), fn,
               "(): input is required for the radius gradients");
   if (input.has_value()) {
@@ -810,7 +885,43 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
 
 }  // namespace
 
+std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_with_derivs_cpu(const at::Tensor& input,
+                                                                          const at::Tensor& radius_y,
+                                                                          const c10::optional<at::Tensor>& radius_x,
+                                                                          c10::string_view border_name) {
+  const char* fn = "_box_filter_with_derivs";
+  const Border border = parse_border(border_name, fn);
+  const bool iso = !radius_x.has_value();  // one radius for both axes: one derivative, their sum
+  const at::Tensor& rx = iso ? radius_y : *radius_x;
+  FilterArgs a = check_filter_args(input, radius_y, rx, fn);
+  const at::ScalarType ddt = input.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+  const auto opts = input.options().memory_format(at::MemoryFormat::Contiguous);
+  at::Tensor out = at::empty(input.sizes(), opts);
+  at::Tensor vy = at::empty(input.sizes(), opts.dtype(ddt));
+  at::Tensor vx = at::empty(iso ? at::IntArrayRef{0} : input.sizes(), opts.dtype(ddt));
+  if (out.numel() == 0) return {out, vy, vx};
+  for (at::Tensor* t : {&out, &vy, &vx})
+    if (t->numel() > 0) advise_huge_pages(*t);
+  if (input.scalar_type() == ddt) {
+    const LocalFilter lf = local_filter(a, border);
+    if (local_filter_applies(lf)) {
+      at::Tensor out4 = to4d(out), vy4 = to4d(vy), vx4 = iso ? vx : to4d(vx);
+      if (local_filter_forward(lf, a.x.contiguous(), out4, &vy4, iso ? nullptr : &vx4)) return {out, vy, vx};
+    }
+  }
+  // the other paths: the value, then the derivatives as the radius gradients of a unit grad with
+  // a radius per element (nothing summed)
+  out = box_filter_cpu(input, radius_y, rx, border_name, c10::nullopt, c10::nullopt);
+  const at::Tensor fy = radius_y.expand(input.sizes()).contiguous();
+  const at::Tensor fx = iso ? fy : rx.expand(input.sizes()).contiguous();
+  auto [gi, gy, gx] = box_filter_backward_cpu(at::ones_like(input), input, fy, fx, border_name, {false, true, true},
+                                              c10::nullopt, c10::nullopt);
+  if (iso) return {out, (gy.to(at::kDouble) + gx.to(at::kDouble)).to(ddt), vx};
+  return {out, gy.to(ddt), gx.to(ddt)};
+}
+
 TORCH_LIBRARY_IMPL(torchsat, CPU, m) {
+  m.impl("_box_filter_with_derivs", &box_filter_with_derivs_cpu);
   m.impl("box_filter", &box_filter_cpu);
   m.impl("_box_filter_backward", &box_filter_backward_cpu);
 }

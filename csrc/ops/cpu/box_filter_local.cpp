@@ -408,11 +408,151 @@ inline bool total_finite(const Frame& fr, const double* ring, int64_t t, int cl)
   return ok;
 }
 
-// One forward task: channels c0 .. c0 + cl - 1 of item n, columns [j0, j1), rows [i0, i1).
-// Returns false when the task's table total is not finite.
-template <int CL, typename T>
-TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T* out, int64_t n, int64_t c0, int cl,
-                            int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
+// Derivative cells of the box edges (a box edge on a kink of the extension takes the one-sided
+// derivative box_common.h's add_dG takes) and dL/dedge.
+// sx, sy: d(area)/dr over the other axis' length (normalize: only the edges inside the image move).
+struct GradBlock {
+  int32_t dx0[kBlk], dx1[kBlk], dy0[2][kBlk], dy1[2][kBlk];
+  double sx[kBlk], sy[kBlk], mx[kBlk], my[kBlk];
+};
+
+// The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)): the
+// right derivative, except the left one at x == n (zero, normalize, wrap) and, under reflect, at
+// the integers of the mirrored half periods. Branch-free; the reflect test (a division) is only
+// compiled into the reflect instance.
+template <bool Reflect>
+TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, bool left_at_n) {
+  bool left = left_at_n && xg == nd;
+  if constexpr (Reflect) {
+    const bool integral = xg == std::floor(xg);
+    const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
+    left = left || (integral && r >= nd);
+  }
+  return left ? a - 1 : a;
+}
+
+// Returns true when every pixel's derivative cells are the cells its value reads (no kinks).
+template <bool Reflect>
+TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
+                             GradBlock& gb) {
+  const bool norm = f.border == Border::Normalize;
+  const bool left_at_n = !Reflect && f.border != Border::Replicate;
+  const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
+  const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
+  const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
+  const int32_t last = static_cast<int32_t>(fr.npx) - 1;
+  const double cy = static_cast<double>(i) + 0.5;
+  // the global edges (as box_common.h computes them) for the kink and normalize tests; x, then y
+  // (one loop with every store does not vectorise)
+  for (int k = 0; k < cnt; ++k) {
+    const double rx = b.rx[k], dx = rx > 0.0 ? rx : 0.5;
+    gb.mx[k] = rx > 0.0 ? 1.0 : 0.0;
+    const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
+    const double e1 = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
+    const double e0 = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? 1.0 : 0.0;
+    gb.sx[k] = b.Ly[k] * (e1 + e0);
+    const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
+    // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
+    const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, left_at_n);
+    gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
+    gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
+  }
+  for (int k = 0; k < cnt; ++k) {
+    const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
+    gb.my[k] = ry > 0.0 ? 1.0 : 0.0;
+    const double y0 = cy - dy, y1 = cy + dy;
+    const double e1 = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
+    const double e0 = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? 1.0 : 0.0;
+    gb.sy[k] = b.Lx[k] * (e1 + e0);
+    const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
+    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);
+    gb.dy1[0][k] = (r1 & mask) * ld;
+    gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
+    gb.dy0[0][k] = (r0 & mask) * ld;
+    gb.dy0[1][k] = ((r0 + 1) & mask) * ld;
+  }
+  int32_t odd = 0;
+  for (int k = 0; k < cnt; ++k)
+    odd |= (gb.dx1[k] ^ b.ox1[k]) | (gb.dx0[k] ^ b.ox0[k]) | (gb.dy1[0][k] ^ b.oy[0][k]) | (gb.dy0[0][k] ^ b.oy[2][k]);
+  return odd == 0;
+}
+
+TS_INLINE bool border_grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
+                                   GradBlock& gb) {
+  if (f.border == Border::Reflect) return grad_geometry<true>(f, fr, i, cnt, b, gb);
+  return grad_geometry<false>(f, fr, i, cnt, b, gb);
+}
+
+// The box mean V of pixel k (all lanes) and its derivatives dV/dry and dV/drx; Usual: the
+// derivative cells are the value's (grad_geometry's test).
+template <int CL, bool Usual>
+TS_INLINE void box_derivs(const double* ring, const Block& b, const GradBlock& gb, int k, vec_t<CL>& V,
+                          vec_t<CL>& vy, vec_t<CL>& vx) {
+  // px: the table's x-derivatives at the right edge plus those at the left one (their weights
+  // included), py likewise along y
+  vec_t<CL> r[4], px = {}, py;
+  const int32_t a1 = b.ox1[k], a0 = b.ox0[k];
+  if constexpr (Usual) {
+    for (int q = 0; q < 4; ++q) {
+      const double* row = ring + b.oy[q][k];
+      const vec_t<CL> c0 = vload<CL>(row + a1), c1 = vload<CL>(row + a1 + CL);
+      const vec_t<CL> c2 = vload<CL>(row + a0), c3 = vload<CL>(row + a0 + CL);
+      r[q] = (b.wx[0][k] * c0 + b.wx[1][k] * c1) + (b.wx[2][k] * c2 + b.wx[3][k] * c3);
+      px += b.wy[q][k] * ((c1 - c0) + (c3 - c2));
+    }
+    py = (r[1] - r[0]) + (r[3] - r[2]);
+  } else {
+    const int32_t d1 = gb.dx1[k], d0 = gb.dx0[k];
+    auto xsum = [&](const double* row) TS_INLINE_LAMBDA {
+      return (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
+             (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
+    };
+    for (int q = 0; q < 4; ++q) {
+      const double* row = ring + b.oy[q][k];
+      r[q] = xsum(row);
+      px += b.wy[q][k] * ((vload<CL>(row + d1 + CL) - vload<CL>(row + d1)) +
+                          (vload<CL>(row + d0 + CL) - vload<CL>(row + d0)));
+    }
+    py = (xsum(ring + gb.dy1[1][k]) - xsum(ring + gb.dy1[0][k])) +
+         (xsum(ring + gb.dy0[1][k]) - xsum(ring + gb.dy0[0][k]));
+  }
+  const vec_t<CL> B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
+  const double inv = b.inv[k];
+  V = B * inv;
+  // dV/dr = (dB/dr - V dA/dr) / A; r = 0 (the pixel itself) has no gradient on that axis (a
+  // select: its reads may be stale cells)
+  const vec_t<CL> zero = {};
+  vx = gb.mx[k] != 0.0 ? (px - V * gb.sx[k]) * inv : zero;
+  vy = gb.my[k] != 0.0 ? (py - V * gb.sy[k]) * inv : zero;
+}
+
+// box_derivs for pixels k0 .. k1 - 1 of a block: V, dV/dry, dV/drx into three lane arrays.
+template <int CL>
+TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock& gb, bool usual, int k0, int k1,
+                            double* V, double* vy, double* vx) {
+  for (int k = k0; k < k1; ++k) {
+    vec_t<CL> v, dy, dx;
+    if (usual) {
+      box_derivs<CL, true>(ring, b, gb, k, v, dy, dx);
+    } else if ((gb.dx1[k] ^ b.ox1[k]) | (gb.dx0[k] ^ b.ox0[k]) | (gb.dy1[0][k] ^ b.oy[0][k]) |
+               (gb.dy0[0][k] ^ b.oy[2][k])) {
+      box_derivs<CL, false>(ring, b, gb, k, v, dy, dx);
+    } else {
+      box_derivs<CL, true>(ring, b, gb, k, v, dy, dx);
+    }
+    vstore<CL>(V + k * CL, v);
+    vstore<CL>(vy + k * CL, dy);
+    vstore<CL>(vx + k * CL, dx);
+  }
+}
+
+// One forward task: channels c0 .. c0 + cl - 1 of item n, columns [j0, j1), rows [i0, i1); with
+// DER also dV/dry and dV/drx into vy and vx (shaped like out; with vx null, dV/dry + dV/drx into
+// vy, the derivative for one radius on both axes). Returns false when the task's table
+// total is not finite.
+template <int CL, typename T, bool DER>
+TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T* out, T* vy, T* vx, int64_t n,
+                            int64_t c0, int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
   const int64_t H = f.H, W = f.W, C = f.C;
   Frame fr;
   fr.ox = j0 - pl.Rx;
@@ -437,7 +577,9 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
   };
   Block& b = s.blk;
   double* vals = s.vals.data();
-  if (f.per_plane) {
+  GradBlock gb;
+  double dvals[DER ? 2 * kBlk * CL : 1];
+  if (f.per_plane && !DER) {
     // Radii constant over the planes: one set of x-cells and weights for the strip (column jj
     // reads the cells of column j0 shifted by jj), one set of y-cells and weights per row. Each
     // row first combines its four table rows, R = sum_q wy_q T_q, then every pixel reads four
@@ -502,8 +644,23 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
     for (int64_t jb = j0; jb < j1; jb += kBlk) {
       const int cnt = static_cast<int>(std::min<int64_t>(kBlk, j1 - jb));
       block_geometry(f, fr, n, c0, i, jb, cnt, b);
-      for (int k = 0; k < cnt; ++k) vstore<CL>(vals + k * CL, box_read<CL>(ring, b, k) * b.inv[k]);
       T* o[4];
+      if constexpr (DER) {
+        const bool usual = border_grad_geometry(f, fr, i, cnt, b, gb);
+        double* dyv = dvals;
+        double* dxv = dvals + kBlk * CL;
+        block_derivs<CL>(ring, b, gb, usual, 0, cnt, vals, dyv, dxv);
+        if (!vx)
+          for (int q = 0; q < cnt * CL; ++q) dyv[q] += dxv[q];
+        for (int c = 0; c < cl; ++c) o[c] = vy + ((n * C + c0 + c) * H + i) * W + jb;
+        store_lanes<CL, T, true>(dyv, cnt, cl, o);
+        if (vx) {
+          for (int c = 0; c < cl; ++c) o[c] = vx + ((n * C + c0 + c) * H + i) * W + jb;
+          store_lanes<CL, T, true>(dxv, cnt, cl, o);
+        }
+      } else {
+        for (int k = 0; k < cnt; ++k) vstore<CL>(vals + k * CL, box_read<CL>(ring, b, k) * b.inv[k]);
+      }
       for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + jb;
       store_lanes<CL, T, true>(vals, cnt, cl, o);
     }
@@ -513,22 +670,23 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
 }
 
 #define TORCHSAT_FORWARD_TASK(NAME, ATTR)                                                                      \
-  template <int CL, typename T>                                                                                \
-  ATTR bool NAME(const LocalFilter& f, const Plan& pl, const T* x, T* out, int64_t n, int64_t c0, int cl,      \
-                 int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {                                \
-    return forward_task<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);                                  \
+  template <int CL, typename T, bool DER>                                                                      \
+  ATTR bool NAME(const LocalFilter& f, const Plan& pl, const T* x, T* out, T* vy, T* vx, int64_t n, int64_t c0, \
+                 int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {                        \
+    return forward_task<CL, T, DER>(f, pl, x, out, vy, vx, n, c0, cl, j0, j1, i0, i1, s);                     \
   }
 TORCHSAT_FORWARD_TASK(forward_task_avx512, TS_AVX512)
 TORCHSAT_FORWARD_TASK(forward_task_avx2, TS_AVX2)
 TORCHSAT_FORWARD_TASK(forward_task_base, )
 #undef TORCHSAT_FORWARD_TASK
 
-template <int CL, typename T>
-bool run_forward_task(Simd level, const LocalFilter& f, const Plan& pl, const T* x, T* out, int64_t n, int64_t c0,
-                      int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
-  if (level == Simd::Avx512) return forward_task_avx512<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);
-  if (level == Simd::Avx2) return forward_task_avx2<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);
-  return forward_task_base<CL, T>(f, pl, x, out, n, c0, cl, j0, j1, i0, i1, s);
+template <int CL, typename T, bool DER>
+bool run_forward_task(Simd level, const LocalFilter& f, const Plan& pl, const T* x, T* out, T* vy, T* vx, int64_t n,
+                      int64_t c0, int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
+  if (level == Simd::Avx512)
+    return forward_task_avx512<CL, T, DER>(f, pl, x, out, vy, vx, n, c0, cl, j0, j1, i0, i1, s);
+  if (level == Simd::Avx2) return forward_task_avx2<CL, T, DER>(f, pl, x, out, vy, vx, n, c0, cl, j0, j1, i0, i1, s);
+  return forward_task_base<CL, T, DER>(f, pl, x, out, vy, vx, n, c0, cl, j0, j1, i0, i1, s);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -570,110 +728,6 @@ struct BwdOut {
   double* frame = nullptr;            // (N * C, H, slots) for the edge columns
   bool rsum = false;                  // gry, grx are (N, 1, H, W): summed over the lanes
 };
-
-// Derivative cells of the box edges (a box edge on a kink of the extension takes the one-sided
-// derivative box_common.h's add_dG takes) and dL/dedge.
-struct GradBlock {
-  int32_t dx0[kBlk], dx1[kBlk], dy0[2][kBlk], dy1[2][kBlk];
-  double dLx0[kBlk], dLx1[kBlk], dLy0[kBlk], dLy1[kBlk], mx[kBlk], my[kBlk];
-};
-
-// The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)): the
-// right derivative, except the left one at x == n (zero, normalize, wrap) and, under reflect, at
-// the integers of the mirrored half periods. Branch-free; the reflect test (a division) is only
-// compiled into the reflect instance.
-template <bool Reflect>
-TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, bool left_at_n) {
-  bool left = left_at_n && xg == nd;
-  if constexpr (Reflect) {
-    const bool integral = xg == std::floor(xg);
-    const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
-    left = left || (integral && r >= nd);
-  }
-  return left ? a - 1 : a;
-}
-
-template <bool Reflect>
-TS_INLINE void grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
-                             GradBlock& gb) {
-  const bool norm = f.border == Border::Normalize;
-  const bool left_at_n = !Reflect && f.border != Border::Replicate;
-  const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
-  const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
-  const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
-  const int32_t last = static_cast<int32_t>(fr.npx) - 1;
-  const double cy = static_cast<double>(i) + 0.5;
-  // the global edges (as box_common.h computes them) for the kink and normalize tests; x, then y
-  // (one loop with every store does not vectorise)
-  for (int k = 0; k < cnt; ++k) {
-    const double rx = b.rx[k], dx = rx > 0.0 ? rx : 0.5;
-    gb.mx[k] = rx > 0.0 ? 1.0 : 0.0;
-    const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
-    gb.dLx1[k] = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
-    gb.dLx0[k] = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? -1.0 : 0.0;
-    const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
-    // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
-    const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, left_at_n);
-    gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
-    gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
-  }
-  for (int k = 0; k < cnt; ++k) {
-    const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
-    gb.my[k] = ry > 0.0 ? 1.0 : 0.0;
-    const double y0 = cy - dy, y1 = cy + dy;
-    gb.dLy1[k] = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
-    gb.dLy0[k] = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? -1.0 : 0.0;
-    const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
-    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);
-    gb.dy1[0][k] = (r1 & mask) * ld;
-    gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
-    gb.dy0[0][k] = (r0 & mask) * ld;
-    gb.dy0[1][k] = ((r0 + 1) & mask) * ld;
-  }
-}
-
-// Radius gradients (per lane) of pixel k: g * dV/dry and g * dV/drx.
-template <int CL>
-TS_INLINE void radius_grads(const double* ring, const Block& b, const GradBlock& gb, int k, vec_t<CL> g,
-                            vec_t<CL>& gy, vec_t<CL>& gx) {
-  vec_t<CL> r[4], px1 = {}, px0 = {}, py1, py0;
-  const int32_t a1 = b.ox1[k], a0 = b.ox0[k], d1 = gb.dx1[k], d0 = gb.dx0[k];
-  auto xsum = [&](const double* row) TS_INLINE_LAMBDA {
-    return (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
-           (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
-  };
-  if (d1 == a1 && d0 == a0 && gb.dy1[0][k] == b.oy[0][k] && gb.dy0[0][k] == b.oy[2][k]) {
-    // the usual case: the derivatives are differences of the 16 cells the value reads
-    for (int q = 0; q < 4; ++q) {
-      const double* row = ring + b.oy[q][k];
-      const vec_t<CL> c0 = vload<CL>(row + a1), c1 = vload<CL>(row + a1 + CL);
-      const vec_t<CL> c2 = vload<CL>(row + a0), c3 = vload<CL>(row + a0 + CL);
-      r[q] = (b.wx[0][k] * c0 + b.wx[1][k] * c1) + (b.wx[2][k] * c2 + b.wx[3][k] * c3);
-      px1 += b.wy[q][k] * (c1 - c0);
-      px0 += b.wy[q][k] * (c3 - c2);
-    }
-    py1 = r[1] - r[0];
-    py0 = r[3] - r[2];
-  } else {
-    for (int q = 0; q < 4; ++q) {
-      const double* row = ring + b.oy[q][k];
-      r[q] = xsum(row);
-      px1 += b.wy[q][k] * (vload<CL>(row + d1 + CL) - vload<CL>(row + d1));
-      px0 += b.wy[q][k] * (vload<CL>(row + d0 + CL) - vload<CL>(row + d0));
-    }
-    py1 = xsum(ring + gb.dy1[1][k]) - xsum(ring + gb.dy1[0][k]);
-    py0 = xsum(ring + gb.dy0[1][k]) - xsum(ring + gb.dy0[0][k]);
-  }
-  const vec_t<CL> B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
-  const double inv = b.inv[k];
-  const vec_t<CL> V = B * inv;
-  const vec_t<CL> dx1 = (px1 - V * (b.Ly[k] * gb.dLx1[k])) * inv, dx0 = (-px0 - V * (b.Ly[k] * gb.dLx0[k])) * inv;
-  const vec_t<CL> dy1 = (py1 - V * (b.Lx[k] * gb.dLy1[k])) * inv, dy0 = (-py0 - V * (b.Lx[k] * gb.dLy0[k])) * inv;
-  // r = 0 (the pixel itself): no gradient on that axis (a select: its reads may be stale cells)
-  const vec_t<CL> zero = {};
-  gx = gb.mx[k] != 0.0 ? g * (dx1 - dx0) : zero;
-  gy = gb.my[k] != 0.0 ? g * (dy1 - dy0) : zero;
-}
 
 // The adjoint of box_read: add s * d(box integral)/d(table) to the table-gradient ring.
 template <int CL>
@@ -782,7 +836,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   };
   Block& b = s.blk;
   GradBlock gb;
-  double gbuf[kBlk * 4] = {};
+  double gbuf[kBlk * 4] = {}, vbuf[kBlk * 4], dxbuf[kBlk * 4];
   RG* gyo = static_cast<RG*>(o.gry);
   RG* gxo = static_cast<RG*>(o.grx);
   for (int64_t i = H - 1; i >= 0; --i) {
@@ -806,16 +860,13 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       if (!want_r) continue;
       const int k0 = static_cast<int>(std::max<int64_t>(j0 - jb, 0)), k1 = static_cast<int>(std::min<int64_t>(j1 - jb, cnt));
       if (k1 <= k0) continue;
-      if (f.border == Border::Reflect)
-        grad_geometry<true>(f, fr, i, cnt, b, gb);
-      else
-        grad_geometry<false>(f, fr, i, cnt, b, gb);
+      const bool usual = border_grad_geometry(f, fr, i, cnt, b, gb);
+      // the radius gradients g dV/dr (gbuf: g, then the x gradients)
       double* gyv = s.vals.data();
-      for (int k = k0; k < k1; ++k) {
-        vec_t<CL> gy, gx;
-        radius_grads<CL>(ring, b, gb, k, vload<CL>(gbuf + k * CL), gy, gx);
-        vstore<CL>(gyv + k * CL, gy);
-        vstore<CL>(gbuf + k * CL, gx);
+      block_derivs<CL>(ring, b, gb, usual, k0, k1, vbuf, gyv, dxbuf);
+      for (int q = k0 * CL; q < k1 * CL; ++q) {
+        gyv[q] *= gbuf[q];
+        gbuf[q] *= dxbuf[q];
       }
       if (o.rsum) {
         // one plane per item: the sum of the lanes (the unused lanes are 0)
@@ -899,7 +950,7 @@ bool local_filter_applies(const LocalFilter& f) {
   return g_local_tables.load() && f.rx.max <= kMaxLocalRadius && f.ry.max <= kMaxLocalRadius && f.H > 0 && f.W > 0;
 }
 
-bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
+bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy, at::Tensor* vx) {
   const Plan pl(f);
   const Groups gr(f);
   const int64_t strips = (f.W + pl.S - 1) / pl.S, bands = (f.H + pl.B - 1) / pl.B;
@@ -909,6 +960,19 @@ bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "box_filter_local", [&] {
     const scalar_t* xp = x.const_data_ptr<scalar_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
+    constexpr bool der_ok = std::is_same_v<scalar_t, float> || std::is_same_v<scalar_t, double>;
+    TORCH_INTERNAL_ASSERT(!vy || der_ok, "box_filter_local: derivatives need float32 or float64 input");
+    scalar_t* dyp = vy ? vy->mutable_data_ptr<scalar_t>() : nullptr;
+    scalar_t* dxp = vx ? vx->mutable_data_ptr<scalar_t>() : nullptr;
+    auto task = [&](auto cl_tag, int64_t n, int64_t c0, int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1,
+                    Scratch& s) {
+      constexpr int CL = decltype(cl_tag)::value;
+      if constexpr (der_ok)
+        if (dyp)
+          return run_forward_task<CL, scalar_t, true>(level, f, pl, xp, op, dyp, dxp, n, c0, cl, j0, j1, i0, i1, s);
+      return run_forward_task<CL, scalar_t, false>(level, f, pl, xp, op, nullptr, nullptr, n, c0, cl, j0, j1, i0, i1,
+                                                   s);
+    };
     at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
       Scratch s;
       for (int64_t t = t0; t < t1 && finite; ++t) {
@@ -920,11 +984,11 @@ bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
         const int64_t i0 = bd * pl.B, i1 = std::min(f.H, i0 + pl.B);
         bool ok;
         if (cl == 1)
-          ok = run_forward_task<1, scalar_t>(level, f, pl, xp, op, n, c0, cl, j0, j1, i0, i1, s);
+          ok = task(std::integral_constant<int, 1>{}, n, c0, cl, j0, j1, i0, i1, s);
         else if (cl == 2)
-          ok = run_forward_task<2, scalar_t>(level, f, pl, xp, op, n, c0, cl, j0, j1, i0, i1, s);
+          ok = task(std::integral_constant<int, 2>{}, n, c0, cl, j0, j1, i0, i1, s);
         else
-          ok = run_forward_task<4, scalar_t>(level, f, pl, xp, op, n, c0, cl, j0, j1, i0, i1, s);
+          ok = task(std::integral_constant<int, 4>{}, n, c0, cl, j0, j1, i0, i1, s);
         if (!ok) finite = false;
       }
     });

@@ -50,10 +50,13 @@ bool set_local_tables(bool enabled);
 // rows stays a few hundred kilobytes per task); larger boxes take the image-sized table.
 bool local_filter_applies(const LocalFilter& f);
 
-// out = box_filter(x) for x (N, C, H, W) contiguous and out of its dtype and shape. Returns false
-// when an input is not finite (or a float64 sum overflowed): out is then incomplete and the caller
-// takes the path that keeps non-finite values local.
-bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out);
+// out = box_filter(x) for x (N, C, H, W) contiguous and out of its dtype and shape; with vy and vx
+// (float32 or float64 x only: tensors like out) also the derivatives dout/dry and dout/drx, the
+// factors of the radius gradients (vy only: dout/dry + dout/drx, for one radius on both axes). Returns false when an input is not finite (or a float64 sum
+// overflowed): the outputs are then incomplete and the caller takes the path that keeps non-finite
+// values local.
+bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy = nullptr,
+                          at::Tensor* vx = nullptr);
 
 // True when the radii are shared by all C (2..4) channels, one channel group per item: the
 // backward can then sum the radius gradients over the channels itself (rsum below).
