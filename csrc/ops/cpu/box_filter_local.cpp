@@ -410,10 +410,11 @@ inline bool total_finite(const Frame& fr, const double* ring, int64_t t, int cl)
 
 // Derivative cells of the box edges (a box edge on a kink of the extension takes the one-sided
 // derivative box_common.h's add_dG takes) and dL/dedge.
-// sx, sy: d(area)/dr over the other axis' length (normalize: only the edges inside the image move).
+// sx, sy: d(area)/dr over the other axis' length (normalize: only the edges inside the image
+// move); ix, iy: 1 / area, or 0 for r = 0 (the pixel itself, whose radius gradient is 0).
 struct GradBlock {
   int32_t dx0[kBlk], dx1[kBlk], dy0[2][kBlk], dy1[2][kBlk];
-  double sx[kBlk], sy[kBlk], mx[kBlk], my[kBlk];
+  double sx[kBlk], sy[kBlk], ix[kBlk], iy[kBlk];
 };
 
 // The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)): the
@@ -446,7 +447,7 @@ TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
   // (one loop with every store does not vectorise)
   for (int k = 0; k < cnt; ++k) {
     const double rx = b.rx[k], dx = rx > 0.0 ? rx : 0.5;
-    gb.mx[k] = rx > 0.0 ? 1.0 : 0.0;
+    gb.ix[k] = rx > 0.0 ? b.inv[k] : 0.0;
     const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
     const double e1 = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
     const double e0 = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? 1.0 : 0.0;
@@ -459,7 +460,7 @@ TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
   }
   for (int k = 0; k < cnt; ++k) {
     const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
-    gb.my[k] = ry > 0.0 ? 1.0 : 0.0;
+    gb.iy[k] = ry > 0.0 ? b.inv[k] : 0.0;
     const double y0 = cy - dy, y1 = cy + dy;
     const double e1 = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
     const double e0 = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? 1.0 : 0.0;
@@ -483,14 +484,14 @@ TS_INLINE bool border_grad_geometry(const LocalFilter& f, const Frame& fr, int64
   return grad_geometry<false>(f, fr, i, cnt, b, gb);
 }
 
-// The box mean V of pixel k (all lanes) and its derivatives dV/dry and dV/drx; Usual: the
-// derivative cells are the value's (grad_geometry's test).
+// The box integral B of pixel k (all lanes) and the sums px, py of its table derivatives at the
+// box edges along x and y (their weights included): dB/drx and dB/dry. Usual: the derivative
+// cells are the value's (grad_geometry's test).
 template <int CL, bool Usual>
-TS_INLINE void box_derivs(const double* ring, const Block& b, const GradBlock& gb, int k, vec_t<CL>& V,
-                          vec_t<CL>& vy, vec_t<CL>& vx) {
-  // px: the table's x-derivatives at the right edge plus those at the left one (their weights
-  // included), py likewise along y
-  vec_t<CL> r[4], px = {}, py;
+TS_INLINE void box_derivs(const double* ring, const Block& b, const GradBlock& gb, int k, vec_t<CL>& B,
+                          vec_t<CL>& px, vec_t<CL>& py) {
+  vec_t<CL> r[4];
+  px = vec_t<CL>{};
   const int32_t a1 = b.ox1[k], a0 = b.ox0[k];
   if constexpr (Usual) {
     for (int q = 0; q < 4; ++q) {
@@ -516,33 +517,31 @@ TS_INLINE void box_derivs(const double* ring, const Block& b, const GradBlock& g
     py = (xsum(ring + gb.dy1[1][k]) - xsum(ring + gb.dy1[0][k])) +
          (xsum(ring + gb.dy0[1][k]) - xsum(ring + gb.dy0[0][k]));
   }
-  const vec_t<CL> B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
-  const double inv = b.inv[k];
-  V = B * inv;
-  // dV/dr = (dB/dr - V dA/dr) / A; r = 0 (the pixel itself) has no gradient on that axis (a
-  // select: its reads may be stale cells)
-  const vec_t<CL> zero = {};
-  vx = gb.mx[k] != 0.0 ? (px - V * gb.sx[k]) * inv : zero;
-  vy = gb.my[k] != 0.0 ? (py - V * gb.sy[k]) * inv : zero;
+  B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
 }
 
-// box_derivs for pixels k0 .. k1 - 1 of a block: V, dV/dry, dV/drx into three lane arrays.
+// For pixels k0 .. k1 - 1 of a block: the box means V and dV/dry, dV/drx into lane arrays, or with
+// vx null dV/dry + dV/drx into vy. dV/dr = (dB/dr - V dA/dr) / A, and 0 on an axis whose radius
+// is 0 (the cells read there are finite: a product with 0 suffices).
 template <int CL>
 TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock& gb, bool usual, int k0, int k1,
                             double* V, double* vy, double* vx) {
   for (int k = k0; k < k1; ++k) {
-    vec_t<CL> v, dy, dx;
-    if (usual) {
-      box_derivs<CL, true>(ring, b, gb, k, v, dy, dx);
-    } else if ((gb.dx1[k] ^ b.ox1[k]) | (gb.dx0[k] ^ b.ox0[k]) | (gb.dy1[0][k] ^ b.oy[0][k]) |
-               (gb.dy0[0][k] ^ b.oy[2][k])) {
-      box_derivs<CL, false>(ring, b, gb, k, v, dy, dx);
-    } else {
-      box_derivs<CL, true>(ring, b, gb, k, v, dy, dx);
-    }
+    vec_t<CL> B, px, py;
+    if (usual || !((gb.dx1[k] ^ b.ox1[k]) | (gb.dx0[k] ^ b.ox0[k]) | (gb.dy1[0][k] ^ b.oy[0][k]) |
+                   (gb.dy0[0][k] ^ b.oy[2][k])))
+      box_derivs<CL, true>(ring, b, gb, k, B, px, py);
+    else
+      box_derivs<CL, false>(ring, b, gb, k, B, px, py);
+    const vec_t<CL> v = B * b.inv[k];
+    const vec_t<CL> dx = (px - v * gb.sx[k]) * gb.ix[k], dy = (py - v * gb.sy[k]) * gb.iy[k];
     vstore<CL>(V + k * CL, v);
-    vstore<CL>(vy + k * CL, dy);
-    vstore<CL>(vx + k * CL, dx);
+    if (vx) {
+      vstore<CL>(vy + k * CL, dy);
+      vstore<CL>(vx + k * CL, dx);
+    } else {
+      vstore<CL>(vy + k * CL, dy + dx);
+    }
   }
 }
 
@@ -649,9 +648,7 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
         const bool usual = border_grad_geometry(f, fr, i, cnt, b, gb);
         double* dyv = dvals;
         double* dxv = dvals + kBlk * CL;
-        block_derivs<CL>(ring, b, gb, usual, 0, cnt, vals, dyv, dxv);
-        if (!vx)
-          for (int q = 0; q < cnt * CL; ++q) dyv[q] += dxv[q];
+        block_derivs<CL>(ring, b, gb, usual, 0, cnt, vals, dyv, vx ? dxv : nullptr);
         for (int c = 0; c < cl; ++c) o[c] = vy + ((n * C + c0 + c) * H + i) * W + jb;
         store_lanes<CL, T, true>(dyv, cnt, cl, o);
         if (vx) {
