@@ -586,6 +586,47 @@ def _bf_cases() -> list[Bad]:
             RuntimeError,
             pre_b + r"expected radius_x to be finite and >= 0, but got a minimum of -1",
         ),
+        Bad(
+            b,
+            "deriv_y of another shape",
+            lambda: ops._box_filter_backward(
+                _r(1, 2, 5, 6), None, one, one, "zero", mask, _r(1, 2, 5, 5), _r(1, 2, 5, 6)
+            ),
+            RuntimeError,
+            pre_b + r"expected deriv_y of the grad shape \[1, 2, 5, 6\], but got shape \[1, 2, 5, 5\]",
+        ),
+        Bad(
+            b,
+            "radius_x gradient asked without deriv_x",
+            lambda: ops._box_filter_backward(_r(1, 2, 5, 6), None, one, one, "zero", mask, _r(1, 2, 5, 6)),
+            RuntimeError,
+            pre_b + r"expected deriv_x for the radius_x gradient",
+        ),
+    ]
+    d = "torch.ops.torchsat._box_filter_with_derivs"
+    pre_d = r"_box_filter_with_derivs\(\): "
+    cases += [
+        Bad(
+            d,
+            "unknown border",
+            lambda: ops._box_filter_with_derivs(x, one, None, "foo"),
+            RuntimeError,
+            pre_d + r"border must be one of .*but got 'foo'",
+        ),
+        Bad(
+            d,
+            "NaN radius_y",
+            lambda: ops._box_filter_with_derivs(x, torch.tensor(float("nan")), None),
+            RuntimeError,
+            pre_d + r"expected radius_y to be finite and >= 0",
+        ),
+        Bad(
+            d,
+            "radius_x shape (7,)",
+            lambda: ops._box_filter_with_derivs(x, one, torch.ones(7)),
+            RuntimeError,
+            pre_d + r"expected radius_x broadcastable to the input shape \[1, 2, 5, 6\], but got shape \[7\]",
+        ),
     ]
     return cases
 
