@@ -793,7 +793,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
     T* gin = static_cast<T*>(o.gin);
     T* orow[4];
     for (int c = 0; c < cl; ++c) orow[c] = gin + ((n * C + c0 + c) * H + py) * W + da;
-    store_lanes<CL, T>(vals + (da - fr.ox) * CL, static_cast<int>(db - da), cl, orow);
+    store_lanes<CL, T, true>(vals + (da - fr.ox) * CL, static_cast<int>(db - da), cl, orow);
     // the other owned columns, one at a time: [ma, da) and [db, mb)
     for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{ma, da}, std::pair<int64_t, int64_t>{db, mb}}) {
       for (int64_t m = lo; m < hi; ++m) {
@@ -890,6 +890,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       emit(py, bs.rows.data() + e * fr.npx * CL);
     }
   }
+  _mm_sfence();  // the streaming stores are visible before the task ends
   return !want_r || total_finite(fr, ring, built, cl);  // the top row, built last
 }
 
