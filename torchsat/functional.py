@@ -76,7 +76,15 @@ def box_filter(
     ``r = k + 0.5`` the ``(2k+1)``-pixel box; as ``r -> 0`` the mean tends to the pixel containing
     the centre, and ``r = 0`` returns exactly that (with zero radius gradient). Gradients: the image
     gradient costs O(1) per pixel whatever the box size (a scatter onto box corners and a reverse
-    SAT), radius gradients are exact derivatives of the bilinear table lookups. Non-finite inputs
+    SAT), radius gradients are exact derivatives of the bilinear table lookups. When a radius map
+    that varies over ``H`` or ``W`` requires a gradient (and grad mode is on, with the default
+    table), the forward pass also computes ``d(output)/d(radius)`` from the table cells it reads
+    anyway (``torch.ops.torchsat._box_filter_with_derivs``) and keeps it for the backward pass,
+    which then needs no second pass over a table: about 1.5x faster forward+backward, for one
+    extra input-sized buffer (float32 for float32 input, float64 for float64) per radius map until
+    the backward pass (one for an isotropic radius tensor, two for a pair of maps).
+    ``torch.ops.torchsat.box_filter`` itself always recomputes in the backward pass instead and keeps
+    no such buffer. Non-finite inputs
     stay local: a box is NaN only if it overlaps a NaN (or both infinities), +-Inf if it overlaps
     only infinities of one sign, finite otherwise.
 
