@@ -658,6 +658,7 @@ at::Tensor radius_grad_from_derivs(const at::Tensor& grad, const at::Tensor& der
   const int64_t N = g4.size(0), C = g4.size(1), HW = g4.size(2) * g4.size(3);
   const int64_t No = lead_all ? N : 1, Co = rs[d - 3];
   at::Tensor out = at::empty({No, Co, HW}, radius.options());
+  advise_huge_pages(out);
   constexpr int64_t kChunk = 2048;
   const int64_t chunks = (HW + kChunk - 1) / kChunk;
   AT_DISPATCH_FLOATING_TYPES(grad.scalar_type(), "box_filter_radius_grad", [&] {

@@ -410,11 +410,12 @@ inline bool total_finite(const Frame& fr, const double* ring, int64_t t, int cl)
 
 // Derivative cells of the box edges (a box edge on a kink of the extension takes the one-sided
 // derivative box_common.h's add_dG takes) and dL/dedge.
-// sx, sy: d(area)/dr over the other axis' length (normalize: only the edges inside the image
-// move); ix, iy: 1 / area, or 0 for r = 0 (the pixel itself, whose radius gradient is 0).
+// ix, iy: 1 / area A, or 0 for r = 0 (the pixel itself, whose radius gradient is 0); kx, ky:
+// ix (dA/drx) / A and iy (dA/dry) / A (normalize: only the edges inside the image move), so that
+// dV/drx = ix dB/drx - kx B for the box integral B.
 struct GradBlock {
   int32_t dx0[kBlk], dx1[kBlk], dy0[2][kBlk], dy1[2][kBlk];
-  double sx[kBlk], sy[kBlk], ix[kBlk], iy[kBlk];
+  double kx[kBlk], ky[kBlk], ix[kBlk], iy[kBlk];
 };
 
 // The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)): the
@@ -451,7 +452,7 @@ TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
     const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
     const double e1 = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
     const double e0 = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? 1.0 : 0.0;
-    gb.sx[k] = b.Ly[k] * (e1 + e0);
+    gb.kx[k] = gb.ix[k] * b.inv[k] * (b.Ly[k] * (e1 + e0));
     const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
     // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
     const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, left_at_n);
@@ -464,7 +465,7 @@ TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
     const double y0 = cy - dy, y1 = cy + dy;
     const double e1 = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
     const double e0 = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? 1.0 : 0.0;
-    gb.sy[k] = b.Lx[k] * (e1 + e0);
+    gb.ky[k] = gb.iy[k] * b.inv[k] * (b.Lx[k] * (e1 + e0));
     const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
     const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);
     gb.dy1[0][k] = (r1 & mask) * ld;
@@ -522,26 +523,33 @@ TS_INLINE void box_derivs(const double* ring, const Block& b, const GradBlock& g
 
 // For pixels k0 .. k1 - 1 of a block: the box means V and dV/dry, dV/drx into lane arrays, or with
 // vx null dV/dry + dV/drx into vy. dV/dr = (dB/dr - V dA/dr) / A, and 0 on an axis whose radius
-// is 0 (the cells read there are finite: a product with 0 suffices).
+// is 0 (the cells read there are finite: products with 0 suffice).
 template <int CL>
 TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock& gb, bool usual, int k0, int k1,
                             double* V, double* vy, double* vx) {
+  auto finish = [&](int k, vec_t<CL> B, vec_t<CL> px, vec_t<CL> py) TS_INLINE_LAMBDA {
+    vstore<CL>(V + k * CL, B * b.inv[k]);
+    if (vx) {
+      vstore<CL>(vy + k * CL, py * gb.iy[k] - B * gb.ky[k]);
+      vstore<CL>(vx + k * CL, px * gb.ix[k] - B * gb.kx[k]);
+    } else {
+      vstore<CL>(vy + k * CL, (py * gb.iy[k] + px * gb.ix[k]) - B * (gb.kx[k] + gb.ky[k]));
+    }
+  };
+  // Two loops rather than a test per pixel: with one, GCC shares the value reads of both variants
+  // and keeps all 16 cells on the stack across the branch.
+  if (usual) {
+    for (int k = k0; k < k1; ++k) {
+      vec_t<CL> B, px, py;
+      box_derivs<CL, true>(ring, b, gb, k, B, px, py);
+      finish(k, B, px, py);
+    }
+    return;
+  }
   for (int k = k0; k < k1; ++k) {
     vec_t<CL> B, px, py;
-    if (usual || !((gb.dx1[k] ^ b.ox1[k]) | (gb.dx0[k] ^ b.ox0[k]) | (gb.dy1[0][k] ^ b.oy[0][k]) |
-                   (gb.dy0[0][k] ^ b.oy[2][k])))
-      box_derivs<CL, true>(ring, b, gb, k, B, px, py);
-    else
-      box_derivs<CL, false>(ring, b, gb, k, B, px, py);
-    const vec_t<CL> v = B * b.inv[k];
-    const vec_t<CL> dx = (px - v * gb.sx[k]) * gb.ix[k], dy = (py - v * gb.sy[k]) * gb.iy[k];
-    vstore<CL>(V + k * CL, v);
-    if (vx) {
-      vstore<CL>(vy + k * CL, dy);
-      vstore<CL>(vx + k * CL, dx);
-    } else {
-      vstore<CL>(vy + k * CL, dy + dx);
-    }
+    box_derivs<CL, false>(ring, b, gb, k, B, px, py);
+    finish(k, B, px, py);
   }
 }
 
