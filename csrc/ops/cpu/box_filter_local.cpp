@@ -479,10 +479,42 @@ TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, i
   return odd == 0;
 }
 
+// grad_geometry's ix, iy, kx, ky alone, for the borders other than reflect: there the derivative
+// cells are the value's unless a box edge lies exactly on the far image edge (x = W or y = H,
+// where zero, normalize and wrap take the left derivative). Returns false when one does, without
+// the derivative cells.
+TS_INLINE bool grad_terms(const LocalFilter& f, int64_t i, int cnt, const Block& b, GradBlock& gb) {
+  const bool norm = f.border == Border::Normalize;
+  const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
+  const double cy = static_cast<double>(i) + 0.5;
+  int32_t at_n = 0;
+  for (int k = 0; k < cnt; ++k) {
+    const double rx = b.rx[k], dx = rx > 0.0 ? rx : 0.5;
+    gb.ix[k] = rx > 0.0 ? b.inv[k] : 0.0;
+    const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
+    const double e1 = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
+    const double e0 = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? 1.0 : 0.0;
+    gb.kx[k] = gb.ix[k] * b.inv[k] * (b.Ly[k] * (e1 + e0));
+    at_n |= x1 == Wd ? 1 : 0;
+  }
+  for (int k = 0; k < cnt; ++k) {
+    const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
+    gb.iy[k] = ry > 0.0 ? b.inv[k] : 0.0;
+    const double y0 = cy - dy, y1 = cy + dy;
+    const double e1 = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
+    const double e0 = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? 1.0 : 0.0;
+    gb.ky[k] = gb.iy[k] * b.inv[k] * (b.Lx[k] * (e1 + e0));
+    at_n |= y1 == Hd ? 1 : 0;
+  }
+  return f.border == Border::Replicate || at_n == 0;
+}
+
+// Returns true when every pixel's derivative cells are the cells its value reads; the derivative
+// cells in gb are set only when it returns false.
 TS_INLINE bool border_grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
                                    GradBlock& gb) {
   if (f.border == Border::Reflect) return grad_geometry<true>(f, fr, i, cnt, b, gb);
-  return grad_geometry<false>(f, fr, i, cnt, b, gb);
+  return grad_terms(f, i, cnt, b, gb) || grad_geometry<false>(f, fr, i, cnt, b, gb);
 }
 
 // The box integral B of pixel k (all lanes) and the sums px, py of its table derivatives at the
