@@ -408,11 +408,12 @@ inline bool total_finite(const Frame& fr, const double* ring, int64_t t, int cl)
   return ok;
 }
 
-// Derivative cells of the box edges (a box edge on a kink of the extension takes the one-sided
-// derivative box_common.h's add_dG takes) and dL/dedge.
-// ix, iy: 1 / area A, or 0 for r = 0 (the pixel itself, whose radius gradient is 0); kx, ky:
-// ix (dA/drx) / A and iy (dA/dry) / A (normalize: only the edges inside the image move), so that
-// dV/drx = ix dB/drx - kx B for the box integral B.
+// The geometry of the radius derivatives of a block. ix, iy: 1 / area A, or 0 for r = 0 (the pixel
+// itself, whose radius gradient is 0); kx, ky: ix (dA/drx) / A and iy (dA/dry) / A (normalize:
+// only the edges inside the image move), so that dV/drx = ix dB/drx - kx B for the box integral
+// B. dx*, dy*: the derivative cells of the box edges (a box edge on a kink of the extension takes
+// the one-sided derivative box_common.h's add_dG takes), set only where they may differ from the
+// value's cells.
 struct GradBlock {
   int32_t dx0[kBlk], dx1[kBlk], dy0[2][kBlk], dy1[2][kBlk];
   double kx[kBlk], ky[kBlk], ix[kBlk], iy[kBlk];
@@ -433,56 +434,9 @@ TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, bool left_at_n) {
   return left ? a - 1 : a;
 }
 
-// Returns true when every pixel's derivative cells are the cells its value reads (no kinks).
-template <bool Reflect>
-TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
-                             GradBlock& gb) {
-  const bool norm = f.border == Border::Normalize;
-  const bool left_at_n = !Reflect && f.border != Border::Replicate;
-  const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
-  const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
-  const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
-  const int32_t last = static_cast<int32_t>(fr.npx) - 1;
-  const double cy = static_cast<double>(i) + 0.5;
-  // the global edges (as box_common.h computes them) for the kink and normalize tests; x, then y
-  // (one loop with every store does not vectorise)
-  for (int k = 0; k < cnt; ++k) {
-    const double rx = b.rx[k], dx = rx > 0.0 ? rx : 0.5;
-    gb.ix[k] = rx > 0.0 ? b.inv[k] : 0.0;
-    const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
-    const double e1 = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
-    const double e0 = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? 1.0 : 0.0;
-    gb.kx[k] = gb.ix[k] * b.inv[k] * (b.Ly[k] * (e1 + e0));
-    const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
-    // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
-    const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, left_at_n);
-    gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
-    gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
-  }
-  for (int k = 0; k < cnt; ++k) {
-    const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
-    gb.iy[k] = ry > 0.0 ? b.inv[k] : 0.0;
-    const double y0 = cy - dy, y1 = cy + dy;
-    const double e1 = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
-    const double e0 = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? 1.0 : 0.0;
-    gb.ky[k] = gb.iy[k] * b.inv[k] * (b.Lx[k] * (e1 + e0));
-    const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
-    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);
-    gb.dy1[0][k] = (r1 & mask) * ld;
-    gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
-    gb.dy0[0][k] = (r0 & mask) * ld;
-    gb.dy0[1][k] = ((r0 + 1) & mask) * ld;
-  }
-  int32_t odd = 0;
-  for (int k = 0; k < cnt; ++k)
-    odd |= (gb.dx1[k] ^ b.ox1[k]) | (gb.dx0[k] ^ b.ox0[k]) | (gb.dy1[0][k] ^ b.oy[0][k]) | (gb.dy0[0][k] ^ b.oy[2][k]);
-  return odd == 0;
-}
-
-// grad_geometry's ix, iy, kx, ky alone, for the borders other than reflect: there the derivative
-// cells are the value's unless a box edge lies exactly on the far image edge (x = W or y = H,
-// where zero, normalize and wrap take the left derivative). Returns false when one does, without
-// the derivative cells.
+// ix, iy, kx, ky of a block, from the global box edges (as box_common.h computes them); x, then y
+// (one loop with every store does not vectorise). Returns true when no box edge lies exactly on
+// the far image edge (x = W or y = H), the only kink of the borders other than reflect.
 TS_INLINE bool grad_terms(const LocalFilter& f, int64_t i, int cnt, const Block& b, GradBlock& gb) {
   const bool norm = f.border == Border::Normalize;
   const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
@@ -509,12 +463,48 @@ TS_INLINE bool grad_terms(const LocalFilter& f, int64_t i, int cnt, const Block&
   return f.border == Border::Replicate || at_n == 0;
 }
 
-// Returns true when every pixel's derivative cells are the cells its value reads; the derivative
-// cells in gb are set only when it returns false.
-TS_INLINE bool border_grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
-                                   GradBlock& gb) {
-  if (f.border == Border::Reflect) return grad_geometry<true>(f, fr, i, cnt, b, gb);
-  return grad_terms(f, i, cnt, b, gb) || grad_geometry<false>(f, fr, i, cnt, b, gb);
+// The derivative cells of a block. Returns true when every pixel's are the cells its value reads.
+template <bool Reflect>
+TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
+                          GradBlock& gb) {
+  const bool left_at_n = !Reflect && f.border != Border::Replicate;
+  const double oxd = static_cast<double>(fr.ox), oyd = static_cast<double>(fr.oy);
+  const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
+  const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
+  const int32_t last = static_cast<int32_t>(fr.npx) - 1;
+  const double cy = static_cast<double>(i) + 0.5;
+  for (int k = 0; k < cnt; ++k) {
+    const double dx = b.rx[k] > 0.0 ? b.rx[k] : 0.5;
+    const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
+    const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
+    // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
+    const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, left_at_n);
+    gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
+    gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
+  }
+  for (int k = 0; k < cnt; ++k) {
+    const double dy = b.ry[k] > 0.0 ? b.ry[k] : 0.5;
+    const double y0 = cy - dy, y1 = cy + dy;
+    const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
+    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);
+    gb.dy1[0][k] = (r1 & mask) * ld;
+    gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
+    gb.dy0[0][k] = (r0 & mask) * ld;
+    gb.dy0[1][k] = ((r0 + 1) & mask) * ld;
+  }
+  int32_t odd = 0;
+  for (int k = 0; k < cnt; ++k)
+    odd |= (gb.dx1[k] ^ b.ox1[k]) | (gb.dx0[k] ^ b.ox0[k]) | (gb.dy1[0][k] ^ b.oy[0][k]) | (gb.dy0[0][k] ^ b.oy[2][k]);
+  return odd == 0;
+}
+
+// grad_terms, and grad_cells where a kink is possible. Returns true when every pixel's derivative
+// cells are the cells its value reads.
+TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
+                             GradBlock& gb) {
+  const bool plain = grad_terms(f, i, cnt, b, gb);
+  if (f.border == Border::Reflect) return grad_cells<true>(f, fr, i, cnt, b, gb);
+  return plain || grad_cells<false>(f, fr, i, cnt, b, gb);
 }
 
 // The box integral B of pixel k (all lanes) and the sums px, py of its table derivatives at the
@@ -685,7 +675,7 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
       block_geometry(f, fr, n, c0, i, jb, cnt, b);
       T* o[4];
       if constexpr (DER) {
-        const bool usual = border_grad_geometry(f, fr, i, cnt, b, gb);
+        const bool usual = grad_geometry(f, fr, i, cnt, b, gb);
         double* dyv = dvals;
         double* dxv = dvals + kBlk * CL;
         block_derivs<CL>(ring, b, gb, usual, 0, cnt, vals, dyv, vx ? dxv : nullptr);
@@ -905,7 +895,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       if (!want_r) continue;
       const int k0 = static_cast<int>(std::max<int64_t>(j0 - jb, 0)), k1 = static_cast<int>(std::min<int64_t>(j1 - jb, cnt));
       if (k1 <= k0) continue;
-      const bool usual = border_grad_geometry(f, fr, i, cnt, b, gb);
+      const bool usual = grad_geometry(f, fr, i, cnt, b, gb);
       // the radius gradients g dV/dr (gbuf: g, then the x gradients)
       double* gyv = s.vals.data();
       block_derivs<CL>(ring, b, gb, usual, k0, k1, vbuf, gyv, dxbuf);
