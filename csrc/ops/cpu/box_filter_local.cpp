@@ -543,14 +543,14 @@ TS_INLINE void box_derivs(const double* ring, const Block& b, const GradBlock& g
   B = (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
 }
 
-// For pixels k0 .. k1 - 1 of a block: the box means V and dV/dry, dV/drx into lane arrays, or with
-// vx null dV/dry + dV/drx into vy. dV/dr = (dB/dr - V dA/dr) / A, and 0 on an axis whose radius
+// For pixels k0 .. k1 - 1 of a block: the box means V (unless V is null) and dV/dry, dV/drx into
+// lane arrays, or with vx null dV/dry + dV/drx into vy. dV/dr = (dB/dr - V dA/dr) / A, and 0 on an axis whose radius
 // is 0 (the cells read there are finite: products with 0 suffice).
 template <int CL>
 TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock& gb, bool usual, int k0, int k1,
                             double* V, double* vy, double* vx) {
   auto finish = [&](int k, vec_t<CL> B, vec_t<CL> px, vec_t<CL> py) TS_INLINE_LAMBDA {
-    vstore<CL>(V + k * CL, B * b.inv[k]);
+    if (V) vstore<CL>(V + k * CL, B * b.inv[k]);
     if (vx) {
       vstore<CL>(vy + k * CL, py * gb.iy[k] - B * gb.ky[k]);
       vstore<CL>(vx + k * CL, px * gb.ix[k] - B * gb.kx[k]);
@@ -871,7 +871,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   };
   Block& b = s.blk;
   GradBlock gb;
-  double gbuf[kBlk * 4] = {}, vbuf[kBlk * 4], dxbuf[kBlk * 4];
+  double gbuf[kBlk * 4] = {}, dxbuf[kBlk * 4];
   RG* gyo = static_cast<RG*>(o.gry);
   RG* gxo = static_cast<RG*>(o.grx);
   for (int64_t i = H - 1; i >= 0; --i) {
@@ -898,7 +898,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       const bool usual = grad_geometry(f, fr, i, cnt, b, gb);
       // the radius gradients g dV/dr (gbuf: g, then the x gradients)
       double* gyv = s.vals.data();
-      block_derivs<CL>(ring, b, gb, usual, k0, k1, vbuf, gyv, dxbuf);
+      block_derivs<CL>(ring, b, gb, usual, k0, k1, nullptr, gyv, dxbuf);
       for (int q = k0 * CL; q < k1 * CL; ++q) {
         gyv[q] *= gbuf[q];
         gbuf[q] *= dxbuf[q];
