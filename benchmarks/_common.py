@@ -1,4 +1,4 @@
-"""Shared helpers for the torchsat benchmarks: timing, machine info, threads, tables, JSON, plots.
+"""Shared helpers for the torchsat benchmarks: timing, machine info, threads, SIMD levels, tables, JSON, plots.
 
 Every benchmark script in this folder imports this module (``from _common import ...`` works
 when the script is run as ``python benchmarks/<name>.py``, because Python puts the script's
@@ -7,10 +7,18 @@ folder first on ``sys.path``). A benchmark reports; it never fails for being slo
 Timing follows one rule everywhere: ``warmup`` untimed calls, then ``repeats`` timed calls with
 :func:`time.perf_counter`, reporting the median (plus min and interquartile range). A total time
 budget caps the repeats of very slow peers (for example ``F.avg_pool2d`` at large radii).
+
+SIMD levels: every benchmark takes ``--simd LEVEL|all`` (:func:`add_simd_argument`,
+:func:`resolve_simd`). The peers (OpenCV, kornia, scipy, plain torch) do not depend on
+torchsat's level, so a script measures them once and then torchsat once per level, forced with
+:func:`simd`; it prints one block per level, whose title names the level and whose caption
+(:func:`run_caption`) names the CPU, its SIMD levels, the level used, the thread count and the
+torch version. :func:`machine_info` records the same at the top of every JSON file.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import json
@@ -28,12 +36,20 @@ import torch
 T = TypeVar("T")
 
 __all__ = [
+    "SIMD_LEVELS",
     "Timing",
     "time_fn",
     "calibrate_number",
     "machine_info",
     "machine_summary",
+    "run_caption",
     "num_threads",
+    "simd_config",
+    "simd_levels",
+    "add_simd_argument",
+    "resolve_simd",
+    "simd",
+    "level_title",
     "format_time",
     "markdown_table",
     "print_table",
@@ -210,23 +226,210 @@ def _parallel_backend() -> str:
     return "unknown"
 
 
-def machine_info() -> dict[str, Any]:
+SIMD_LEVELS: tuple[str, ...] = ("scalar", "avx2", "avx512f")
+"""torchsat's SIMD levels, lowest first (the names ``torchsat._C.set_simd`` takes)."""
+
+
+def simd_config() -> dict[str, Any] | None:
+    """Return torchsat's SIMD state, or ``None`` when the extension is not importable.
+
+    Returns:
+        dict with ``simd`` (the level in use now), ``simd_supported`` (the best level torchsat
+        may use: the CPU's best, or lower where the environment variable ``TORCHSAT_SIMD`` caps
+        it), ``simd_cpu`` (the CPU's own best level; ``simd_supported`` on builds that do not
+        report it) and ``simd_available`` (every level torchsat may use, lowest first).
+
+    Example:
+        >>> cfg = simd_config()
+        >>> cfg is None or cfg["simd_available"][0] == "scalar"
+        True
+    """
+    try:
+        import torchsat
+
+        cfg = dict(torchsat._C.build_config())
+    except Exception:  # noqa: BLE001 - the extension may not be built yet
+        return None
+    supported = cfg["simd_supported"]
+    return {
+        "simd": cfg["simd"],
+        "simd_supported": supported,
+        "simd_cpu": cfg.get("simd_cpu", supported),
+        "simd_available": list(SIMD_LEVELS[: SIMD_LEVELS.index(supported) + 1]),
+    }
+
+
+def simd_levels(arg: str | None = None) -> list[str]:
+    """Return the SIMD levels a ``--simd`` value asks for, lowest first.
+
+    Args:
+        arg: ``None`` (the level in use now, i.e. today's single run), ``"all"`` (every level
+            torchsat may use on this CPU, ``"scalar"`` up to ``simd_supported``) or one level
+            name from :data:`SIMD_LEVELS`.
+
+    Returns:
+        The levels to measure; empty when ``arg`` is ``None`` and torchsat is not importable
+        (the peers are still measured).
+
+    Raises:
+        ValueError: if ``arg`` names an unknown level or one this CPU (or ``TORCHSAT_SIMD``)
+            does not allow, or is not ``None`` while torchsat is not importable. The message
+            says what the CPU supports.
+
+    Example:
+        >>> levels = simd_levels("all")
+        >>> levels[0], simd_levels("scalar")
+        ('scalar', ['scalar'])
+    """
+    cfg = simd_config()
+    if cfg is None:
+        if arg is None:
+            return []
+        raise ValueError(f"{arg!r} cannot be measured: torchsat's extension is not importable")
+    if arg is None:
+        return [cfg["simd"]]
+    if arg == "all":
+        return list(cfg["simd_available"])
+    if arg not in SIMD_LEVELS:
+        raise ValueError(f"unknown SIMD level {arg!r}: expected one of {', '.join(SIMD_LEVELS)} or all")
+    if arg not in cfg["simd_available"]:
+        cap = ""
+        if cfg["simd_supported"] != cfg["simd_cpu"]:
+            cap = f", capped to {cfg['simd_supported']!r} by TORCHSAT_SIMD={os.environ.get('TORCHSAT_SIMD', '?')}"
+        raise ValueError(
+            f"{arg!r} is not supported here: this CPU ({_cpu_model()}) supports up to {cfg['simd_cpu']!r}{cap}; "
+            f"choose from {', '.join(cfg['simd_available'])} or all"
+        )
+    return [arg]
+
+
+def add_simd_argument(parser: argparse.ArgumentParser) -> None:
+    """Add the ``--simd LEVEL|all`` option every benchmark takes (checked by :func:`resolve_simd`).
+
+    Args:
+        parser: the script's parser.
+
+    Example:
+        >>> p = argparse.ArgumentParser()
+        >>> add_simd_argument(p)
+        >>> p.parse_args(["--simd", "all"]).simd
+        'all'
+    """
+    parser.add_argument(
+        "--simd",
+        metavar="LEVEL|all",
+        choices=[*SIMD_LEVELS, "all"],
+        default=None,
+        help="torchsat SIMD level to measure (scalar, avx2, avx512f), or all: every level this CPU "
+        "supports, scalar first, one report block each (default: the level in use, i.e. the best "
+        "supported one unless TORCHSAT_SIMD caps it)",
+    )
+
+
+def resolve_simd(parser: argparse.ArgumentParser, value: str | None) -> list[str]:
+    """Return :func:`simd_levels` of a parsed ``--simd`` value, or exit with an argparse error.
+
+    Args:
+        parser: the script's parser (its ``error`` prints the usage and exits with status 2).
+        value: ``args.simd``.
+
+    Returns:
+        The levels to measure, lowest first.
+
+    Example:
+        >>> resolve_simd(argparse.ArgumentParser(), "scalar")
+        ['scalar']
+    """
+    try:
+        return simd_levels(value)
+    except ValueError as exc:
+        parser.error(f"argument --simd: {exc}")
+    raise AssertionError("unreachable")  # parser.error exits
+
+
+@contextlib.contextmanager
+def simd(level: str | None) -> Iterator[str | None]:
+    """Run a block with torchsat forced onto one SIMD level; restore the previous level on exit.
+
+    Args:
+        level: a name from :data:`SIMD_LEVELS`; ``None`` leaves the level alone (no torchsat).
+
+    Yields:
+        ``level``.
+
+    Raises:
+        RuntimeError: if this CPU (or ``TORCHSAT_SIMD``) does not allow ``level``.
+
+    Example:
+        >>> before = simd_config()
+        >>> with simd("scalar"):
+        ...     simd_config()["simd"]
+        'scalar'
+        >>> simd_config() == before
+        True
+    """
+    if level is None:
+        yield None
+        return
+    from torchsat import _C
+
+    previous = _C.set_simd(level)
+    try:
+        yield level
+    finally:
+        _C.set_simd(previous)
+
+
+def level_title(title: str, level: str | None, threads: int | None = None) -> str:
+    """Return a report block's title naming the SIMD level (and the thread count, where one).
+
+    Args:
+        title: what the block shows.
+        level: the SIMD level the block measured (``None``: torchsat not importable).
+        threads: the block's thread count, or ``None`` when the table has a threads column.
+
+    Returns:
+        e.g. ``"Median times — SIMD avx2, 2 threads"``.
+
+    Example:
+        >>> level_title("Median times", "avx2", 2)
+        'Median times — SIMD avx2, 2 threads'
+    """
+    text = f"{title} — SIMD {level or 'n/a'}"
+    if threads is not None:
+        text += f", {threads} thread{'s' if threads != 1 else ''}"
+    return text
+
+
+def _threads_value(threads: int | Sequence[int]) -> int | list[int]:
+    return threads if isinstance(threads, int) else list(threads)
+
+
+def machine_info(*, levels: Sequence[str] | None = None, threads: int | Sequence[int] | None = None) -> dict[str, Any]:
     """Describe the machine and software the benchmark runs on.
+
+    Call it before forcing any SIMD level, so that ``simd_default`` is the level torchsat picks.
+
+    Args:
+        levels: the SIMD levels the run measures (recorded as ``simd_levels``).
+        threads: the thread count(s) the run uses (recorded as ``threads``; default
+            ``torch.get_num_threads()``).
 
     Returns:
         dict with ``cpu`` (model name), ``cores`` (``os.cpu_count()``), ``platform``,
-        ``python``, ``torch``, ``torch_threads`` (``torch.get_num_threads()``),
+        ``python``, ``torch``, ``torch_threads`` (``torch.get_num_threads()``), ``threads``,
         ``torch_parallel`` (ATen parallel backend, e.g. ``"OpenMP"``), ``loadavg`` (1, 5 and 15
         minute load averages when the report starts: a load above the core count means other
-        processes compete and the timings are noisy), ``cv2``,
-        ``kornia`` and ``scipy`` versions where importable (``None`` otherwise), and
-        ``torchsat`` (``torchsat._C.build_config()`` or ``None`` when the extension is not
-        importable).
+        processes compete and the timings are noisy), ``cv2``, ``kornia`` and ``scipy``
+        versions where importable (``None`` otherwise), ``torchsat_version``, ``simd_cpu``,
+        ``simd_supported``, ``simd_available`` and ``simd_default`` (see :func:`simd_config`;
+        ``None`` without torchsat), ``simd_levels`` (the levels measured) and ``torchsat``
+        (``torchsat._C.build_config()`` or ``None`` when the extension is not importable).
 
     Example:
-        >>> info = machine_info()
-        >>> info["cores"] >= 1 and info["torch"] == torch.__version__
-        True
+        >>> info = machine_info(levels=["scalar"], threads=1)
+        >>> info["cores"] >= 1 and info["torch"] == torch.__version__, info["simd_levels"], info["threads"]
+        (True, ['scalar'], 1)
     """
     info: dict[str, Any] = {
         "cpu": _cpu_model(),
@@ -235,6 +438,7 @@ def machine_info() -> dict[str, Any]:
         "python": sys.version.split()[0],
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
+        "threads": torch.get_num_threads() if threads is None else _threads_value(threads),
         "torch_parallel": _parallel_backend(),
         "loadavg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
@@ -243,12 +447,20 @@ def machine_info() -> dict[str, Any]:
             info[mod] = __import__(mod).__version__
         except Exception:  # noqa: BLE001 - any import failure means "not available"
             info[mod] = None
+    cfg = simd_config()
     try:
         import torchsat
 
+        info["torchsat_version"] = torchsat._C.__version__
         info["torchsat"] = dict(torchsat._C.build_config())
     except Exception:  # noqa: BLE001 - the extension may not be built yet
+        info["torchsat_version"] = None
         info["torchsat"] = None
+    info["simd_cpu"] = cfg and cfg["simd_cpu"]
+    info["simd_supported"] = cfg and cfg["simd_supported"]
+    info["simd_available"] = cfg and cfg["simd_available"]
+    info["simd_default"] = cfg and cfg["simd"]
+    info["simd_levels"] = None if levels is None else list(levels)
     return info
 
 
@@ -268,15 +480,56 @@ def machine_summary(info: dict[str, Any] | None = None) -> str:
     info = machine_info() if info is None else info
     ts = info.get("torchsat")
     ts_text = ", ".join(f"{k}={v}" for k, v in ts.items()) if ts else "not importable"
+    threads = info.get("threads", info["torch_threads"])
+    threads_text = ", ".join(map(str, threads)) if isinstance(threads, list) else str(threads)
+    if info.get("simd_supported"):
+        measured = ", ".join(info.get("simd_levels") or []) or "—"
+        simd_text = (
+            f"SIMD: CPU best {info['simd_cpu']}, torchsat may use {', '.join(info['simd_available'])} "
+            f"(default {info['simd_default']}); measured: {measured}"
+        )
+    else:
+        simd_text = "SIMD: n/a (torchsat not importable)"
     return "\n".join(
         [
             f"CPU: {info['cpu']} ({info['cores']} logical cores), {info['platform']}",
+            simd_text,
             f"Python {info['python']}, torch {info['torch']} ({info['torch_parallel']} backend), "
-            f"torch threads {info['torch_threads']}",
+            f"torchsat {info.get('torchsat_version')}, threads used: {threads_text}",
             f"cv2 {info['cv2']}, kornia {info['kornia']}, scipy {info['scipy']}",
             f"load average (1/5/15 min) at start: {info.get('loadavg')}",
             f"torchsat build: {ts_text}",
         ]
+    )
+
+
+def run_caption(info: dict[str, Any], level: str | None, threads: int | Sequence[int] | None = None) -> str:
+    """Return the one-line caption under a report block: CPU, its SIMD levels, level, threads, torch.
+
+    So that a table copied out of the report still says where and how it was measured.
+
+    Args:
+        info: result of :func:`machine_info`.
+        level: the SIMD level the block measured (``None``: torchsat not importable, or a block
+            of peers, which do not depend on it).
+        threads: the block's thread count(s); default ``info["threads"]``.
+
+    Returns:
+        e.g. ``"CPU: AMD EPYC 7B13 · SIMD: CPU avx2, supported scalar/avx2, used avx2 · threads: 2 ·
+        torch 2.13.0 · torchsat 0.1.0"``.
+
+    Example:
+        >>> info = machine_info(levels=["scalar"], threads=2)
+        >>> "threads: 2" in run_caption(info, "scalar") and "torch " in run_caption(info, None)
+        True
+    """
+    threads = info.get("threads") if threads is None else threads
+    threads_text = "/".join(map(str, threads)) if isinstance(threads, (list, tuple)) else str(threads)
+    used = level or "n/a (peers do not use torchsat's SIMD level)"
+    available = "/".join(info.get("simd_available") or []) or "n/a"
+    return (
+        f"CPU: {info['cpu']} · SIMD: CPU {info.get('simd_cpu') or 'n/a'}, supported {available}, used {used} · "
+        f"threads: {threads_text} · torch {info['torch']} · torchsat {info.get('torchsat_version')}"
     )
 
 
@@ -405,13 +658,16 @@ def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str
     return "\n".join([fmt(list(headers)), sep] + [fmt(r) for r in text_rows])
 
 
-def print_table(headers: Sequence[str], rows: Iterable[Sequence[Any]], *, title: str | None = None) -> None:
-    """Print :func:`markdown_table` output, optionally under a ``### title`` line.
+def print_table(
+    headers: Sequence[str], rows: Iterable[Sequence[Any]], *, title: str | None = None, caption: str | None = None
+) -> None:
+    """Print :func:`markdown_table` output, optionally under a ``### title`` line and a caption.
 
     Args:
         headers: column titles.
         rows: table rows.
         title: optional heading printed before the table.
+        caption: optional line printed between the title and the table (e.g. :func:`run_caption`).
 
     Example:
         >>> print_table(["a"], [[1]], title="t")
@@ -424,6 +680,8 @@ def print_table(headers: Sequence[str], rows: Iterable[Sequence[Any]], *, title:
     """
     if title:
         print(f"### {title}\n")
+    if caption:
+        print(f"{caption}\n")
     print(markdown_table(headers, rows))
     print()
 

@@ -32,12 +32,41 @@ gradients, temporaries, whichever allocator they came from), not counting the in
 which can only under-report (a peak below the child's earlier high-water mark is invisible);
 the table's "how" column says which was used.
 
-A report, never a test. ``avg_pool2d`` at r=31 takes seconds per call: it is timed with one
-call (and its forward+backward is skipped with ``--skip-slow``).
+SIMD levels: the peers (cumsum+gather, OpenCV, kornia, ``avg_pool2d``, scipy) do not depend on
+torchsat's SIMD level, so they are timed once per case; the two torchsat rows are then timed once
+per level asked for with ``--simd`` (forced with ``torchsat._C.set_simd``), on the same inputs,
+and torchsat's checks against the baseline are repeated per level. The memory children run at
+one level, the highest measured.
+
+A report, never a test: it prints the baseline checks and the peers' times once, then one block
+per SIMD level (its title names the level) with torchsat's checks, its times with ratios
+against the peers of the same run and the issue's targets, then, for several levels, a table
+comparing them, and the memory table. Every table's caption and the JSON's ``machine`` record
+the CPU model, the SIMD levels it supports, the levels used, the thread count and the torch and
+torchsat versions. ``avg_pool2d`` at r=31 takes seconds per call: it is timed with one call (and
+its forward+backward is skipped with ``--skip-slow``).
+
+Flags:
+    --quick: 512²×3 image, 1 warm-up call and 3 timed calls, fewer memory cases (a smoke run).
+    --size S: image side (default 2048, 512 with ``--quick``).
+    --threads N: thread count (default 2).
+    --simd LEVEL|all: torchsat SIMD level to measure (scalar, avx2, avx512f), or ``all`` for
+        every level this CPU supports (scalar first); default: the level in use. A level the
+        CPU lacks is a usage error naming what it supports.
+    --repeats N: max timed calls per method and mode (default 7).
+    --max-seconds S: time budget per method and mode (default 3 s).
+    --skip-slow: skip ``avg_pool2d`` forward+backward at r=31.
+    --no-memory: skip the peak-memory subprocesses.
+    --memory-only: measure peak memory only, no timings.
+    --json PATH: write the results as JSON: ``machine`` (:func:`_common.machine_info`),
+        ``settings``, ``checks`` (baseline), ``peers`` (timing rows), ``levels`` (level ->
+        ``simd``, ``threads``, ``checks``, ``timings``: torchsat's rows, ``targets``) and
+        ``memory``.
+    --plot PATH: write a PNG bar chart (one bar per peer, one per torchsat method and level).
 
 Example:
     .venv/bin/python benchmarks/bench_box_filter.py --json out.json --plot docs/images/bench_box_filter.png
-    .venv/bin/python benchmarks/bench_box_filter.py --quick
+    .venv/bin/python benchmarks/bench_box_filter.py --quick --simd all
 """
 
 from __future__ import annotations
@@ -57,13 +86,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from _common import (
+    add_simd_argument,
     format_time,
+    level_title,
     machine_info,
     machine_summary,
     num_threads,
     plot_grouped_bars,
     print_table,
     progress,
+    resolve_simd,
+    run_caption,
+    simd,
     time_fn,
     write_json,
 )
@@ -88,7 +122,9 @@ except Exception as exc:  # noqa: BLE001 - report the peers without torchsat
 else:
     TORCHSAT_ERROR = ""
 
-METHODS = ["torchsat", "torchsat, image table", "cumsum+gather", "cv2", "kornia", "avg_pool2d", "scipy"]
+TORCHSAT_METHODS = ["torchsat", "torchsat, image table"]
+PEERS = ["cumsum+gather", "cv2", "kornia", "avg_pool2d", "scipy"]
+METHODS = TORCHSAT_METHODS + PEERS
 CASES = ["r=7", "r=31", "per-pixel r∈[0,31]"]
 R_MAX = 31.0
 
@@ -156,8 +192,23 @@ def box_filter_cumsum_gather(x: torch.Tensor, radius: float | torch.Tensor) -> t
     return torch.where(area > 0, box / area.clamp_min(torch.finfo(x.dtype).tiny), x)
 
 
+def _check_inputs(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Small float64 image ``(2, 3, 37, 53)``, radius map with the kinks 0 and 0.5, output grad."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(2, 3, 37, 53, generator=g, dtype=torch.float64)
+    # Radii from 0.25 px up: below that the hand-written (table difference) / area loses digits to
+    # cancellation (error ~ eps · |S| / area, 1e-11 at r = 0.01 here), which torchsat avoids; the
+    # exact values 0 and 0.5 (kinks of the bilinear lookup) are included.
+    r = 0.25 + torch.rand(2, 1, 37, 53, generator=g, dtype=torch.float64) * 40
+    r[0, 0, :3] = 0.0
+    r[1, 0, :3] = 0.5
+    return x, r, torch.randn(x.shape, generator=g, dtype=torch.float64)
+
+
 def check_baseline(seed: int = 0) -> list[list[Any]]:
-    """Check the hand-written baseline, and torchsat against it, on small float64 inputs.
+    """Check the hand-written baseline against direct box sums on small float64 inputs.
+
+    It does not use torchsat, so it runs once (not per SIMD level).
 
     Args:
         seed: generator seed.
@@ -165,8 +216,7 @@ def check_baseline(seed: int = 0) -> list[list[Any]]:
     Returns:
         Table rows ``[check, max abs difference, ok]``.
     """
-    g = torch.Generator().manual_seed(seed)
-    x = torch.rand(2, 3, 37, 53, generator=g, dtype=torch.float64)
+    x, _, _ = _check_inputs(seed)
     rows: list[list[Any]] = []
     for k in (0, 3, 20, 60):
         ref = F.avg_pool2d(F.pad(x, (k, k, k, k)), 2 * k + 1, stride=1, padding=0, divisor_override=1) / F.avg_pool2d(
@@ -174,36 +224,42 @@ def check_baseline(seed: int = 0) -> list[list[Any]]:
         )
         err = (box_filter_cumsum_gather(x, k + 0.5) - ref).abs().max().item()
         rows.append([f"cumsum+gather r={k}.5 vs direct box sums ∩ image (float64)", err, err < 1e-12])
-    # Radii from 0.25 px up: below that the hand-written (table difference) / area loses digits to
-    # cancellation (error ~ eps · |S| / area, 1e-11 at r = 0.01 here), which torchsat avoids; the
-    # exact values 0 and 0.5 (kinks of the bilinear lookup) are included.
-    r = 0.25 + torch.rand(2, 1, 37, 53, generator=g, dtype=torch.float64) * 40
-    r[0, 0, :3] = 0.0
-    r[1, 0, :3] = 0.5
-    if torchsat is not None and hasattr(torchsat, "box_filter"):
-        xg, rg = x.clone().requires_grad_(True), r.clone().requires_grad_(True)
-        xt, rt = x.clone().requires_grad_(True), r.clone().requires_grad_(True)
-        gout = torch.randn(x.shape, generator=g, dtype=torch.float64)
-        a = box_filter_cumsum_gather(xg, rg)
-        b = torchsat.box_filter(xt, rt, border="normalize")
-        a.backward(gout)
-        b.backward(gout)
-        for name, u, v in (
-            ("forward", a, b),
-            ("grad input", xg.grad, xt.grad),
-            ("grad radius", rg.grad, rt.grad),
-        ):
-            err = (u - v).abs().max().item()
-            rows.append(
-                [f"torchsat vs cumsum+gather, per-pixel r∈{{0, 0.5, [0.25, 40]}}, {name} (float64)", err, err < 1e-9]
-            )
-        x32 = x.float()
-        for k in (7, 31):
-            ref = box_filter_cumsum_gather(x, k + 0.5)
-            err = (torchsat.box_filter(x32, k + 0.5).double() - ref).abs().max().item()
-            rows.append([f"torchsat float32 r={k}.5 vs float64 baseline", err, err < 1e-6])
-    else:
-        rows.append(["torchsat vs cumsum+gather", None, "n/a (no torchsat.box_filter)"])
+    return rows
+
+
+def check_torchsat(seed: int = 0) -> list[list[Any]]:
+    """Check torchsat against the hand-written baseline on small inputs, at the SIMD level in use.
+
+    Args:
+        seed: generator seed.
+
+    Returns:
+        Table rows ``[check, max abs difference, ok]``.
+    """
+    if torchsat is None or not hasattr(torchsat, "box_filter"):
+        return [["torchsat vs cumsum+gather", None, "n/a (no torchsat.box_filter)"]]
+    x, r, gout = _check_inputs(seed)
+    rows: list[list[Any]] = []
+    xg, rg = x.clone().requires_grad_(True), r.clone().requires_grad_(True)
+    xt, rt = x.clone().requires_grad_(True), r.clone().requires_grad_(True)
+    a = box_filter_cumsum_gather(xg, rg)
+    b = torchsat.box_filter(xt, rt, border="normalize")
+    a.backward(gout)
+    b.backward(gout)
+    for name, u, v in (
+        ("forward", a, b),
+        ("grad input", xg.grad, xt.grad),
+        ("grad radius", rg.grad, rt.grad),
+    ):
+        err = (u - v).abs().max().item()
+        rows.append(
+            [f"torchsat vs cumsum+gather, per-pixel r∈{{0, 0.5, [0.25, 40]}}, {name} (float64)", err, err < 1e-9]
+        )
+    x32 = x.float()
+    for k in (7, 31):
+        ref = box_filter_cumsum_gather(x, k + 0.5)
+        err = (torchsat.box_filter(x32, k + 0.5).double() - ref).abs().max().item()
+        rows.append([f"torchsat float32 r={k}.5 vs float64 baseline", err, err < 1e-6])
     return rows
 
 
@@ -277,26 +333,41 @@ AUTOGRAD = {"torchsat", "torchsat, image table", "cumsum+gather", "kornia", "avg
 
 
 def time_case(
-    case: str, size: int, *, warmup: int, repeats: int, budget: float, skip_slow: bool
+    case: str,
+    inputs: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    methods: list[str],
+    *,
+    warmup: int,
+    repeats: int,
+    budget: float,
+    skip_slow: bool,
+    level: str | None = None,
 ) -> list[dict[str, Any]]:
-    """Time forward and forward+backward of every method for one case.
+    """Time forward and forward+backward of some methods for one case.
 
     Args:
         case: one of :data:`CASES`.
-        size: image side.
+        inputs: :func:`make_inputs` result ``(x, radius, grad_out)``.
+        methods: names from :data:`METHODS` to time.
         warmup: untimed calls.
         repeats: max timed calls.
         budget: seconds per method and mode before stopping the repeats.
         skip_slow: skip avg_pool2d forward+backward at r=31.
+        level: the SIMD level in force (recorded as ``simd`` in torchsat's rows).
 
     Returns:
         One row per (method, mode).
     """
-    x, r, gout = make_inputs(size)
+    x, r, gout = inputs
+    size = x.shape[-1]
     rows = []
     for method, f in forward_fns(case, x, r).items():
+        if method not in methods:
+            continue
         for mode in ("forward", "forward+backward"):
             row: dict[str, Any] = {"case": case, "size": size, "method": method, "mode": mode, "timing": None}
+            if method in TORCHSAT_METHODS:
+                row["simd"] = level
             rows.append(row)
             if f is None or (mode == "forward+backward" and method not in AUTOGRAD):
                 continue
@@ -340,7 +411,8 @@ def memory_child(spec: dict[str, Any]) -> dict[str, Any]:
     """Measure one case's peak resident memory (run inside a fresh subprocess).
 
     Args:
-        spec: ``{"case", "size", "method", "threads"}``.
+        spec: ``{"case", "size", "method", "threads", "simd"}`` (``simd``: the torchsat SIMD level to
+            force, or ``None``).
 
     Returns:
         ``{"input_bytes", "rss_before_kib", "fwd_extra_kib", "fwd_retained_kib", "fwdbwd_extra_kib",
@@ -350,6 +422,8 @@ def memory_child(spec: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(spec["threads"])
     if cv2 is not None:
         cv2.setNumThreads(spec["threads"])
+    if spec.get("simd") and torchsat is not None:
+        torchsat._C.set_simd(spec["simd"])
     case, method = spec["case"], spec["method"]
     # Warm-up on a small input: lazy initialisation (thread pools, kernels) is not the op's memory.
     xs, rs, gs = make_inputs(64)
@@ -419,13 +493,14 @@ def measure_memory(specs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def memory_specs(quick: bool, size: int, threads: int) -> list[dict[str, Any]]:
+def memory_specs(quick: bool, size: int, threads: int, level: str | None = None) -> list[dict[str, Any]]:
     """Return the memory cases: torchsat and the baseline at several sizes, other peers at ``size``.
 
     Args:
         quick: smaller sizes, fewer peers.
         size: the benchmark's image side.
         threads: thread count for the children.
+        level: torchsat SIMD level the children force (``None``: their default).
 
     Returns:
         Case descriptions for :func:`measure_memory`.
@@ -435,11 +510,11 @@ def memory_specs(quick: bool, size: int, threads: int) -> list[dict[str, Any]]:
     for s in sizes:
         for case in ("per-pixel r∈[0,31]", "r=31"):
             for method in ("torchsat", "cumsum+gather"):
-                specs.append({"case": case, "size": s, "method": method, "threads": threads})
+                specs.append({"case": case, "size": s, "method": method, "threads": threads, "simd": level})
     if not quick:
         for method in ("cv2", "kornia", "avg_pool2d", "scipy"):
-            specs.append({"case": "r=7", "size": size, "method": method, "threads": threads})
-        specs.append({"case": "r=7", "size": size, "method": "torchsat", "threads": threads})
+            specs.append({"case": "r=7", "size": size, "method": method, "threads": threads, "simd": level})
+        specs.append({"case": "r=7", "size": size, "method": "torchsat", "threads": threads, "simd": level})
     return specs
 
 
@@ -458,62 +533,38 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None or b == 0 else a / b
 
 
-def report(data: dict[str, Any]) -> list[dict[str, Any]]:
-    """Print every table; return the target rows.
+def _rows(data: dict[str, Any], level: str | None) -> list[dict[str, Any]]:
+    """The peers' timing rows plus one level's torchsat rows (just the peers for ``None``)."""
+    return data["peers"] + (data["levels"][level]["timings"] if level is not None else [])
 
-    Args:
-        data: collected results.
 
-    Returns:
-        One dict per target.
-    """
-    rows = data["timings"]
-    print(f"# bench_box_filter — {data['started']}\n")
-    print(machine_summary(data["machine"]))
-    if data["torchsat_error"]:
-        print(f"torchsat import failed: {data['torchsat_error']}")
-    print(f"settings: {data['settings']}\n")
-    print_table(["check", "max abs diff", "ok"], data["checks"], title="Baseline checks")
-
-    size = data["settings"]["size"]
+def _time_rows(rows: list[dict[str, Any]], methods: list[str], *, level_rows: bool) -> list[list[Any]]:
+    """Table rows (case, method, times, ratios, repeats) of ``methods``, ratios from ``rows``."""
     table = []
     for case in CASES:
-        for method in METHODS:
+        for method in methods:
             f = _med(rows, case, method, "forward")
             fb = _med(rows, case, method, "forward+backward")
-            reps = [r["timing"].repeats for r in rows if (r["case"], r["method"]) == (case, method) and r["timing"]]
-            note = "; ".join(
-                r.get("note", "") for r in rows if (r["case"], r["method"]) == (case, method) and r.get("note")
-            )
+            mine = [r for r in rows if (r["case"], r["method"]) == (case, method)]
+            reps = [r["timing"].repeats for r in mine if r["timing"]]
+            note = "; ".join(r["note"] for r in mine if r.get("note"))
             if f is None and fb is None and not note:
                 continue
-            table.append(
-                [
-                    case,
-                    method,
-                    format_time(f),
-                    format_time(fb),
-                    _ratio(fb, f),
-                    _ratio(f, _med(rows, case, "cv2", "forward")),
-                    _ratio(_med(rows, case, method, "forward"), _med(rows, case, "torchsat", "forward")),
-                    "/".join(str(n) for n in reps) + (f" {note}" if note else ""),
+            ratios = [_ratio(fb, f), _ratio(f, _med(rows, case, "cv2", "forward"))]
+            if level_rows:
+                ratios += [
+                    _ratio(_med(rows, case, "cumsum+gather", "forward"), f),
+                    _ratio(_med(rows, case, "cumsum+gather", "forward+backward"), fb),
                 ]
+            table.append(
+                [case, method, format_time(f), format_time(fb), *ratios]
+                + ["/".join(str(n) for n in reps) + (f" {note}" if note else "")]
             )
-    print_table(
-        [
-            "case",
-            "method",
-            "forward",
-            "fwd+bwd",
-            "fwd+bwd / fwd",
-            "fwd / cv2 fwd",
-            "fwd / torchsat fwd",
-            "repeats",
-        ],
-        table,
-        title=f"Median times, {size}²×3 float32, {data['settings']['threads']} threads",
-    )
+    return table
 
+
+def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The issue's targets from one level's rows (peers included)."""
     targets = []
 
     def target(name: str, value: float | None, limit: float, upper: bool) -> None:
@@ -547,11 +598,113 @@ def report(data: dict[str, Any]) -> list[dict[str, Any]]:
         float("nan"),
         False,
     )
+    return targets
+
+
+def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Print the peers' tables once, then one block per SIMD level; return the targets per level.
+
+    Each level's block has torchsat's checks against the baseline, its times with ratios
+    against the peers of the same run, and the issue's targets; with more than one level, a
+    table compares torchsat across the levels. The memory table (measured at one level) comes
+    last. Every table's caption names the CPU, its SIMD levels, the level used, the threads and
+    the torch version.
+
+    Args:
+        data: collected results; each level's ``targets`` are stored into
+            ``data["levels"][level]``.
+
+    Returns:
+        Level -> one dict per target.
+    """
+    info = data["machine"]
+    threads = data["settings"]["threads"]
+    print(f"# bench_box_filter — {data['started']}\n")
+    print(machine_summary(info))
+    if data["torchsat_error"]:
+        print(f"torchsat import failed: {data['torchsat_error']}")
+    print(f"settings: {data['settings']}\n")
+    peer_caption = run_caption(info, None, threads)
     print_table(
-        ["target (issue 3)", "measured", "met"],
-        [[t["target"], t["measured"], {True: "yes", False: "NO", None: "—", "info": ""}[t["met"]]] for t in targets],
-        title="Targets",
+        ["check", "max abs diff", "ok"], data["checks"], title="Baseline checks (no torchsat)", caption=peer_caption
     )
+
+    size = data["settings"]["size"]
+    what = f"{size}²×3 float32, {threads} thread{'s' if threads != 1 else ''}"
+    if data["peers"]:
+        print_table(
+            ["case", "method", "forward", "fwd+bwd", "fwd+bwd / fwd", "fwd / cv2 fwd", "repeats"],
+            _time_rows(data["peers"], PEERS, level_rows=False),
+            title=f"Peers, median times, {what} (measured once: they do not use torchsat's SIMD level)",
+            caption=peer_caption,
+        )
+
+    all_targets: dict[str, list[dict[str, Any]]] = {}
+    for lvl, block in data["levels"].items():
+        rows = _rows(data, lvl)
+        caption = run_caption(info, lvl, threads)
+        print(f"## SIMD level {lvl}\n")
+        print_table(
+            ["check", "max abs diff", "ok"],
+            block["checks"],
+            title=level_title("torchsat checks against the baseline", lvl),
+            caption=caption,
+        )
+        if block["timings"]:
+            print_table(
+                [
+                    "case",
+                    "method",
+                    "forward",
+                    "fwd+bwd",
+                    "fwd+bwd / fwd",
+                    "fwd / cv2 fwd",
+                    "cumsum+gather fwd / fwd",
+                    "cumsum+gather fwd+bwd / fwd+bwd",
+                    "repeats",
+                ],
+                _time_rows(rows, TORCHSAT_METHODS, level_rows=True),
+                title=level_title(
+                    f"torchsat median times and ratios against the peers, {size}²×3 float32", lvl, threads
+                ),
+                caption=caption,
+            )
+        targets = _targets(rows)
+        block["targets"] = targets
+        all_targets[lvl] = targets
+        if not block["timings"]:
+            continue  # --memory-only: no times, no targets to show
+        print_table(
+            ["target (issue 3)", "measured", "met"],
+            [
+                [t["target"], t["measured"], {True: "yes", False: "NO", None: "—", "info": ""}[t["met"]]]
+                for t in targets
+            ],
+            title=level_title("Targets", lvl, threads),
+            caption=caption,
+        )
+
+    levels = list(data["levels"])
+    if len(levels) > 1 and data["peers"]:
+        lowest = levels[0]
+        crows = []
+        for case in CASES:
+            for method in TORCHSAT_METHODS:
+                for mode in ("forward", "forward+backward"):
+                    med = {lvl: _med(data["levels"][lvl]["timings"], case, method, mode) for lvl in levels}
+                    if all(v is None for v in med.values()):
+                        continue
+                    crows.append(
+                        [case, method, mode]
+                        + [format_time(med[lvl]) for lvl in levels]
+                        + [_ratio(med[lowest], med[lvl]) for lvl in levels[1:]]
+                    )
+        print_table(
+            ["case", "method", "mode"] + levels + [f"{lowest} / {lvl}" for lvl in levels[1:]],
+            crows,
+            title=f"torchsat across SIMD levels, {what} (lowest / level > 1: the level is that many times faster)",
+            caption=run_caption(info, ", ".join(levels), threads),
+        )
 
     mem = data.get("memory") or []
     if mem:
@@ -581,6 +734,7 @@ def report(data: dict[str, Any]) -> list[dict[str, Any]]:
                     m["method_used"],
                 ]
             )
+        mem_level = data["settings"].get("memory_simd")
         print_table(
             [
                 "case",
@@ -595,33 +749,47 @@ def report(data: dict[str, Any]) -> list[dict[str, Any]]:
                 "how",
             ],
             mrows,
-            title="Peak resident memory above the inputs (fresh subprocess per case; fwd runs with autograd recording)",
+            title=level_title(
+                "Peak resident memory above the inputs (fresh subprocess per case; fwd runs with autograd recording)",
+                mem_level,
+                threads,
+            ),
+            caption=run_caption(info, mem_level, threads),
         )
-    return targets
+    return all_targets
 
 
 def plot(data: dict[str, Any], path: str) -> None:
     """Save forward and forward+backward bar charts (one group per case).
 
+    torchsat's methods have one bar per SIMD level measured (labelled ``torchsat (avx2)`` and so
+    on when more than one level was measured), then the peers one bar each.
+
     Args:
         data: collected results.
         path: PNG file.
     """
-    rows = data["timings"]
+    levels = list(data["levels"])
+    sources = []
+    for lvl in levels:
+        label = "{}" if len(levels) == 1 else f"{{}} ({lvl})"
+        sources += [(label.format(m), m, data["levels"][lvl]["timings"]) for m in TORCHSAT_METHODS]
+    sources += [(m, m, data["peers"]) for m in PEERS]
     panels = {}
     for mode in ("forward", "forward+backward"):
         series = {}
-        for method in METHODS:
+        for label, method, rows in sources:
             vals = [_med(rows, c, method, mode) for c in CASES]
             if any(v is not None for v in vals):
-                series[method] = [None if v is None else v * 1e3 for v in vals]
+                series[label] = [None if v is None else v * 1e3 for v in vals]
         panels[mode] = (CASES, series)
     (t0, (c0, s0)), rest = next(iter(panels.items())), dict(list(panels.items())[1:])
+    settings = data["settings"]
     plot_grouped_bars(
         path,
         c0,
         s0,
-        title=f"{t0}, {data['settings']['size']}²×3 float32, {data['settings']['threads']} threads",
+        title=f"{t0}, {settings['size']}²×3 float32, {settings['threads']} threads, SIMD {', '.join(levels) or 'n/a'}",
         ylabel="median time [ms]",
         panels=rest,
     )
@@ -632,6 +800,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="512²×3 image, fewer repeats (a smoke run)")
     parser.add_argument("--size", type=int, default=None, help="image side (default 2048, 512 with --quick)")
     parser.add_argument("--threads", type=int, default=2, help="thread count (default 2)")
+    add_simd_argument(parser)
     parser.add_argument("--repeats", type=int, default=7, help="max timed calls per method and mode")
     parser.add_argument("--max-seconds", type=float, default=3.0, help="time budget per method and mode")
     parser.add_argument("--skip-slow", action="store_true", help="skip avg_pool2d forward+backward at r=31")
@@ -644,15 +813,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.memory_child:
         print(json.dumps(memory_child(json.loads(args.memory_child))))
         return 0
+    if args.threads < 1:
+        parser.error(f"argument --threads: expected a count >= 1, got {args.threads}")
+    levels = resolve_simd(parser, args.simd)
+    memory_level = levels[-1] if levels else None
     size = args.size or (512 if args.quick else 2048)
     warmup, repeats, budget = (1, 3, 0.5) if args.quick else (1, args.repeats, args.max_seconds)
     data: dict[str, Any] = {
         "benchmark": "bench_box_filter",
         "started": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "machine": machine_info(),
+        "machine": machine_info(levels=levels, threads=args.threads),
         "settings": {
             "size": size,
             "threads": args.threads,
+            "simd_levels": levels,
+            "memory_simd": None if args.no_memory else memory_level,
             "quick": args.quick,
             "warmup": warmup,
             "repeats": repeats,
@@ -660,8 +835,12 @@ def main(argv: list[str] | None = None) -> int:
         },
         "torchsat_error": TORCHSAT_ERROR,
         "checks": check_baseline(),
-        "timings": [],
+        "peers": [],
+        "levels": {},
     }
+    for lvl in levels:
+        with simd(lvl):
+            data["levels"][lvl] = {"simd": lvl, "threads": args.threads, "checks": check_torchsat(), "timings": []}
     with num_threads(args.threads):
         if not args.memory_only and torchsat is not None:
             # The process's first large allocations are slow to fault in (the kernel is still
@@ -672,13 +851,16 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(20):
                     torchsat.box_filter(x_warm, 7.5)
             del x_warm
+        timing = {"warmup": warmup, "repeats": repeats, "budget": budget, "skip_slow": args.skip_slow}
         for case in progress([] if args.memory_only else CASES, desc="bench_box_filter"):
-            data["timings"] += time_case(
-                case, size, warmup=warmup, repeats=repeats, budget=budget, skip_slow=args.skip_slow
-            )
+            inputs = make_inputs(size)
+            data["peers"] += time_case(case, inputs, PEERS, **timing)
+            for lvl in levels:
+                with simd(lvl):
+                    data["levels"][lvl]["timings"] += time_case(case, inputs, TORCHSAT_METHODS, level=lvl, **timing)
     if not args.no_memory:
-        data["memory"] = measure_memory(memory_specs(args.quick, size, args.threads))
-    data["targets"] = report(data)
+        data["memory"] = measure_memory(memory_specs(args.quick, size, args.threads, memory_level))
+    report(data)
     if args.json:
         print(f"wrote {write_json(args.json, data)}")
     if args.plot:

@@ -15,12 +15,33 @@ batch, in float32 and uint8, with 1 and 2 threads, of
   of torchsat's int64), looping over planes for batches;
 - ``auto`` and ``doubling``: ``torchsat.sat(x, algorithm=...)``.
 
-A report, never a test: it prints a markdown table of times, one of ratios, and the issue's
-targets with the measured ratio; ``--json`` and ``--plot`` save them.
+The peers do not depend on torchsat's SIMD level, so they are measured once; ``auto`` and
+``doubling`` are measured once per level asked for with ``--simd`` (forced with
+``torchsat._C.set_simd``), right after the peers of the same case.
+
+A report, never a test: it prints the peers' times once, then one block per SIMD level (its
+title names the level) with torchsat's times, its ratios against the peers of the same run and
+the issue's targets, and, for several levels, a table comparing them. Every table's caption and
+the JSON's ``machine`` record the CPU model, the SIMD levels it supports, the levels used, the
+thread counts and the torch and torchsat versions.
+
+Flags:
+    --quick: 256², 1024² and 8×3×128² only, 1 warm-up call and 3 timed samples (a smoke run).
+    --threads N [N ...]: thread counts, each case timed with each (default 1 2).
+    --simd LEVEL|all: torchsat SIMD level to measure (scalar, avx2, avx512f), or ``all`` for
+        every level this CPU supports (scalar first); default: the level in use. A level the
+        CPU lacks is a usage error naming what it supports.
+    --repeats N: max timed samples per method and case (default 15).
+    --max-seconds S: time budget per method and case (default 1.5 s).
+    --only TEXT [TEXT ...]: only the cases whose name contains a TEXT (e.g. ``4096 8x3``).
+    --json PATH: write the results as JSON: ``machine`` (:func:`_common.machine_info`),
+        ``settings``, ``peers`` (timing rows) and ``levels`` (level -> ``simd``, ``threads``,
+        ``results``: torchsat's timing rows, ``targets``).
+    --plot PATH: write a PNG bar chart (one bar per peer, one per torchsat method and level).
 
 Example:
     .venv/bin/python benchmarks/bench_sat.py --json bench_sat.json --plot docs/images/bench_sat.png
-    .venv/bin/python benchmarks/bench_sat.py --quick
+    .venv/bin/python benchmarks/bench_sat.py --quick --simd all
 """
 
 from __future__ import annotations
@@ -34,14 +55,19 @@ from typing import Any
 import numpy as np
 import torch
 from _common import (
+    add_simd_argument,
     calibrate_number,
     format_time,
+    level_title,
     machine_info,
     machine_summary,
     num_threads,
     plot_grouped_bars,
     print_table,
     progress,
+    resolve_simd,
+    run_caption,
+    simd,
     time_fn,
     write_json,
 )
@@ -74,7 +100,9 @@ QUICK_SHAPES: dict[str, tuple[int, ...]] = {
     "8×3×128²": (8, 3, 128, 128),
 }
 DTYPES = {"float32": torch.float32, "uint8": torch.uint8}
-METHODS = ["copy in", "copy out", "clone out", "cumsum", "kornia", "cv2", "auto", "doubling"]
+PEERS = ["copy in", "copy out", "clone out", "cumsum", "kornia", "cv2"]
+TORCHSAT_METHODS = ["auto", "doubling"]
+METHODS = PEERS + TORCHSAT_METHODS
 
 
 def make_input(shape: tuple[int, ...], dtype: torch.dtype, seed: int = 0) -> torch.Tensor:
@@ -193,50 +221,78 @@ def check_values(x: torch.Tensor) -> str:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Time every method on every case and return the results.
+    """Time the peers once and torchsat once per SIMD level, on every case; return the results.
+
+    For each (case, dtype, threads) the peers are timed first, then ``auto`` and ``doubling``
+    at every level of ``args.levels`` in turn (forced with :func:`_common.simd`), on the same
+    input, so that a level's ratios compare with peers measured minutes, not hours, apart.
 
     Args:
-        args: parsed command line.
+        args: parsed command line, with ``levels`` (from :func:`_common.resolve_simd`) and
+            ``started`` added.
 
     Returns:
-        JSON-ready dict with ``machine``, ``started``, ``settings`` and ``results``.
+        JSON-ready dict with ``benchmark``, ``started``, ``machine`` (:func:`_common.machine_info`:
+        CPU, SIMD levels of the CPU and torchsat, levels measured, threads, torch and torchsat
+        versions), ``settings``, ``torchsat_error``, ``peers`` (timing rows of the peers) and
+        ``levels`` (level -> ``{"simd", "threads", "results"}``, the torchsat timing rows).
     """
+    machine = machine_info(levels=args.levels, threads=args.threads)
     shapes = QUICK_SHAPES if args.quick else SHAPES
     if args.only:
         wanted = [w.replace("x", "×") for w in args.only]
         shapes = {k: v for k, v in shapes.items() if any(w in k for w in wanted)}
     warmup, repeats, budget = (1, 3, 0.2) if args.quick else (2, args.repeats, args.max_seconds)
-    results: list[dict[str, Any]] = []
+    peers: list[dict[str, Any]] = []
+    levels: dict[str, dict[str, Any]] = {
+        lvl: {"simd": lvl, "threads": list(args.threads), "results": []} for lvl in args.levels
+    }
+
+    def measure(fn: Callable[[], Any] | None, row: dict[str, Any]) -> dict[str, Any]:
+        if fn is None:
+            row["timing"] = None
+        else:
+            number = calibrate_number(fn, target_s=2e-3, max_number=200)
+            row["number"] = number
+            row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget, number=number)
+        return row
+
     cases = [(c, d, t) for c in shapes for d in DTYPES for t in args.threads]
     for case, dname, threads in progress(cases, desc="bench_sat"):
         x = make_input(shapes[case], DTYPES[dname])
+        base = {"case": case, "shape": list(shapes[case]), "dtype": dname, "threads": threads}
         with num_threads(threads):
-            check = check_values(x) if threads == args.threads[0] else ""
-            for method, fn in build_methods(x).items():
-                row: dict[str, Any] = {
-                    "case": case,
-                    "shape": list(shapes[case]),
-                    "dtype": dname,
-                    "threads": threads,
-                    "method": method,
-                    "check": check if method in ("auto", "doubling") else "",
-                }
-                if fn is None:
-                    row["timing"] = None
-                else:
-                    number = calibrate_number(fn, target_s=2e-3, max_number=200)
-                    row["number"] = number
-                    row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget, number=number)
-                results.append(row)
+            methods = build_methods(x)
+            for method in PEERS:
+                peers.append(measure(methods[method], {**base, "method": method}))
+            for lvl in args.levels:
+                with simd(lvl):
+                    check = check_values(x) if threads == args.threads[0] else ""
+                    for method in TORCHSAT_METHODS:
+                        row = {**base, "simd": lvl, "method": method, "check": check}
+                        levels[lvl]["results"].append(measure(methods[method], row))
         del x
     return {
         "benchmark": "bench_sat",
         "started": args.started,
-        "machine": machine_info(),
-        "settings": {"quick": args.quick, "warmup": warmup, "repeats": repeats, "max_seconds": budget},
+        "machine": machine,
+        "settings": {
+            "quick": args.quick,
+            "warmup": warmup,
+            "repeats": repeats,
+            "max_seconds": budget,
+            "threads": list(args.threads),
+            "simd_levels": list(args.levels),
+        },
         "torchsat_error": TORCHSAT_ERROR,
-        "results": results,
+        "peers": peers,
+        "levels": levels,
     }
+
+
+def _rows(data: dict[str, Any], level: str | None) -> list[dict[str, Any]]:
+    """The peers' rows plus one level's torchsat rows (just the peers for ``None``)."""
+    return data["peers"] + (data["levels"][level]["results"] if level is not None else [])
 
 
 def _stat(results: list[dict[str, Any]], case: str, dtype: str, threads: int, method: str, stat: str) -> float | None:
@@ -255,88 +311,8 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None or b == 0 else a / b
 
 
-def report(data: dict[str, Any]) -> list[dict[str, Any]]:
-    """Print the tables and the targets; return the target rows.
-
-    Args:
-        data: result of :func:`run`.
-
-    Returns:
-        One dict per target with the measured ratio and whether it is met.
-    """
-    res = data["results"]
-    keys = list(dict.fromkeys((r["case"], r["dtype"], r["threads"]) for r in res))
-    print(f"# bench_sat — {data['started']}\n")
-    print(machine_summary(data["machine"]))
-    if data["torchsat_error"]:
-        print(f"torchsat import failed: {data['torchsat_error']}")
-    print(f"settings: {data['settings']}\n")
-
-    rows = []
-    for case, dtype, threads in keys:
-        rows.append([case, dtype, threads] + [format_time(_median(res, case, dtype, threads, m)) for m in METHODS])
-    print_table(["case", "dtype", "threads"] + METHODS, rows, title="Median time per call")
-    rows = []
-    for case, dtype, threads in keys:
-        rows.append([case, dtype, threads] + [format_time(_stat(res, case, dtype, threads, m, "min")) for m in METHODS])
-    print_table(["case", "dtype", "threads"] + METHODS, rows, title="Fastest call (min), for comparison")
-    threads_seen = sorted({k[2] for k in keys})
-    if len(threads_seen) > 1:
-        lo, hi = threads_seen[0], threads_seen[-1]
-        disturbed = []
-        for case, dtype, _ in keys:
-            a, b = _median(res, case, dtype, lo, "copy in"), _median(res, case, dtype, hi, "copy in")
-            if a and b and b > 1.5 * a and (case, dtype) not in disturbed:
-                disturbed.append((case, dtype))
-        if disturbed:
-            print(
-                f"WARNING: the {hi}-thread copy is more than 1.5x slower than the {lo}-thread copy for "
-                + ", ".join(f"{c} {d}" for c, d in disturbed)
-                + ": other processes are competing for the cores (see the load average), and "
-                f"{hi}-thread timings of parallel ops are not meaningful in this run.\n"
-            )
-
-    rrows = []
-    for case, dtype, threads in keys:
-        m = {name: _median(res, case, dtype, threads, name) for name in METHODS}
-        checks = {r["check"] for r in res if (r["case"], r["dtype"], r["method"]) == (case, dtype, "auto")}
-        rrows.append(
-            [
-                case,
-                dtype,
-                threads,
-                _ratio(m["auto"], m["copy in"]),
-                _ratio(m["auto"], m["copy out"]),
-                _ratio(m["auto"], m["clone out"]),
-                _ratio(m["cv2"], m["auto"]),
-                _ratio(m["cumsum"], m["auto"]),
-                _ratio(m["kornia"], m["auto"]),
-                _ratio(m["doubling"], m["copy in"]),
-                _ratio(m["doubling"], m["auto"]),
-                _ratio(m["cv2"], m["copy in"]),
-                ", ".join(sorted(c for c in checks if c)),
-            ]
-        )
-    print_table(
-        [
-            "case",
-            "dtype",
-            "threads",
-            "auto/copy in",
-            "auto/copy out",
-            "auto/clone out",
-            "cv2/auto",
-            "cumsum/auto",
-            "kornia/auto",
-            "doubling/copy in",
-            "doubling/auto",
-            "cv2/copy in",
-            "values",
-        ],
-        rrows,
-        title="Ratios (a/b > 1 means a is slower; cv2/auto = how many times faster auto is than cv2)",
-    )
-
+def _targets(res: list[dict[str, Any]], keys: list[tuple[str, str, int]]) -> list[dict[str, Any]]:
+    """The issue's targets (2 threads) from one level's rows (peers included)."""
     targets = []
 
     def target(name: str, value: float | None, limit: float, upper: bool) -> None:
@@ -365,41 +341,198 @@ def report(data: dict[str, Any]) -> list[dict[str, Any]]:
                 1.0,
                 True,
             )
-    print_table(
-        ["target (2 threads)", "measured", "met"],
-        [[x["target"], x["measured"], {True: "yes", False: "NO", None: "—"}[x["met"]]] for x in targets],
-        title="Targets of issue 2",
-    )
     return targets
+
+
+RATIO_HEADERS = [
+    "case",
+    "dtype",
+    "threads",
+    "auto/copy in",
+    "auto/copy out",
+    "auto/clone out",
+    "cv2/auto",
+    "cumsum/auto",
+    "kornia/auto",
+    "doubling/copy in",
+    "doubling/auto",
+    "cv2/copy in",
+]
+
+
+def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Print the peers' tables once, then one block per SIMD level; return the targets per level.
+
+    Each level's block has torchsat's times (median and fastest call, with the value check),
+    its ratios against the peers of the same run and the issue's targets; with more than one
+    level, a last table compares ``auto`` across the levels. Every table's caption names the
+    CPU, its SIMD levels, the level used, the threads and the torch version.
+
+    Args:
+        data: result of :func:`run`; each level's ``targets`` are stored into
+            ``data["levels"][level]``.
+
+    Returns:
+        Level -> one dict per target with the measured ratio and whether it is met.
+    """
+    info = data["machine"]
+    peers = data["peers"]
+    keys = list(dict.fromkeys((r["case"], r["dtype"], r["threads"]) for r in peers))
+    threads_seen = data["settings"]["threads"]
+    print(f"# bench_sat — {data['started']}\n")
+    print(machine_summary(info))
+    if data["torchsat_error"]:
+        print(f"torchsat import failed: {data['torchsat_error']}")
+    print(f"settings: {data['settings']}\n")
+
+    peer_caption = run_caption(info, None, threads_seen)
+    rows = [[c, d, t] + [format_time(_median(peers, c, d, t, m)) for m in PEERS] for c, d, t in keys]
+    print_table(
+        ["case", "dtype", "threads"] + PEERS,
+        rows,
+        title="Peers, median time per call (measured once: they do not use torchsat's SIMD level)",
+        caption=peer_caption,
+    )
+    rows = [[c, d, t] + [format_time(_stat(peers, c, d, t, m, "min")) for m in PEERS] for c, d, t in keys]
+    print_table(["case", "dtype", "threads"] + PEERS, rows, title="Peers, fastest call (min)", caption=peer_caption)
+    if len(set(threads_seen)) > 1:
+        lo, hi = min(threads_seen), max(threads_seen)
+        disturbed = []
+        for case, dtype, _ in keys:
+            a, b = _median(peers, case, dtype, lo, "copy in"), _median(peers, case, dtype, hi, "copy in")
+            if a and b and b > 1.5 * a and (case, dtype) not in disturbed:
+                disturbed.append((case, dtype))
+        if disturbed:
+            print(
+                f"WARNING: the {hi}-thread copy is more than 1.5x slower than the {lo}-thread copy for "
+                + ", ".join(f"{c} {d}" for c, d in disturbed)
+                + ": other processes are competing for the cores (see the load average), and "
+                f"{hi}-thread timings of parallel ops are not meaningful in this run.\n"
+            )
+
+    all_targets: dict[str, list[dict[str, Any]]] = {}
+    for lvl, block in data["levels"].items():
+        res = _rows(data, lvl)
+        caption = run_caption(info, lvl, threads_seen)
+        print(f"## SIMD level {lvl}\n")
+        trows = []
+        for case, dtype, threads in keys:
+            checks = {
+                r["check"] for r in block["results"] if (r["case"], r["dtype"], r["method"]) == (case, dtype, "auto")
+            }
+            trows.append(
+                [case, dtype, threads]
+                + [format_time(_median(res, case, dtype, threads, m)) for m in TORCHSAT_METHODS]
+                + [format_time(_stat(res, case, dtype, threads, m, "min")) for m in TORCHSAT_METHODS]
+                + [", ".join(sorted(c for c in checks if c))]
+            )
+        print_table(
+            ["case", "dtype", "threads"] + TORCHSAT_METHODS + [f"{m} (min)" for m in TORCHSAT_METHODS] + ["values"],
+            trows,
+            title=level_title("torchsat.sat, median time per call (and fastest)", lvl),
+            caption=caption,
+        )
+        rrows = []
+        for case, dtype, threads in keys:
+            m = {name: _median(res, case, dtype, threads, name) for name in METHODS}
+            rrows.append(
+                [
+                    case,
+                    dtype,
+                    threads,
+                    _ratio(m["auto"], m["copy in"]),
+                    _ratio(m["auto"], m["copy out"]),
+                    _ratio(m["auto"], m["clone out"]),
+                    _ratio(m["cv2"], m["auto"]),
+                    _ratio(m["cumsum"], m["auto"]),
+                    _ratio(m["kornia"], m["auto"]),
+                    _ratio(m["doubling"], m["copy in"]),
+                    _ratio(m["doubling"], m["auto"]),
+                    _ratio(m["cv2"], m["copy in"]),
+                ]
+            )
+        print_table(
+            RATIO_HEADERS,
+            rrows,
+            title=level_title(
+                "Ratios against the peers (a/b > 1 means a is slower; cv2/auto = how many times faster auto is)", lvl
+            ),
+            caption=caption,
+        )
+        targets = _targets(res, keys)
+        block["targets"] = targets
+        all_targets[lvl] = targets
+        if not targets:
+            continue  # no 2-thread timings of the target cases in this run
+        print_table(
+            ["target (2 threads)", "measured", "met"],
+            [[x["target"], x["measured"], {True: "yes", False: "NO", None: "—"}[x["met"]]] for x in targets],
+            title=level_title("Targets of issue 2", lvl),
+            caption=run_caption(info, lvl, 2),
+        )
+
+    levels = list(data["levels"])
+    if len(levels) > 1:
+        lowest = levels[0]
+        srows = []
+        for case, dtype, threads in keys:
+            med = {lvl: _median(_rows(data, lvl), case, dtype, threads, "auto") for lvl in levels}
+            srows.append(
+                [case, dtype, threads]
+                + [format_time(med[lvl]) for lvl in levels]
+                + [_ratio(med[lowest], med[lvl]) for lvl in levels[1:]]
+                + [_ratio(med[lvl], _median(peers, case, dtype, threads, "copy in")) for lvl in levels]
+            )
+        print_table(
+            ["case", "dtype", "threads"]
+            + [f"auto {lvl}" for lvl in levels]
+            + [f"{lowest}/{lvl}" for lvl in levels[1:]]
+            + [f"{lvl}/copy in" for lvl in levels],
+            srows,
+            title="torchsat.sat auto across SIMD levels (lowest/level > 1: the level is that many times faster)",
+            caption=run_caption(info, ", ".join(levels), threads_seen),
+        )
+    return all_targets
 
 
 def plot(data: dict[str, Any], path: str) -> None:
     """Save a grouped bar chart of the median times (one panel per thread count).
 
+    The peers have one bar each; torchsat's methods one per SIMD level measured (labelled
+    ``auto (avx2)`` and so on when more than one level was measured).
+
     Args:
         data: result of :func:`run`.
         path: PNG file.
     """
-    res = data["results"]
-    threads = sorted({r["threads"] for r in res}, reverse=True)
+    levels = list(data["levels"])
+    threads = sorted({r["threads"] for r in data["peers"]}, reverse=True)
     panels = {}
     for t in threads:
-        cats = list(dict.fromkeys(f"{r['case']} {r['dtype']}" for r in res if r["threads"] == t))
+        cats = list(dict.fromkeys(f"{r['case']} {r['dtype']}" for r in data["peers"] if r["threads"] == t))
         series = {}
-        for m in METHODS:
+
+        def values(res: list[dict[str, Any]], method: str, cats: list[str] = cats, t: int = t) -> list[float | None]:
             vals = []
             for c in cats:
                 case, dtype = c.rsplit(" ", 1)
-                v = _median(res, case, dtype, t, m)
+                v = _median(res, case, dtype, t, method)
                 vals.append(None if v is None else v * 1e3)
-            series[m] = vals
+            return vals
+
+        for m in PEERS:
+            series[m] = values(data["peers"], m)
+        for lvl in levels:
+            for m in TORCHSAT_METHODS:
+                series[m if len(levels) == 1 else f"{m} ({lvl})"] = values(data["levels"][lvl]["results"], m)
         panels[f"{t} thread{'s' if t > 1 else ''}"] = (cats, series)
     first, *rest = panels.items()
+    simd_text = ", ".join(levels) or "n/a"
     plot_grouped_bars(
         path,
         first[1][0],
         first[1][1],
-        title=f"torchsat.sat vs peers — {first[0]} ({data['machine']['cpu']})",
+        title=f"torchsat.sat vs peers — {first[0]}, SIMD {simd_text} ({data['machine']['cpu']})",
         ylabel="median time [ms]",
         panels=dict(rest),
     )
@@ -409,6 +542,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes and 3 repeats (a smoke run)")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts (default 1 2)")
+    add_simd_argument(parser)
     parser.add_argument("--repeats", type=int, default=15, help="max timed samples per method (default 15)")
     parser.add_argument(
         "--max-seconds", type=float, default=1.5, help="time budget per method and case (default 1.5 s)"
@@ -417,9 +551,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a PNG bar chart")
     args = parser.parse_args(argv)
+    if any(t < 1 for t in args.threads):
+        parser.error(f"argument --threads: expected counts >= 1, got {args.threads}")
+    args.levels = resolve_simd(parser, args.simd)
     args.started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     data = run(args)
-    data["targets"] = report(data)
+    report(data)
     if args.json:
         print(f"wrote {write_json(args.json, data)}")
     if args.plot:
