@@ -20,6 +20,7 @@ pybind11::dict build_config() {
   d["sanitize"] = static_cast<bool>(TORCHSAT_SANITIZE);
   d["simd"] = torchsat::cpu::simd_name(torchsat::cpu::simd_level());
   d["simd_supported"] = torchsat::cpu::simd_name(torchsat::cpu::simd_supported());
+  d["simd_cpu"] = torchsat::cpu::simd_name(torchsat::cpu::simd_cpu());
   d["compiler"] = __VERSION__;
   return d;
 }

@@ -17,6 +17,8 @@ import torch
 from hypothesis import HealthCheck, settings
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from torchsat import _C
+
 # Make ``import reference`` work from every test module, whatever the rootdir/import mode.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -53,6 +55,25 @@ TOLERANCES: dict[torch.dtype, tuple[float, float]] = {
     torch.int64: (0.0, 0.0),
     torch.bool: (0.0, 0.0),
 }
+
+
+#: Every SIMD level torchsat knows, lowest first.
+SIMD_LEVELS = ("scalar", "avx2", "avx512f")
+#: The levels this machine may run: up to the CPU's best, or to TORCHSAT_SIMD where that caps it.
+SIMD_SUPPORTED = SIMD_LEVELS[: SIMD_LEVELS.index(_C.build_config()["simd_supported"]) + 1]
+
+
+@pytest.fixture(params=SIMD_LEVELS)
+def simd_level(request: pytest.FixtureRequest) -> Iterator[str]:
+    """Run the test once per SIMD level, forced with ``set_simd``; skipped where the CPU lacks it."""
+    level = request.param
+    if level not in SIMD_SUPPORTED:
+        pytest.skip(f"CPU lacks {level} (supports up to {SIMD_SUPPORTED[-1]})")
+    previous = _C.set_simd(level)
+    try:
+        yield level
+    finally:
+        _C.set_simd(previous)
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import torch
 import torch.nn.functional as F
 from conftest import capture_calls
 
-import torchsat
 from torchsat import envmap as E
 
 F64 = torch.float64
@@ -138,17 +137,12 @@ def test_deterministic_gradients() -> None:
             assert torch.equal(a, b)
 
 
-@pytest.mark.parametrize("level", ["scalar", "avx2", "avx512f"])
-def test_simd_levels_agree(level: str) -> None:
+def test_simd_levels_agree(simd_level: str) -> None:
     faces, d, n = inputs(1, 3, 16, 500, seed=6)
+    leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
+    out = E.glossy_lookup(*leaves, boxes=3)
+    grads = torch.autograd.grad(out.sum(), leaves)
     ref = E._glossy_lookup_composite(faces, d, n, 0.25, 3, both_faces=False)
-    prev = torchsat._C.set_simd(level)
-    try:
-        leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
-        out = E.glossy_lookup(*leaves, boxes=3)
-        grads = torch.autograd.grad(out.sum(), leaves)
-    finally:
-        torchsat._C.set_simd(prev)
     torch.testing.assert_close(out, ref, rtol=1e-11, atol=1e-11)
     leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
     ref_grads = torch.autograd.grad(E._glossy_lookup_composite(*leaves, 0.25, 3, False).sum(), leaves)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -396,30 +395,79 @@ def test_threads_bitwise(algorithm: str, dtype: torch.dtype, gen: torch.Generato
         assert torch.equal(a, b)
 
 
-def _cpu_flags() -> set[str]:
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    return set()
+def test_simd_paths(simd_level: str, gen: torch.Generator) -> None:
+    assert torchsat._C.build_config()["simd"] == simd_level
+    for dtype in (torch.float32, torch.float64, torch.bfloat16, torch.uint8, torch.int32, torch.int64):
+        for shape in [(1, 1), (3, 1), (5, 7), (2, 9, 31), (33, 65), (130, 257)]:
+            for algorithm in ALGORITHMS:
+                x = rand(shape, dtype, gen)
+                assert_sat_matches(torchsat.sat(x, algorithm=algorithm), x)
+    x = torch.rand(3, 45, 77, generator=gen, requires_grad=True)
+    g = torch.rand(3, 46, 78, generator=gen)
+    (torchsat.sat(x) * g).sum().backward()
+    torch.testing.assert_close(x.grad.double(), sat_backward_ref(g), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("simd", ["scalar", "avx2", "avx512f"])
-def test_simd_paths(simd: str, gen: torch.Generator) -> None:
-    if simd != "scalar" and simd not in _cpu_flags():
-        pytest.skip(f"CPU lacks {simd}")
-    previous = torchsat._C.set_simd(simd)
-    try:
-        assert torchsat._C.build_config()["simd"] == simd
-        for dtype in (torch.float32, torch.float64, torch.bfloat16, torch.uint8, torch.int32, torch.int64):
-            for shape in [(1, 1), (3, 1), (5, 7), (2, 9, 31), (33, 65), (130, 257)]:
-                for algorithm in ALGORITHMS:
-                    x = rand(shape, dtype, gen)
-                    assert_sat_matches(torchsat.sat(x, algorithm=algorithm), x)
-        x = torch.rand(3, 45, 77, generator=gen, requires_grad=True)
-        g = torch.rand(3, 46, 78, generator=gen)
-        (torchsat.sat(x) * g).sum().backward()
-        torch.testing.assert_close(x.grad.double(), sat_backward_ref(g), rtol=1e-5, atol=1e-5)
-    finally:
-        torchsat._C.set_simd(previous)
-    assert torchsat._C.build_config()["simd"] == previous
+# ------------------------------------------------------------------------------------ out=
+@pytest.mark.parametrize("dtype", (torch.float32, torch.float64, torch.uint8, torch.int32, torch.bfloat16))
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_out_matches_new_table(dtype: torch.dtype, algorithm: str, gen: torch.Generator) -> None:
+    x = rand((2, 37, 53), dtype, gen)
+    out = torch.full((2, 38, 54), 7, dtype=expected_dtype(dtype))  # stale values are overwritten
+    res = torchsat.sat(x, algorithm=algorithm, out=out)
+    assert res is out
+    assert torch.equal(out, torchsat.sat(x, algorithm=algorithm))
+
+
+def test_out_reused_and_resized(gen: torch.Generator) -> None:
+    out = torch.empty(0)
+    for shape in [(5, 7), (3, 9, 4), (5, 7)]:
+        x = rand(shape, torch.float32, gen)
+        assert torchsat.sat(x, out=out) is out
+        assert out.shape == (*shape[:-2], shape[-2] + 1, shape[-1] + 1)
+        assert torch.equal(out, torchsat.sat(x))
+
+
+def test_out_widened_dtype_and_empty(gen: torch.Generator) -> None:
+    x = rand((6, 5), torch.float32, gen)
+    out = torch.empty(7, 6, dtype=torch.float64)
+    torchsat.sat(x, dtype=torch.float64, out=out)
+    assert torch.equal(out, torchsat.sat(x, dtype=torch.float64))
+    e = torch.empty(2, 0, 4)
+    assert torch.equal(torchsat.sat(e, out=torch.empty(2, 1, 5)), torch.zeros(2, 1, 5))
+
+
+def test_out_noncontiguous_and_aliasing(gen: torch.Generator) -> None:
+    x = rand((9, 11), torch.float64, gen)
+    ref = torchsat.sat(x)
+    base = torch.zeros(12, 10, dtype=torch.float64)
+    view = base.t()  # (10, 12), not contiguous
+    torchsat.sat(x, out=view)
+    assert torch.equal(view, ref)
+    buf = torch.zeros(10, 12, dtype=torch.float64)
+    inp = buf[:9, :11]  # out overlaps its own input
+    inp.copy_(x)
+    torchsat.sat(inp, out=buf)
+    assert torch.equal(buf, ref)
+
+
+def test_out_errors(gen: torch.Generator) -> None:
+    x = rand((4, 5), torch.float32, gen)
+    with pytest.raises(RuntimeError, match=r"sat\(\): expected out of dtype torch.float32"):
+        torchsat.sat(x, out=torch.empty(5, 6, dtype=torch.float64))
+    with pytest.raises(RuntimeError, match=r"sat\(\): out= does not support automatic differentiation"):
+        torchsat.sat(x.requires_grad_(), out=torch.empty(5, 6))
+    with torch.no_grad():
+        torchsat.sat(x, out=torch.empty(5, 6))
+
+
+def test_out_op_overload(gen: torch.Generator) -> None:
+    x = rand((3, 8, 6), torch.float64, gen)
+    out = torch.empty(3, 9, 7, dtype=torch.float64)
+    torch.ops.torchsat.sat.out(x, None, "doubling", out=out)
+    assert torch.equal(out, torchsat.sat(x, algorithm="doubling"))
+
+
+def test_opcheck_sat_out(gen: torch.Generator) -> None:
+    x = rand((2, 6, 7), torch.float32, gen)
+    torch.library.opcheck(torch.ops.torchsat.sat.out, (x, None, "auto"), {"out": torch.empty(2, 7, 8)})

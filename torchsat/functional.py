@@ -8,7 +8,9 @@ from torch import Tensor
 _lib = torch.ops.torchsat
 
 
-def sat(input: Tensor, *, dtype: torch.dtype | None = None, algorithm: str = "auto") -> Tensor:
+def sat(
+    input: Tensor, *, dtype: torch.dtype | None = None, algorithm: str = "auto", out: Tensor | None = None
+) -> Tensor:
     r"""Summed-area table (integral image) of the last two dimensions, with a zero first row/column.
 
     .. math:: S[..., i, j] = \sum_{a < i} \sum_{b < j} \mathrm{input}[..., a, b]
@@ -29,9 +31,12 @@ def sat(input: Tensor, *, dtype: torch.dtype | None = None, algorithm: str = "au
         algorithm: ``"auto"`` (a work-efficient, cache-blocked SIMD scan; bitwise identical for any
             thread count) or ``"doubling"`` (the paper's recursive doubling: log2(W) passes along
             rows then log2(H) along columns, each adding the value a doubling stride away).
+        out: a tensor of the table's dtype to write the table into (resized to its shape if it
+            has another one), or None for a new tensor. Not differentiable.
 
     Returns:
-        The table, differentiable to any order with respect to floating ``input``.
+        The table (``out`` itself when given), differentiable to any order with respect to
+        floating ``input`` when ``out`` is None.
 
     Shape:
         - input: :math:`(*, H, W)`
@@ -45,8 +50,24 @@ def sat(input: Tensor, *, dtype: torch.dtype | None = None, algorithm: str = "au
                 [ 0.,  3.,  8., 15.]])
         >>> sat(x, algorithm="doubling").equal(sat(x))
         True
+        >>> buf = torch.empty(3, 4)
+        >>> sat(x, out=buf) is buf
+        True
+
+    Note:
+        A new table's memory is touched for the first time by the scan, which costs page faults
+        (about as much as the scan itself on large tables); a loop that builds tables of the same
+        shape again and again saves them with ``out=``.
     """
-    return _lib.sat(input, dtype, algorithm)
+    if out is None:
+        return _lib.sat.default(input, dtype, algorithm)
+    if torch.is_grad_enabled() and input.requires_grad:
+        raise RuntimeError(
+            "sat(): out= does not support automatic differentiation (input requires grad); "
+            "call sat(input) instead"
+        )
+    _lib.sat.out(input, dtype, algorithm, out=out)
+    return out
 
 
 def _as_tensor(value: float | Tensor, name: str, fn: str, like: Tensor, dtype: torch.dtype) -> Tensor:

@@ -77,6 +77,22 @@ def _sat_fake(input: Tensor, dtype: torch.dtype | None = None, algorithm: str = 
 torch.library.register_fake("torchsat::sat")(_sat_fake)
 
 
+def _sat_out_fake(input: Tensor, dtype: torch.dtype | None = None, algorithm: str = "auto", *, out: Tensor) -> None:
+    table = _sat_fake(input, dtype, algorithm)
+    if out.dtype != table.dtype:
+        raise RuntimeError(
+            f"sat(): expected out of dtype {table.dtype} (the table's dtype for input dtype {input.dtype}), "
+            f"but got {out.dtype}"
+        )
+    torch._check(
+        out.shape == table.shape,
+        lambda: f"sat(): expected out of shape {tuple(table.shape)}, but got {tuple(out.shape)}",
+    )
+
+
+torch.library.register_fake("torchsat::sat.out")(_sat_out_fake)
+
+
 def _sat_backward_fake(grad: Tensor) -> Tensor:
     _check_sat_grad(grad)
     *lead, h1, w1 = grad.shape
@@ -111,7 +127,7 @@ def _sat_backward_backward(ctx, gg: Tensor):
     # _sat_backward is linear; its adjoint is sat itself.
     if not ctx.needs_input_grad[0]:
         return None
-    return _lib.sat(gg.to(ctx.grad_dtype)).to(ctx.grad_dtype)
+    return _lib.sat.default(gg.to(ctx.grad_dtype)).to(ctx.grad_dtype)
 
 
 torch.library.register_autograd(

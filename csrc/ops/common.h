@@ -47,6 +47,16 @@ inline void check_sat_input(const at::Tensor& input) {
               input.dim(), " dimension(s) with shape ", input.sizes());
 }
 
+// sat(input, out=out): out must be a tensor of the table's dtype on input's device (it is resized
+// to the table's shape).
+inline void check_sat_out(const at::Tensor& input, const at::Tensor& out, at::ScalarType table_dtype) {
+  TORCH_CHECK(out.scalar_type() == table_dtype, "sat(): expected out of dtype ", dtype_name(table_dtype),
+              " (the table's dtype for input dtype ", dtype_name(input.scalar_type()), "), but got ",
+              dtype_name(out.scalar_type()));
+  TORCH_CHECK(out.device() == input.device(), "sat(): expected out on the device of input (", input.device(),
+              "), but got ", out.device());
+}
+
 inline void check_sat_grad(const at::Tensor& grad) {
   TORCH_CHECK(grad.dim() >= 2 && grad.size(-1) >= 1 && grad.size(-2) >= 1,
               "_sat_backward(): expected grad with at least 2 dimensions (..., H+1, W+1) and H+1, W+1 >= 1, "

@@ -20,7 +20,7 @@
 #include <atomic>
 
 #include "ops/common.h"
-#include "ops/cpu/clones.h"
+#include "ops/cpu/simd.h"
 #include "ops/cpu/sat_kernel.h"
 #include "ops/cpu/vec.h"
 
@@ -109,6 +109,28 @@ struct Terms {
     ++n;
   }
 };
+
+// Index of virtual pixel m of the border-extended axis of n pixels (-1: zero outside).
+inline int64_t border_index(int64_t m, int64_t n, Border b) {
+  if (m >= 0 && m < n) return m;
+  switch (b) {
+    case Border::Zero:
+    case Border::Normalize:
+      return -1;
+    case Border::Replicate:
+      return m < 0 ? 0 : n - 1;
+    case Border::Wrap: {
+      const int64_t r = m % n;
+      return r < 0 ? r + n : r;
+    }
+    case Border::Reflect: {
+      int64_t r = m % (2 * n);
+      if (r < 0) r += 2 * n;
+      return r < n ? r : 2 * n - 1 - r;
+    }
+  }
+  return -1;
+}
 
 // Cell of x in [0, n]: floor(x) clamped to [0, n - 1] (x == n belongs to the last cell).
 inline int64_t cell_of(double x, int64_t n) {

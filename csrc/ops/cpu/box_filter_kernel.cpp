@@ -34,7 +34,7 @@
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
 #include "ops/cpu/box_filter_local.h"
-#include "ops/cpu/clones.h"
+#include "ops/cpu/simd.h"
 #include "ops/cpu/sat_kernel.h"
 #include "ops/cpu/vec.h"
 
@@ -425,17 +425,14 @@ TS_INLINE void per_pixel_row(const table_t* Tp, int64_t tplane, int64_t ld, int6
   }
 }
 
-#define TORCHSAT_PER_PIXEL_ROW(NAME, ATTR)                                                                    \
-  template <typename table_t, typename out_t>                                                                 \
-  ATTR void NAME(const table_t* Tp, int64_t tplane, int64_t ld, int64_t W, int64_t H, const View4& ryv,       \
-                 const View4& rxv, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0, int64_t j1,   \
-                 Border border, const double* off, out_t* orow, int64_t oplane) {                             \
-    per_pixel_row(Tp, tplane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, off, orow, oplane);       \
+struct PerPixelRow {
+  template <Simd L, typename table_t, typename out_t>
+  TS_INLINE static void run(const table_t* Tp, int64_t tplane, int64_t ld, int64_t W, int64_t H, const View4& ryv,
+                            const View4& rxv, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0, int64_t j1,
+                            Border border, const double* off, out_t* orow, int64_t oplane) {
+    per_pixel_row(Tp, tplane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, off, orow, oplane);
   }
-TORCHSAT_PER_PIXEL_ROW(per_pixel_row_avx512, TS_AVX512)
-TORCHSAT_PER_PIXEL_ROW(per_pixel_row_avx2, TS_AVX2)
-TORCHSAT_PER_PIXEL_ROW(per_pixel_row_base, )
-#undef TORCHSAT_PER_PIXEL_ROW
+};
 
 // Radius gradients of one row of a per-pixel filter with finite tables (float64 table): for boxes
 // inside the image the 16 reads give the box integral B and its derivatives with respect to the
@@ -483,16 +480,14 @@ TS_INLINE void radius_grad_row(const double* T, int64_t ld, int64_t W, int64_t H
   }
 }
 
-#define TORCHSAT_RADIUS_GRAD_ROW(NAME, ATTR)                                                                 \
-  ATTR void NAME(const double* T, int64_t ld, int64_t W, int64_t H, const View4& ryv, const View4& rxv,      \
-                 int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1, Border border, const double* g,     \
-                 double* gy, double* gx) {                                                                   \
-    radius_grad_row(T, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, g, gy, gx);                             \
+struct RadiusGradRow {
+  template <Simd L>
+  TS_INLINE static void run(const double* T, int64_t ld, int64_t W, int64_t H, const View4& ryv, const View4& rxv,
+                            int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1, Border border, const double* g,
+                            double* gy, double* gx) {
+    radius_grad_row(T, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, g, gy, gx);
   }
-TORCHSAT_RADIUS_GRAD_ROW(radius_grad_row_avx512, TS_AVX512)
-TORCHSAT_RADIUS_GRAD_ROW(radius_grad_row_avx2, TS_AVX2)
-TORCHSAT_RADIUS_GRAD_ROW(radius_grad_row_base, )
-#undef TORCHSAT_RADIUS_GRAD_ROW
+};
 
 template <typename table_t, typename out_t>
 void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, const double* off, out_t* out) {
@@ -500,15 +495,10 @@ void filter_forward(const FilterArgs& a, const Tables& tabs, Border border, cons
   const table_t* T = tabs.value.const_data_ptr<table_t>();
   const View4 ryv(a.ry), rxv(a.rx);
   const bool fast = a.per_plane && !tabs.nonfinite;
-  const Simd level = clone_level();
+  const Simd level = kernel_level();
   auto pixel_rows = [&](const table_t* Tp, int64_t n, int64_t c, int64_t planes, int64_t i, int64_t j0, int64_t j1,
                         const double* po, out_t* orow) {
-    if (level == Simd::Avx512)
-      per_pixel_row_avx512(Tp, plane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, po, orow, H * W);
-    else if (level == Simd::Avx2)
-      per_pixel_row_avx2(Tp, plane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, po, orow, H * W);
-    else
-      per_pixel_row_base(Tp, plane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, po, orow, H * W);
+    dispatch<PerPixelRow>(level, Tp, plane, ld, W, H, ryv, rxv, n, c, planes, i, j0, j1, border, po, orow, H * W);
   };
   if (!a.per_plane && !tabs.nonfinite) {
     // Per-pixel radii: column strips of kStrip pixels, all rows of a strip in turn, so that the
@@ -833,22 +823,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       if (!tabs.nonfinite) {
         // column strips as in the forward pass (the rows a strip reads stay in cache)
         const int64_t strips = (W + kStrip - 1) / kStrip;
-        const Simd level = clone_level();
+        const Simd level = kernel_level();
         at::parallel_for(0, P * strips, 1, [&](int64_t t0, int64_t t1) {
           for (int64_t t = t0; t < t1; ++t) {
             const int64_t p = t / strips, j0 = (t % strips) * kStrip, j1 = std::min(W, j0 + kStrip);
             const int64_t n = p / a.C, c = p % a.C;
             for (int64_t i = 0; i < H; ++i) {
               const int64_t q = p * H * W + i * W;
-              if (level == Simd::Avx512)
-                radius_grad_row_avx512(T + p * plane, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, gp + q, gyp + q,
-                                       gxp + q);
-              else if (level == Simd::Avx2)
-                radius_grad_row_avx2(T + p * plane, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, gp + q, gyp + q,
-                                     gxp + q);
-              else
-                radius_grad_row_base(T + p * plane, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, gp + q, gyp + q,
-                                     gxp + q);
+              dispatch<RadiusGradRow>(level, T + p * plane, ld, W, H, ryv, rxv, n, c, i, j0, j1, border, gp + q,
+                                      gyp + q, gxp + q);
             }
           }
         });

@@ -58,6 +58,11 @@ bool local_filter_applies(const LocalFilter& f);
 bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy = nullptr,
                           at::Tensor* vx = nullptr);
 
+// out = box_filter(x) for radii constant over each plane (f.per_plane; x, out as above), by
+// separable running sums (box_filter_plane.cpp). Returns false when an input is not finite (or a
+// float64 sum overflowed): out is then incomplete, as above.
+bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out);
+
 // True when the radii are shared by all C (2..4) channels, one channel group per item: the
 // backward can then sum the radius gradients over the channels itself (rsum below).
 bool local_channel_sum(const LocalFilter& f);

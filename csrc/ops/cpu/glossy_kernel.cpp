@@ -22,9 +22,9 @@
 
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
-#include "ops/cpu/clones.h"
+#include "ops/cpu/simd.h"
 
-// The lookups are compiled for the baseline x86-64 target and for AVX2 / AVX-512 (clones.h);
+// The lookups are compiled for every SIMD level (simd.h);
 // FMA contraction is allowed in this file.
 #pragma GCC optimize("fp-contract=fast")
 
@@ -76,12 +76,10 @@ struct AxisCells {
   double w[4];
 };
 
-// Four doubles (one table cell of 4 channels): GCC vector extensions, so that the same code is
-// one AVX register in the AVX2 / AVX-512 clones and two SSE2 registers in the baseline build.
-typedef double v4d __attribute__((vector_size(32)));
-typedef double v4du __attribute__((vector_size(32), aligned(8), may_alias));
-TS_INLINE v4d load4(const double* p) { return *reinterpret_cast<const v4du*>(p); }
-TS_INLINE void store4(double* p, v4d v) { *reinterpret_cast<v4du*>(p) = v; }
+// Four doubles (v4d, simd.h) hold one table cell of 4 channels: one AVX register at the AVX2 and
+// AVX-512 levels, two SSE2 or NEON registers at the baseline.
+TS_INLINE v4d load4(const double* p) { return loadu<4>(p); }
+TS_INLINE void store4(double* p, v4d v) { storeu<4>(p, v); }
 
 // The box integral of NV * 4 channels (all of a cell's channels in registers) and, with grads, its
 // derivatives with respect to the edges x0, x1, y0, y1 (d[0..3]): dw/dx1 = (-1, 1, 0, 0) and
@@ -468,30 +466,19 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
   }
 }
 
-template <int G, typename D, typename F>
-TS_AVX2 void forward_range_avx2(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0,
-                                int64_t q1) {
-  forward_range<G>(a, tab, dp, np, op, q0, q1);
-}
-
-template <int G, typename D, typename F>
-TS_AVX512 void forward_range_avx512(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0,
-                                    int64_t q1) {
-  forward_range<G>(a, tab, dp, np, op, q0, q1);
-}
-
-template <int G, typename D, typename F>
-void forward_range_base(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0, int64_t q1) {
-  forward_range<G>(a, tab, dp, np, op, q0, q1);
-}
+template <int G>
+struct ForwardRange {
+  template <Simd L, typename D, typename F>
+  TS_INLINE static void run(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0, int64_t q1) {
+    forward_range<G>(a, tab, dp, np, op, q0, q1);
+  }
+};
 
 template <int G, typename D, typename F>
 void lookups_forward(const Args& a, const double* tab, const D* dp, const D* np, F* op) {
-  const Simd level = clone_level();
+  const Simd level = kernel_level();
   at::parallel_for(0, a.N * a.P, 256, [&](int64_t q0, int64_t q1) {
-    if (level == Simd::Avx512) forward_range_avx512<G>(a, tab, dp, np, op, q0, q1);
-    else if (level == Simd::Avx2) forward_range_avx2<G>(a, tab, dp, np, op, q0, q1);
-    else forward_range_base<G>(a, tab, dp, np, op, q0, q1);
+    dispatch<ForwardRange<G>>(level, a, tab, dp, np, op, q0, q1);
   });
 }
 
@@ -747,32 +734,21 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
   }
 }
 
-template <int G, typename D>
-TS_AVX2 void backward_chunks_avx2(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
-                                  const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
-  backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
-}
-
-template <int G, typename D>
-TS_AVX512 void backward_chunks_avx512(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
-                                      const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
-  backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
-}
-
-template <int G, typename D>
-void backward_chunks_base(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
-                          const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
-  backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
-}
+template <int G>
+struct BackwardChunks {
+  template <Simd L, typename D>
+  TS_INLINE static void run(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
+                            const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
+    backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+  }
+};
 
 template <int G, typename D>
 void lookups_backward(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                       const std::vector<double*>& gtabs, D* gdp, D* gnp) {
-  const Simd level = clone_level();
+  const Simd level = kernel_level();
   at::parallel_for(0, static_cast<int64_t>(gtabs.size()), 1, [&](int64_t t0, int64_t t1) {
-    if (level == Simd::Avx512) backward_chunks_avx512<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
-    else if (level == Simd::Avx2) backward_chunks_avx2<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
-    else backward_chunks_base<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+    dispatch<BackwardChunks<G>>(level, a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
   });
 }
 

@@ -10,6 +10,8 @@
 // "doubling": the paper's formulation, log2(W) passes along rows then log2(H) along columns, each
 // adding the value one doubling stride away (Hillis-Steele), ping-ponging between two buffers.
 #include <ATen/Dispatch.h>
+#include <ATen/MemoryOverlap.h>
+#include <ATen/native/Resize.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -236,6 +238,16 @@ at::Tensor sat_planes(const at::Tensor& x_in, at::ScalarType out_dtype, SatAlgor
   const int64_t out_numel = checked_numel({P, H + 1, W + 1}, "sat(): output table");
   TORCH_CHECK(out_numel <= std::numeric_limits<int64_t>::max() / 8,
               "sat(): the output table of shape (", P, ", ", H + 1, ", ", W + 1, ") would need more than 2^63 bytes");
+  at::Tensor out = at::empty({P, H + 1, W + 1}, x_in.options().dtype(out_dtype));
+  if (P > 0) advise_huge_pages(out);
+  sat_planes_into(x_in, out, algorithm);
+  return out;
+}
+
+void sat_planes_into(const at::Tensor& x_in, at::Tensor& out, SatAlgorithm algorithm) {
+  TORCH_INTERNAL_ASSERT(x_in.dim() == 3 && out.dim() == 3 && out.is_contiguous());
+  const int64_t P = x_in.size(0), H = x_in.size(1), W = x_in.size(2);
+  TORCH_INTERNAL_ASSERT(out.size(0) == P && out.size(1) == H + 1 && out.size(2) == W + 1);
   at::Tensor x = x_in;
   if (W > 1 && x.stride(2) != 1) {
     TORCH_CHECK(P * H <= std::numeric_limits<int64_t>::max() / (W * 8),
@@ -243,10 +255,12 @@ at::Tensor sat_planes(const at::Tensor& x_in, at::ScalarType out_dtype, SatAlgor
                 "contiguous buffer of more than 2^63 bytes");
     x = x.contiguous();
   }
-  at::Tensor out = at::empty({P, H + 1, W + 1}, x.options().dtype(out_dtype));
-  if (P == 0) return out;
-  advise_huge_pages(out);
-  if (H == 0 || W == 0) return out.zero_();
+  if (P == 0) return;
+  if (H == 0 || W == 0) {
+    out.zero_();
+    return;
+  }
+  const at::ScalarType out_dtype = out.scalar_type();
   const int64_t sP = x.stride(0), sH = x.stride(1);
   AT_DISPATCH_ALL_TYPES_AND3(at::kHalf, at::kBFloat16, at::kBool, x.scalar_type(), "sat_cpu", [&] {
     using in_t = scalar_t;
@@ -266,7 +280,6 @@ at::Tensor sat_planes(const at::Tensor& x_in, at::ScalarType out_dtype, SatAlgor
       default: TORCH_INTERNAL_ASSERT(false, "sat(): unexpected output dtype ", out_dtype);
     }
   });
-  return out;
 }
 
 at::Tensor sat_backward_planes(const at::Tensor& g_in) {
@@ -303,6 +316,27 @@ at::Tensor sat_cpu(const at::Tensor& input, c10::optional<at::ScalarType> dtype,
   return table.view(lead);
 }
 
+void sat_out_cpu(const at::Tensor& input, c10::optional<at::ScalarType> dtype, c10::string_view algorithm,
+                 at::Tensor& out) {
+  check_sat_input(input);
+  const at::ScalarType out_dtype = sat_result_dtype(input.scalar_type(), dtype);
+  const SatAlgorithm algo = parse_algorithm(algorithm);
+  check_sat_out(input, out, out_dtype);
+  const int64_t H = input.size(-2), W = input.size(-1);
+  std::vector<int64_t> lead = leading(input);
+  const int64_t P = checked_numel(lead, "sat(): input batch");
+  std::vector<int64_t> shape = lead;
+  shape.push_back(H + 1);
+  shape.push_back(W + 1);
+  at::native::resize_output(out, shape);
+  if (!out.is_contiguous() || at::get_overlap_status(out, input) != at::MemOverlapStatus::No) {
+    out.copy_(sat_planes(input.reshape({P, H, W}), out_dtype, algo).view(shape));
+    return;
+  }
+  at::Tensor planes = out.view({P, H + 1, W + 1});
+  sat_planes_into(input.reshape({P, H, W}), planes, algo);
+}
+
 at::Tensor sat_backward_cpu(const at::Tensor& grad) {
   check_sat_grad(grad);
   const int64_t H = grad.size(-2) - 1, W = grad.size(-1) - 1;
@@ -318,6 +352,7 @@ at::Tensor sat_backward_cpu(const at::Tensor& grad) {
 
 TORCH_LIBRARY_IMPL(torchsat, CPU, m) {
   m.impl("sat", &sat_cpu);
+  m.impl("sat.out", &sat_out_cpu);
   m.impl("_sat_backward", &sat_backward_cpu);
 }
 

@@ -30,7 +30,9 @@ Simd detect() {
   return Simd::Scalar;
 }
 
-Simd initial_level() {
+// TORCHSAT_SIMD=scalar|avx2|avx512f caps the level below what the CPU has, as if the CPU had
+// no more (set_simd() then refuses the levels above it); a level the CPU lacks is ignored.
+Simd capped_level() {
   Simd level = detect();
   if (const char* env = std::getenv("TORCHSAT_SIMD")) {
     const std::string s(env);
@@ -44,7 +46,7 @@ Simd initial_level() {
 }
 
 std::atomic<int>& level_ref() {
-  static std::atomic<int> level{static_cast<int>(initial_level())};
+  static std::atomic<int> level{static_cast<int>(simd_supported())};
   return level;
 }
 
@@ -177,17 +179,32 @@ __attribute__((target("avx2"))) inline __m256d load4_pd(const float* x) { return
 __attribute__((target("avx2"))) inline void store4(double* out, __m256d a) { _mm256_storeu_pd(out, a); }
 __attribute__((target("avx2"))) inline void store4(float* out, __m256d a) { _mm_storeu_ps(out, _mm256_cvtpd_ps(a)); }
 
-template <typename in_t, typename out_t>
+__attribute__((target("avx2"))) inline void stream4(double* out, __m256d a) { _mm256_stream_pd(out, a); }
+__attribute__((target("avx2"))) inline void stream4(float* out, __m256d a) { _mm_stream_ps(out, _mm256_cvtpd_ps(a)); }
+
+template <bool kStream, typename in_t, typename out_t>
 __attribute__((target("avx2"))) void scan_pd_avx2(const in_t* x, double* acc, out_t* out, int64_t W) {
-  __m256d carry = _mm256_setzero_pd();
   int64_t j = 0;
+  const int64_t pro = kStream ? align_prologue(out, W) : 0;
+  if (pro < 0) return scan_pd_avx2<false>(x, acc, out, W);
+  double run0 = 0.0;
+  for (; j < pro; ++j) {
+    run0 += static_cast<double>(x[j]);
+    acc[j] += run0;
+    out[j] = static_cast<out_t>(acc[j]);
+  }
+  __m256d carry = _mm256_set1_pd(run0);
   for (; j + 4 <= W; j += 4) {
     const __m256d pre = prefix_pd4(load4_pd(x + j));
     const __m256d s = _mm256_add_pd(pre, carry);
     carry = _mm256_add_pd(carry, _mm256_permute4x64_pd(pre, 0xFF));
     const __m256d a = _mm256_add_pd(_mm256_loadu_pd(acc + j), s);
     _mm256_storeu_pd(acc + j, a);
-    store4(out + j, a);
+    if constexpr (kStream) {
+      stream4(out + j, a);
+    } else {
+      store4(out + j, a);
+    }
   }
   double running = _mm256_cvtsd_f64(carry);
   for (; j < W; ++j) {
@@ -197,18 +214,58 @@ __attribute__((target("avx2"))) void scan_pd_avx2(const in_t* x, double* acc, ou
   }
 }
 
+// int64 accumulation of uint8 input, 4 lanes per vector (the same shifts as prefix_pd4).
+__attribute__((target("avx2"))) inline __m256i prefix_epi64x4(__m256i s) {
+  s = _mm256_add_epi64(s, _mm256_blend_epi32(_mm256_permute4x64_epi64(s, 0x90), _mm256_setzero_si256(), 0x3));
+  s = _mm256_add_epi64(s, _mm256_permute2x128_si256(s, s, 0x08));
+  return s;
+}
+
+template <bool kStream>
+__attribute__((target("avx2"))) void scan_u8_i64_avx2(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W) {
+  int64_t j = 0;
+  const int64_t pro = kStream ? align_prologue(out, W) : 0;
+  if (pro < 0) return scan_u8_i64_avx2<false>(x, acc, out, W);
+  uint64_t run0 = 0;
+  for (; j < pro; ++j) {
+    run0 += x[j];
+    acc[j] = wrap_add(acc[j], static_cast<int64_t>(run0));
+    out[j] = acc[j];
+  }
+  __m256i carry = _mm256_set1_epi64x(static_cast<int64_t>(run0));
+  for (; j + 4 <= W; j += 4) {
+    int32_t bytes;
+    std::memcpy(&bytes, x + j, 4);
+    const __m256i pre = prefix_epi64x4(_mm256_cvtepu8_epi64(_mm_cvtsi32_si128(bytes)));
+    const __m256i s = _mm256_add_epi64(pre, carry);
+    carry = _mm256_add_epi64(carry, _mm256_permute4x64_epi64(pre, 0xFF));
+    const __m256i a = _mm256_add_epi64(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(acc + j)), s);
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(acc + j), a);
+    if constexpr (kStream) {
+      _mm256_stream_si256(reinterpret_cast<__m256i*>(out + j), a);
+    } else {
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(out + j), a);
+    }
+  }
+  int64_t running = _mm256_extract_epi64(carry, 0);
+  for (; j < W; ++j) {
+    running = wrap_add(running, static_cast<int64_t>(x[j]));
+    acc[j] = wrap_add(acc[j], running);
+    out[j] = acc[j];
+  }
+}
+
 #endif  // TORCHSAT_X86
 
 }  // namespace
 
-void stream_fence() {
-#if TORCHSAT_X86 && defined(__GNUC__)
-  _mm_sfence();
-#endif
+Simd simd_cpu() {
+  static const Simd s = detect();
+  return s;
 }
 
 Simd simd_supported() {
-  static const Simd s = detect();
+  static const Simd s = capped_level();
   return s;
 }
 
@@ -237,7 +294,7 @@ void scan_pd(const in_t* x, double* acc, out_t* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
   const Simd l = simd_level();
   if (l == Simd::Avx512) return stream ? scan_pd_avx512<true>(x, acc, out, W) : scan_pd_avx512<false>(x, acc, out, W);
-  if (l == Simd::Avx2) return scan_pd_avx2(x, acc, out, W);
+  if (l == Simd::Avx2) return stream ? scan_pd_avx2<true>(x, acc, out, W) : scan_pd_avx2<false>(x, acc, out, W);
 #endif
   scan_row_scalar<in_t, double, out_t>(x, acc, out, W);
 }
@@ -258,7 +315,9 @@ void scan_row_f32_f64_f32(const float* x, double* acc, float* out, int64_t W, bo
 
 void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W, bool stream) {
 #if TORCHSAT_X86 && defined(__GNUC__)
-  if (simd_level() == Simd::Avx512) return stream ? scan_u8_i64_avx512<true>(x, acc, out, W) : scan_u8_i64_avx512<false>(x, acc, out, W);
+  const Simd l = simd_level();
+  if (l == Simd::Avx512) return stream ? scan_u8_i64_avx512<true>(x, acc, out, W) : scan_u8_i64_avx512<false>(x, acc, out, W);
+  if (l == Simd::Avx2) return stream ? scan_u8_i64_avx2<true>(x, acc, out, W) : scan_u8_i64_avx2<false>(x, acc, out, W);
 #endif
   scan_row_scalar<uint8_t, int64_t, int64_t>(x, acc, out, W);
 }

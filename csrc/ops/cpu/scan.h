@@ -13,18 +13,10 @@
 #include <cstdint>
 #include <type_traits>
 
+#include "ops/cpu/simd.h"
+
 namespace torchsat {
 namespace cpu {
-
-enum class Simd : int { Scalar = 0, Avx2 = 1, Avx512 = 2 };
-
-// The best level this CPU supports.
-Simd simd_supported();
-// The level in use (the supported one unless forced with set_simd or TORCHSAT_SIMD).
-Simd simd_level();
-// Force a level (must be supported); returns the previous one.
-Simd set_simd(Simd level);
-const char* simd_name(Simd level);
 
 // a + b, wrapping on integer overflow (as torch.cumsum does) instead of undefined behaviour.
 template <typename T>
@@ -54,7 +46,6 @@ void scan_row_f64(const double* x, double* acc, double* out, int64_t W, bool str
 void scan_row_f32_f64(const float* x, double* acc, double* out, int64_t W, bool stream);
 void scan_row_f32_f64_f32(const float* x, double* acc, float* out, int64_t W, bool stream);
 void scan_row_u8_i64(const uint8_t* x, int64_t* acc, int64_t* out, int64_t W, bool stream);
-void stream_fence();
 
 template <typename in_t, typename acc_t, typename out_t>
 inline void scan_row(const in_t* x, acc_t* acc, out_t* out, int64_t W, bool stream = false) {

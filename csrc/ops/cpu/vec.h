@@ -1,5 +1,5 @@
-// Small contiguous loops with runtime ISA dispatch (GCC/Clang target_clones): the default build
-// stays portable (x86-64 baseline) while AVX-512/AVX2 machines get full-width vectors.
+// Small contiguous loops, each run at the SIMD level in use (simd.h's dispatch): the build stays
+// portable while AVX2 and AVX-512 machines get their full vector width.
 #pragma once
 
 #include <cstdint>

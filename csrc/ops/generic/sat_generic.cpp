@@ -2,6 +2,7 @@
 // devices without a native kernel (CUDA, MPS), and is exposed as torchsat::_sat_generic /
 // torchsat::_sat_backward_generic (CompositeImplicitAutograd) so that it can be tested on the CPU.
 #include <ATen/ATen.h>
+#include <ATen/native/Resize.h>
 #include <torch/library.h>
 
 #include "ops/common.h"
@@ -36,6 +37,15 @@ at::Tensor sat_generic(const at::Tensor& input, c10::optional<at::ScalarType> dt
   return at::constant_pad_nd(x, {1, 0, 1, 0}, 0);
 }
 
+void sat_out_generic(const at::Tensor& input, c10::optional<at::ScalarType> dtype, c10::string_view algorithm,
+                     at::Tensor& out) {
+  check_sat_input(input);
+  check_sat_out(input, out, sat_result_dtype(input.scalar_type(), dtype));
+  const at::Tensor table = sat_generic(input, dtype, algorithm);
+  at::native::resize_output(out, table.sizes());
+  out.copy_(table);
+}
+
 at::Tensor sat_backward_generic(const at::Tensor& grad) {
   check_sat_grad(grad);
   const at::Tensor g = grad.narrow(-2, 1, grad.size(-2) - 1).narrow(-1, 1, grad.size(-1) - 1);
@@ -49,11 +59,13 @@ TORCH_LIBRARY_IMPL(torchsat, CompositeImplicitAutograd, m) {
 
 TORCH_LIBRARY_IMPL(torchsat, CUDA, m) {
   m.impl("sat", &sat_generic);
+  m.impl("sat.out", &sat_out_generic);
   m.impl("_sat_backward", &sat_backward_generic);
 }
 
 TORCH_LIBRARY_IMPL(torchsat, MPS, m) {
   m.impl("sat", &sat_generic);
+  m.impl("sat.out", &sat_out_generic);
   m.impl("_sat_backward", &sat_backward_generic);
 }
 

@@ -1,0 +1,156 @@
+// box_filter's strip-local tables, forward pass (with or without the radius derivatives):
+// see box_filter_local.h.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+
+#include <atomic>
+
+#include "ops/cpu/box_filter_local_parts.h"
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+using namespace local;
+
+// One forward task: channels c0 .. c0 + cl - 1 of item n, columns [j0, j1), rows [i0, i1); with
+// DER also dV/dry and dV/drx into vy and vx (shaped like out; with vx null, dV/dry + dV/drx into
+// vy, the derivative for one radius on both axes). Returns false when the task's table
+// total is not finite.
+template <Simd L, int CL, typename T, bool DER>
+TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T* out, T* vy, T* vx, int64_t n,
+                            int64_t c0, int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
+  const int64_t H = f.H, W = f.W, C = f.C;
+  Frame fr;
+  fr.ox = j0 - pl.Rx;
+  fr.oy = i0 - pl.Ry;
+  fr.npx = (j1 - j0) + 2 * pl.Rx;
+  fr.mask = pl.M - 1;
+  fr.ld = ring_ld(fr.npx, CL);
+  fr.CL = CL;
+  double* ring = s.ring.resize(static_cast<size_t>(pl.M * fr.ld));
+  s.ext.assign(static_cast<size_t>(fr.npx * CL), 0.0);
+  s.vals.resize(static_cast<size_t>(kBlk * CL));
+  s.cols.resize(static_cast<size_t>(fr.npx));
+  for (int64_t u = 0; u < fr.npx; ++u) s.cols[u] = border_index(fr.ox + u, W, f.border);
+  Planes<T> src;
+  src.cl = cl;
+  for (int c = 0; c < cl; ++c) src.p[c] = x + (n * C + c0 + c) * H * W;
+  std::fill(ring, ring + fr.ld, 0.0);  // table row oy: the origin
+  int64_t built = fr.oy;
+  auto build_to = [&](int64_t t) TS_INLINE_LAMBDA {
+    for (; built < t; ++built)
+      build_row<L, CL, T>(fr, src, H, W, f.border, s.cols.data(), s.ext.data(), ring, built + 1, 1);
+  };
+  Block& b = s.blk;
+  double* vals = s.vals.data();
+  GradBlock gb;
+  double dvals[DER ? 2 * kBlk * CL : 1];
+  for (int64_t i = i0; i < i1; ++i) {
+    build_to(i + pl.Ry + 1);  // the rows boxes of row i read: i - Ry .. i + Ry + 1
+    if (i + kAhead < H) prefetch_radii(f, n, c0, i + kAhead, j0, j1);
+    for (int64_t jb = j0; jb < j1; jb += kBlk) {
+      const int cnt = static_cast<int>(std::min<int64_t>(kBlk, j1 - jb));
+      block_geometry(f, fr, n, c0, i, jb, cnt, b);
+      T* o[4];
+      if constexpr (DER) {
+        const bool usual = grad_geometry(f, fr, i, cnt, b, gb);
+        double* dyv = dvals;
+        double* dxv = dvals + kBlk * CL;
+        block_derivs<CL>(ring, b, gb, usual, 0, cnt, vals, dyv, vx ? dxv : nullptr);
+        for (int c = 0; c < cl; ++c) o[c] = vy + ((n * C + c0 + c) * H + i) * W + jb;
+        store_lanes<L, CL, T, true>(dyv, cnt, cl, o);
+        if (vx) {
+          for (int c = 0; c < cl; ++c) o[c] = vx + ((n * C + c0 + c) * H + i) * W + jb;
+          store_lanes<L, CL, T, true>(dxv, cnt, cl, o);
+        }
+      } else {
+        for (int k = 0; k < cnt; ++k) vstore<CL>(vals + k * CL, box_read<CL>(ring, b, k) * b.inv[k]);
+      }
+      for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + jb;
+      store_lanes<L, CL, T, true>(vals, cnt, cl, o);
+    }
+  }
+  stream_fence();  // the streaming stores are visible before the task ends
+  return total_finite(fr, ring, built, cl);
+}
+
+template <int CL, typename T, bool DER>
+struct ForwardTask {
+  template <Simd L, typename... A>
+  TS_INLINE static bool run(A&&... a) {
+    return forward_task<L, CL, T, DER>(std::forward<A>(a)...);
+  }
+};
+
+
+}  // namespace
+
+namespace {
+std::atomic<bool> g_local_tables{true};
+}  // namespace
+
+bool local_channel_sum(const LocalFilter& f) {
+  const Groups g(f);
+  return g.shared && g.per_item == 1 && f.C > 1;
+}
+
+bool set_local_tables(bool enabled) { return g_local_tables.exchange(enabled); }
+
+bool local_filter_applies(const LocalFilter& f) {
+  return g_local_tables.load() && f.rx.max <= kMaxLocalRadius && f.ry.max <= kMaxLocalRadius && f.H > 0 && f.W > 0;
+}
+
+bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy, at::Tensor* vx) {
+  if (f.per_plane && !vy) return plane_filter_forward(f, x, out);
+  const Plan pl(f);
+  const Groups gr(f);
+  const int64_t strips = (f.W + pl.S - 1) / pl.S, bands = (f.H + pl.B - 1) / pl.B;
+  const int64_t tasks = gr.count * strips * bands;
+  const Simd level = kernel_level();
+  std::atomic<bool> finite{true};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "box_filter_local", [&] {
+    const scalar_t* xp = x.const_data_ptr<scalar_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
+    constexpr bool der_ok = std::is_same_v<scalar_t, float> || std::is_same_v<scalar_t, double>;
+    TORCH_INTERNAL_ASSERT(!vy || der_ok, "box_filter_local: derivatives need float32 or float64 input");
+    scalar_t* dyp = vy ? vy->mutable_data_ptr<scalar_t>() : nullptr;
+    scalar_t* dxp = vx ? vx->mutable_data_ptr<scalar_t>() : nullptr;
+    auto task = [&](auto cl_tag, int64_t n, int64_t c0, int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1,
+                    Scratch& s) {
+      constexpr int CL = decltype(cl_tag)::value;
+      if constexpr (der_ok)
+        if (dyp)
+          return dispatch<ForwardTask<CL, scalar_t, true>>(level, f, pl, xp, op, dyp, dxp, n, c0, cl, j0, j1, i0, i1,
+                                                           s);
+      scalar_t* none = nullptr;
+      return dispatch<ForwardTask<CL, scalar_t, false>>(level, f, pl, xp, op, none, none, n, c0, cl, j0, j1, i0, i1,
+                                                        s);
+    };
+    at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
+      Scratch s;
+      for (int64_t t = t0; t < t1 && finite; ++t) {
+        const int64_t g = t / (strips * bands), st = (t / bands) % strips, bd = t % bands;
+        int64_t n, c0;
+        int cl;
+        gr.get(f, g, n, c0, cl);
+        const int64_t j0 = st * pl.S, j1 = std::min(f.W, j0 + pl.S);
+        const int64_t i0 = bd * pl.B, i1 = std::min(f.H, i0 + pl.B);
+        bool ok;
+        if (cl == 1)
+          ok = task(std::integral_constant<int, 1>{}, n, c0, cl, j0, j1, i0, i1, s);
+        else if (cl == 2)
+          ok = task(std::integral_constant<int, 2>{}, n, c0, cl, j0, j1, i0, i1, s);
+        else
+          ok = task(std::integral_constant<int, 4>{}, n, c0, cl, j0, j1, i0, i1, s);
+        if (!ok) finite = false;
+      }
+    });
+  });
+  return finite;
+}
+
+
+}  // namespace cpu
+}  // namespace torchsat

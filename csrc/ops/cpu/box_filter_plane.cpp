@@ -1,0 +1,217 @@
+// box_filter with one radius per plane: separable float64 running sums (see box_filter_local.h).
+//
+// With the same box for every pixel of a plane, the table differences of a box reduce to weights
+// on the rows and columns of the border-extended image: along y, rows b0 + 1 .. b1 - 1 of the box
+// count fully, the edge rows b0 and b1 by the fractions the box covers (axis_cell_weights's cells
+// b0 and b1). A task (one plane, a strip of columns, a band of rows) keeps the sum of the fully
+// covered rows for every extended column of its strip, moving it down by one row per output row
+// (add the row that enters, subtract the row that leaves); the weighted edge rows complete the
+// vertical box sums, whose prefix sum along the row gives each pixel's box by the same four
+// cells (two for integer edges) as the table path. Everything is float64; the input is read
+// twice per row it enters (on entering and on leaving), the output written once, no table exists.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <vector>
+
+#include "ops/cpu/box_common.h"
+#include "ops/cpu/box_filter_local.h"
+#include "ops/cpu/simd.h"
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+constexpr int64_t kPlaneStrip = 512;  // columns per task
+
+struct PlaneScratch {
+  std::vector<double> colsum, vrow, prefix, inv_x;
+  std::vector<int64_t> cols;
+};
+
+// P[0] = 0, P[u + 1] = P[u] + v[u] for u < n: log-step doubling inside each vector, the running
+// total carried from vector to vector.
+TS_INLINE void prefix_row(const double* v, double* P, int64_t n) {
+  const v4d z = {};
+  const v4i64 s1 = {4, 0, 1, 2}, s2 = {4, 5, 0, 1}, last = {3, 3, 3, 3};
+  v4d carry = z;
+  P[0] = 0.0;
+  int64_t u = 0;
+  for (; u + 4 <= n; u += 4) {
+    v4d s = loadu<4>(v + u);
+    s += __builtin_shuffle(s, z, s1);
+    s += __builtin_shuffle(s, z, s2);
+    storeu<4>(P + u + 1, s + carry);
+    carry += __builtin_shuffle(s, last);
+  }
+  double run = carry[0];
+  for (; u < n; ++u) {
+    run += v[u];
+    P[u + 1] = run;
+  }
+}
+
+// acc[u] += add[u] - sub[u] over the extended columns u < npx of a task's strip (a null row is
+// zeros): interior columns [ua, ub) are row[ox + u], the others row[cols[u]] (0 where cols[u] < 0).
+template <typename T>
+TS_INLINE void update_cols(double* __restrict acc, const T* add, const T* sub, int64_t ox, int64_t ua, int64_t ub,
+                           int64_t npx, const int64_t* cols) {
+  if (add && sub) {
+    const T* a = add + ox;
+    const T* s = sub + ox;
+    for (int64_t u = ua; u < ub; ++u) acc[u] += static_cast<double>(a[u]) - static_cast<double>(s[u]);
+  } else if (add) {
+    const T* a = add + ox;
+    for (int64_t u = ua; u < ub; ++u) acc[u] += static_cast<double>(a[u]);
+  } else if (sub) {
+    const T* s = sub + ox;
+    for (int64_t u = ua; u < ub; ++u) acc[u] -= static_cast<double>(s[u]);
+  }
+  for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}}) {
+    for (int64_t u = lo; u < hi; ++u) {
+      const int64_t m = cols[u];
+      if (m < 0) continue;
+      acc[u] += (add ? static_cast<double>(add[m]) : 0.0) - (sub ? static_cast<double>(sub[m]) : 0.0);
+    }
+  }
+}
+
+// dst[u] = src[u] + w * row[u] over the extended columns (as update_cols; a null row: dst = src).
+template <typename T>
+TS_INLINE void add_scaled(double* __restrict dst, const double* src, const T* row, double w, int64_t ox, int64_t ua,
+                          int64_t ub, int64_t npx, const int64_t* cols) {
+  if (!row) {
+    if (dst != src) std::copy(src, src + npx, dst);
+    return;
+  }
+  const T* r = row + ox;
+  for (int64_t u = ua; u < ub; ++u) dst[u] = src[u] + w * static_cast<double>(r[u]);
+  for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}}) {
+    for (int64_t u = lo; u < hi; ++u) {
+      const int64_t m = cols[u];
+      dst[u] = src[u] + (m < 0 ? 0.0 : w * static_cast<double>(row[m]));
+    }
+  }
+}
+
+// One task: plane p, columns [j0, j1), rows [i0, i1). Returns false when a row sum is not finite.
+template <typename T>
+TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T* x, T* out, int64_t p, int64_t j0,
+                          int64_t j1, int64_t i0, int64_t i1, PlaneScratch& s) {
+  const int64_t H = f.H, W = f.W;
+  const int64_t n = p / f.C, c = p % f.C;
+  const T* plane = x + p * H * W;
+  const double rx = f.rx(n, c, 0, 0), ry = f.ry(n, c, 0, 0);
+  const double dx = rx > 0.0 ? rx : 0.5, dy = ry > 0.0 ? ry : 0.5;  // r = 0: the pixel itself
+  const bool norm = f.border == Border::Normalize;
+  // local frame: extended column ox + u, extended row oy + r (origins keep all edges positive)
+  const int64_t ox = j0 - Rx, npx = (j1 - j0) + 2 * Rx, S = j1 - j0, oy = i0 - Ry - 1;
+  s.cols.resize(static_cast<size_t>(npx));
+  for (int64_t u = 0; u < npx; ++u) s.cols[u] = border_index(ox + u, W, f.border);
+  const int64_t ua = std::min(std::max<int64_t>(-ox, 0), npx), ub = std::max(std::min(W - ox, npx), ua);
+  auto row_ptr = [&](int64_t r) TS_INLINE_LAMBDA -> const T* {
+    const int64_t y = border_index(oy + r, H, f.border);
+    return y < 0 ? nullptr : plane + y * W;
+  };
+  // columns: the four prefix cells of column 0 (column jj reads them shifted by jj), 1 / Lx
+  const double x0 = static_cast<double>(Rx) + 0.5 - dx, x1 = static_cast<double>(Rx) + 0.5 + dx;
+  int32_t a0, a1;
+  double wx[4];
+  axis_cell_weights(x0, x1, static_cast<int32_t>(npx), a0, a1, wx[0], wx[1], wx[2], wx[3]);
+  s.inv_x.resize(static_cast<size_t>(S));
+  double* il = s.inv_x.data();
+  for (int64_t jj = 0; jj < S; ++jj) {
+    const double xa = x0 + static_cast<double>(jj), xb = x1 + static_cast<double>(jj);
+    il[jj] = 1.0 / (norm ? std::min(xb, static_cast<double>(W - ox)) - std::max(xa, static_cast<double>(-ox)) : xb - xa);
+  }
+  // rows of output row i0: cells b0, b1 and the fractions of the edge rows; rows [lo, hi] count fully
+  const double y0 = static_cast<double>(i0 - oy) + 0.5 - dy, y1 = static_cast<double>(i0 - oy) + 0.5 + dy;
+  const int64_t b0 = static_cast<int64_t>(y0), b1 = static_cast<int64_t>(y1);
+  const double f0 = y0 - static_cast<double>(b0), f1 = y1 - static_cast<double>(b1);
+  const bool same = b0 == b1;
+  const double w_lo = same ? y1 - y0 : 1.0 - f0, w_hi = same ? 0.0 : f1;  // weights of rows b0, b1
+  const bool part_lo = same || f0 > 0.0, part_hi = w_hi != 0.0;
+  const int64_t lo = same ? b1 : (part_lo ? b0 + 1 : b0), hi = same ? b1 - 1 : b1 - 1;  // may be empty
+  s.colsum.assign(static_cast<size_t>(npx), 0.0);
+  s.vrow.resize(static_cast<size_t>(npx));
+  s.prefix.resize(static_cast<size_t>(npx + 1));
+  double* cs = s.colsum.data();
+  double* vr = s.vrow.data();
+  double* P = s.prefix.data();
+  const int64_t* cols = s.cols.data();
+  for (int64_t r = lo; r <= hi; ++r) update_cols<T>(cs, row_ptr(r), nullptr, ox, ua, ub, npx, cols);
+  const bool taps2 = wx[1] == 0.0 && wx[3] == 0.0;
+  double bad = 0.0;
+  for (int64_t i = i0; i < i1; ++i) {
+    const int64_t k = i - i0;
+    if (k > 0) update_cols<T>(cs, row_ptr(hi + k), row_ptr(lo + k - 1), ox, ua, ub, npx, cols);
+    // the vertical box sums of the extended columns
+    const double* v = cs;
+    if (part_lo) {
+      add_scaled<T>(vr, v, row_ptr(b0 + k), w_lo, ox, ua, ub, npx, cols);
+      v = vr;
+    }
+    if (part_hi) {
+      add_scaled<T>(vr, v, row_ptr(b1 + k), w_hi, ox, ua, ub, npx, cols);
+      v = vr;
+    }
+    prefix_row(v, P, npx);
+    bad += P[npx] - P[npx];  // NaN when a sum is not finite
+    const double ya = y0 + static_cast<double>(k), yb = y1 + static_cast<double>(k);
+    const double ly = norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : yb - ya;
+    const double iy = 1.0 / ly;
+    T* o = out + p * H * W + i * W + j0;
+    const double* Pa = P + a1;
+    const double* Pb = P + a0;
+    if (taps2) {
+      for (int64_t jj = 0; jj < S; ++jj) o[jj] = static_cast<T>((wx[0] * Pa[jj] + wx[2] * Pb[jj]) * (il[jj] * iy));
+    } else {
+      for (int64_t jj = 0; jj < S; ++jj)
+        o[jj] = static_cast<T>(((wx[0] * Pa[jj] + wx[1] * Pa[jj + 1]) + (wx[2] * Pb[jj] + wx[3] * Pb[jj + 1])) *
+                               (il[jj] * iy));
+    }
+  }
+  return bad == 0.0;
+}
+
+template <typename T>
+struct PlaneTask {
+  template <Simd L, typename... A>
+  TS_INLINE static bool run(A&&... a) {
+    return plane_task<T>(std::forward<A>(a)...);
+  }
+};
+
+}  // namespace
+
+bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
+  const int64_t Rx = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.rx.max)));
+  const int64_t Ry = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.ry.max)));
+  // bands long enough that the first rows of a band (2 Ry + 1 rows summed) cost little
+  const int64_t B = std::max<int64_t>(256, 16 * Ry);
+  const int64_t strips = (f.W + kPlaneStrip - 1) / kPlaneStrip, bands = (f.H + B - 1) / B;
+  const int64_t per_plane = strips * bands, tasks = f.N * f.C * per_plane;
+  const Simd level = kernel_level();
+  std::atomic<bool> finite{true};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "box_filter_plane", [&] {
+    const scalar_t* xp = x.const_data_ptr<scalar_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
+    at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
+      PlaneScratch s;
+      for (int64_t t = t0; t < t1 && finite; ++t) {
+        const int64_t p = t / per_plane, st = (t / bands) % strips, bd = t % bands;
+        const int64_t j0 = st * kPlaneStrip, j1 = std::min(f.W, j0 + kPlaneStrip);
+        const int64_t i0 = bd * B, i1 = std::min(f.H, i0 + B);
+        if (!dispatch<PlaneTask<scalar_t>>(level, f, Rx, Ry, xp, op, p, j0, j1, i0, i1, s)) finite = false;
+      }
+    });
+  });
+  return finite;
+}
+
+}  // namespace cpu
+}  // namespace torchsat
