@@ -22,7 +22,7 @@ per-pixel radii took before the strip-local tables.
 Forward+backward: ``out.backward(g)`` with a fixed random ``g``, gradients for the image (and
 for the radius map in the per-pixel case).
 
-Peak memory (issue 5): each case runs once in a fresh subprocess. After imports, a small
+Peak memory: each case runs once in a fresh subprocess. After imports, a small
 warm-up call and the allocation of the inputs, the child resets the kernel's peak-RSS counter
 (writes ``5`` to ``/proc/self/clear_refs``), runs forward, reads ``VmHWM`` from
 ``/proc/self/status``, runs backward and reads it again. "Peak extra" is ``VmHWM`` minus the
@@ -675,7 +675,7 @@ def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
         if not block["timings"]:
             continue  # --memory-only: no times, no targets to show
         print_table(
-            ["target (issue 3)", "measured", "met"],
+            ["target", "measured", "met"],
             [
                 [t["target"], t["measured"], {True: "yes", False: "NO", None: "—", "info": ""}[t["met"]]]
                 for t in targets

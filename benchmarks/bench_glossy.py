@@ -1,4 +1,4 @@
-"""Frame rate of differentiable glossy environment lookups (issue 4, Targets).
+"""Frame rate of differentiable glossy environment lookups.
 
 A ``--size``² frame of reflection directions (a mirror sphere's normal field filling the frame,
 so every pixel is a lookup, with a per-pixel Phong exponent from 10 to 10^4 across the frame)

@@ -608,7 +608,7 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   advise_huge_pages(out);
   if (tdt == at::kDouble && !offset.has_value()) {
     const LocalFilter lf = local_filter(a, border);
-    if (local_filter_applies(lf)) {
+    if (local_filter_applies(lf, /*forward=*/true)) {
       at::Tensor out4 = to4d(out);
       if (local_filter_forward(lf, a.x.contiguous(), out4)) return out;
     }

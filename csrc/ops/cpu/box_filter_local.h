@@ -47,8 +47,10 @@ struct LocalFilter {
 bool set_local_tables(bool enabled);
 
 // True when local tables are enabled and the radii are small enough for them (the ring of table
-// rows stays a few hundred kilobytes per task); larger boxes take the image-sized table.
-bool local_filter_applies(const LocalFilter& f);
+// rows stays a few hundred kilobytes per task); larger boxes take the image-sized table. With
+// `forward`, radii constant over each plane apply up to the image size as well (they take
+// plane_filter_forward, whose cost per pixel does not grow with the box).
+bool local_filter_applies(const LocalFilter& f, bool forward = false);
 
 // out = box_filter(x) for x (N, C, H, W) contiguous and out of its dtype and shape; with vy and vx
 // (float32 or float64 x only: tensors like out) also the derivatives dout/dry and dout/drx, the

@@ -53,7 +53,7 @@ struct BwdOut {
   bool rsum = false;                  // gry, grx are (N, 1, H, W): summed over the lanes
 };
 
-// The adjoint of box_read: add s * d(box integral)/d(table) to the table-gradient ring.
+// The adjoint of box_mean (without the 1 / area): add s * d(box integral)/d(table) to the table-gradient ring.
 template <int CL>
 TS_INLINE void box_scatter(double* G, const Block& b, int k, vec_t<CL> s) {
   // the geometry in locals first: the stores below may alias the block's arrays for the compiler,

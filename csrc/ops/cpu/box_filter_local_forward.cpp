@@ -66,7 +66,7 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
           store_lanes<L, CL, T, true>(dxv, cnt, cl, o);
         }
       } else {
-        for (int k = 0; k < cnt; ++k) vstore<CL>(vals + k * CL, box_read<CL>(ring, b, k) * b.inv[k]);
+        for (int k = 0; k < cnt; ++k) box_mean<L, CL>(ring, b, k, vals + k * CL);
       }
       for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + jb;
       store_lanes<L, CL, T, true>(vals, cnt, cl, o);
@@ -98,8 +98,13 @@ bool local_channel_sum(const LocalFilter& f) {
 
 bool set_local_tables(bool enabled) { return g_local_tables.exchange(enabled); }
 
-bool local_filter_applies(const LocalFilter& f) {
-  return g_local_tables.load() && f.rx.max <= kMaxLocalRadius && f.ry.max <= kMaxLocalRadius && f.H > 0 && f.W > 0;
+bool local_filter_applies(const LocalFilter& f, bool forward) {
+  if (!g_local_tables.load() || f.H == 0 || f.W == 0) return false;
+  // per-plane radii up to the image size too (wider boxes take the exact periodic sums of the
+  // image-sized table rather than summing the extended image row by row)
+  const double lim_x = forward && f.per_plane ? std::max<double>(kMaxLocalRadius, f.W) : kMaxLocalRadius;
+  const double lim_y = forward && f.per_plane ? std::max<double>(kMaxLocalRadius, f.H) : kMaxLocalRadius;
+  return f.rx.max <= lim_x && f.ry.max <= lim_y;
 }
 
 bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy, at::Tensor* vx) {

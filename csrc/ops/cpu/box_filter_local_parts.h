@@ -156,17 +156,23 @@ TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, 
   }
 }
 
-// The box integral of pixel k of a block (all CL channels).
-template <int CL>
-TS_INLINE vec_t<CL> box_read(const double* ring, const Block& b, int k) {
-  vec_t<CL> r[4];
+// dst[0 .. CL) = the box mean of pixel k of a block (all CL channels). At the baseline, whose
+// registers hold two doubles, in pairs of lanes: GCC assembles wider vectors and their broadcast
+// weights there through the stack.
+template <Simd L, int CL>
+TS_INLINE void box_mean(const double* ring, const Block& b, int k, double* dst) {
+  constexpr int V = (L == Simd::Scalar && CL > 2) ? 2 : CL;
+  typedef vec<double, V> vv;
   const int32_t a1 = b.ox1[k], a0 = b.ox0[k];
-  for (int q = 0; q < 4; ++q) {
-    const double* row = ring + b.oy[q][k];
-    r[q] = (b.wx[0][k] * vload<CL>(row + a1) + b.wx[1][k] * vload<CL>(row + a1 + CL)) +
-           (b.wx[2][k] * vload<CL>(row + a0) + b.wx[3][k] * vload<CL>(row + a0 + CL));
+  for (int h = 0; h < CL; h += V) {
+    vv r[4];
+    for (int q = 0; q < 4; ++q) {
+      const double* row = ring + b.oy[q][k] + h;
+      r[q] = (b.wx[0][k] * loadu<V>(row + a1) + b.wx[1][k] * loadu<V>(row + a1 + CL)) +
+             (b.wx[2][k] * loadu<V>(row + a0) + b.wx[3][k] * loadu<V>(row + a0 + CL));
+    }
+    storeu<V>(dst + h, ((b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3])) * b.inv[k]);
   }
-  return (b.wy[0][k] * r[0] + b.wy[1][k] * r[1]) + (b.wy[2][k] * r[2] + b.wy[3][k] * r[3]);
 }
 
 // Fetch a row of the radius maps ahead of use (they are read in runs the prefetchers miss).
@@ -220,12 +226,13 @@ struct Planes {
 };
 
 // dst[k * CL + c] = src[c][k] for k in [k0, k1) and the cl lanes (with four lanes, eight cells at
-// a time at AVX-512, four elsewhere, in registers; the other lanes of dst are left as they are,
-// except that the vector loop writes zeros to lanes >= cl).
+// a time at AVX-512, four at AVX2, in registers; plain loops at the baseline, whose two-double
+// registers would take the shuffles through the stack; the other lanes of dst are left as they
+// are, except that the vector loop writes zeros to lanes >= cl).
 template <Simd L, int CL, typename T>
 TS_INLINE void load_lanes(const T* const* src, int cl, int64_t k0, int64_t k1, double* dst) {
   int64_t k = k0;
-  if constexpr (CL == 4 && (std::is_same_v<T, float> || std::is_same_v<T, double>)) {
+  if constexpr (L != Simd::Scalar && CL == 4 && (std::is_same_v<T, float> || std::is_same_v<T, double>)) {
     if constexpr (lanes8<L>()) {
       for (; k + 8 <= k1; k += 8) {
         v8d ch[4];
@@ -306,7 +313,7 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
 template <Simd L, int CL, typename T>
 TS_INLINE void store_lane_sums(const double* vals, int cnt, T* out) {
   int k = 0;
-  if constexpr (CL == 4) {
+  if constexpr (L != Simd::Scalar && CL == 4) {
     if constexpr (lanes8<L>()) {
       for (; k + 8 <= cnt; k += 8) {
         v8d ch[4];
@@ -329,12 +336,12 @@ TS_INLINE void store_lane_sums(const double* vals, int cnt, T* out) {
 }
 
 // out[c][k] = vals[k * CL + c] for the cl lanes of cnt cells (with four lanes, eight cells at a
-// time at AVX-512, four elsewhere, in registers). NT: float32 rows bypass the caches (the output
+// time at AVX-512, four at AVX2, in registers; plain loops at the baseline). NT: float32 rows bypass the caches (the output
 // is written once, not read; stream_fence() before the task ends).
 template <Simd L, int CL, typename T, bool NT = false>
 TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out) {
   int k = 0;
-  if constexpr (CL == 4 && (std::is_same_v<T, float> || std::is_same_v<T, double>)) {
+  if constexpr (L != Simd::Scalar && CL == 4 && (std::is_same_v<T, float> || std::is_same_v<T, double>)) {
     constexpr bool stream = NT && std::is_same_v<T, float>;
     if constexpr (lanes8<L>()) {
       for (; k + 8 <= cnt; k += 8) {

@@ -33,22 +33,40 @@ struct PlaneScratch {
   std::vector<int64_t> cols;
 };
 
-// P[0] = 0, P[u + 1] = P[u] + v[u] for u < n: log-step doubling inside each vector, the running
-// total carried from vector to vector.
+// P[0] = 0, P[u + 1] = P[u] + v[u] for u < n: log-step doubling inside each vector (four lanes,
+// or two at the baseline, whose registers hold two), the running total carried from vector to
+// vector.
+template <Simd L>
 TS_INLINE void prefix_row(const double* v, double* P, int64_t n) {
-  const v4d z = {};
-  const v4i64 s1 = {4, 0, 1, 2}, s2 = {4, 5, 0, 1}, last = {3, 3, 3, 3};
-  v4d carry = z;
   P[0] = 0.0;
   int64_t u = 0;
-  for (; u + 4 <= n; u += 4) {
-    v4d s = loadu<4>(v + u);
-    s += __builtin_shuffle(s, z, s1);
-    s += __builtin_shuffle(s, z, s2);
-    storeu<4>(P + u + 1, s + carry);
-    carry += __builtin_shuffle(s, last);
+  double run = 0.0;
+  if constexpr (L == Simd::Scalar) {
+    typedef vec<double, 2> v2d;
+    typedef vec<int64_t, 2> v2i;
+    const v2d z = {};
+    const v2i s1 = {2, 0}, last = {1, 1};
+    v2d carry = z;
+    for (; u + 2 <= n; u += 2) {
+      v2d s = loadu<2>(v + u);
+      s += __builtin_shuffle(s, z, s1);
+      storeu<2>(P + u + 1, s + carry);
+      carry += __builtin_shuffle(s, last);
+    }
+    run = carry[0];
+  } else {
+    const v4d z = {};
+    const v4i64 s1 = {4, 0, 1, 2}, s2 = {4, 5, 0, 1}, last = {3, 3, 3, 3};
+    v4d carry = z;
+    for (; u + 4 <= n; u += 4) {
+      v4d s = loadu<4>(v + u);
+      s += __builtin_shuffle(s, z, s1);
+      s += __builtin_shuffle(s, z, s2);
+      storeu<4>(P + u + 1, s + carry);
+      carry += __builtin_shuffle(s, last);
+    }
+    run = carry[0];
   }
-  double run = carry[0];
   for (; u < n; ++u) {
     run += v[u];
     P[u + 1] = run;
@@ -99,7 +117,7 @@ TS_INLINE void add_scaled(double* __restrict dst, const double* src, const T* ro
 }
 
 // One task: plane p, columns [j0, j1), rows [i0, i1). Returns false when a row sum is not finite.
-template <typename T>
+template <Simd L, typename T>
 TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T* x, T* out, int64_t p, int64_t j0,
                           int64_t j1, int64_t i0, int64_t i1, PlaneScratch& s) {
   const int64_t H = f.H, W = f.W;
@@ -159,7 +177,7 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
       add_scaled<T>(vr, v, row_ptr(b1 + k), w_hi, ox, ua, ub, npx, cols);
       v = vr;
     }
-    prefix_row(v, P, npx);
+    prefix_row<L>(v, P, npx);
     bad += P[npx] - P[npx];  // NaN when a sum is not finite
     const double ya = y0 + static_cast<double>(k), yb = y1 + static_cast<double>(k);
     const double ly = norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : yb - ya;
@@ -182,7 +200,7 @@ template <typename T>
 struct PlaneTask {
   template <Simd L, typename... A>
   TS_INLINE static bool run(A&&... a) {
-    return plane_task<T>(std::forward<A>(a)...);
+    return plane_task<L, T>(std::forward<A>(a)...);
   }
 };
 
