@@ -51,7 +51,8 @@ table entries divided by the box area, so its rounding is relative to the entrie
     box_filter d/d(input), box_sample d/d(table): S = 0
 
 The stricter check, the issue's 1e-12 relative to max|output| alone (S = 0), fails at the moment
-in three places, each pinned by a test marked xfail (strict on avx2, where it was measured): the
+in three places (measured at avx2, -O3), each pinned by a test marked xfail (not strict: the
+sanitizer's -O0 build rounds differently and passes two of them): the
 float64 box_filter forward on 300x255 images, its radius gradients at sub-pixel radii, and the
 glossy lookup's direction gradients on 128x128 faces.
 
@@ -672,14 +673,15 @@ def test_glossy_lookup_levels_agree(
 
 # ------------------------------------------------ agreement to 1e-12 of max|output| alone (S = 0)
 def _plain_xfail(what: str) -> list:
-    """OTHER_LEVELS, xfail: strict on avx2 (measured here), not strict on levels not measured."""
+    """OTHER_LEVELS, xfail, not strict: how far the levels drift apart depends on code generation
+    (FMA contraction, the -O0 sanitizer build), so these may pass."""
     reason = f"SIMD levels disagree beyond 1e-12 * max|output|: {what}"
     return [
         pytest.param(
             level,
             marks=[
                 pytest.mark.skipif(level not in SIMD_SUPPORTED, reason=_unavailable(level)),
-                pytest.mark.xfail(strict=level == "avx2", reason=reason),
+                pytest.mark.xfail(strict=False, reason=reason),
             ],
         )
         for level in SIMD_LEVELS[1:]
