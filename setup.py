@@ -2,6 +2,8 @@
 
 Environment variables:
     TORCHSAT_DEBUG=1      build with -O0 -g.
+    TORCHSAT_PROFILE=1    keep the debug info (-g) of an -O3 build, for perf annotate with source
+                          lines (by default -g0: a fifth less compile time, a smaller module).
     TORCHSAT_SANITIZE=1   build with AddressSanitizer and UndefinedBehaviorSanitizer
                           (see scripts/sanitize.sh).
 """
@@ -27,7 +29,8 @@ def _extension() -> CppExtension:
     sources = sorted(glob.glob(os.path.join("csrc", "**", "*.cpp"), recursive=True))
     debug = os.environ.get("TORCHSAT_DEBUG", "0") == "1"
     sanitize = os.environ.get("TORCHSAT_SANITIZE", "0") == "1"
-    cxx = ["-O0", "-g"] if debug or sanitize else ["-O3"]
+    profile = os.environ.get("TORCHSAT_PROFILE", "0") == "1"
+    cxx = ["-O0", "-g"] if debug or sanitize else ["-O3"] + ([] if profile else ["-g0"])
     cxx += ["-std=c++17", "-fvisibility=hidden", "-Wall", "-Wno-unknown-pragmas"]
     # no errno from sqrt and no FP traps: lets loops with sqrt and selects vectorise (values are unchanged)
     cxx += ["-fno-math-errno", "-fno-trapping-math"]
