@@ -15,7 +15,6 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
-#include <type_traits>
 #include <vector>
 
 #include "ops/cpu/box_common.h"
@@ -82,22 +81,7 @@ TS_INLINE void update_cols(double* __restrict acc, const T* add, const T* sub, i
   if (add && sub) {
     const T* a = add + ox;
     const T* s = sub + ox;
-    int64_t u = ua;
-    if constexpr (std::is_same_v<T, float>) {
-      // four floats a load, widened in halves: GCC's own loop loads two floats with movlps, whose
-      // merge into the old register chains every iteration to the previous one at the baseline
-      typedef vec<double, 2> v2d;
-      for (; u + 4 <= ub; u += 4) {
-        const v4f x = loadu<4>(a + u), y = loadu<4>(s + u);
-        const v2d x0 = __builtin_convertvector(__builtin_shufflevector(x, x, 0, 1), v2d);
-        const v2d x1 = __builtin_convertvector(__builtin_shufflevector(x, x, 2, 3), v2d);
-        const v2d y0 = __builtin_convertvector(__builtin_shufflevector(y, y, 0, 1), v2d);
-        const v2d y1 = __builtin_convertvector(__builtin_shufflevector(y, y, 2, 3), v2d);
-        storeu<2>(acc + u, loadu<2>(acc + u) + (x0 - y0));
-        storeu<2>(acc + u + 2, loadu<2>(acc + u + 2) + (x1 - y1));
-      }
-    }
-    for (; u < ub; ++u) acc[u] += static_cast<double>(a[u]) - static_cast<double>(s[u]);
+    for (int64_t u = ua; u < ub; ++u) acc[u] += static_cast<double>(a[u]) - static_cast<double>(s[u]);
   } else if (add) {
     const T* a = add + ox;
     for (int64_t u = ua; u < ub; ++u) acc[u] += static_cast<double>(a[u]);
