@@ -10,6 +10,8 @@ Environment variables:
 
 import glob
 import os
+import sys
+import sysconfig
 
 import torch
 from setuptools import find_packages, setup
@@ -58,6 +60,21 @@ def _extension() -> CppExtension:
     )
 
 
+class _BuildExtension(BuildExtension):
+    """Compile into one persistent ``build/temp.<platform>-<python>`` directory.
+
+    ``pip install -e .`` (and ``python -m build``) hand build_ext a fresh temporary directory, so
+    ninja recompiled every file on every install; here every build of this tree (editable install,
+    ``build_ext --inplace``, wheel) shares one object directory, and ninja recompiles only what
+    changed (a changed compile command, such as TORCHSAT_DEBUG=1, recompiles everything).
+    """
+
+    def finalize_options(self):
+        super().finalize_options()
+        tag = f"{sysconfig.get_platform()}-{sys.implementation.cache_tag}"
+        self.build_temp = os.path.join(ROOT, "build", f"temp.{tag}")
+
+
 setup(
     name="torchsat",
     version=VERSION,
@@ -66,7 +83,10 @@ setup(
     packages=find_packages(include=["torchsat", "torchsat.*"]),
     package_data={"torchsat": ["py.typed", "data/*.exr", "data/*.md"]},
     ext_modules=[_extension()],
-    cmdclass={"build_ext": BuildExtension.with_options(use_ninja=True)},
+    cmdclass={"build_ext": _BuildExtension.with_options(use_ninja=True)},
     python_requires=">=3.10",
-    install_requires=["torch>=2.4", "numpy", "kornia>=0.7"],
+    # The extension is compiled against one torch (pyproject.toml's build requirement) and the
+    # tests run with the pins of requirements.txt; the ranges say what those cover.
+    install_requires=["torch>=2.13,<2.14", "numpy>=1.26", "kornia>=0.9,<0.10"],
+    extras_require={"io": ["OpenImageIO>=3.2,<3.3"]},
 )

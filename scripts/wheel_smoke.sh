@@ -6,10 +6,12 @@
 #
 # Steps:
 #   1. `python -m build --no-isolation` with .venv's torch (the extension must be compiled against
-#      the torch it runs with): an sdist, then a wheel built from that sdist, so a file missing
-#      from MANIFEST.in breaks the wheel build here rather than on a user's machine.
-#   2. Check the sdist lists every csrc/**/*.{cpp,h}, the package data and the metadata files, and
-#      the wheel holds the compiled extension and py.typed.
+#      the torch it runs with): an sdist, and a wheel built from the source tree, which reuses the
+#      objects of the development build in build/ (see setup.py) instead of compiling everything
+#      again from the unpacked sdist.
+#   2. Check the sdist lists every csrc/**/*.{cpp,h}, the package data and the metadata files (so
+#      a file missing from MANIFEST.in fails here rather than on a user's machine), and the wheel
+#      holds the compiled extension and py.typed.
 #   3. A fresh venv in a temporary directory gets torch==2.13.0 (from the local wheel cache pip is
 #      configured with), the numpy and kornia pins of requirements.txt, and the wheel (--no-deps).
 #   4. From outside the source tree: import, `python -m torchsat`, sat and box_filter against a
@@ -40,7 +42,8 @@ if [ "${SKIP_BUILD:-0}" != 1 ]; then
   mkdir -p "$DIST"
   rm -f "$DIST"/torchsat-*.tar.gz "$DIST"/torchsat-*.whl
   phase "building sdist and wheel into $DIST"
-  "$PY" -m build --no-isolation --outdir "$DIST" . >"$TMP/build.log" 2>&1 || {
+  { "$PY" -m build --no-isolation --sdist --outdir "$DIST" . &&
+    "$PY" -m build --no-isolation --wheel --outdir "$DIST" .; } >"$TMP/build.log" 2>&1 || {
     tail -n 60 "$TMP/build.log"; echo "[wheel_smoke] FAIL: python -m build (log above)"; exit 1; }
 fi
 SDIST=$(ls "$DIST"/torchsat-*.tar.gz)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import functools
 import math
+import subprocess
+import sys
 from importlib.resources import files
 
 import numpy as np
@@ -495,3 +497,13 @@ def test_io_errors(tmp_path) -> None:  # noqa: ANN001
         write_image(tmp_path / "x.png", torch.rand(2, 4, 4))
     with pytest.raises(ValueError, match="operator must be one of"):
         tonemap(torch.rand(3), operator="filmic")
+
+
+def test_io_without_openimageio_names_the_extra():
+    # A fresh interpreter in which OpenImageIO cannot be imported.
+    code = (
+        "import sys; sys.modules['OpenImageIO'] = None\n"
+        "try:\n    import torchsat.io\nexcept ImportError as e:\n    print(e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "pip install 'torchsat[io]'" in out

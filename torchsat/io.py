@@ -17,9 +17,15 @@ import os
 from pathlib import Path
 
 import numpy as np
-import OpenImageIO as oiio
 import torch
 from torch import Tensor
+
+try:
+    import OpenImageIO as oiio
+except ImportError as e:  # an optional dependency: the `io` extra
+    raise ImportError(
+        "torchsat.io needs OpenImageIO, which is not installed: pip install 'torchsat[io]'"
+    ) from e
 
 __all__ = ["HDR_EXTENSIONS", "read_image", "write_image", "tonemap", "srgb_encode", "srgb_decode"]
 
