@@ -1,11 +1,19 @@
-"""Accuracy of glossy lookups against brute-force integration of the Phong lobe (issue 4, item 5).
+"""Accuracy of glossy lookups against brute-force integration of the Phong lobe.
 
-For each shipped HDR map (``torchsat/data``), warps the 1024x512 equirectangular map to two
-``--face-size``² dual-paraboloid faces and compares, for ``--lookups`` uniformly random directions
-and each Phong exponent ``n``, the SAT lookup (:func:`torchsat.envmap.glossy_lookup`) and the
-mip-map baseline (:func:`torchsat.envmap.mipmap_glossy_lookup`, same faces, same box centre and
-footprint) with :func:`torchsat.envmap.brute_force_glossy` on the full-resolution equirectangular
-map (float64). Errors are relative: per lookup ``|est - ref|_1 / |ref|_1`` over RGB (median and
+For each HDR map (the shipped ones in ``torchsat/data`` and, when the checkout sits beside it,
+the four of ``../shared/data/hdri``), warps the equirectangular map to two ``--face-size``²
+dual-paraboloid faces and compares, for ``--lookups`` uniformly random directions and each Phong
+exponent ``n``, with :func:`torchsat.envmap.brute_force_glossy` on the full-resolution
+equirectangular map (float64):
+
+- torchsat's SAT lookup (:func:`torchsat.envmap.glossy_lookup`, one box and box mixtures);
+- the mip-map baseline (:func:`torchsat.envmap.mipmap_glossy_lookup`, same faces, same box centre
+  and footprint);
+- the prefiltered baseline (:func:`torchsat.envmap.prefilter_glossy` +
+  :func:`~torchsat.envmap.prefiltered_glossy_lookup`: the faces filtered by the exact lobe at six
+  fixed exponents, interpolated between them, as nvdiffrec's split sum), with its rebuild time.
+
+Errors are relative: per lookup ``|est - ref|_1 / |ref|_1`` over RGB (median, 95th percentile and
 mean over lookups), and ``relL2 = ||est - ref||_2 / ||ref||_2`` over all lookups.
 
 A second table measures the seam between the two faces: directions on the rim (``z = ±1e-9``),
@@ -33,7 +41,7 @@ from torchsat.io import read_image
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--maps", nargs="+", default=["studio", "courtyard"], help="shipped map names or paths")
+    p.add_argument("--maps", nargs="+", default=None, help="shipped map names or paths (default: shipped + shared)")
     p.add_argument("--face-size", type=int, default=256)
     p.add_argument("--margin", type=float, default=E.DEFAULT_MARGIN)
     p.add_argument("--lookups", type=int, default=256, help="random directions per map")
@@ -53,6 +61,13 @@ def parse_args() -> argparse.Namespace:
     return p.parse_args()
 
 
+SHARED_HDRI = Path(__file__).resolve().parents[2] / "shared" / "data" / "hdri"
+
+
+def default_maps() -> list[str]:
+    return ["studio", "courtyard"] + [str(p) for p in sorted(SHARED_HDRI.glob("*.exr"))]
+
+
 def load(name: str) -> torch.Tensor:
     path = Path(name)
     if not path.suffix:
@@ -64,6 +79,7 @@ def errors(est: torch.Tensor, ref: torch.Tensor) -> dict[str, float]:
     per = (est - ref).abs().sum(1) / ref.abs().sum(1)
     return {
         "median": float(per.median()),
+        "p95": float(per.quantile(0.95)),
         "mean": float(per.mean()),
         "relL2": float((est - ref).norm() / ref.norm()),
     }
@@ -75,27 +91,33 @@ def main() -> None:
     print()
     gen = torch.Generator().manual_seed(args.seed)
     results: dict = {"machine": machine_info(), "args": vars(args) | {"json": str(args.json)}, "maps": {}}
-    rows, seam_rows, rule_rows = [], [], []
-    for name in args.maps:
+    rows, seam_rows, rule_rows, cost_rows = [], [], [], []
+    for name in args.maps or default_maps():
         env = load(name)
+        name = Path(name).stem
         t0 = time.perf_counter()
         faces = E.equirect_to_paraboloid(env, args.face_size, margin=args.margin, supersample=4)
         warp_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pre = E.prefilter_glossy(faces, margin=args.margin)
+        prefilter_s = time.perf_counter() - t0
+        cost_rows.append([name, warp_s, prefilter_s])
         dirs = F.normalize(torch.randn(1, args.lookups, 3, dtype=torch.float64, generator=gen), dim=-1)
         phi = torch.rand(args.rim_lookups, dtype=torch.float64, generator=gen) * 2 * math.pi
         rim = torch.stack([phi.cos(), phi.sin(), torch.zeros_like(phi)], -1)[None]
-        entry = {"warp_s": warp_s, "by_exponent": {}, "seam": {}}
+        entry = {"warp_s": warp_s, "prefilter_s": prefilter_s, "by_exponent": {}, "seam": {}}
         for n in progress(args.exponents, desc=name):
             t0 = time.perf_counter()
             ref = E.brute_force_glossy(env, dirs, n, supersample=args.supersample)
             brute_s = time.perf_counter() - t0
             mip = errors(E.mipmap_glossy_lookup(faces, dirs, n, margin=args.margin), ref)
-            entry["by_exponent"][str(n)] = {"mipmap": mip, "brute_force_s": brute_s}
-            row = [name, f"{n:g}", mip["median"], mip["mean"], mip["relL2"]]
+            pref = errors(E.prefiltered_glossy_lookup(pre, dirs, n), ref)
+            entry["by_exponent"][str(n)] = {"mipmap": mip, "prefiltered": pref, "brute_force_s": brute_s}
+            row = [name, f"{n:g}", mip["median"], mip["p95"], pref["median"], pref["p95"]]
             for k in args.boxes:
                 sat = errors(E.glossy_lookup(faces, dirs, n, margin=args.margin, boxes=k), ref)
                 entry["by_exponent"][str(n)][f"torchsat_{k}box"] = sat
-                row += [sat["median"], sat["mean"], sat["relL2"]]
+                row += [sat["median"], sat["p95"]]
             rows.append(row)
             if args.rim_lookups:
                 rim_ref = E.brute_force_glossy(env, rim, n, supersample=args.supersample)
@@ -125,14 +147,19 @@ def main() -> None:
                 rule_rows.append([name, f"{n:g}", f"{k:g}", e["median"], e["mean"], e["relL2"]])
         results["maps"][name] = entry
 
-    heads = ["map", "n", "mip median", "mip mean", "mip relL2"]
+    heads = ["map", "n", "mip median", "mip p95", "prefiltered median", "prefiltered p95"]
     for k in args.boxes:
-        heads += [f"SAT{k} median", f"SAT{k} mean", f"SAT{k} relL2"]
+        heads += [f"SAT{k} median", f"SAT{k} p95"]
     print_table(
         heads,
         rows,
         title=f"Relative error vs brute force ({args.lookups} random directions, faces 2x{args.face_size}^2, "
-        f"margin {args.margin}; SATk = torchsat with k boxes)",
+        f"margin {args.margin}; SATk = torchsat with k boxes; p95 = 95th percentile)",
+    )
+    print_table(
+        ["map", "warp to faces s", "prefilter 6 levels s"],
+        cost_rows,
+        title=f"Rebuild costs per frame (faces 2x{args.face_size}^2; torchsat rebuilds its SATs inside each lookup)",
     )
     if seam_rows:
         print_table(

@@ -359,6 +359,48 @@ def test_gradcheck_render_normals_and_mipmap() -> None:
     torch.autograd.gradcheck(lambda f: E.mipmap_glossy_lookup(f, d, 20.0), (faces,))
 
 
+def test_prefiltered_levels_against_closed_form() -> None:
+    # L = 2 + ω·e on the faces: every prefiltered texel at direction R is 2 + (R·e) (n + 1) / (n + 2)
+    size, extent = 64, 1.25
+    uv = E._face_texel_centres(size, extent, F64, None)
+    om = torch.stack([E.paraboloid_to_direction(uv, 0), E.paraboloid_to_direction(uv, 1)])  # (2, S, S, 3)
+    faces = (2 + om @ E1)[None, :, None]
+    pre = E.prefilter_glossy(faces, (10.0, 100.0))
+    # measured max relative errors 5.8e-4 (n = 10) and 2.2e-3 (n = 100): texel-centre sampling
+    for lv, n in zip(pre.levels, pre.exponents):
+        s = lv.shape[-1]
+        tuv = E._face_texel_centres(s, extent, F64, None)
+        r = torch.stack([E.paraboloid_to_direction(tuv, 0), E.paraboloid_to_direction(tuv, 1)])
+        exact = 2 + (r @ E1) * (n + 1) / (n + 2)
+        assert ((lv[0, :, 0] - exact).abs() / exact).max() < 5e-3
+
+
+def test_prefiltered_lookup_interpolates_levels_continuously() -> None:
+    faces = torch.rand(1, 2, 3, 32, 32, dtype=F64, generator=gen(40))
+    pre = E.prefilter_glossy(faces, (4.0, 64.0), max_size=16)
+    d = _safe_dirs(20, 41)
+    at = E.prefiltered_glossy_lookup(pre, d, 64.0)
+    assert torch.allclose(E.prefiltered_glossy_lookup(pre, d, 1e6), at)  # beyond the last level: clamped
+    lo, hi = E.prefiltered_glossy_lookup(pre, d, 16.0 - 1e-9), E.prefiltered_glossy_lookup(pre, d, 16.0 + 1e-9)
+    assert (lo - hi).abs().max() < 1e-8  # no jump between levels
+    mid = E.prefiltered_glossy_lookup(pre, d, math.exp(0.5 * (math.log(6.0) + math.log(66.0))) - 2)
+    both = 0.5 * (E.prefiltered_glossy_lookup(pre, d, 4.0) + at)
+    assert torch.allclose(mid, both)  # halfway in log(n + 2): the mean of the two levels
+
+
+def test_prefiltered_gradcheck_and_errors() -> None:
+    faces = torch.rand(1, 2, 1, 8, 8, dtype=F64, generator=gen(42)).requires_grad_()
+    d = _safe_dirs(3, 43)
+    n = torch.tensor([[5.0, 20.0, 40.0]], dtype=F64, requires_grad=True)
+    torch.autograd.gradcheck(
+        lambda f, e: E.prefiltered_glossy_lookup(E.prefilter_glossy(f, (4.0, 64.0)), d, e), (faces, n)
+    )
+    with pytest.raises(ValueError, match="exponents"):
+        E.prefilter_glossy(faces.detach(), (64.0, 4.0))
+    with pytest.raises(TypeError, match="prefiltered"):
+        E.prefiltered_glossy_lookup(faces, d, 10.0)
+
+
 @pytest.mark.parametrize(("margin", "boxes"), [(0.25, 1), (0.25, 3), (0.0, 1)])
 def test_compile_path_equals_eager_path(margin: float, boxes: int) -> None:
     # Under torch.compile every direction is also looked up in the other face (weight 0 outside

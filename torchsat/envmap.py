@@ -65,6 +65,7 @@ from __future__ import annotations
 import functools
 import math
 import reprlib
+from typing import NamedTuple
 
 import kornia.geometry.transform as KT
 import torch
@@ -91,6 +92,10 @@ __all__ = [
     "glossy_lookup",
     "mipmap_glossy_lookup",
     "brute_force_glossy",
+    "PREFILTER_EXPONENTS",
+    "PrefilteredGlossy",
+    "prefilter_glossy",
+    "prefiltered_glossy_lookup",
     "roughness_to_exponent",
     "reflect",
     "render_glossy",
@@ -1080,6 +1085,191 @@ def brute_force_glossy(
                 den = den + w.sum(1, keepdim=True)
             out[b, :, start : start + chunk] = (num / den).T
     return out.reshape(n_batch, c, *batch_shape[1:]).to(equirect.dtype)
+
+
+PREFILTER_EXPONENTS: tuple[float, ...] = (4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
+"""Default Phong exponents of the levels of :func:`prefilter_glossy` (six, as nvdiffrec's split sum)."""
+
+
+class PrefilteredGlossy(NamedTuple):
+    """Faces prefiltered by the exact lobe at fixed exponents: what :func:`prefilter_glossy` returns.
+
+    Attributes:
+        levels: one ``(N, 2, C, S_k, S_k)`` tensor per exponent, sharper lobes at higher resolution.
+        exponents: the Phong exponent of each level, increasing.
+        margin: the margin of the faces (and of every level).
+    """
+
+    levels: tuple[Tensor, ...]
+    exponents: tuple[float, ...]
+    margin: float
+
+
+def _level_size(n: float, face_size: int, max_size: int) -> int:
+    # about 16 texels across the box that stands for the lobe, a power of two, at most max_size
+    want = 16.0 / math.sqrt(3.0 / (n + 2.0))
+    return int(min(max_size, face_size, max(8, 2 ** math.ceil(math.log2(want)))))
+
+
+def prefilter_glossy(
+    faces: Tensor,
+    exponents: tuple[float, ...] = PREFILTER_EXPONENTS,
+    *,
+    max_size: int = 128,
+    margin: float = DEFAULT_MARGIN,
+    chunk_elements: int = 1 << 22,
+) -> PrefilteredGlossy:
+    r"""Prefilter a dual-paraboloid map by the exact Phong lobe at a fixed set of exponents.
+
+    The baseline that prefiltering renderers use (nvdiffrec's split sum, Filament, Unreal): for
+    each exponent ``n_k`` a pair of faces whose every texel holds the lobe-weighted mean
+    radiance around its direction ``R``,
+    :math:`\sum_j L_j \max(0, \omega_j \cdot R)^{n_k} d\omega_j / \sum_j \max(0, \omega_j \cdot R)^{n_k} d\omega_j`,
+    summed over the texels of ``faces`` that lie on their own hemisphere (inside the unit disc),
+    with their exact solid angles. Each level has about 16 texels across the lobe's box, at most
+    ``max_size``. :func:`prefiltered_glossy_lookup` reads it. Linear in ``faces``, so
+    differentiable with respect to them.
+
+    Args:
+        faces: dual-paraboloid environment.
+        exponents: the levels' Phong exponents, increasing.
+        max_size: largest level resolution.
+        margin: the margin the faces were made with (the levels get the same).
+        chunk_elements: lobe weights held at once (memory ≈ 8 bytes × this).
+
+    Returns:
+        A :class:`PrefilteredGlossy`.
+
+    Shape:
+        - faces: :math:`(N, 2, C, S, S)`
+        - levels: :math:`(N, 2, C, S_k, S_k)` each
+
+    Example:
+        >>> faces = torch.full((1, 2, 3, 64, 64), 0.5)
+        >>> pre = prefilter_glossy(faces, (4.0, 64.0))
+        >>> [tuple(lv.shape) for lv in pre.levels]
+        [(1, 2, 3, 32, 32), (1, 2, 3, 64, 64)]
+        >>> torch.allclose(pre.levels[1], torch.full_like(pre.levels[1], 0.5))
+        True
+
+    Note:
+        The rebuild costs ``O(level texels × face texels)`` per level — seconds for 256² faces,
+        which is why renderers prefilter offline or once per capture; the levels are fixed, so
+        exponents between them are interpolated and exponents beyond the last are clamped to it.
+    """
+    _check_faces(faces)
+    extent = _check_margin(margin)
+    ns = tuple(float(n) for n in exponents)
+    if not ns or any(not math.isfinite(n) or n < 0 for n in ns) or any(b <= a for a, b in zip(ns, ns[1:])):
+        raise ValueError(f"exponents must be finite, >= 0 and increasing, got {exponents}")
+    if int(max_size) != max_size or max_size < 1:
+        raise ValueError(f"max_size must be a positive integer, got {max_size}")
+    n_batch, _, c, size, _ = faces.shape
+    dev = faces.device
+    # float32 faces are filtered in float32 (cos^n to ~n × 6e-8 relative), float64 ones in float64
+    dt = torch.float64 if faces.dtype == torch.float64 else torch.float32
+    # source texels: both faces, inside the unit disc (their own hemisphere)
+    uv = _face_texel_centres(size, extent, torch.float64, dev)
+    own = (uv * uv).sum(-1) <= 1.0
+    src_uv = uv[own]
+    omega = torch.cat([paraboloid_to_direction(src_uv, 0), paraboloid_to_direction(src_uv, 1)]).to(dt)
+    domega = face_texel_solid_angle(size, margin=margin, device=dev)[own].repeat(2).to(dt)
+    rad = faces[:, :, :, own].to(dt).permute(0, 1, 3, 2).reshape(n_batch, -1, c)  # (N, 2J, C)
+    # [L dω, dω]: one product gives the numerator and the denominator
+    rad = torch.cat([rad, torch.ones_like(rad[..., :1])], dim=-1) * domega.unsqueeze(-1)
+    levels = []
+    for n in ns:
+        s = _level_size(n, size, int(max_size))
+        # sources beyond this angle from every target of a tile weigh below e^-32 of the peak
+        cut = math.acos(math.exp(-32.0 / n)) if n > 0 else math.pi
+        tile = min(s, 16)
+        tuv = _face_texel_centres(s, extent, torch.float64, dev)
+        targets = torch.stack([paraboloid_to_direction(tuv, 0), paraboloid_to_direction(tuv, 1)])  # (2, s, s, 3)
+        targets = targets.reshape(2, s // tile, tile, s // tile, tile, 3).permute(0, 1, 3, 2, 4, 5)
+        targets = targets.reshape(-1, tile * tile, 3)  # tiles of texels: nearby directions
+        out = torch.empty(n_batch, targets.shape[0], tile * tile, c, dtype=dt, device=dev)
+        for k, tk in enumerate(targets):
+            centre = F.normalize(tk.mean(0), dim=0)
+            reach = math.acos(float((tk @ centre).min().clamp(-1, 1))) + cut
+            src = slice(None) if reach >= math.pi else (omega.to(torch.float64) @ centre >= math.cos(reach))
+            tk = tk.to(dt)
+            for start in range(0, tk.shape[0], max(1, int(chunk_elements) // omega.shape[0])):
+                w = (tk[start:] @ omega[src].T).clamp_(min=0).pow_(n)  # (K, sources)
+                acc = w @ rad[:, src]  # (N, K, C + 1)
+                out[:, k, start:] = acc[..., :c] / acc[..., c:]
+        out = out.reshape(n_batch, 2, s // tile, s // tile, tile, tile, c).permute(0, 1, 6, 2, 4, 3, 5)
+        levels.append(out.reshape(n_batch, 2, c, s, s).to(faces.dtype).contiguous())
+    return PrefilteredGlossy(tuple(levels), ns, float(margin))
+
+
+def _sample_faces(faces: Tensor, face: Tensor, uv: Tensor, extent: float) -> Tensor:
+    # bilinear sample of (N, 2, C, S, S) at face coordinates uv (N, K, 2) on face (N, K): (N, C, K)
+    n_batch, _, c, size, _ = faces.shape
+    flat = faces.reshape(n_batch, 2, c, -1).permute(0, 2, 1, 3).reshape(n_batch, c, -1)
+    px = (uv[..., 0] / extent + 1) * 0.5 * size - 0.5
+    py = (1 - uv[..., 1] / extent) * 0.5 * size - 0.5
+    x0, y0 = px.detach().floor(), py.detach().floor()
+    fx, fy = px - x0, py - y0
+    x0, y0 = x0.long(), y0.long()
+    acc = 0
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        yi = (y0 + dy).clamp(0, size - 1)
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            xi = (x0 + dx).clamp(0, size - 1)
+            idx = (face * size + yi) * size + xi
+            acc = acc + flat.gather(2, idx.unsqueeze(1).expand(n_batch, c, -1)) * (wx * wy).unsqueeze(1)
+    return acc
+
+
+def prefiltered_glossy_lookup(
+    prefiltered: PrefilteredGlossy, directions: Tensor, exponent: Tensor | float
+) -> Tensor:
+    r"""Glossy lookup from faces prefiltered at fixed exponents (the split-sum baseline).
+
+    Samples each level bilinearly at the direction (in the face of the direction; the margin
+    holds the other hemisphere near the seam) and interpolates linearly between the two levels
+    whose exponents bracket ``exponent`` in ``log(n + 2)``; exponents outside the levels' range
+    take the nearest level. Differentiable with respect to the levels and the exponent.
+
+    Args:
+        prefiltered: what :func:`prefilter_glossy` returned.
+        directions: lookup directions.
+        exponent: Phong exponents, broadcastable to ``directions.shape[:-1]``.
+
+    Returns:
+        Filtered radiance, dtype of the levels.
+
+    Shape:
+        - directions: :math:`(N, *, 3)`
+        - output: :math:`(N, C, *)`
+
+    Example:
+        >>> pre = prefilter_glossy(torch.full((1, 2, 3, 16, 16), 2.0), (4.0, 64.0))
+        >>> out = prefiltered_glossy_lookup(pre, torch.randn(1, 5, 3), 20.0)
+        >>> out.shape, torch.allclose(out, torch.full_like(out, 2.0))
+        (torch.Size([1, 3, 5]), True)
+    """
+    if not isinstance(prefiltered, PrefilteredGlossy):
+        raise TypeError(f"prefiltered must be what prefilter_glossy returned, got {type(prefiltered).__name__}")
+    first = prefiltered.levels[0]
+    extent = _check_margin(prefiltered.margin)
+    _check_directions("directions", directions, min_ndim=2)
+    _check_same_device("prefiltered.levels", first, "directions", directions)
+    _split_batch(first.shape[0], directions)
+    _check_finite_directions("directions", directions)
+    n_batch, c = first.shape[0], first.shape[2]
+    batch_shape = directions.shape[:-1]
+    n = _exponent_tensor(exponent, batch_shape, directions).reshape(n_batch, -1)
+    uv, face = direction_to_paraboloid(F.normalize(directions, dim=-1).reshape(n_batch, -1, 3))
+    pos = torch.log(torch.tensor(prefiltered.exponents, dtype=n.dtype, device=n.device) + 2)
+    t = torch.log(n + 2).clamp(min=float(pos[0]), max=float(pos[-1]))
+    k = (torch.searchsorted(pos, t.detach().contiguous(), right=True) - 1).clamp(0, max(0, len(pos) - 2))
+    frac = (t - pos[k]) / (pos[(k + 1).clamp(max=len(pos) - 1)] - pos[k]).clamp(min=1e-30)
+    samples = torch.stack([_sample_faces(lv, face, uv, extent) for lv in prefiltered.levels])  # (L, N, C, K)
+    lo = samples.gather(0, k.unsqueeze(0).unsqueeze(2).expand(1, n_batch, c, -1))[0]
+    hi = samples.gather(0, (k + 1).clamp(max=len(pos) - 1).unsqueeze(0).unsqueeze(2).expand(1, n_batch, c, -1))[0]
+    out = lo + (hi - lo) * frac.unsqueeze(1)
+    return out.reshape(n_batch, c, *batch_shape[1:])
 
 
 def roughness_to_exponent(roughness: Tensor | float, model: str = "beckmann", *, cutoff: float = 0.9) -> Tensor:
