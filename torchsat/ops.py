@@ -11,6 +11,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchsat import _func
+from torchsat._func import add, batch_first, batch_padded, batched_out, logical_shape
+
 _lib = torch.ops.torchsat
 
 _FLOATING_TO_F32 = (torch.float16, torch.bfloat16, torch.float32)
@@ -115,7 +118,19 @@ def _sat_backward_formula(ctx, grad: Tensor):
     return g.to(ctx.input_dtype), None, None
 
 
-torch.library.register_autograd("torchsat::sat", _sat_backward_formula, setup_context=_sat_setup_context)
+def _sat_jvp(ctx, inputs, output, t_input, *_):
+    # linear in the input
+    input, dtype, algorithm = inputs
+    return None if t_input is None else _lib.sat(t_input, dtype, algorithm).to(output.dtype)
+
+
+def _sat_vmap(info, in_dims, input, dtype, algorithm):
+    return _lib.sat(input.movedim(in_dims[0], 0), dtype, algorithm), 0
+
+
+_func.register_autograd(
+    "torchsat::sat", _sat_backward_formula, setup_context=_sat_setup_context, jvp=_sat_jvp, vmap=_sat_vmap
+)
 
 
 def _sat_backward_setup_context(ctx, inputs, output) -> None:
@@ -130,8 +145,20 @@ def _sat_backward_backward(ctx, gg: Tensor):
     return _lib.sat.default(gg.to(ctx.grad_dtype)).to(ctx.grad_dtype)
 
 
-torch.library.register_autograd(
-    "torchsat::_sat_backward", _sat_backward_backward, setup_context=_sat_backward_setup_context
+def _sat_backward_jvp(ctx, inputs, output, t_grad):
+    return None if t_grad is None else _lib._sat_backward(t_grad.to(output.dtype))
+
+
+def _sat_backward_vmap(info, in_dims, grad):
+    return _lib._sat_backward(grad.movedim(in_dims[0], 0)), 0
+
+
+_func.register_autograd(
+    "torchsat::_sat_backward",
+    _sat_backward_backward,
+    setup_context=_sat_backward_setup_context,
+    jvp=_sat_backward_jvp,
+    vmap=_sat_backward_vmap,
 )
 
 
@@ -230,8 +257,69 @@ def _box_sample_backward_formula(ctx, grad: Tensor | None):
     )
 
 
-torch.library.register_autograd(
-    "torchsat::box_sample", _box_sample_backward_formula, setup_context=_box_sample_setup_context
+def _per_channel_sample_derivs(table: Tensor, grid: Tensor, half_size: Tensor, border: str, mask):
+    """d(output[n, c])/d(grid) and d(output[n, c])/d(half_size), each ``(N, C, Ho, Wo, 2)``.
+
+    The backward operator sums them over the channels; with the channels folded into the batch
+    (and a gradient of ones) it returns them one by one: the same derivative cells the backward
+    reads.
+    """
+    n, c = table.shape[:2]
+    ho, wo = grid.shape[1:3]
+    fold = (n * c, ho, wo, 2)
+    grid_c = grid.unsqueeze(1).expand(n, c, ho, wo, 2).reshape(fold)
+    half_c = torch.broadcast_to(half_size, (n, ho, wo, 2)).unsqueeze(1).expand(n, c, ho, wo, 2).reshape(fold)
+    ones = table.new_ones((n * c, 1, ho, wo))
+    _, d_grid, d_half = _lib._box_sample_backward(
+        ones, table.reshape(n * c, 1, *table.shape[2:]), grid_c, half_c, border, [False, *mask]
+    )
+    unfold = (n, c, ho, wo, 2)
+    return d_grid.reshape(unfold) if mask[0] else None, d_half.reshape(unfold) if mask[1] else None
+
+
+def _box_sample_jvp(ctx, inputs, output, t_table, t_grid, t_half, _t_border=None):
+    table, grid, half_size, border = inputs
+    tangent = None if t_table is None else _lib.box_sample(t_table, grid, half_size, border)
+    if t_grid is not None or t_half is not None:
+        d_grid, d_half = _per_channel_sample_derivs(
+            table, grid, half_size, border, [t_grid is not None, t_half is not None]
+        )
+        for d, t in ((d_grid, t_grid), (d_half, t_half)):
+            if d is not None:
+                tangent = add(tangent, (d * t.unsqueeze(1).to(d.dtype)).sum(-1))
+    return tangent.to(output.dtype)
+
+
+def _sample_batch(x: Tensor, bdim: int | None, size: int, n: int) -> Tensor:
+    """A ``(N, Ho, Wo, 2)``-broadcastable ``half_size`` as a full ``(B, N, ...)`` tensor (a view)."""
+    x = batch_padded(x, bdim, 4)
+    return x.expand(size, n, *x.shape[2:])
+
+
+def _box_sample_vmap(info, in_dims, table, grid, half_size, border):
+    b = info.batch_size
+    t_dim, g_dim, h_dim = in_dims[:3]
+    n = table.shape[0 if t_dim is None else 1]
+    grid = batch_first(grid, g_dim, b)
+    half = _sample_batch(half_size, h_dim, b, n)
+    if t_dim is None:
+        # one table, many grids: fold the batch into the output rows (the table is not copied)
+        ho, wo = grid.shape[2:4]
+        fold_rows = lambda x: x.expand(b, n, ho, wo, 2).movedim(0, 1).reshape(n, b * ho, wo, 2)  # noqa: E731
+        out = _lib.box_sample(table, fold_rows(grid), fold_rows(half), border)
+        return out.reshape(n, out.shape[1], b, ho, wo), 2
+    table = table.movedim(t_dim, 0)
+    fold = lambda x: x.reshape(b * n, *x.shape[2:])  # noqa: E731
+    out = _lib.box_sample(fold(table), fold(grid), fold(half.expand(b, n, *grid.shape[2:4], 2)), border)
+    return batched_out(out, b)
+
+
+_func.register_autograd(
+    "torchsat::box_sample",
+    _box_sample_backward_formula,
+    setup_context=_box_sample_setup_context,
+    jvp=_box_sample_jvp,
+    vmap=_box_sample_vmap,
 )
 
 
@@ -268,8 +356,41 @@ def _box_sample_bwd_backward(ctx, gg_table, gg_grid, gg_half):
     return d_grad, None, d_grid, d_half, None, None
 
 
-torch.library.register_autograd(
-    "torchsat::_box_sample_backward", _box_sample_bwd_backward, setup_context=_box_sample_bwd_setup_context
+def _box_sample_bwd_jvp(ctx, inputs, output, t_grad, t_table, t_grid, t_half, *_):
+    # grad_table is linear in grad; grad_grid and grad_half are bilinear in (grad, table)
+    grad, table, grid, half_size, border, mask = inputs
+    if t_grid is not None or t_half is not None:
+        raise NotImplementedError(
+            "box_sample: forward-mode derivatives of the gradients with respect to grid or half_size are not "
+            "supported; only the table path is twice differentiable"
+        )
+    tangents = [None, None, None]
+    for g, tab in ((t_grad, table), (grad, t_table)):
+        if g is None or tab is None:
+            continue
+        parts = _lib._box_sample_backward(g, tab, grid, half_size, border, [mask[0] and tab is table, *mask[1:]])
+        tangents = [add(t, p) if m else t for t, p, m in zip(tangents, parts, [mask[0] and tab is table, *mask[1:]])]
+    return tuple(t if t is not None else torch.zeros_like(o) for t, o in zip(tangents, output))
+
+
+def _box_sample_bwd_vmap(info, in_dims, grad, table, grid, half_size, border, mask):
+    # every gradient comes back per sample: fold the batch into N, expanding what is not batched
+    b = info.batch_size
+    grad, table, grid = (batch_first(x, d, b) for x, d in zip((grad, table, grid), in_dims))
+    n = table.shape[1]
+    half = _sample_batch(half_size, in_dims[3], b, n).expand(b, n, *grid.shape[2:4], 2)
+    fold = lambda x: x.reshape(b * n, *x.shape[2:])  # noqa: E731
+    outs = _lib._box_sample_backward(fold(grad), fold(table), fold(grid), fold(half), border, mask)
+    outs, dims = zip(*(batched_out(o, b) for o in outs))
+    return tuple(outs), tuple(dims)
+
+
+_func.register_autograd(
+    "torchsat::_box_sample_backward",
+    _box_sample_bwd_backward,
+    setup_context=_box_sample_bwd_setup_context,
+    jvp=_box_sample_bwd_jvp,
+    vmap=_box_sample_bwd_vmap,
 )
 
 
@@ -386,8 +507,44 @@ def _box_filter_backward_formula(ctx, grad: Tensor | None):
     )
 
 
-torch.library.register_autograd(
-    "torchsat::box_filter", _box_filter_backward_formula, setup_context=_box_filter_setup_context
+def _radius_tangent(derivs: tuple[Tensor, Tensor], t_ry: Tensor | None, t_rx: Tensor | None) -> Tensor | None:
+    """The output tangent from the radius tangents: d(output)/d(radius) is per pixel (the radii broadcast)."""
+    tangent = None
+    for d, t in zip(derivs, (t_ry, t_rx)):
+        if t is not None:
+            tangent = add(tangent, d * t.to(d.dtype))
+    return tangent
+
+
+def _box_filter_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
+    # linear in the image (an offset changes no value, only the rounding); the radius tangents use
+    # the derivative cells the radius gradients are made of
+    input, radius_y, radius_x, border, _table_dtype, _offset = inputs
+    tangent = None if t_input is None else _lib.box_filter(t_input, radius_y, radius_x, border)
+    if t_ry is not None or t_rx is not None:
+        _, deriv_y, deriv_x = _lib._box_filter_with_derivs(input, radius_y, radius_x, border)
+        tangent = add(tangent, _radius_tangent((deriv_y, deriv_x), t_ry, t_rx))
+    return tangent.to(output.dtype)
+
+
+def _filter_batch(info, in_dims, input, *per_pixel):
+    """Fold the vmapped dimension into the leading dimensions of an image and its broadcastable arguments."""
+    x = batch_first(input, in_dims[0], info.batch_size)
+    nd = x.dim() - 1
+    return x, *(batch_padded(a, d, nd) for a, d in zip(per_pixel, in_dims[1:]))
+
+
+def _box_filter_vmap(info, in_dims, input, radius_y, radius_x, border, table_dtype, offset):
+    x, ry, rx, off = _filter_batch(info, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset)
+    return _lib.box_filter(x, ry, rx, border, table_dtype, off), 0
+
+
+_func.register_autograd(
+    "torchsat::box_filter",
+    _box_filter_backward_formula,
+    setup_context=_box_filter_setup_context,
+    jvp=_box_filter_jvp,
+    vmap=_box_filter_vmap,
 )
 
 
@@ -416,10 +573,31 @@ def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx):
     return (g_in if mask[0] else None, g_ry if mask[1] else None, g_rx if mask[2] else None, None)
 
 
-torch.library.register_autograd(
+def _box_filter_with_derivs_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
+    input, radius_y, radius_x, border = inputs
+    out, deriv_y, deriv_x = output
+    tangent = (
+        None
+        if t_input is None
+        else _lib.box_filter(t_input, radius_y, radius_y if radius_x is None else radius_x, border)
+    )
+    tangent = add(tangent, _radius_tangent((deriv_y, deriv_x), t_ry, t_rx))
+    # the derivative maps are not differentiable
+    return tangent.to(out.dtype), None, None
+
+
+def _box_filter_with_derivs_vmap(info, in_dims, input, radius_y, radius_x, border):
+    x, ry, rx = _filter_batch(info, in_dims[:3], input, radius_y, radius_x)
+    out, deriv_y, deriv_x = _lib._box_filter_with_derivs(x, ry, rx, border)
+    return (out, deriv_y, deriv_x), (0, 0, None if rx is None else 0)
+
+
+_func.register_autograd(
     "torchsat::_box_filter_with_derivs",
     _box_filter_with_derivs_backward,
     setup_context=_box_filter_with_derivs_setup_context,
+    jvp=_box_filter_with_derivs_jvp,
+    vmap=_box_filter_with_derivs_vmap,
 )
 
 
@@ -453,8 +631,48 @@ def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
     return d_grad, None, d_ry, d_rx, None, None, None, None
 
 
-torch.library.register_autograd(
-    "torchsat::_box_filter_backward", _box_filter_bwd_backward, setup_context=_box_filter_bwd_setup_context
+def _box_filter_bwd_jvp(ctx, inputs, output, t_grad, t_input, t_ry, t_rx, _tb, _tm, t_dy=None, t_dx=None):
+    # grad_input = L(r)^T grad is linear in grad; the radius gradients are bilinear in (grad, input)
+    grad, input, radius_y, radius_x, border, mask, deriv_y, deriv_x = inputs
+    if t_ry is not None or t_rx is not None or t_dy is not None or t_dx is not None:
+        raise NotImplementedError(
+            "box_filter: forward-mode derivatives of the gradients with respect to the radius are not supported; "
+            "only the image path is twice differentiable"
+        )
+    tangents = [None, None, None]
+    if t_grad is not None:
+        # with the derivative maps, the radius gradients are grad * deriv: linear in grad too
+        tangents = list(_lib._box_filter_backward(t_grad, input, radius_y, radius_x, border, mask, deriv_y, deriv_x))
+    if t_input is not None and (mask[1] or mask[2]):
+        parts = _lib._box_filter_backward(grad, t_input, radius_y, radius_x, border, [False, *mask[1:]])
+        tangents = [add(t, p) if m else t for t, p, m in zip(tangents, parts, [False, *mask[1:]])]
+    return tuple(t if t is not None else torch.zeros_like(o) for t, o in zip(tangents, output))
+
+
+def _box_filter_bwd_vmap(info, in_dims, grad, input, radius_y, radius_x, border, mask, deriv_y, deriv_x):
+    # the radius gradients come back per sample: the radii get the batch dimension too
+    b = info.batch_size
+    image_like = [
+        batch_first(x, d, b)
+        for x, d in ((grad, in_dims[0]), (input, in_dims[1]), (deriv_y, in_dims[6]), (deriv_x, in_dims[7]))
+    ]
+    nd = image_like[0].dim() - 1
+    ry, rx = (batch_padded(r, d, nd, expand=b) for r, d in ((radius_y, in_dims[2]), (radius_x, in_dims[3])))
+    g_in, g_ry, g_rx = _lib._box_filter_backward(image_like[0], image_like[1], ry, rx, border, mask, *image_like[2:])
+    outs = (
+        g_in,
+        g_ry.reshape(b, *logical_shape(radius_y, in_dims[2])) if mask[1] else g_ry,
+        g_rx.reshape(b, *logical_shape(radius_x, in_dims[3])) if mask[2] else g_rx,
+    )
+    return outs, tuple(0 if m else None for m in mask)
+
+
+_func.register_autograd(
+    "torchsat::_box_filter_backward",
+    _box_filter_bwd_backward,
+    setup_context=_box_filter_bwd_setup_context,
+    jvp=_box_filter_bwd_jvp,
+    vmap=_box_filter_bwd_vmap,
 )
 
 
@@ -578,8 +796,72 @@ def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | Non
     return grads + (None,) * (len(needs) - 4)
 
 
-torch.library.register_autograd(
-    "torchsat::_glossy_lookup", _glossy_backward_formula, setup_context=_glossy_setup_context
+def _glossy_jvp(ctx, inputs, output, t_faces, _t_solid, t_dir, t_exp, *rest):
+    # linear in the faces (a ratio of box sums whose denominator depends on the box only); the
+    # direction and exponent tangents use the backward operator's derivatives, one channel at a time
+    faces, solid_angle, directions, exponent, *scalars = inputs
+    *scalars, view = scalars
+    if rest and rest[-1] is not None:
+        raise NotImplementedError(
+            "_glossy_lookup: there is no derivative for view; reflect the view directions with envmap.reflect and "
+            "look up the reflected directions instead"
+        )
+    out = output[0]
+    tangent = (
+        None
+        if t_faces is None
+        else _lib._glossy_lookup(t_faces.to(faces.dtype), solid_angle, directions, exponent, *scalars, view)[0]
+    )
+    if t_dir is not None or t_exp is not None:
+        n, _, c, s, _ = faces.shape
+        p = directions.shape[1]
+        per_channel = faces.movedim(2, 1).reshape(n * c, 2, 1, s, s)
+        rep = lambda x: None if x is None else x.unsqueeze(1).expand(n, c, *x.shape[1:]).reshape(n * c, *x.shape[1:])  # noqa: E731
+        args = (solid_angle, rep(directions), rep(exponent), *scalars)
+        _, table = _lib._glossy_lookup(per_channel, *args, rep(view))
+        mask = [False, t_dir is not None, t_exp is not None]
+        _, d_dir, d_exp = _lib._glossy_lookup_backward(
+            out.new_ones((n * c, 1, p)), per_channel, table, *args, rep(view), mask
+        )
+        if mask[1]:
+            tangent = add(tangent, (d_dir.reshape(n, c, p, 3) * t_dir.unsqueeze(1)).sum(-1).to(out.dtype))
+        if mask[2]:
+            tangent = add(tangent, (d_exp.reshape(n, c, p) * t_exp.unsqueeze(1)).to(out.dtype))
+    return tangent, None
+
+
+def _glossy_vmap(info, in_dims, faces, solid_angle, directions, exponent, *rest):
+    *scalars, view = rest
+    if in_dims[1] is not None:
+        raise NotImplementedError("_glossy_lookup: vmap over solid_angle is not supported (it is one (S, S) table)")
+    b = info.batch_size
+    f_dim, d_dim, e_dim, v_dim = in_dims[0], in_dims[2], in_dims[3], in_dims[-1]
+    if f_dim is None:
+        # one environment, many lookups: fold the batch into the lookups (P); the table is built once
+        n, p = logical_shape(directions, d_dim)[:2]
+        dirs = batch_first(directions, d_dim, b).movedim(0, 1).reshape(n, b * p, 3)
+        exps = batch_first(exponent, e_dim, b).movedim(0, 1).reshape(n, b * p)
+        if view is not None and (v_dim is not None or view.shape[1] != 1):
+            view = batch_first(view, v_dim, b).expand(b, n, p, 3).movedim(0, 1).reshape(n, b * p, 3)
+        out, table = _lib._glossy_lookup(faces, solid_angle, dirs, exps, *scalars, view)
+        return (out.reshape(n, out.shape[1], b, p), table), (2, None)
+    faces = faces.movedim(f_dim, 0)
+    n = faces.shape[1]
+    fold = lambda x, d: batch_first(x, d, b).reshape(b * n, *logical_shape(x, d)[1:])  # noqa: E731
+    view = None if view is None else fold(view, v_dim)
+    out, table = _lib._glossy_lookup(
+        fold(faces, 0), solid_angle, fold(directions, d_dim), fold(exponent, e_dim), *scalars, view
+    )
+    (out, _), (table, _) = batched_out(out, b), batched_out(table, b)
+    return (out, table), (0, 0)
+
+
+_func.register_autograd(
+    "torchsat::_glossy_lookup",
+    _glossy_backward_formula,
+    setup_context=_glossy_setup_context,
+    jvp=_glossy_jvp,
+    vmap=_glossy_vmap,
 )
 
 
@@ -594,6 +876,35 @@ def _glossy_bwd_backward(ctx, *grads):
     )
 
 
-torch.library.register_autograd(
-    "torchsat::_glossy_lookup_backward", _glossy_bwd_backward, setup_context=_glossy_bwd_setup_context
+def _glossy_bwd_jvp(ctx, inputs, output, *tangents):
+    raise NotImplementedError(
+        "glossy_lookup: forward-mode derivatives of its gradients (as double backward) are not supported on the "
+        "CPU fast path"
+    )
+
+
+def _glossy_bwd_vmap(info, in_dims, grad, faces, table, solid_angle, directions, exponent, *rest):
+    # every gradient comes back per sample: fold the batch into N, expanding what is not batched
+    *scalars, view, mask = rest
+    if in_dims[3] is not None:
+        raise NotImplementedError("_glossy_lookup: vmap over solid_angle is not supported (it is one (S, S) table)")
+    b = info.batch_size
+    per_sample = (grad, faces, table, directions, exponent, view)
+    dims = (*in_dims[:3], *in_dims[4:6], in_dims[-2])
+    n = logical_shape(faces, in_dims[1])[0]
+    grad, faces, table, directions, exponent, view = (
+        None if x is None else batch_first(x, d, b).reshape(b * n, *logical_shape(x, d)[1:])
+        for x, d in zip(per_sample, dims)
+    )
+    outs = _lib._glossy_lookup_backward(grad, faces, table, solid_angle, directions, exponent, *scalars, view, mask)
+    outs, out_dims = zip(*(batched_out(o, b) for o in outs))
+    return tuple(outs), tuple(out_dims)
+
+
+_func.register_autograd(
+    "torchsat::_glossy_lookup_backward",
+    _glossy_bwd_backward,
+    setup_context=_glossy_bwd_setup_context,
+    jvp=_glossy_bwd_jvp,
+    vmap=_glossy_bwd_vmap,
 )

@@ -1,0 +1,155 @@
+"""``torch.func`` support (grad, vjp, jacrev, jvp, jacfwd, vmap) for the ``torch.ops.torchsat`` operators.
+
+Why this module exists: ``torch.library.register_autograd`` (pytorch/pytorch 2.13) wraps an
+operator's formulas in a generated ``autograd.Function`` without ``setup_context``, ``jvp`` or
+``vmap``. functorch refuses such a Function ("it must override the setup_context staticmethod"),
+so ``torch.func.grad`` / ``jacrev`` through the operators fail; forward-mode AD silently gives
+zero tangents (the generated kernel takes its no-grad path for a dual input that does not require
+grad); and ``vmap`` falls back to a per-sample loop (pytorch/pytorch issues 168393, 170834 and
+179652). ``register_autograd`` below works around all three without touching the operators'
+schemas or C++ kernels:
+
+* plain autograd still runs the Function that ``torch.library`` generates from the formulas in
+  :mod:`torchsat.ops` (so eager, ``torch.compile`` and ``torch.export`` behave as before);
+* a second kernel, at the ``FuncTorchDynamicLayerFrontMode`` dispatch key (reached only while a
+  ``torch.func`` transform is active), applies a full ``autograd.Function`` built from the same
+  formulas plus a ``jvp`` formula and a ``vmap`` rule. functorch handles such a Function like
+  any other (it lowers the transform levels one by one, calling ``vmap`` at a vmap level and
+  ``forward``/``backward``/``jvp`` at the autograd levels), and since the backward formulas call
+  the registered backward operators, which get the same treatment, double backward composes;
+* under ``torch.autograd.forward_ad`` the ``Autograd`` kernel applies that Function too.
+
+The ``vmap`` rules fold the vmapped dimension into the leading dimensions the operators accept,
+so ``vmap`` calls each operator once on the whole batch. When PyTorch's generated Function gains
+``setup_context`` (and custom operators get jvp / batching registration), this module can go and
+the formulas can move to ``torch.library.register_autograd`` / ``register_vmap`` directly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+from torch._library.autograd import Info, make_autograd_impl
+from torch._library.utils import fill_defaults
+from torch.autograd import forward_ad
+
+_LIB = torch.library.Library("torchsat", "FRAGMENT")
+
+
+def register_autograd(
+    qualname: str,
+    backward: Callable,
+    *,
+    setup_context: Callable,
+    jvp: Callable,
+    vmap: Callable,
+) -> type[torch.autograd.Function]:
+    """Register ``backward``/``setup_context`` like ``torch.library.register_autograd``, plus torch.func support.
+
+    Args:
+        qualname: ``"torchsat::name"`` of an operator with a functional schema.
+        backward: the backward formula, as for ``torch.library.register_autograd``.
+        setup_context: what the backward formula saves, as for ``torch.library.register_autograd``.
+        jvp: ``jvp(ctx, inputs, output, *tangents) -> tangent(s) of the output(s)``, with
+            ``inputs`` the operator's arguments (defaults filled in), ``output`` its result and one
+            tangent (or None) per argument. Raise ``NotImplementedError`` where there is no formula.
+        vmap: ``vmap(info, in_dims, *inputs) -> (output, out_dims)``, the ``autograd.Function.vmap``
+            contract; it must call the operator once on the batch.
+
+    Returns:
+        The ``autograd.Function`` applied under ``torch.func`` transforms and forward-mode AD.
+    """
+    namespace, name = qualname.split("::")
+    op = getattr(getattr(torch.ops, namespace), name).default
+    schema = op._schema
+
+    def forward(*args):
+        with torch._C._AutoDispatchBelowAutograd():
+            return op(*args)
+
+    def setup(ctx, inputs, output) -> None:
+        setup_context(ctx, inputs, output)
+        # for jvp: the tensor arguments and outputs (cheap references; jvp needs them all)
+        outs = output if isinstance(output, tuple) else (output,)
+        ctx.jvp_layout = [a if not isinstance(a, Tensor) else _SAVED for a in inputs]
+        ctx.save_for_forward(*[a for a in inputs if isinstance(a, Tensor)], *outs)
+        ctx.n_out = len(outs)
+
+    def fn_jvp(ctx, *tangents):
+        saved = list(ctx.saved_tensors)
+        outs = saved[len(saved) - ctx.n_out :]
+        it = iter(saved)
+        inputs = [next(it) if a is _SAVED else a for a in ctx.jvp_layout]
+        return jvp(ctx, inputs, outs[0] if ctx.n_out == 1 else tuple(outs), *tangents)
+
+    fn = type(
+        f"{name}_function",
+        (torch.autograd.Function,),
+        {
+            "__doc__": f"``torch.ops.{namespace}.{name}`` as an ``autograd.Function`` for torch.func (see {__name__}).",
+            "forward": staticmethod(forward),
+            "setup_context": staticmethod(setup),
+            "backward": staticmethod(backward),
+            "jvp": staticmethod(fn_jvp),
+            "vmap": staticmethod(vmap),
+        },
+    )
+    generated = make_autograd_impl(op, Info(backward, setup_context))
+
+    def autograd_kernel(keyset, *args):
+        if forward_ad._current_level >= 0:
+            return fn.apply(*fill_defaults(schema, args, {})[0])
+        return generated(keyset, *args)
+
+    def functorch_kernel(keyset, *args):
+        return fn.apply(*fill_defaults(schema, args, {})[0])
+
+    _LIB.impl(name, autograd_kernel, "Autograd", with_keyset=True)
+    _LIB.impl(name, functorch_kernel, "FuncTorchDynamicLayerFrontMode", with_keyset=True)
+    return fn
+
+
+_SAVED = object()
+
+
+# ------------------------------------------------------------------------------ vmap helpers
+def batch_first(x: Tensor | None, bdim: int | None, size: int) -> Tensor | None:
+    """``x`` with its vmapped dimension first, or expanded (a view) to ``size`` along a new first one."""
+    if x is None:
+        return None
+    return x.movedim(bdim, 0) if bdim is not None else x.expand(size, *x.shape)
+
+
+def batch_padded(x: Tensor | None, bdim: int | None, ndim: int, expand: int | None = None) -> Tensor | None:
+    """``x`` as ``(B or 1, 1, ..., *x.shape)`` with ``ndim`` dimensions after the first.
+
+    A tensor that broadcasts to the last dimensions of a per-sample shape of ``ndim`` dimensions
+    then broadcasts to the batched shape. ``expand`` expands the first dimension (a view) for an
+    unbatched ``x``, for outputs that must come back per sample.
+    """
+    if x is None:
+        return None
+    x = x.movedim(bdim, 0) if bdim is not None else x.unsqueeze(0)
+    x = x.reshape(x.shape[0], *([1] * (ndim - (x.dim() - 1))), *x.shape[1:])
+    return x.expand(expand, *x.shape[1:]) if bdim is None and expand is not None else x
+
+
+def batched_out(x: Tensor, batch: int) -> tuple[Tensor, int | None]:
+    """A folded ``(B * N, ...)`` output as ``(B, N, ...)`` with out_dim 0; an empty placeholder as unbatched."""
+    if x.dim() == 1 and x.numel() == 0:
+        return x, None
+    return x.reshape(batch, x.shape[0] // batch, *x.shape[1:]), 0
+
+
+def logical_shape(x: Tensor, bdim: int | None) -> tuple[int, ...]:
+    """The per-sample shape of ``x`` (its shape without the vmapped dimension)."""
+    return tuple(x.shape) if bdim is None else tuple(x.shape[:bdim]) + tuple(x.shape[bdim + 1 :])
+
+
+def add(a: Tensor | None, b: Tensor | None) -> Tensor | None:
+    """``a + b`` where None is zero."""
+    if a is None:
+        return b
+    return a if b is None else a + b
