@@ -22,10 +22,26 @@ except ImportError as exc:  # pragma: no cover - only hit on a broken install
     ) from exc
 
 # ops registers the fake kernels and autograd formulas of torch.ops.torchsat.*.
-from torchsat import nn, ops  # noqa: E402,F401
+from torchsat import functional, nn, ops  # noqa: E402,F401
 from torchsat.functional import box_filter, box_sample, box_sample_image, sat  # noqa: E402
 
 __version__: str = _C.__version__
+
+# Submodules loaded on first attribute access (PEP 562): ``torchsat.envmap`` imports kornia, which
+# ``import torchsat`` should not pay for.
+_LAZY_SUBMODULES = ("envmap", "io")
+
+
+def __getattr__(name: str):
+    if name in _LAZY_SUBMODULES:
+        import importlib
+
+        return importlib.import_module(f"torchsat.{name}")
+    raise AttributeError(f"module 'torchsat' has no attribute '{name}'")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY_SUBMODULES})
 
 
 def build_config() -> dict:
@@ -44,4 +60,15 @@ def build_config() -> dict:
     return dict(_C.build_config())
 
 
-__all__ = ["__version__", "nn", "box_filter", "box_sample", "box_sample_image", "build_config", "sat"]
+__all__ = [
+    "__version__",
+    "envmap",
+    "functional",
+    "io",
+    "nn",
+    "box_filter",
+    "box_sample",
+    "box_sample_image",
+    "build_config",
+    "sat",
+]

@@ -114,6 +114,37 @@ def register_autograd(
 _SAVED = object()
 
 
+def plain(x: Tensor) -> Tensor:
+    """The tensor under any ``torch.func`` wrappers: all samples of a vmapped one, no grad tracking.
+
+    For data-dependent argument checks (``bool(...)`` on a vmapped tensor is an error): checking
+    the whole batch at once raises the same error for a bad sample.
+    """
+    if torch.compiler.is_compiling():  # value checks are skipped while compiling
+        return x
+    while torch._C._functorch.is_functorch_wrapped_tensor(x):
+        x = torch._C._functorch.get_unwrapped(x)
+    return x
+
+
+def is_channels_last(x: Tensor) -> bool:
+    """Whether ``x`` is a 4-d channels-last tensor that is not also contiguous (False under vmap: no strides)."""
+    if x.dim() != 4:
+        return False
+    if not torch.compiler.is_compiling():
+        # the layout of a grad-tracking wrapper is that of the tensor it wraps; a vmapped one has none
+        while torch._C._functorch.is_functorch_wrapped_tensor(x):
+            if torch._C._functorch.is_batchedtensor(x):
+                return False
+            x = torch._C._functorch.get_unwrapped(x)
+    return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+
+
+def to_channels_last(x: Tensor | None, channels_last: bool) -> Tensor | None:
+    """``x`` in the channels-last layout when ``channels_last`` (the layout of the tensor it belongs to)."""
+    return x.contiguous(memory_format=torch.channels_last) if channels_last and x is not None else x
+
+
 # ------------------------------------------------------------------------------ vmap helpers
 def batch_first(x: Tensor | None, bdim: int | None, size: int) -> Tensor | None:
     """``x`` with its vmapped dimension first, or expanded (a view) to ``size`` along a new first one."""

@@ -72,6 +72,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchsat
+from torchsat import _func
 
 __all__ = [
     "DEFAULT_MARGIN",
@@ -171,6 +172,8 @@ def _check_same_device(name_a: str, a: Tensor, name_b: str, b: Tensor) -> None:
 def _check_finite_directions(name: str, d: Tensor) -> None:
     # zero-length directions are accepted (they look up a direction on the seam); NaN/Inf are not
     # one sum first: it is finite unless an entry is NaN/Inf (or the sum overflows: then look closer)
+    # (under torch.func, the plain tensor: all vmapped samples at once)
+    d = _func.plain(d)
     if _checking_values(d) and not bool(torch.isfinite(d.sum())) and not bool(torch.isfinite(d).all()):
         bad = int((~torch.isfinite(d)).any(-1).sum())
         raise ValueError(
@@ -200,9 +203,11 @@ def _as_exponent(exponent: Tensor | float, dtype: torch.dtype | None = None, dev
         dtype = n.dtype if n.is_floating_point() else torch.get_default_dtype()
     n = n.to(device=device if device is not None else n.device, dtype=dtype)
     if _checking_values(n):
-        bad = ~(n >= 0)
+        bad = ~(_func.plain(n) >= 0)
         if bool(bad.any()):
-            raise ValueError(f"exponent must be >= 0 and not NaN everywhere, got {n[bad].flatten()[0].item()}")
+            raise ValueError(
+                f"exponent must be >= 0 and not NaN everywhere, got {_func.plain(n)[bad].flatten()[0].item()}"
+            )
     return n
 
 
@@ -1223,9 +1228,12 @@ def render_glossy(
         return glossy_lookup(faces, reflect(view_dirs, normals), exponent, margin=margin, boxes=boxes)
     # CPU: the reflection is computed inside the fused lookup operator (same arithmetic as reflect)
     n = _checked_lookup_args(faces, normals, exponent, margin, boxes, "normals", finite_checked=True)
-    v = torch.broadcast_to(view_dirs, normals.shape)
-    one_view = v.stride(1) == 0 and v.stride(2) == 0
-    v = v[:, :1, :1].reshape(v.shape[0], 1, 3) if one_view else v.reshape(v.shape[0], -1, 3)
+    # one view for the whole image when view_dirs does not vary over (H, W) (shapes, not strides:
+    # a vmapped tensor has none)
+    vd = view_dirs.reshape((1,) * (4 - view_dirs.dim()) + tuple(view_dirs.shape))
+    one_view = vd.shape[1] == 1 and vd.shape[2] == 1
+    v = torch.broadcast_to(vd if one_view else view_dirs, (normals.shape[0], 1, 1, 3) if one_view else normals.shape)
+    v = v.reshape(v.shape[0], -1, 3)
     return _glossy_lookup(faces, normals, n, margin, boxes, both_faces=False, view=v)
 
 

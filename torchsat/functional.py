@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from torchsat import _func
+
 _lib = torch.ops.torchsat
 
 
@@ -177,8 +179,11 @@ def box_filter(
     if off is None and table_dtype is None and torch.is_grad_enabled() and _per_pixel_radius_grad(ry, rx):
         # a training step: the forward also returns d(output)/d(radius), read from the same table
         # cells, so that the backward does not read the table again
-        return _lib._box_filter_with_derivs(input, ry, None if rx is ry else rx, border)[0]
-    return _lib.box_filter(input, ry, rx, border, table_dtype, off)
+        out = _lib._box_filter_with_derivs(input, ry, None if rx is ry else rx, border)[0]
+    else:
+        out = _lib.box_filter(input, ry, rx, border, table_dtype, off)
+    # PyTorch ops keep the memory format: a channels-last image gives a channels-last result
+    return _func.to_channels_last(out, _func.is_channels_last(input))
 
 
 def _per_pixel_radius_grad(ry: Tensor, rx: Tensor) -> bool:
@@ -270,7 +275,8 @@ def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, 
     if not input.dtype.is_floating_point:
         raise RuntimeError(f"box_sample_image(): expected a floating input, but got {input.dtype}")
     compiling = torch.compiler.is_compiling()
-    if not compiling and bool(torch.isfinite(input).all()):
+    # (under torch.func, the check reads all vmapped samples at once)
+    if not compiling and bool(torch.isfinite(_func.plain(input)).all()):
         return _lib.box_sample(sat(input, dtype=torch.float64), grid, half_size, border)
     finite = torch.isfinite(input)
     clean = torch.where(finite, input, torch.zeros((), dtype=input.dtype, device=input.device))

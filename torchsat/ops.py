@@ -484,6 +484,7 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
 def _box_filter_setup_context(ctx, inputs, output) -> None:
     input, radius_y, radius_x, border, _table_dtype, _offset = inputs
     ctx.border = border
+    ctx.channels_last = _func.is_channels_last(input)  # the image gradient keeps the image's layout
     needs_r = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
     # The image gradient needs only the radii; the input is kept only for radius gradients.
     ctx.save_for_backward(input if needs_r else None, radius_y, radius_x)
@@ -498,7 +499,7 @@ def _box_filter_backward_formula(ctx, grad: Tensor | None):
     # the radius gradients come back in the radii's own shapes
     g_in, g_ry, g_rx = _lib._box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
     return (
-        g_in if mask[0] else None,
+        _func.to_channels_last(g_in, ctx.channels_last) if mask[0] else None,
         g_ry if mask[1] else None,
         g_rx if mask[2] else None,
         None,
@@ -553,6 +554,7 @@ def _box_filter_with_derivs_setup_context(ctx, inputs, output) -> None:
     _out, deriv_y, deriv_x = output
     ctx.border = border
     ctx.iso = radius_x is None
+    ctx.channels_last = _func.is_channels_last(input)
     ctx.mark_non_differentiable(deriv_y, deriv_x)
     # The radius gradients are grad * deriv, with no second pass over a table. The input is only
     # passed on so that a double backward through them reaches the backward op's clear error.
@@ -570,6 +572,7 @@ def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx):
     g_in, g_ry, g_rx = _lib._box_filter_backward(
         grad, input, radius_y, radius_x, ctx.border, mask, deriv_y=deriv_y, deriv_x=deriv_x
     )
+    g_in = _func.to_channels_last(g_in, ctx.channels_last)
     return (g_in if mask[0] else None, g_ry if mask[1] else None, g_rx if mask[2] else None, None)
 
 
