@@ -1,0 +1,169 @@
+"""Cost of torch.func transforms over torchsat: vmap against one batched call, per-sample gradients, layouts.
+
+``box_filter`` over ``--batch`` images of ``3 x --size²`` (float32, default 64 x 3 x 128²):
+
+- ``one call``: ``box_filter(x, r)`` on the whole ``(B, 3, H, W)`` batch (the reference);
+- ``vmap``: ``torch.func.vmap(lambda xi: box_filter(xi, r))(x)`` (the batching rule folds the
+  vmapped dimension into the leading dimensions: one operator call);
+- ``loop``: ``torch.stack([box_filter(xi, r) for xi in x])``, what a per-sample fallback costs;
+- ``copy``: ``x.clone()``, the memory-bandwidth floor.
+
+Each for a scalar radius (2.5) and a per-pixel radius map per sample (``(B, 1, H, W)``, vmapped
+with the images). Also forward+backward: ``vmap(grad(loss))`` per-sample image gradients against
+``grad`` of the batch loss, and a channels-last batch against a contiguous one (the result keeps
+the layout). The target of the issue: ``vmap`` <= 1.1x ``one call``.
+
+A report, never a test. Every table's caption names the CPU, the SIMD level, the thread count
+and the torch version.
+
+Flags:
+    --quick: 8 x 3 x 64², 1 warm-up call, 3 timed calls (a smoke run).
+    --batch N, --size S: the batch (default 64) and the image size (default 128).
+    --threads N: thread count (default 2).
+    --simd LEVEL|all: torchsat SIMD level(s) to measure (see benchmarks/README.md).
+    --repeats N, --warmup N: timed calls (default 15) and untimed calls (default 3) per row.
+    --json PATH: write the results as JSON (``machine``, ``settings``, ``levels``: level ->
+        ``results`` rows with ``median_s`` and ``timing``, and ``targets``).
+
+Example:
+    python benchmarks/bench_func.py --threads 2 --json out/bench_func.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from _common import (
+    add_simd_argument,
+    format_time,
+    level_title,
+    machine_info,
+    num_threads,
+    print_table,
+    resolve_simd,
+    run_caption,
+    simd,
+    time_fn,
+    write_json,
+)
+from torch.func import grad, vmap
+
+import torchsat
+
+DEFAULTS = {"batch": 64, "size": 128, "repeats": 15, "warmup": 3}
+QUICK = {"batch": 8, "size": 64, "repeats": 3, "warmup": 1}
+TARGET = 1.1  # vmap / one call
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="8 x 3 x 64², 3 repeats (a smoke run)")
+    p.add_argument("--batch", type=int, default=None, help="images per batch (default 64)")
+    p.add_argument("--size", type=int, default=None, help="image size (default 128)")
+    p.add_argument("--threads", type=int, default=2, help="thread count (default 2)")
+    add_simd_argument(p)
+    p.add_argument("--repeats", type=int, default=None, help="max timed calls per row (default 15)")
+    p.add_argument("--warmup", type=int, default=None, help="untimed calls per row (default 3)")
+    p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    args = p.parse_args(argv)
+    for key, value in (QUICK if args.quick else DEFAULTS).items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    if args.threads < 1:
+        p.error(f"argument --threads: expected a count >= 1, got {args.threads}")
+    args.levels = resolve_simd(p, args.simd)
+    return args
+
+
+def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Time every row once; return them with their medians."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(args.batch, 3, args.size, args.size, generator=gen)
+    radius_map = torch.rand(args.batch, 1, args.size, args.size, generator=gen, dtype=torch.float64) * 4
+    w = torch.randn(x.shape, generator=gen)
+    x_cl = x.contiguous(memory_format=torch.channels_last)
+
+    def loss(xi: torch.Tensor, r: torch.Tensor | float, wi: torch.Tensor) -> torch.Tensor:
+        return (torchsat.box_filter(xi, r) * wi).sum()
+
+    cases: list[tuple[str, str, Callable[[], Any]]] = [
+        ("scalar radius", "one call", lambda: torchsat.box_filter(x, 2.5)),
+        ("scalar radius", "vmap", lambda: vmap(lambda xi: torchsat.box_filter(xi, 2.5))(x)),
+        ("scalar radius", "loop", lambda: torch.stack([torchsat.box_filter(xi, 2.5) for xi in x])),
+        ("scalar radius", "copy", lambda: x.clone()),
+        ("per-pixel radius", "one call", lambda: torchsat.box_filter(x, radius_map)),
+        ("per-pixel radius", "vmap", lambda: vmap(torchsat.box_filter)(x, radius_map)),
+        (
+            "per-pixel radius",
+            "loop",
+            lambda: torch.stack([torchsat.box_filter(xi, ri) for xi, ri in zip(x, radius_map)]),
+        ),
+        ("fwd+bwd, image grad", "one call", lambda: grad(loss)(x, 2.5, w)),
+        ("fwd+bwd, image grad", "vmap", lambda: vmap(grad(loss), in_dims=(0, None, 0))(x, 2.5, w)),
+        ("channels-last batch", "contiguous", lambda: torchsat.box_filter(x, 2.5)),
+        ("channels-last batch", "channels-last", lambda: torchsat.box_filter(x_cl, 2.5)),
+    ]
+    out = []
+    for case, method, fn in cases:
+        t = time_fn(fn, warmup=args.warmup, repeats=args.repeats)
+        out.append({"case": case, "method": method, "median_s": t.median, "timing": t})
+    return out
+
+
+def targets(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The ratio of vmap to one call, per case with both."""
+    med = {(r["case"], r["method"]): r["median_s"] for r in results}
+    out = []
+    for case in dict.fromkeys(r["case"] for r in results):
+        if (case, "vmap") in med and (case, "one call") in med:
+            ratio = med[(case, "vmap")] / med[(case, "one call")]
+            out.append({"case": case, "vmap / one call": ratio, "target": TARGET, "met": ratio <= TARGET})
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    machine = machine_info(levels=args.levels, threads=args.threads)
+    started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    data: dict[str, Any] = {
+        "benchmark": "bench_func",
+        "started": started,
+        "machine": machine,
+        "settings": settings,
+        "levels": {},
+    }
+    with num_threads(args.threads):
+        for lvl in args.levels:
+            with simd(lvl):
+                res = rows(args)
+            data["levels"][lvl] = {"simd": lvl, "threads": args.threads, "results": res, "targets": targets(res)}
+    shape = f"{args.batch} x 3 x {args.size}²"
+    for lvl, block in data["levels"].items():
+        res = block["results"]
+        base = {r["case"]: r["median_s"] for r in res if r["method"] in ("one call", "contiguous")}
+        print_table(
+            ["case", "method", "median", "x first row"],
+            [[r["case"], r["method"], format_time(r["median_s"]), r["median_s"] / base[r["case"]]] for r in res],
+            title=level_title(f"box_filter over {shape} (float32) under torch.func", lvl, args.threads),
+            caption=run_caption(machine, lvl, args.threads),
+        )
+        print_table(
+            ["case", "vmap / one call", "target", "met"],
+            [
+                [t["case"], t["vmap / one call"], f"<= {t['target']}", "yes" if t["met"] else "no"]
+                for t in block["targets"]
+            ],
+            title=level_title("targets", lvl, args.threads),
+        )
+    if args.json is not None:
+        print(f"wrote {write_json(args.json, data)}")
+
+
+if __name__ == "__main__":
+    main()
