@@ -31,8 +31,11 @@ from collections.abc import Callable
 
 import torch
 from torch import Tensor
+from torch._C._functorch import TransformType, _unwrap_batched
+from torch._functorch.autograd_function import VmapInfo
+from torch._functorch.predispatch import _add_batch_dim
+from torch._functorch.pyfunctorch import retrieve_current_functorch_interpreter
 from torch._library.autograd import Info, make_autograd_impl
-from torch._library.utils import fill_defaults
 from torch.autograd import forward_ad
 
 _LIB = torch.library.Library("torchsat", "FRAGMENT")
@@ -97,14 +100,20 @@ def register_autograd(
         },
     )
     generated = make_autograd_impl(op, Info(backward, setup_context))
+    # the dispatcher drops trailing arguments equal to their defaults; the formulas want them all
+    defaults = [a.default_value if a.has_default_value() else None for a in schema.arguments]
 
     def autograd_kernel(keyset, *args):
         if forward_ad._current_level >= 0:
-            return fn.apply(*fill_defaults(schema, args, {})[0])
+            return fn.apply(*args, *defaults[len(args) :])
         return generated(keyset, *args)
 
     def functorch_kernel(keyset, *args):
-        return fn.apply(*fill_defaults(schema, args, {})[0])
+        args = (*args, *defaults[len(args) :])
+        interpreter = retrieve_current_functorch_interpreter()
+        if interpreter.key() == TransformType.Vmap:
+            return _apply_vmap_rule(interpreter, vmap, fn, args)
+        return fn.apply(*args)
 
     _LIB.impl(name, autograd_kernel, "Autograd", with_keyset=True)
     _LIB.impl(name, functorch_kernel, "FuncTorchDynamicLayerFrontMode", with_keyset=True)
@@ -112,6 +121,30 @@ def register_autograd(
 
 
 _SAVED = object()
+
+
+def _apply_vmap_rule(interpreter, rule: Callable, fn: type[torch.autograd.Function], args: tuple):
+    """What ``fn.apply(*args)`` does at a vmap level, minus its generic machinery.
+
+    ``autograd.Function.apply`` under vmap dispatches the ``custom_function_call`` higher-order op
+    and unwraps and rewraps its arguments through pytrees: about two thirds of the Python cost of
+    a vmapped call of a small operator. The operators take flat arguments, so this unwraps them
+    one by one, calls the rule one level down and wraps its outputs.
+    """
+    level = interpreter.level()
+    unwrapped, in_dims = [], []
+    for a in args:
+        value, bdim = _unwrap_batched(a, level) if isinstance(a, Tensor) else (a, None)
+        unwrapped.append(value)
+        in_dims.append(bdim)
+    with interpreter.lower():
+        if all(d is None for d in in_dims):  # nothing batched at this level
+            return fn.apply(*unwrapped)
+        info = VmapInfo(batch_size=interpreter.batch_size(), randomness=interpreter.randomness())
+        out, out_dims = rule(info, tuple(in_dims), *unwrapped)
+    if isinstance(out, tuple):
+        return tuple(o if d is None else _add_batch_dim(o, d, level) for o, d in zip(out, out_dims))
+    return out if out_dims is None else _add_batch_dim(out, out_dims, level)
 
 
 def plain(x: Tensor) -> Tensor:

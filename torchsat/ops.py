@@ -535,8 +535,15 @@ def _filter_batch(info, in_dims, input, *per_pixel):
     return x, *(batch_padded(a, d, nd) for a, d in zip(per_pixel, in_dims[1:]))
 
 
+def _same_radius(radius_y: Tensor, radius_x: Tensor, in_dims) -> bool:
+    """Whether the two radii are one tensor (the operators check and convert it once)."""
+    return radius_y is radius_x and in_dims[0] == in_dims[1]
+
+
 def _box_filter_vmap(info, in_dims, input, radius_y, radius_x, border, table_dtype, offset):
     x, ry, rx, off = _filter_batch(info, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset)
+    if _same_radius(radius_y, radius_x, in_dims[1:3]):
+        rx = ry
     return _lib.box_filter(x, ry, rx, border, table_dtype, off), 0
 
 
@@ -661,6 +668,8 @@ def _box_filter_bwd_vmap(info, in_dims, grad, input, radius_y, radius_x, border,
     ]
     nd = image_like[0].dim() - 1
     ry, rx = (batch_padded(r, d, nd, expand=b) for r, d in ((radius_y, in_dims[2]), (radius_x, in_dims[3])))
+    if _same_radius(radius_y, radius_x, in_dims[2:4]):
+        rx = ry
     g_in, g_ry, g_rx = _lib._box_filter_backward(image_like[0], image_like[1], ry, rx, border, mask, *image_like[2:])
     outs = (
         g_in,
