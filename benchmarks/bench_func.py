@@ -13,7 +13,9 @@ with the images). Also forward+backward: ``vmap(grad(loss))`` per-sample image g
 ``grad`` of the batch loss, and a channels-last batch against a contiguous one (the result keeps
 the layout). The target of the issue: ``vmap`` <= 1.1x ``one call``.
 
-A report, never a test. Every table's caption names the CPU, the SIMD level, the thread count
+The methods of a case are timed in turns, one call each per round (``--repeats`` rounds after
+``--warmup`` untimed calls each), so that a change of load on a shared machine moves them
+together. A report, never a test. Every table's caption names the CPU, the SIMD level, the thread count
 and the torch version.
 
 Flags:
@@ -39,6 +41,7 @@ from typing import Any
 
 import torch
 from _common import (
+    Timing,
     add_simd_argument,
     format_time,
     level_title,
@@ -105,13 +108,25 @@ def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
         ),
         ("fwd+bwd, image grad", "one call", lambda: grad(loss)(x, 2.5, w)),
         ("fwd+bwd, image grad", "vmap", lambda: vmap(grad(loss), in_dims=(0, None, 0))(x, 2.5, w)),
-        ("channels-last batch", "contiguous", lambda: torchsat.box_filter(x, 2.5)),
-        ("channels-last batch", "channels-last", lambda: torchsat.box_filter(x_cl, 2.5)),
+        ("channels-last, scalar radius", "contiguous", lambda: torchsat.box_filter(x, 2.5)),
+        ("channels-last, scalar radius", "channels-last", lambda: torchsat.box_filter(x_cl, 2.5)),
+        ("channels-last, per-pixel radius", "contiguous", lambda: torchsat.box_filter(x, radius_map)),
+        ("channels-last, per-pixel radius", "channels-last", lambda: torchsat.box_filter(x_cl, radius_map)),
     ]
+    # the methods of a case are timed in turns (one call each per round), so that a change of load
+    # on a shared machine moves them together and their ratios stay meaningful
     out = []
-    for case, method, fn in cases:
-        t = time_fn(fn, warmup=args.warmup, repeats=args.repeats)
-        out.append({"case": case, "method": method, "median_s": t.median, "timing": t})
+    for case in dict.fromkeys(c for c, _, _ in cases):
+        methods = [(m, fn) for c, m, fn in cases if c == case]
+        for _, fn in methods:
+            time_fn(fn, warmup=args.warmup, repeats=1)
+        times: dict[str, list[float]] = {m: [] for m, _ in methods}
+        for _ in range(args.repeats):
+            for m, fn in methods:
+                times[m].append(time_fn(fn, warmup=0, repeats=1).times[0])
+        for m, _ in methods:
+            t = Timing(times[m], args.warmup)
+            out.append({"case": case, "method": m, "median_s": t.median, "timing": t})
     return out
 
 

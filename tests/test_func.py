@@ -118,6 +118,16 @@ CASES = [
         ),
         _lib._glossy_lookup.default,
     ),
+    Case(
+        "render_glossy_view",
+        lambda f, n, v: envmap.render_glossy(f, n, v, 30.0),
+        lambda g: (
+            _u(g, 1, 2, 2, 8, 8),
+            torch.randn(1, 2, 3, 3, generator=g, dtype=torch.float64),
+            torch.randn(1, 1, 1, 3, generator=g, dtype=torch.float64) * 0.2 + VIEW,
+        ),
+        _lib._glossy_lookup.default,
+    ),
 ]
 TWICE = [c for c in CASES if c.twice]
 

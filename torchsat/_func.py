@@ -160,6 +160,11 @@ def plain(x: Tensor) -> Tensor:
     return x
 
 
+def transformed() -> bool:
+    """Whether a ``torch.func`` transform or a ``forward_ad`` level is active (derivatives ``requires_grad`` hides)."""
+    return torch._C._functorch.peek_interpreter_stack() is not None or forward_ad._current_level >= 0
+
+
 def is_channels_last(x: Tensor) -> bool:
     """Whether ``x`` is a 4-d channels-last tensor that is not also contiguous (False under vmap: no strides)."""
     if x.dim() != 4:

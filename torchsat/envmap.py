@@ -1224,7 +1224,7 @@ def render_glossy(
         raise ValueError(f"view_dirs must broadcast to normals {tuple(normals.shape)}, got {tuple(view_dirs.shape)}")
     _check_finite_directions("normals", normals)
     _check_finite_directions("view_dirs", view_dirs)
-    if faces.device.type != "cpu" or (view_dirs.requires_grad and torch.is_grad_enabled()):
+    if faces.device.type != "cpu" or (view_dirs.requires_grad and torch.is_grad_enabled()) or _func.transformed():
         return glossy_lookup(faces, reflect(view_dirs, normals), exponent, margin=margin, boxes=boxes)
     # CPU: the reflection is computed inside the fused lookup operator (same arithmetic as reflect)
     n = _checked_lookup_args(faces, normals, exponent, margin, boxes, "normals", finite_checked=True)

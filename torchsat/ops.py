@@ -660,14 +660,17 @@ def _box_filter_bwd_jvp(ctx, inputs, output, t_grad, t_input, t_ry, t_rx, _tb, _
 
 
 def _box_filter_bwd_vmap(info, in_dims, grad, input, radius_y, radius_x, border, mask, deriv_y, deriv_x):
-    # the radius gradients come back per sample: the radii get the batch dimension too
+    # the radius gradients come back per sample: radii that get one get the batch dimension too
     b = info.batch_size
     image_like = [
         batch_first(x, d, b)
         for x, d in ((grad, in_dims[0]), (input, in_dims[1]), (deriv_y, in_dims[6]), (deriv_x, in_dims[7]))
     ]
     nd = image_like[0].dim() - 1
-    ry, rx = (batch_padded(r, d, nd, expand=b) for r, d in ((radius_y, in_dims[2]), (radius_x, in_dims[3])))
+    ry, rx = (
+        batch_padded(r, d, nd, expand=b if m else None)
+        for r, d, m in ((radius_y, in_dims[2], mask[1]), (radius_x, in_dims[3], mask[2]))
+    )
     if _same_radius(radius_y, radius_x, in_dims[2:4]):
         rx = ry
     g_in, g_ry, g_rx = _lib._box_filter_backward(image_like[0], image_like[1], ry, rx, border, mask, *image_like[2:])
