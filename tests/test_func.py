@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from conftest import capture_calls
+from conftest import TOLERANCES, capture_calls
 from torch.func import functional_call, grad, jacfwd, jacrev, jvp, vjp, vmap
 
 import torchsat
@@ -382,3 +382,34 @@ def test_submodules_are_lazy_attributes() -> None:
         "else:\n    raise SystemExit('no AttributeError')\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
+@pytest.mark.parametrize("shape", [(1, 1), (5, 1), (0, 4), (3, 7, 9)], ids=str)
+def test_vmap_dtypes_shapes_strides(dtype: torch.dtype, shape: tuple[int, ...], gen: torch.Generator) -> None:
+    """vmap of sat and box_filter on odd, 1x1 and empty planes, non-contiguous, in every floating dtype."""
+    x = _u(gen, *shape, B).to(dtype).movedim(-1, 0)  # (B, *shape), batch dim of stride 1
+    r = _radii(gen, B, *shape[-2:]) if 0 not in shape else torch.full((B, *shape[-2:]), 1.3, dtype=torch.float64)
+    pairs = [
+        (vmap(torchsat.sat)(x), torch.stack([torchsat.sat(xi) for xi in x])),
+        (vmap(torchsat.box_filter)(x, r), torch.stack([torchsat.box_filter(xi, ri) for xi, ri in zip(x, r)])),
+        (
+            vmap(lambda xi: torchsat.box_filter(xi, (0.7, 2.2), border="wrap"))(x),
+            torch.stack([torchsat.box_filter(xi, (0.7, 2.2), border="wrap") for xi in x]),
+        ),
+    ]
+    rtol, atol = TOLERANCES[dtype]  # the batch may take another kernel path (per-plane sums, threads)
+    for got, expected in pairs:
+        assert got.dtype == expected.dtype and got.shape == expected.shape
+        torch.testing.assert_close(got, expected, rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_vmap_box_sample_float32_one_table_many_grids(dtype: torch.dtype, gen: torch.Generator) -> None:
+    """A shared table with per-sample grids (folded into the output rows) in float32 and float64."""
+    table = torchsat.sat(_u(gen, 2, 3, 5, 9)).to(dtype)
+    grids = _u(gen, B, 2, 1, 7, 2, lo=-1.2, hi=1.2).to(dtype)
+    half = _u(gen, B, 2, 1, 7, 2, lo=0.0, hi=0.7).to(dtype)
+    got = vmap(torchsat.box_sample, in_dims=(None, 0, 0))(table, grids, half)
+    expected = torch.stack([torchsat.box_sample(table, g, h) for g, h in zip(grids, half)])
+    torch.testing.assert_close(got, expected, rtol=TOLERANCES[dtype][0], atol=TOLERANCES[dtype][1])
