@@ -413,3 +413,31 @@ def test_vmap_box_sample_float32_one_table_many_grids(dtype: torch.dtype, gen: t
     got = vmap(torchsat.box_sample, in_dims=(None, 0, 0))(table, grids, half)
     expected = torch.stack([torchsat.box_sample(table, g, h) for g, h in zip(grids, half)])
     torch.testing.assert_close(got, expected, rtol=TOLERANCES[dtype][0], atol=TOLERANCES[dtype][1])
+
+
+def test_operators_compose_directly(gen: torch.Generator) -> None:
+    """torch.ops.torchsat.* themselves (here the fused glossy lookup with a view, which the public
+    functions only use outside torch.func): jvp against autograd, vmap against a loop."""
+    margin = envmap.DEFAULT_MARGIN
+    solid = envmap.face_texel_solid_angle(8, margin=margin)
+    scalars = (1 + margin, envmap.seam_band(margin), envmap.MIN_BOX_TEXELS, envmap.MAX_HALF_ANGLE, 0.05, [1.0], [1.0])
+    view = torch.tensor([[[0.1, -0.2, -1.0]]], dtype=torch.float64)
+
+    def f(faces, normals, exponent):
+        return _lib._glossy_lookup(faces, solid, normals, exponent, *scalars, view)[0]
+
+    args = (
+        _u(gen, 1, 2, 2, 8, 8),
+        torch.randn(1, 6, 3, generator=gen, dtype=torch.float64),
+        _u(gen, 1, 6, lo=5, hi=60),
+    )
+    tangents = tuple(torch.randn(a.shape, generator=gen, dtype=a.dtype) for a in args)
+    jac = torch.autograd.functional.jacobian(f, args)
+    expected = sum(_contract(j * t, 3) for j, t in zip(jac, tangents))
+    torch.testing.assert_close(jvp(f, args, tangents)[1], expected, **TOL)
+    normals = torch.randn(B, 1, 6, 3, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(
+        vmap(f, in_dims=(None, 0, None))(args[0], normals, args[2]),
+        torch.stack([f(args[0], nk, args[2]) for nk in normals]),
+        **TOL,
+    )
