@@ -74,11 +74,12 @@ def register_autograd(
 
     def setup(ctx, inputs, output) -> None:
         setup_context(ctx, inputs, output)
-        # for jvp: the tensor arguments and outputs (cheap references; jvp needs them all)
-        outs = output if isinstance(output, tuple) else (output,)
-        ctx.jvp_layout = [a if not isinstance(a, Tensor) else _SAVED for a in inputs]
-        ctx.save_for_forward(*[a for a in inputs if isinstance(a, Tensor)], *outs)
-        ctx.n_out = len(outs)
+        if forward_ad._current_level >= 0:  # forward mode (torch.func.jvp runs on forward_ad too)
+            # for jvp: the tensor arguments and outputs
+            outs = output if isinstance(output, tuple) else (output,)
+            ctx.jvp_layout = [a if not isinstance(a, Tensor) else _SAVED for a in inputs]
+            ctx.save_for_forward(*[a for a in inputs if isinstance(a, Tensor)], *outs)
+            ctx.n_out = len(outs)
 
     def fn_jvp(ctx, *tangents):
         saved = list(ctx.saved_tensors)
