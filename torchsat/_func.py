@@ -1,6 +1,6 @@
 """``torch.func`` support (grad, vjp, jacrev, jvp, jacfwd, vmap) for the ``torch.ops.torchsat`` operators.
 
-Why this module exists: ``torch.library.register_autograd`` (pytorch/pytorch 2.13) wraps an
+Why this module exists: ``torch.library.register_autograd`` (torch 2.13) wraps an
 operator's formulas in a generated ``autograd.Function`` without ``setup_context``, ``jvp`` or
 ``vmap``. functorch refuses such a Function ("it must override the setup_context staticmethod"),
 so ``torch.func.grad`` / ``jacrev`` through the operators fail; forward-mode AD silently gives
@@ -128,9 +128,10 @@ def _apply_vmap_rule(interpreter, rule: Callable, fn: type[torch.autograd.Functi
     """What ``fn.apply(*args)`` does at a vmap level, minus its generic machinery.
 
     ``autograd.Function.apply`` under vmap dispatches the ``custom_function_call`` higher-order op
-    and unwraps and rewraps its arguments through pytrees: about two thirds of the Python cost of
-    a vmapped call of a small operator. The operators take flat arguments, so this unwraps them
-    one by one, calls the rule one level down and wraps its outputs.
+    and unwraps and rewraps its arguments through pytrees: about half of what a vmapped call of a
+    small operator costs beyond ``vmap`` of a plain tensor op (``docs/func.md``). The operators
+    take flat arguments, so this unwraps them one by one, calls the rule one level down and wraps
+    its outputs.
     """
     level = interpreter.level()
     unwrapped, in_dims = [], []
