@@ -2,8 +2,9 @@
 
 The compiled operators live in ``torch.ops.torchsat`` (registered by :mod:`torchsat._C`); this
 package adds their fake kernels and autograd formulas (:mod:`torchsat.ops`), the documented public
-functions (:mod:`torchsat.functional`), module twins (:mod:`torchsat.nn`) and the environment-map
-code (:mod:`torchsat.envmap`).
+functions (:mod:`torchsat.functional`), module twins (:mod:`torchsat.nn`), the environment-map
+code (:mod:`torchsat.envmap`) and image I/O (:mod:`torchsat.io`); the last two load on first
+attribute access. Everything composes with ``torch.func`` (:mod:`torchsat._func` says how).
 """
 
 from __future__ import annotations
