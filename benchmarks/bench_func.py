@@ -131,13 +131,13 @@ def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def targets(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The ratio of vmap to one call, per case with both."""
+    """The ratio of vmap to one call, per case with both (the ``targets`` layout of the other scripts)."""
     med = {(r["case"], r["method"]): r["median_s"] for r in results}
     out = []
     for case in dict.fromkeys(r["case"] for r in results):
         if (case, "vmap") in med and (case, "one call") in med:
             ratio = med[(case, "vmap")] / med[(case, "one call")]
-            out.append({"case": case, "vmap / one call": ratio, "target": TARGET, "met": ratio <= TARGET})
+            out.append({"target": f"vmap / one call, {case} <= {TARGET}", "measured": ratio, "met": ratio <= TARGET})
     return out
 
 
@@ -169,11 +169,8 @@ def main(argv: list[str] | None = None) -> None:
             caption=run_caption(machine, lvl, args.threads),
         )
         print_table(
-            ["case", "vmap / one call", "target", "met"],
-            [
-                [t["case"], t["vmap / one call"], f"<= {t['target']}", "yes" if t["met"] else "no"]
-                for t in block["targets"]
-            ],
+            ["target", "measured", "met"],
+            [[t["target"], t["measured"], "yes" if t["met"] else "no"] for t in block["targets"]],
             title=level_title("targets", lvl, args.threads),
         )
     if args.json is not None:

@@ -377,7 +377,10 @@ def test_submodules_are_lazy_attributes() -> None:
         "import sys, torchsat\n"
         "assert 'torchsat.envmap' not in sys.modules and 'torchsat.io' not in sys.modules\n"
         "assert {'envmap', 'io', 'functional', 'nn', 'ops'} <= set(dir(torchsat))\n"
-        "assert torchsat.envmap.glossy_lookup is not None and torchsat.io.read_image is not None\n"
+        "assert torchsat.envmap.glossy_lookup is not None\n"
+        "import importlib.util\n"
+        "if importlib.util.find_spec('OpenImageIO'):  # the io extra\n"
+        "    assert torchsat.io.read_image is not None\n"
         "try:\n    torchsat.nope\nexcept AttributeError as e:\n    assert 'nope' in str(e)\n"
         "else:\n    raise SystemExit('no AttributeError')\n"
     )
