@@ -1173,18 +1173,35 @@ def prefilter_glossy(
     dev = faces.device
     # float32 faces are filtered in float32 (cos^n to ~n × 6e-8 relative), float64 ones in float64
     dt = torch.float64 if faces.dtype == torch.float64 else torch.float32
-    # source texels: both faces, inside the unit disc (their own hemisphere)
+    # source texels: both faces, inside the unit disc (their own hemisphere), as sums of
+    # [L dω, dω] and dω-weighted directions; wide lobes read them pooled p × p
     uv = _face_texel_centres(size, extent, torch.float64, dev)
-    own = (uv * uv).sum(-1) <= 1.0
-    src_uv = uv[own]
-    omega = torch.cat([paraboloid_to_direction(src_uv, 0), paraboloid_to_direction(src_uv, 1)]).to(dt)
-    domega = face_texel_solid_angle(size, margin=margin, device=dev)[own].repeat(2).to(dt)
-    rad = faces[:, :, :, own].to(dt).permute(0, 1, 3, 2).reshape(n_batch, -1, c)  # (N, 2J, C)
-    # [L dω, dω]: one product gives the numerator and the denominator
-    rad = torch.cat([rad, torch.ones_like(rad[..., :1])], dim=-1) * domega.unsqueeze(-1)
+    own = ((uv * uv).sum(-1) <= 1.0).to(torch.float64)
+    dw = face_texel_solid_angle(size, margin=margin, device=dev) * own  # (S, S)
+    om = torch.stack([paraboloid_to_direction(uv, 0), paraboloid_to_direction(uv, 1)]) * dw[..., None]
+    lw = torch.cat([faces.to(torch.float64), torch.ones_like(faces[:, :, :1], dtype=torch.float64)], 2) * dw
+    sources: dict[int, tuple[Tensor, Tensor]] = {}
+
+    def pooled(p: int) -> tuple[Tensor, Tensor]:
+        # (directions (J, 3), [L dω, dω] (N, J, C + 1)) of the p × p-pooled sources
+        if p not in sources:
+            w = F.avg_pool2d(dw[None], p).flatten() if p > 1 else dw.flatten()
+            d = F.avg_pool2d(om.permute(0, 3, 1, 2), p) if p > 1 else om.permute(0, 3, 1, 2)
+            r = F.avg_pool2d(lw.flatten(0, 2), p).unflatten(0, lw.shape[:3]) if p > 1 else lw
+            keep = (w > 0).repeat(2)
+            d = F.normalize(d.permute(0, 2, 3, 1).reshape(-1, 3), dim=-1)[keep]
+            r = r.permute(0, 1, 3, 4, 2).reshape(n_batch, -1, c + 1)[:, keep]
+            sources[p] = (d.to(dt), r.to(dt))
+        return sources[p]
+
     levels = []
     for n in ns:
         s = _level_size(n, size, int(max_size))
+        # source texels of at most a quarter of the lobe's box half-width (about 2 rad per face unit)
+        p = 1
+        while size % (2 * p) == 0 and size // (2 * p) >= 16.0 * extent / math.sqrt(3.0 / (n + 2.0)):
+            p *= 2
+        omega, rad = pooled(p)
         # sources beyond this angle from every target of a tile weigh below e^-32 of the peak
         cut = math.acos(math.exp(-32.0 / n)) if n > 0 else math.pi
         tile = min(s, 16)
