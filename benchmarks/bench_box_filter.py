@@ -58,6 +58,9 @@ Flags:
     --skip-slow: skip ``avg_pool2d`` forward+backward at r=31.
     --no-memory: skip the peak-memory subprocesses.
     --memory-only: measure peak memory only, no timings.
+    --radius-sweep: instead of the cases above, time per pixel against the box size, per-pixel
+        and fixed radii, forward and forward+backward, r_max from 1 to wider than the image, with
+        ``cv2.boxFilter`` at the same fixed sizes (``_radius_sweep.py``).
     --json PATH: write the results as JSON: ``machine`` (:func:`_common.machine_info`),
         ``settings``, ``checks`` (baseline), ``peers`` (timing rows), ``levels`` (level ->
         ``simd``, ``threads``, ``checks``, ``timings``: torchsat's rows, ``targets``) and
@@ -808,6 +811,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--memory-only", action="store_true", help="measure peak memory only, no timings")
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a PNG bar chart")
+    parser.add_argument("--radius-sweep", action="store_true", help="time per pixel against the box size instead")
     parser.add_argument("--memory-child", metavar="SPEC", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.memory_child:
@@ -819,6 +823,8 @@ def main(argv: list[str] | None = None) -> int:
     memory_level = levels[-1] if levels else None
     size = args.size or (512 if args.quick else 2048)
     warmup, repeats, budget = (1, 3, 0.5) if args.quick else (1, args.repeats, args.max_seconds)
+    if args.radius_sweep:
+        return radius_sweep_main(args, levels, size, warmup, repeats, budget)
     data: dict[str, Any] = {
         "benchmark": "bench_box_filter",
         "started": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
@@ -866,6 +872,28 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot:
         plot(data, args.plot)
         print(f"wrote {args.plot}")
+    return 0
+
+
+def radius_sweep_main(args: argparse.Namespace, levels: list[str], size: int, warmup: int, repeats: int,
+                      budget: float) -> int:
+    from _radius_sweep import report_sweep, run_sweep
+
+    data: dict[str, Any] = {
+        "benchmark": "bench_box_filter --radius-sweep",
+        "started": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": machine_info(levels=levels, threads=args.threads),
+        "settings": {"size": size, "threads": args.threads, "simd_levels": levels, "quick": args.quick,
+                     "warmup": warmup, "repeats": repeats, "max_seconds": budget},
+    }
+    with num_threads(args.threads):
+        peers, per_level = run_sweep(size, levels or [None], quick=args.quick, warmup=warmup, repeats=repeats,
+                                     budget=budget)
+    data["peers"] = peers
+    data["levels"] = {lvl: {"simd": lvl, "threads": args.threads, "timings": rows} for lvl, rows in per_level.items()}
+    report_sweep(peers, per_level, size)
+    if args.json:
+        print(f"wrote {write_json(args.json, data)}")
     return 0
 
 
