@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.ndimage as ndi
 import torch
-from conftest import TOLERANCES, assert_deterministic, capture_calls
+from _util import TOLERANCES, assert_deterministic, capture_calls
 from reference import BORDERS, box_filter_ref
 from torch.autograd import gradcheck, gradgradcheck
 

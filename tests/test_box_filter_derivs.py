@@ -15,7 +15,7 @@ import math
 
 import pytest
 import torch
-from conftest import capture_calls
+from _util import capture_calls
 from test_box_filter_local import (
     BORDERS,
     GRAD_ATOL,

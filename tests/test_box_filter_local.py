@@ -35,7 +35,7 @@ from typing import Any
 
 import pytest
 import torch
-from conftest import assert_deterministic
+from _util import assert_deterministic
 from torch.autograd import gradcheck
 
 import torchsat

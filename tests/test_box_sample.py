@@ -6,7 +6,7 @@ import pytest
 import scipy.ndimage as ndi
 import torch
 import torch.nn.functional as F
-from conftest import assert_deterministic, capture_calls
+from _util import assert_deterministic, capture_calls
 from reference import BORDERS, box_sample_ref
 from torch.autograd import gradcheck, gradgradcheck
 

@@ -20,18 +20,15 @@ from __future__ import annotations
 
 import dataclasses
 import re
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
+from _util import GiB, address_space_limit
 
 import torchsat
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_large import GiB, address_space_limit  # noqa: E402
 
 ops = torch.ops.torchsat
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "errors.md"

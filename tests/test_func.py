@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from conftest import TOLERANCES, capture_calls
+from _util import TOLERANCES, capture_calls
 from torch.func import functional_call, grad, jacfwd, jacrev, jvp, vjp, vmap
 
 import torchsat

@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import capture_calls
+from _util import capture_calls
 
 from torchsat import envmap as E
 

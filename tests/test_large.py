@@ -14,52 +14,12 @@ gets a clean allocation error instead of pushing the (shared) machine into the O
 
 from __future__ import annotations
 
-import contextlib
-import resource
-from collections.abc import Iterator
-
 import pytest
 import torch
+from _util import GiB, address_space_limit
 from reference import BORDERS, box_filter_ref, box_sample_ref, sat_ref
 
 import torchsat
-
-GiB = 1 << 30
-
-
-def _vm_size() -> int:
-    """Current virtual memory size of this process in bytes (VmSize in /proc/self/status)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmSize:"):
-                return int(line.split()[1]) * 1024
-    raise RuntimeError("VmSize not found in /proc/self/status")
-
-
-@contextlib.contextmanager
-def address_space_limit(extra_bytes: int) -> Iterator[None]:
-    """Limit the address space to its current size plus ``extra_bytes`` inside the block.
-
-    Allocations beyond the limit fail (torch raises ``RuntimeError: ... not enough memory``)
-    instead of succeeding lazily and being OOM-killed when touched. Works under ASan too (the
-    limit is relative to the current size, which includes ASan's shadow reservations).
-
-    Args:
-        extra_bytes: headroom above the current virtual size.
-
-    Example:
-        >>> with address_space_limit(1 << 30):
-        ...     _ = torch.empty(1 << 20)
-    """
-    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-    limit = _vm_size() + extra_bytes
-    if hard != resource.RLIM_INFINITY:
-        limit = min(limit, hard)
-    resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
-    try:
-        yield
-    finally:
-        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
 def _mem_available() -> int:

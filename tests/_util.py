@@ -1,0 +1,100 @@
+"""Helpers shared by the test modules (``from _util import ...``; pytest puts ``tests/`` on the path)."""
+
+from __future__ import annotations
+
+import contextlib
+import resource
+from collections.abc import Iterator
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from torchsat import _C
+
+#: (rtol, atol) for comparing an op's output with the float64 reference, per input dtype.
+#: Integer inputs are exact (int64 accumulation). float16/bfloat16 entries cover the rounding of
+#: the *input* values only (the reference sees the same rounded values); outputs of box_filter in
+#: half precision are rounded once more on the way out.
+TOLERANCES: dict[torch.dtype, tuple[float, float]] = {
+    torch.float64: (1e-12, 1e-12),
+    torch.float32: (1e-5, 1e-5),
+    torch.float16: (2e-3, 2e-3),
+    torch.bfloat16: (1.6e-2, 1.6e-2),
+    torch.uint8: (0.0, 0.0),
+    torch.int8: (0.0, 0.0),
+    torch.int16: (0.0, 0.0),
+    torch.int32: (0.0, 0.0),
+    torch.int64: (0.0, 0.0),
+    torch.bool: (0.0, 0.0),
+}
+
+
+#: Every SIMD level torchsat knows, lowest first.
+SIMD_LEVELS = ("scalar", "avx2", "avx512f")
+#: The levels this machine may run: up to the CPU's best, or to TORCHSAT_SIMD where that caps it.
+SIMD_SUPPORTED = SIMD_LEVELS[: SIMD_LEVELS.index(_C.build_config()["simd_supported"]) + 1]
+
+
+def assert_deterministic(run) -> None:
+    """``run()`` (a tuple of tensors) twice with 2 threads gives bitwise the same tensors, and with
+    1 thread the same first tensor (the forward result). Use with the ``restore_threads`` fixture."""
+    torch.set_num_threads(2)
+    a, b = run(), run()
+    for u, v in zip(a, b):
+        assert torch.equal(u, v)
+    torch.set_num_threads(1)
+    assert torch.equal(a[0], run()[0])
+
+
+def capture_calls(target: torch._ops.OpOverload, fn) -> list:
+    """Run ``fn()`` and record (args, kwargs) of every call of ``target`` (e.g. inside a backward)."""
+    seen: list = []
+
+    class Capture(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            if func is target:
+                seen.append((tuple(a.detach().clone() if isinstance(a, torch.Tensor) else a for a in args), kwargs))
+            return func(*args, **kwargs)
+
+    with Capture():
+        fn()
+    return seen
+
+
+GiB = 1 << 30
+
+
+def _vm_size() -> int:
+    """Current virtual memory size of this process in bytes (VmSize in /proc/self/status)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError("VmSize not found in /proc/self/status")
+
+
+@contextlib.contextmanager
+def address_space_limit(extra_bytes: int) -> Iterator[None]:
+    """Limit the address space to its current size plus ``extra_bytes`` inside the block.
+
+    Allocations beyond the limit fail (torch raises ``RuntimeError: ... not enough memory``)
+    instead of succeeding lazily and being OOM-killed when touched. Works under ASan too (the
+    limit is relative to the current size, which includes ASan's shadow reservations).
+
+    Args:
+        extra_bytes: headroom above the current virtual size.
+
+    Example:
+        >>> with address_space_limit(1 << 30):
+        ...     _ = torch.empty(1 << 20)
+    """
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    limit = _vm_size() + extra_bytes
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
