@@ -94,7 +94,8 @@ def main() -> None:
     rows, seam_rows, rule_rows, cost_rows = [], [], [], []
     for name in args.maps or default_maps():
         env = load(name)
-        name = Path(name).stem
+        # shipped maps by name; others by folder/stem (../shared has maps of the same names)
+        name = name if not Path(name).suffix else f"{Path(name).parent.name}/{Path(name).stem}"
         t0 = time.perf_counter()
         faces = E.equirect_to_paraboloid(env, args.face_size, margin=args.margin, supersample=4)
         warp_s = time.perf_counter() - t0
