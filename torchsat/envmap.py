@@ -750,16 +750,14 @@ def glossy_lookup(
     ``boxes`` lookups per direction and is closer to brute force on the shipped maps
     (``benchmarks/glossy_accuracy.py --boxes 1 2 3``).
 
-    On the CPU the SAT rebuild and all the lookups run in one fused operator
-    (``torch.ops.torchsat._glossy_lookup``, with a registered backward ``_glossy_lookup_backward``):
-    one pass per direction, no intermediate tensors, deterministic gradients for a given thread
-    count. Its double backward is not supported. On other devices the same arithmetic runs as
-    tensor ops over ``box_sample``.
+    The SAT rebuild and all the lookups run in one operator (``torch.ops.torchsat._glossy_lookup``,
+    with a registered backward ``_glossy_lookup_backward``; its double backward is not
+    supported). On the CPU it is one fused pass per direction, no intermediate tensors,
+    deterministic gradients for a given thread count; on CUDA, MPS and XPU the same arithmetic
+    runs as ATen ops in chunks of directions (``docs/devices.md``).
 
-    It can be compiled with ``torch.compile(fullgraph=True)``. While compiling, the checks of the
-    values (finite directions, exponents ``>= 0``) are skipped; off the CPU every direction is then
-    also looked up in the other face, with weight 0 outside the seam band, instead of gathering the
-    band's directions (a data-dependent shape): the same values, at about twice the box lookups.
+    It can be compiled with ``torch.compile(fullgraph=True)``; while compiling, the checks of the
+    values (finite directions, exponents ``>= 0``) are skipped.
 
     Args:
         faces: dual-paraboloid environment (module conventions).
@@ -803,14 +801,12 @@ def _glossy_lookup(
 ) -> Tensor:
     """:func:`glossy_lookup` on checked inputs (``n`` broadcast to ``directions.shape[:-1]``).
 
-    On the CPU one fused operator (``torch.ops.torchsat._glossy_lookup``) does the SAT rebuild and
-    every lookup; elsewhere the same arithmetic runs as tensor ops
-    (:func:`_glossy_lookup_composite`, also the tests' reference for the fused operator). With a
-    ``view`` (CPU only, ``(N, 1, 3)`` or ``(N, P, 3)``, no gradient), ``directions`` are normals and
-    the lookups are along ``reflect(view, directions)``, computed inside the operator.
+    One operator (``torch.ops.torchsat._glossy_lookup``) does the SAT rebuild and every lookup, on
+    every device (:func:`_glossy_lookup_composite`, the same arithmetic as tensor ops, is the tests'
+    reference; ``both_faces`` only matters there). With a ``view`` (``(N, 1, 3)`` or ``(N, P, 3)``,
+    no gradient), ``directions`` are normals and the lookups are along ``reflect(view, directions)``,
+    computed inside the operator.
     """
-    if faces.device.type != "cpu":
-        return _glossy_lookup_composite(faces, directions, n, margin, boxes, both_faces)
     extent = 1.0 + float(margin)
     n_batch, _, c, size, _ = faces.shape
     batch_shape = directions.shape[:-1]
@@ -818,7 +814,7 @@ def _glossy_lookup(
     widths, weights = BOX_MIXTURES[boxes]
     out, _table = torch.ops.torchsat._glossy_lookup(
         faces if faces.dtype in (torch.float32, torch.float64) else faces.float(),
-        _solid_angle(size, extent),
+        _solid_angle(size, extent).to(faces.device),
         directions.reshape(n_batch, -1, 3).to(dtype),
         n.reshape(n_batch, -1).to(dtype),
         extent,
@@ -1389,9 +1385,9 @@ def render_glossy(
     r"""Render glossy reflections of the environment on surfaces given per pixel by their normals.
 
     ``glossy_lookup(faces, reflect(view_dirs, normals), exponent)``: one SAT rebuild of both faces
-    and one box lookup per pixel. On the CPU the reflection is computed inside the fused lookup
-    operator (the same arithmetic as :func:`reflect`, and its adjoint for the normals), unless
-    ``view_dirs`` requires a gradient: then :func:`reflect` runs as tensor ops first.
+    and one box lookup per pixel. The reflection is computed inside the lookup operator (the same
+    arithmetic as :func:`reflect`, and its adjoint for the normals), unless ``view_dirs`` requires
+    a gradient: then :func:`reflect` runs as tensor ops first.
     Differentiable with respect to ``faces``, ``normals`` (e.g. a normal map), ``exponent`` (per
     pixel; use :func:`roughness_to_exponent` for a roughness) and ``view_dirs``.
 
@@ -1431,9 +1427,9 @@ def render_glossy(
         raise ValueError(f"view_dirs must broadcast to normals {tuple(normals.shape)}, got {tuple(view_dirs.shape)}")
     _check_finite_directions("normals", normals)
     _check_finite_directions("view_dirs", view_dirs)
-    if faces.device.type != "cpu" or (view_dirs.requires_grad and torch.is_grad_enabled()) or _func.transformed():
+    if (view_dirs.requires_grad and torch.is_grad_enabled()) or _func.transformed():
         return glossy_lookup(faces, reflect(view_dirs, normals), exponent, margin=margin, boxes=boxes)
-    # CPU: the reflection is computed inside the fused lookup operator (same arithmetic as reflect)
+    # the reflection is computed inside the lookup operator (same arithmetic as reflect)
     n = _checked_lookup_args(faces, normals, exponent, margin, boxes, "normals", finite_checked=True)
     # one view for the whole image when view_dirs does not vary over (H, W) (shapes, not strides:
     # a vmapped tensor has none)

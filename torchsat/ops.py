@@ -8,6 +8,10 @@ registered operators, so that double backward, ``torch.compile`` and ``torch.exp
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+from typing import Any
+
 import torch
 from torch import Tensor
 
@@ -15,6 +19,29 @@ from torchsat import _func
 from torchsat._func import add, batch_first, batch_padded, batched_out, logical_shape
 
 _lib = torch.ops.torchsat
+
+
+@dataclasses.dataclass(frozen=True)
+class _OpSet:
+    """The operators an autograd formula calls: the public ones, or their device-generic twins."""
+
+    box_sample: Any
+    box_sample_backward: Any
+    box_filter: Any
+    box_filter_backward: Any
+    glossy_lookup_backward: Any
+
+
+_NATIVE = _OpSet(
+    _lib.box_sample, _lib._box_sample_backward, _lib.box_filter, _lib._box_filter_backward, _lib._glossy_lookup_backward
+)
+_GENERIC = _OpSet(
+    _lib._box_sample_generic,
+    _lib._box_sample_backward_generic,
+    _lib._box_filter_generic,
+    _lib._box_filter_backward_generic,
+    _lib._glossy_lookup_backward_generic,
+)
 
 _FLOATING_TO_F32 = (torch.float16, torch.bfloat16, torch.float32)
 _INTEGRAL = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)
@@ -243,12 +270,13 @@ def _box_sample_setup_context(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
-def _box_sample_backward_formula(ctx, grad: Tensor | None):
+def _box_sample_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None = None):
+    ops = ops or _NATIVE
     table, grid, half_size = ctx.saved_tensors
     mask = list(ctx.needs_input_grad[:3])
     if grad is None or not any(mask):
         return None, None, None, None
-    g_table, g_grid, g_half = _lib._box_sample_backward(grad, table, grid, half_size, ctx.border, mask)
+    g_table, g_grid, g_half = ops.box_sample_backward(grad, table, grid, half_size, ctx.border, mask)
     return (
         g_table if mask[0] else None,
         g_grid if mask[1] else None,
@@ -332,9 +360,10 @@ def _box_sample_bwd_setup_context(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
-def _box_sample_bwd_backward(ctx, gg_table, gg_grid, gg_half):
+def _box_sample_bwd_backward(ctx, gg_table, gg_grid, gg_half, *, ops: _OpSet | None = None):
     # grad_table = L(grid, half)^T grad is linear in grad: <gg, L^T grad> = <L gg, grad>, so its
     # derivative is box_sample(gg, ...) for grad and the grid/half gradient of that lookup.
+    ops = ops or _NATIVE
     grad, table, grid, half_size = ctx.saved_tensors
     # Outputs masked out by output_mask are empty; their (zero) cotangents carry nothing.
     if _nonempty(gg_grid) or _nonempty(gg_half):
@@ -345,10 +374,10 @@ def _box_sample_bwd_backward(ctx, gg_table, gg_grid, gg_half):
     needs = ctx.needs_input_grad
     if gg_table is None or not (needs[0] or needs[2] or needs[3]):
         return None, None, None, None, None, None
-    d_grad = _lib.box_sample(gg_table, grid, half_size, ctx.border) if needs[0] else None
+    d_grad = ops.box_sample(gg_table, grid, half_size, ctx.border) if needs[0] else None
     d_grid = d_half = None
     if needs[2] or needs[3]:
-        _, d_grid, d_half = _lib._box_sample_backward(
+        _, d_grid, d_half = ops.box_sample_backward(
             grad, gg_table, grid, half_size, ctx.border, [False, needs[2], needs[3]]
         )
         d_grid = d_grid if needs[2] else None
@@ -491,13 +520,14 @@ def _box_filter_setup_context(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
-def _box_filter_backward_formula(ctx, grad: Tensor | None):
+def _box_filter_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None = None):
+    ops = ops or _NATIVE
     input, radius_y, radius_x = ctx.saved_tensors
     mask = list(ctx.needs_input_grad[:3])
     if grad is None or not any(mask):
         return None, None, None, None, None, None
     # the radius gradients come back in the radii's own shapes
-    g_in, g_ry, g_rx = _lib._box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
+    g_in, g_ry, g_rx = ops.box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
     return (
         _func.to_channels_last(g_in, ctx.channels_last) if mask[0] else None,
         g_ry if mask[1] else None,
@@ -569,14 +599,15 @@ def _box_filter_with_derivs_setup_context(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
-def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx):
+def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx, *, ops: _OpSet | None = None):
+    ops = ops or _NATIVE
     input, radius_y, radius_x, deriv_y, deriv_x = ctx.saved_tensors
     mask = list(ctx.needs_input_grad[:3])
     if ctx.iso:
         radius_x, mask[2] = radius_y, False
     if grad is None or not any(mask):
         return None, None, None, None
-    g_in, g_ry, g_rx = _lib._box_filter_backward(
+    g_in, g_ry, g_rx = ops.box_filter_backward(
         grad, input, radius_y, radius_x, ctx.border, mask, deriv_y=deriv_y, deriv_x=deriv_x
     )
     g_in = _func.to_channels_last(g_in, ctx.channels_last)
@@ -618,9 +649,10 @@ def _box_filter_bwd_setup_context(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
-def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
+def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx, *, ops: _OpSet | None = None):
     # grad_input = L(r)^T grad: its derivative is box_filter(gg) for grad and the radius gradient
     # of box_filter(gg) paired with grad.
+    ops = ops or _NATIVE
     grad, radius_y, radius_x = ctx.saved_tensors
     if _nonempty(gg_ry) or _nonempty(gg_rx):
         raise NotImplementedError(
@@ -630,10 +662,10 @@ def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx):
     needs = ctx.needs_input_grad
     if gg_input is None or not (needs[0] or needs[2] or needs[3]):
         return None, None, None, None, None, None, None, None
-    d_grad = _lib.box_filter(gg_input, radius_y, radius_x, ctx.border) if needs[0] else None
+    d_grad = ops.box_filter(gg_input, radius_y, radius_x, ctx.border) if needs[0] else None
     d_ry = d_rx = None
     if needs[2] or needs[3]:
-        _, d_ry, d_rx = _lib._box_filter_backward(
+        _, d_ry, d_rx = ops.box_filter_backward(
             grad, gg_input, radius_y, radius_x, ctx.border, [False, needs[2], needs[3]]
         )
         d_ry = d_ry if needs[2] else None
@@ -793,7 +825,8 @@ def _glossy_setup_context(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
-def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | None):
+def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | None, *, ops: _OpSet | None = None):
+    ops = ops or _NATIVE
     faces, table, solid_angle, directions, exponent, view = ctx.saved_tensors
     needs = ctx.needs_input_grad
     if len(needs) > 11 and needs[11]:
@@ -804,7 +837,7 @@ def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | Non
     mask = [needs[0], needs[2], needs[3]]
     if grad is None or not any(mask):
         return (None,) * len(needs)
-    g_faces, g_dir, g_exp = _lib._glossy_lookup_backward(
+    g_faces, g_dir, g_exp = ops.glossy_lookup_backward(
         grad, faces, table, solid_angle, directions, exponent, *ctx.scalars, view, mask
     )
     grads = (g_faces if mask[0] else None, None, g_dir if mask[1] else None, g_exp if mask[2] else None)
@@ -884,9 +917,9 @@ def _glossy_bwd_setup_context(ctx, inputs, output) -> None:
     pass
 
 
-def _glossy_bwd_backward(ctx, *grads):
+def _glossy_bwd_backward(ctx, *grads, ops: _OpSet | None = None):
     raise NotImplementedError(
-        "glossy_lookup: double backward is not supported on the CPU fast path; the tensor-op path "
+        "glossy_lookup: double backward is not supported by the glossy lookup operator; the tensor-op path "
         "(torchsat.envmap._glossy_lookup_composite) is twice differentiable through the faces"
     )
 
@@ -923,3 +956,35 @@ _func.register_autograd(
     jvp=_glossy_bwd_jvp,
     vmap=_glossy_bwd_vmap,
 )
+
+
+# ------------------------------------------------------------------- device-generic twins
+# torchsat::_<op>_generic: the ATen-op implementations that serve the public ops on CUDA, MPS and
+# XPU (csrc/ops/generic/), registered for every device under their own names with the public ops'
+# schemas, fake kernels and autograd formulas (whose backward calls the generic backward ops), so
+# that the tests run them on the CPU against the native kernels.
+_GENERIC_TWINS = {
+    "box_sample": (_box_sample_fake, _box_sample_backward_formula, _box_sample_setup_context),
+    "_box_sample_backward": (_box_sample_backward_fake, _box_sample_bwd_backward, _box_sample_bwd_setup_context),
+    "box_filter": (_box_filter_fake, _box_filter_backward_formula, _box_filter_setup_context),
+    "_box_filter_with_derivs": (
+        _box_filter_with_derivs_fake,
+        _box_filter_with_derivs_backward,
+        _box_filter_with_derivs_setup_context,
+    ),
+    "_box_filter_backward": (_box_filter_backward_fake, _box_filter_bwd_backward, _box_filter_bwd_setup_context),
+    "_glossy_lookup": (_glossy_lookup_fake, _glossy_backward_formula, _glossy_setup_context),
+    "_glossy_lookup_backward": (_glossy_lookup_backward_fake, _glossy_bwd_backward, _glossy_bwd_setup_context),
+}
+
+
+def generic_name(op: str) -> str:
+    """The name of the device-generic twin of ``torchsat::<op>`` (``box_filter`` -> ``_box_filter_generic``)."""
+    return f"_{op.lstrip('_')}_generic"
+
+
+for _op, (_fake, _backward, _setup) in _GENERIC_TWINS.items():
+    torch.library.register_fake(f"torchsat::{generic_name(_op)}")(_fake)
+    torch.library.register_autograd(
+        f"torchsat::{generic_name(_op)}", functools.partial(_backward, ops=_GENERIC), setup_context=_setup
+    )

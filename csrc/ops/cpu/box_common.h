@@ -19,6 +19,7 @@
 
 #include <atomic>
 
+#include "ops/box_checks.h"
 #include "ops/common.h"
 #include "ops/cpu/simd.h"
 #include "ops/cpu/sat_kernel.h"
@@ -32,8 +33,7 @@ namespace cpu {
 // contiguous float32 tensor is checked as it is and returned itself (no float64 copy).
 inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const char* name,
                                       double* max_out = nullptr, bool keep_float = false) {
-  TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name,
-              " to be a floating tensor, but got ", dtype_name(r.scalar_type()));
+  check_floating_size(r, fn, name);
   at::Tensor d = r;
   const bool as_float = keep_float && r.scalar_type() == at::kFloat && r.is_contiguous();
   if (!as_float && (r.scalar_type() != at::kDouble || !r.is_contiguous())) {
@@ -60,11 +60,7 @@ inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const
   else
     scan(d.const_data_ptr<double>());
   if (max_out) *max_out = maximum.load();
-  TORCH_CHECK(!nonfinite, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
-  if (negative) {
-    TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ",
-                d.min().item<double>());
-  }
+  if (nonfinite || negative) fail_nonnegative(fn, name, nonfinite, nonfinite ? 0.0 : d.min().item<double>());
   return d;
 }
 

@@ -31,6 +31,7 @@
 #include <type_traits>
 #include <vector>
 
+#include "ops/box_checks.h"
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
 #include "ops/cpu/box_filter_local.h"
@@ -81,18 +82,7 @@ struct FilterArgs {
 
 FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
                              const char* fn) {
-  TORCH_CHECK(input.dim() >= 2, fn, "(): expected input with at least 2 dimensions (..., H, W), but got ",
-              input.dim(), " dimension(s) with shape ", input.sizes());
-  TORCH_CHECK(at::isFloatingType(input.scalar_type()), fn,
-              "(): expected input of a floating dtype (float16, bfloat16, float32, float64), but got ",
-              dtype_name(input.scalar_type()));
-  for (const auto& [r, name] : {std::pair<const at::Tensor&, const char*>{radius_y, "radius_y"},
-                                std::pair<const at::Tensor&, const char*>{radius_x, "radius_x"}}) {
-    TORCH_CHECK(r.device() == input.device(), fn, "(): expected ", name, " on the device of input (",
-                input.device(), "), but got ", r.device());
-    TORCH_CHECK(at::is_expandable_to(r.sizes(), input.sizes()), fn, "(): expected ", name,
-                " broadcastable to the input shape ", input.sizes(), ", but got shape ", r.sizes());
-  }
+  check_filter_shapes(input, radius_y, radius_x, fn);
   FilterArgs a;
   a.x = to4d(input);
   a.N = a.x.size(0);
@@ -585,21 +575,10 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
                           const c10::optional<at::Tensor>& offset) {
   const Border border = parse_border(border_name, "box_filter");
   FilterArgs a = check_filter_args(input, radius_y, radius_x, "box_filter");
-  const at::ScalarType tdt = table_dtype.value_or(at::kDouble);
-  TORCH_CHECK(tdt == at::kDouble || tdt == at::kFloat,
-              "box_filter(): expected table_dtype None, torch.float32 or torch.float64, but got ", dtype_name(tdt));
+  const at::ScalarType tdt = check_table_dtype(table_dtype, at::kDouble);
   at::Tensor off4, offp;
   if (offset.has_value()) {
-    std::vector<int64_t> osz(input.sizes().begin(), input.sizes().end());
-    osz[osz.size() - 1] = 1;
-    osz[osz.size() - 2] = 1;
-    TORCH_CHECK(offset->device() == input.device(), "box_filter(): expected offset on the device of input (",
-                input.device(), "), but got ", offset->device());
-    TORCH_CHECK(at::is_expandable_to(offset->sizes(), osz),
-                "box_filter(): expected offset broadcastable to input.shape[:-2] + (1, 1) = ", at::IntArrayRef(osz),
-                ", but got shape ", offset->sizes());
-    TORCH_CHECK(offset->numel() == 0 || at::isfinite(*offset).all().item<bool>(),
-                "box_filter(): expected offset to be finite, but it contains NaN or Inf");
+    const std::vector<int64_t> osz = check_offset_shape(input, *offset);
     off4 = to4d(offset->to(at::kDouble).expand(osz)).contiguous();
     offp = off4.reshape({-1});
   }
@@ -690,29 +669,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
     const c10::optional<at::Tensor>& deriv_y, const c10::optional<at::Tensor>& deriv_x) {
   const char* fn = "_box_filter_backward";
   const Border border = parse_border(border_name, fn);
+  check_filter_backward_args(grad_in, input, deriv_y, deriv_x, mask, fn);
   if (deriv_y.has_value() || deriv_x.has_value()) {
-    TORCH_CHECK(deriv_y.has_value(), fn, "(): expected deriv_y with deriv_x");
-    TORCH_CHECK(!mask[2] || deriv_x.has_value(), fn, "(): expected deriv_x for the radius_x gradient");
-    for (const auto& [d, name] : {std::pair<const c10::optional<at::Tensor>&, const char*>{deriv_y, "deriv_y"},
-                                  std::pair<const c10::optional<at::Tensor>&, const char*>{deriv_x, "deriv_x"}}) {
-      if (!d.has_value()) continue;
-      TORCH_CHECK(d->sizes() == grad_in.sizes(), fn, "(): expected ", name, " of the grad shape ", grad_in.sizes(),
-                  ", but got shape ", d->sizes());
-      TORCH_CHECK(d->device() == grad_in.device() && at::isFloatingType(d->scalar_type()), fn, "(): expected ",
-                  name, " to be a floating tensor on the device of grad");
-    }
     auto none = [&](const at::Tensor& like) { return at::empty({0}, grad_in.options().dtype(like.scalar_type())); };
     at::Tensor gi = mask[0] ? std::get<0>(box_filter_backward_cpu(grad_in, input, radius_y, radius_x, border_name,
                                                                   {true, false, false}, c10::nullopt, c10::nullopt))
                             : none(grad_in);
     return {gi, mask[1] ? radius_grad_from_derivs(grad_in, *deriv_y, radius_y) : none(radius_y),
             mask[2] ? radius_grad_from_derivs(grad_in, *deriv_x, radius_x) : none(radius_x)};
-  }
-  TORCH_CHECK(!(mask[1] || mask[2]) || input.has_value(), fn,
-              "(): input is required for the radius gradients");
-  if (input.has_value()) {
-    TORCH_CHECK(input->sizes() == grad_in.sizes(), fn, "(): expected grad of the input shape ", input->sizes(),
-                ", but got shape ", grad_in.sizes());
   }
   // The output gradient stands in for the input when only the image gradient is needed.
   FilterArgs a = check_filter_args(input.has_value() ? *input : grad_in, radius_y, radius_x, fn);

@@ -6,6 +6,7 @@
 #include <limits>
 #include <vector>
 
+#include "ops/box_checks.h"
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
 
@@ -21,29 +22,8 @@ struct SampleArgs {
 
 SampleArgs check_sample_args(const at::Tensor& table, const at::Tensor& grid, const at::Tensor& half_size,
                              const char* fn) {
-  TORCH_CHECK(table.dim() == 4, fn, "(): expected table of shape (N, C, H+1, W+1), but got shape ",
-              table.sizes());
-  TORCH_CHECK(table.scalar_type() == at::kFloat || table.scalar_type() == at::kDouble, fn,
-              "(): expected table of dtype torch.float32 or torch.float64, but got ",
-              dtype_name(table.scalar_type()), " (build it with torchsat.sat(x, dtype=torch.float64))");
-  TORCH_CHECK(grid.dim() == 4 && grid.size(3) == 2, fn,
-              "(): expected grid of shape (N, Ho, Wo, 2), but got shape ", grid.sizes());
-  TORCH_CHECK(grid.scalar_type() == at::kFloat || grid.scalar_type() == at::kDouble, fn,
-              "(): expected grid of dtype torch.float32 or torch.float64, but got ", dtype_name(grid.scalar_type()));
-  TORCH_CHECK(half_size.scalar_type() == grid.scalar_type(), fn, "(): expected half_size of dtype ",
-              dtype_name(grid.scalar_type()), " (the dtype of grid), but got ", dtype_name(half_size.scalar_type()));
-  TORCH_CHECK(grid.size(0) == table.size(0), fn, "(): expected grid batch size ", table.size(0),
-              " (the batch size of table), but got ", grid.size(0));
-  TORCH_CHECK(table.device() == grid.device() && grid.device() == half_size.device(), fn,
-              "(): expected table, grid and half_size on the same device, but got ", table.device(), ", ",
-              grid.device(), " and ", half_size.device());
-  TORCH_CHECK(table.size(2) >= 1 && table.size(3) >= 1, fn,
-              "(): expected table of shape (N, C, H+1, W+1) with H+1 >= 1 and W+1 >= 1, but got shape ",
-              table.sizes());
+  check_sample_shapes(table, grid, half_size, fn);
   const std::vector<int64_t> full{grid.size(0), grid.size(1), grid.size(2), 2};
-  TORCH_CHECK(at::is_expandable_to(half_size.sizes(), full), fn,
-              "(): expected half_size broadcastable to (N, Ho, Wo, 2) = ", at::IntArrayRef(full),
-              ", but got shape ", half_size.sizes());
   SampleArgs a;
   a.N = table.size(0);
   a.C = table.size(1);
@@ -51,10 +31,6 @@ SampleArgs check_sample_args(const at::Tensor& table, const at::Tensor& grid, co
   a.W = table.size(3) - 1;
   a.Ho = grid.size(1);
   a.Wo = grid.size(2);
-  const bool has_output = a.N * a.C * a.Ho * a.Wo > 0;
-  TORCH_CHECK(!has_output || (a.H >= 1 && a.W >= 1), fn,
-              "(): expected table of an image with H >= 1 and W >= 1 (table shape (N, C, H+1, W+1) with "
-              "H+1, W+1 >= 2), but got shape ", table.sizes());
   a.half = checked_nonnegative(half_size, fn, "half_size").expand(full).contiguous();
   a.table = table.contiguous();
   a.grid = grid.to(at::kDouble).contiguous();
@@ -122,10 +98,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_sample_backward_cpu(
     c10::string_view border_name, std::array<bool, 3> mask) {
   const Border border = parse_border(border_name, "_box_sample_backward");
   SampleArgs a = check_sample_args(table, grid, half_size, "_box_sample_backward");
-  TORCH_CHECK(grad_in.dim() == 4 && grad_in.size(0) == a.N && grad_in.size(1) == a.C &&
-                  grad_in.size(2) == a.Ho && grad_in.size(3) == a.Wo,
-              "_box_sample_backward(): expected grad of shape (N, C, Ho, Wo) = (", a.N, ", ", a.C, ", ", a.Ho, ", ",
-              a.Wo, "), but got shape ", grad_in.sizes());
+  check_sample_grad(grad_in, table, grid);
   const at::Tensor grad = grad_in.to(table.scalar_type()).contiguous();
   at::Tensor g_table = mask[0] ? at::zeros(table.sizes(), table.options()) : at::empty({0}, table.options());
   at::Tensor g_grid = mask[1] ? at::zeros({a.N, a.Ho, a.Wo, 2}, grid.options()) : at::empty({0}, grid.options());

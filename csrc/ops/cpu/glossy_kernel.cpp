@@ -20,6 +20,7 @@
 #include <memory>
 #include <vector>
 
+#include "ops/box_checks.h"
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
 #include "ops/cpu/simd.h"
@@ -131,57 +132,13 @@ Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at
                 const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
                 double max_half_angle, double min_den, at::ArrayRef<double> widths, at::ArrayRef<double> weights,
                 const c10::optional<at::Tensor>& view, const char* fn) {
-  TORCH_CHECK(faces.dim() == 5 && faces.size(1) == 2 && faces.size(2) >= 1 && faces.size(3) >= 1 &&
-                  faces.size(3) == faces.size(4),
-              fn, "(): expected faces of shape (N, 2, C, S, S) with C >= 1 and S >= 1, but got shape ",
-              faces.sizes());
-  TORCH_CHECK(faces.scalar_type() == at::kFloat || faces.scalar_type() == at::kDouble, fn,
-              "(): expected faces of dtype torch.float32 or torch.float64, but got ", dtype_name(faces.scalar_type()));
+  check_glossy_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
+                    min_den, widths, weights, view, fn);
   const int64_t S = faces.size(3);
-  TORCH_CHECK(solid_angle.dim() == 2 && solid_angle.size(0) == S && solid_angle.size(1) == S &&
-                  solid_angle.scalar_type() == at::kDouble,
-              fn, "(): expected solid_angle of shape (S, S) = (", S, ", ", S, ") and dtype torch.float64, but got ",
-              solid_angle.sizes(), " ", dtype_name(solid_angle.scalar_type()));
-  TORCH_CHECK(directions.dim() == 3 && directions.size(2) == 3 && directions.size(0) == faces.size(0), fn,
-              "(): expected directions of shape (N, P, 3) with N = ", faces.size(0),
-              " (the batch size of faces), but got shape ", directions.sizes());
-  TORCH_CHECK(directions.scalar_type() == at::kFloat || directions.scalar_type() == at::kDouble, fn,
-              "(): expected directions of dtype torch.float32 or torch.float64, but got ",
-              dtype_name(directions.scalar_type()));
-  TORCH_CHECK(exponent.scalar_type() == directions.scalar_type(), fn, "(): expected exponent of dtype ",
-              dtype_name(directions.scalar_type()), " (the dtype of directions), but got ",
-              dtype_name(exponent.scalar_type()));
-  TORCH_CHECK(exponent.dim() == 2 && exponent.size(0) == directions.size(0) && exponent.size(1) == directions.size(1),
-              fn, "(): expected exponent of shape (N, P) = (", directions.size(0), ", ", directions.size(1),
-              "), but got shape ", exponent.sizes());
-  TORCH_CHECK(faces.device() == directions.device() && directions.device() == exponent.device() &&
-                  faces.device() == solid_angle.device(),
-              fn, "(): expected faces, solid_angle, directions and exponent on the same device, but got ",
-              faces.device(), ", ", solid_angle.device(), ", ", directions.device(), " and ", exponent.device());
-  TORCH_CHECK(std::isfinite(extent) && extent > 0.0, fn, "(): expected extent > 0, but got ", extent);
-  TORCH_CHECK(std::isfinite(seam_band) && seam_band >= 0.0 && seam_band < 1.0, fn,
-              "(): expected seam_band in [0, 1), but got ", seam_band);
-  TORCH_CHECK(std::isfinite(min_box_texels) && min_box_texels >= 0.0, fn,
-              "(): expected min_box_texels >= 0, but got ", min_box_texels);
-  TORCH_CHECK(max_half_angle > 0.0 && max_half_angle <= 1.5, fn, "(): expected max_half_angle in (0, 1.5], but got ",
-              max_half_angle);
-  TORCH_CHECK(min_den > 0.0, fn, "(): expected min_den > 0, but got ", min_den);
-  TORCH_CHECK(widths.size() >= 1 && widths.size() <= 3 && weights.size() == widths.size(), fn,
-              "(): expected 1 to 3 widths and as many weights, but got ", widths.size(), " widths and ",
-              weights.size(), " weights");
   Args a;
   a.Pv = 0;
   if (view.has_value() && view->defined()) {
     const at::Tensor& v = *view;
-    TORCH_CHECK(v.dim() == 3 && v.size(0) == directions.size(0) && v.size(2) == 3 &&
-                    (v.size(1) == 1 || v.size(1) == directions.size(1)),
-                fn, "(): expected view of shape (N, 1, 3) or (N, P, 3) = (", directions.size(0), ", ",
-                directions.size(1), ", 3), but got shape ", v.sizes());
-    TORCH_CHECK(v.scalar_type() == directions.scalar_type(), fn, "(): expected view of dtype ",
-                dtype_name(directions.scalar_type()), " (the dtype of directions), but got ",
-                dtype_name(v.scalar_type()));
-    TORCH_CHECK(v.device() == directions.device(), fn, "(): expected view on the device of directions (",
-                directions.device(), "), but got ", v.device());
     a.view = v.contiguous();
     a.Pv = v.size(1);
   }
@@ -207,7 +164,6 @@ Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at
   g.min_den = min_den;
   g.K = static_cast<int>(widths.size());
   for (int k = 0; k < g.K; ++k) {
-    TORCH_CHECK(widths[k] > 0.0 && std::isfinite(weights[k]), fn, "(): expected widths > 0 and finite weights");
     g.wid[k] = widths[k];
     g.wt[k] = weights[k];
   }
@@ -787,14 +743,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
   Args a = check_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
                       min_den, widths, weights, view, "_glossy_lookup_backward");
   const int64_t S = a.g.S;
-  TORCH_CHECK(grad_in.dim() == 3 && grad_in.size(0) == a.N && grad_in.size(1) == a.C && grad_in.size(2) == a.P,
-              "_glossy_lookup_backward(): expected grad of shape (N, C, P) = (", a.N, ", ", a.C, ", ", a.P,
-              "), but got shape ", grad_in.sizes());
+  check_glossy_backward(grad_in, table, a.N, a.C, a.P, S);
   const std::vector<int64_t> tshape{a.N, 2, S + 1, S + 1, a.cp};
-  TORCH_CHECK(table.sizes() == at::IntArrayRef(tshape) && table.scalar_type() == at::kDouble,
-              "_glossy_lookup_backward(): expected table of shape ", at::IntArrayRef(tshape),
-              " and dtype torch.float64 (the second output of _glossy_lookup), but got ", table.sizes(), " ",
-              dtype_name(table.scalar_type()));
   const at::Tensor grad = grad_in.to(at::kDouble).contiguous();
   const at::Tensor tab = table.contiguous();
   at::Tensor g_faces = mask[0] ? at::empty(faces.sizes(), faces.options()) : at::empty({0}, faces.options());

@@ -1,5 +1,5 @@
 // Device-generic SAT built from ATen ops. It serves torchsat::sat and torchsat::_sat_backward on
-// devices without a native kernel (CUDA, MPS), and is exposed as torchsat::_sat_generic /
+// devices without a native kernel (CUDA, MPS, XPU), and is exposed as torchsat::_sat_generic /
 // torchsat::_sat_backward_generic (CompositeImplicitAutograd) so that it can be tested on the CPU.
 #include <ATen/ATen.h>
 #include <ATen/native/Resize.h>
@@ -57,17 +57,15 @@ TORCH_LIBRARY_IMPL(torchsat, CompositeImplicitAutograd, m) {
   m.impl("_sat_backward_generic", &sat_backward_generic);
 }
 
-TORCH_LIBRARY_IMPL(torchsat, CUDA, m) {
-  m.impl("sat", &sat_generic);
-  m.impl("sat.out", &sat_out_generic);
-  m.impl("_sat_backward", &sat_backward_generic);
-}
-
-TORCH_LIBRARY_IMPL(torchsat, MPS, m) {
-  m.impl("sat", &sat_generic);
-  m.impl("sat.out", &sat_out_generic);
-  m.impl("_sat_backward", &sat_backward_generic);
-}
+#define TORCHSAT_SAT_DEVICE(KEY)                    \
+  TORCH_LIBRARY_IMPL(torchsat, KEY, m) {            \
+    m.impl("sat", &sat_generic);                    \
+    m.impl("sat.out", &sat_out_generic);            \
+    m.impl("_sat_backward", &sat_backward_generic); \
+  }
+TORCHSAT_SAT_DEVICE(CUDA)
+TORCHSAT_SAT_DEVICE(MPS)
+TORCHSAT_SAT_DEVICE(XPU)
 
 }  // namespace generic
 }  // namespace torchsat

@@ -1,0 +1,213 @@
+// Argument checks of box_sample, box_filter and the glossy lookup that do not read tensor values:
+// shared by the CPU kernels and the device-generic ones (csrc/ops/generic/), so that both raise
+// the same error, word for word, for the same mistake.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <ATen/ExpandUtils.h>
+
+#include <array>
+#include <cmath>
+#include <vector>
+
+#include "ops/common.h"
+
+namespace torchsat {
+
+// A radius or half size must be floating; finite and >= 0 is checked on its values
+// (fail_nonnegative words the failure).
+inline void check_floating_size(const at::Tensor& r, const char* fn, const char* name) {
+  TORCH_CHECK(at::isFloatingType(r.scalar_type()), fn, "(): expected ", name, " to be a floating tensor, but got ",
+              dtype_name(r.scalar_type()));
+}
+
+// The error for a radius or half size that is not finite (nonfinite) or negative (of this minimum).
+[[noreturn]] inline void fail_nonnegative(const char* fn, const char* name, bool nonfinite, double minimum) {
+  if (nonfinite) TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
+  TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ", minimum);
+}
+
+// table (N, C, H+1, W+1), grid (N, Ho, Wo, 2), half_size broadcastable to (N, Ho, Wo, 2).
+inline void check_sample_shapes(const at::Tensor& table, const at::Tensor& grid, const at::Tensor& half_size,
+                                const char* fn) {
+  TORCH_CHECK(table.dim() == 4, fn, "(): expected table of shape (N, C, H+1, W+1), but got shape ",
+              table.sizes());
+  TORCH_CHECK(table.scalar_type() == at::kFloat || table.scalar_type() == at::kDouble, fn,
+              "(): expected table of dtype torch.float32 or torch.float64, but got ",
+              dtype_name(table.scalar_type()), " (build it with torchsat.sat(x, dtype=torch.float64))");
+  TORCH_CHECK(grid.dim() == 4 && grid.size(3) == 2, fn,
+              "(): expected grid of shape (N, Ho, Wo, 2), but got shape ", grid.sizes());
+  TORCH_CHECK(grid.scalar_type() == at::kFloat || grid.scalar_type() == at::kDouble, fn,
+              "(): expected grid of dtype torch.float32 or torch.float64, but got ", dtype_name(grid.scalar_type()));
+  TORCH_CHECK(half_size.scalar_type() == grid.scalar_type(), fn, "(): expected half_size of dtype ",
+              dtype_name(grid.scalar_type()), " (the dtype of grid), but got ", dtype_name(half_size.scalar_type()));
+  TORCH_CHECK(grid.size(0) == table.size(0), fn, "(): expected grid batch size ", table.size(0),
+              " (the batch size of table), but got ", grid.size(0));
+  TORCH_CHECK(table.device() == grid.device() && grid.device() == half_size.device(), fn,
+              "(): expected table, grid and half_size on the same device, but got ", table.device(), ", ",
+              grid.device(), " and ", half_size.device());
+  TORCH_CHECK(table.size(2) >= 1 && table.size(3) >= 1, fn,
+              "(): expected table of shape (N, C, H+1, W+1) with H+1 >= 1 and W+1 >= 1, but got shape ",
+              table.sizes());
+  const std::vector<int64_t> full{grid.size(0), grid.size(1), grid.size(2), 2};
+  TORCH_CHECK(at::is_expandable_to(half_size.sizes(), full), fn,
+              "(): expected half_size broadcastable to (N, Ho, Wo, 2) = ", at::IntArrayRef(full),
+              ", but got shape ", half_size.sizes());
+  const bool has_output = table.size(0) * table.size(1) * grid.size(1) * grid.size(2) > 0;
+  TORCH_CHECK(!has_output || (table.size(2) >= 2 && table.size(3) >= 2), fn,
+              "(): expected table of an image with H >= 1 and W >= 1 (table shape (N, C, H+1, W+1) with "
+              "H+1, W+1 >= 2), but got shape ", table.sizes());
+}
+
+inline void check_sample_grad(const at::Tensor& grad, const at::Tensor& table, const at::Tensor& grid) {
+  const int64_t N = table.size(0), C = table.size(1), Ho = grid.size(1), Wo = grid.size(2);
+  TORCH_CHECK(grad.dim() == 4 && grad.size(0) == N && grad.size(1) == C && grad.size(2) == Ho && grad.size(3) == Wo,
+              "_box_sample_backward(): expected grad of shape (N, C, Ho, Wo) = (", N, ", ", C, ", ", Ho, ", ", Wo,
+              "), but got shape ", grad.sizes());
+}
+
+// input (..., H, W) floating; radius_y / radius_x floating, on input's device, broadcastable to it.
+inline void check_filter_shapes(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
+                                const char* fn) {
+  TORCH_CHECK(input.dim() >= 2, fn, "(): expected input with at least 2 dimensions (..., H, W), but got ",
+              input.dim(), " dimension(s) with shape ", input.sizes());
+  TORCH_CHECK(at::isFloatingType(input.scalar_type()), fn,
+              "(): expected input of a floating dtype (float16, bfloat16, float32, float64), but got ",
+              dtype_name(input.scalar_type()));
+  for (const auto& [r, name] : {std::pair<const at::Tensor&, const char*>{radius_y, "radius_y"},
+                                std::pair<const at::Tensor&, const char*>{radius_x, "radius_x"}}) {
+    TORCH_CHECK(r.device() == input.device(), fn, "(): expected ", name, " on the device of input (",
+                input.device(), "), but got ", r.device());
+    TORCH_CHECK(at::is_expandable_to(r.sizes(), input.sizes()), fn, "(): expected ", name,
+                " broadcastable to the input shape ", input.sizes(), ", but got shape ", r.sizes());
+  }
+}
+
+// _box_filter_backward's optional arguments: the derivatives of _box_filter_with_derivs (deriv_y,
+// and deriv_x for the radius_x gradient, of grad's shape), or else input for the radius gradients.
+inline void check_filter_backward_args(const at::Tensor& grad, const c10::optional<at::Tensor>& input,
+                                       const c10::optional<at::Tensor>& deriv_y,
+                                       const c10::optional<at::Tensor>& deriv_x, std::array<bool, 3> mask,
+                                       const char* fn) {
+  if (deriv_y.has_value() || deriv_x.has_value()) {
+    TORCH_CHECK(deriv_y.has_value(), fn, "(): expected deriv_y with deriv_x");
+    TORCH_CHECK(!mask[2] || deriv_x.has_value(), fn, "(): expected deriv_x for the radius_x gradient");
+    for (const auto& [d, name] : {std::pair<const c10::optional<at::Tensor>&, const char*>{deriv_y, "deriv_y"},
+                                  std::pair<const c10::optional<at::Tensor>&, const char*>{deriv_x, "deriv_x"}}) {
+      if (!d.has_value()) continue;
+      TORCH_CHECK(d->sizes() == grad.sizes(), fn, "(): expected ", name, " of the grad shape ", grad.sizes(),
+                  ", but got shape ", d->sizes());
+      TORCH_CHECK(d->device() == grad.device() && at::isFloatingType(d->scalar_type()), fn, "(): expected ",
+                  name, " to be a floating tensor on the device of grad");
+    }
+    return;
+  }
+  TORCH_CHECK(!(mask[1] || mask[2]) || input.has_value(), fn, "(): input is required for the radius gradients");
+  if (input.has_value()) {
+    TORCH_CHECK(input->sizes() == grad.sizes(), fn, "(): expected grad of the input shape ", input->sizes(),
+                ", but got shape ", grad.sizes());
+  }
+}
+
+// box_filter's table_dtype (None: float64) and offset (broadcastable to input.shape[:-2] + (1, 1));
+// the offset's values are checked by the caller (check_offset_finite words the failure).
+inline at::ScalarType check_table_dtype(c10::optional<at::ScalarType> table_dtype, at::ScalarType def) {
+  const at::ScalarType tdt = table_dtype.value_or(def);
+  TORCH_CHECK(tdt == at::kDouble || tdt == at::kFloat,
+              "box_filter(): expected table_dtype None, torch.float32 or torch.float64, but got ", dtype_name(tdt));
+  return tdt;
+}
+
+inline std::vector<int64_t> check_offset_shape(const at::Tensor& input, const at::Tensor& offset) {
+  std::vector<int64_t> osz(input.sizes().begin(), input.sizes().end());
+  osz[osz.size() - 1] = 1;
+  osz[osz.size() - 2] = 1;
+  TORCH_CHECK(offset.device() == input.device(), "box_filter(): expected offset on the device of input (",
+              input.device(), "), but got ", offset.device());
+  TORCH_CHECK(at::is_expandable_to(offset.sizes(), osz),
+              "box_filter(): expected offset broadcastable to input.shape[:-2] + (1, 1) = ", at::IntArrayRef(osz),
+              ", but got shape ", offset.sizes());
+  TORCH_CHECK(offset.numel() == 0 || at::isfinite(offset).all().item<bool>(),
+              "box_filter(): expected offset to be finite, but it contains NaN or Inf");
+  return osz;
+}
+
+// The checks of _glossy_lookup / _glossy_lookup_backward (fn) on shapes, dtypes, devices and the
+// scalar parameters.
+inline void check_glossy_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at::Tensor& directions,
+                              const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
+                              double max_half_angle, double min_den, at::ArrayRef<double> widths,
+                              at::ArrayRef<double> weights, const c10::optional<at::Tensor>& view, const char* fn) {
+  TORCH_CHECK(faces.dim() == 5 && faces.size(1) == 2 && faces.size(2) >= 1 && faces.size(3) >= 1 &&
+                  faces.size(3) == faces.size(4),
+              fn, "(): expected faces of shape (N, 2, C, S, S) with C >= 1 and S >= 1, but got shape ",
+              faces.sizes());
+  TORCH_CHECK(faces.scalar_type() == at::kFloat || faces.scalar_type() == at::kDouble, fn,
+              "(): expected faces of dtype torch.float32 or torch.float64, but got ", dtype_name(faces.scalar_type()));
+  const int64_t S = faces.size(3);
+  TORCH_CHECK(solid_angle.dim() == 2 && solid_angle.size(0) == S && solid_angle.size(1) == S &&
+                  solid_angle.scalar_type() == at::kDouble,
+              fn, "(): expected solid_angle of shape (S, S) = (", S, ", ", S, ") and dtype torch.float64, but got ",
+              solid_angle.sizes(), " ", dtype_name(solid_angle.scalar_type()));
+  TORCH_CHECK(directions.dim() == 3 && directions.size(2) == 3 && directions.size(0) == faces.size(0), fn,
+              "(): expected directions of shape (N, P, 3) with N = ", faces.size(0),
+              " (the batch size of faces), but got shape ", directions.sizes());
+  TORCH_CHECK(directions.scalar_type() == at::kFloat || directions.scalar_type() == at::kDouble, fn,
+              "(): expected directions of dtype torch.float32 or torch.float64, but got ",
+              dtype_name(directions.scalar_type()));
+  TORCH_CHECK(exponent.scalar_type() == directions.scalar_type(), fn, "(): expected exponent of dtype ",
+              dtype_name(directions.scalar_type()), " (the dtype of directions), but got ",
+              dtype_name(exponent.scalar_type()));
+  TORCH_CHECK(exponent.dim() == 2 && exponent.size(0) == directions.size(0) && exponent.size(1) == directions.size(1),
+              fn, "(): expected exponent of shape (N, P) = (", directions.size(0), ", ", directions.size(1),
+              "), but got shape ", exponent.sizes());
+  TORCH_CHECK(faces.device() == directions.device() && directions.device() == exponent.device() &&
+                  faces.device() == solid_angle.device(),
+              fn, "(): expected faces, solid_angle, directions and exponent on the same device, but got ",
+              faces.device(), ", ", solid_angle.device(), ", ", directions.device(), " and ", exponent.device());
+  TORCH_CHECK(std::isfinite(extent) && extent > 0.0, fn, "(): expected extent > 0, but got ", extent);
+  TORCH_CHECK(std::isfinite(seam_band) && seam_band >= 0.0 && seam_band < 1.0, fn,
+              "(): expected seam_band in [0, 1), but got ", seam_band);
+  TORCH_CHECK(std::isfinite(min_box_texels) && min_box_texels >= 0.0, fn,
+              "(): expected min_box_texels >= 0, but got ", min_box_texels);
+  TORCH_CHECK(max_half_angle > 0.0 && max_half_angle <= 1.5, fn, "(): expected max_half_angle in (0, 1.5], but got ",
+              max_half_angle);
+  TORCH_CHECK(min_den > 0.0, fn, "(): expected min_den > 0, but got ", min_den);
+  TORCH_CHECK(widths.size() >= 1 && widths.size() <= 3 && weights.size() == widths.size(), fn,
+              "(): expected 1 to 3 widths and as many weights, but got ", widths.size(), " widths and ",
+              weights.size(), " weights");
+  for (size_t k = 0; k < widths.size(); ++k)
+    TORCH_CHECK(widths[k] > 0.0 && std::isfinite(weights[k]), fn, "(): expected widths > 0 and finite weights");
+  if (view.has_value() && view->defined()) {
+    const at::Tensor& v = *view;
+    TORCH_CHECK(v.dim() == 3 && v.size(0) == directions.size(0) && v.size(2) == 3 &&
+                    (v.size(1) == 1 || v.size(1) == directions.size(1)),
+                fn, "(): expected view of shape (N, 1, 3) or (N, P, 3) = (", directions.size(0), ", ",
+                directions.size(1), ", 3), but got shape ", v.sizes());
+    TORCH_CHECK(v.scalar_type() == directions.scalar_type(), fn, "(): expected view of dtype ",
+                dtype_name(directions.scalar_type()), " (the dtype of directions), but got ",
+                dtype_name(v.scalar_type()));
+    TORCH_CHECK(v.device() == directions.device(), fn, "(): expected view on the device of directions (",
+                directions.device(), "), but got ", v.device());
+  }
+}
+
+// The channels of the glossy table: C + 1 (dw, then L dw) padded to a multiple of the group width.
+inline int64_t glossy_table_channels(int64_t C) {
+  const int64_t group = C + 1 <= 4 ? 4 : 8;
+  return (C + 1 + group - 1) / group * group;
+}
+
+inline void check_glossy_backward(const at::Tensor& grad, const at::Tensor& table, int64_t N, int64_t C, int64_t P,
+                                  int64_t S) {
+  TORCH_CHECK(grad.dim() == 3 && grad.size(0) == N && grad.size(1) == C && grad.size(2) == P,
+              "_glossy_lookup_backward(): expected grad of shape (N, C, P) = (", N, ", ", C, ", ", P,
+              "), but got shape ", grad.sizes());
+  const std::vector<int64_t> tshape{N, 2, S + 1, S + 1, glossy_table_channels(C)};
+  TORCH_CHECK(table.sizes() == at::IntArrayRef(tshape) && table.scalar_type() == at::kDouble,
+              "_glossy_lookup_backward(): expected table of shape ", at::IntArrayRef(tshape),
+              " and dtype torch.float64 (the second output of _glossy_lookup), but got ", table.sizes(), " ",
+              dtype_name(table.scalar_type()));
+}
+
+}  // namespace torchsat

@@ -1,0 +1,394 @@
+// Device-generic box_filter, _box_filter_with_derivs and _box_filter_backward built from ATen ops
+// (box_terms.h): the kernels of the public ops on CUDA, MPS and XPU, and the _<op>_generic ops
+// on every device (the tests compare them with the CPU kernels).
+//
+// Forward: the padded table of every plane (cumsum in the work dtype, float64 except on MPS;
+// rounded to float32 for table_dtype=torch.float32, as the CPU rounds its float32 tables once),
+// then the box terms of every pixel contracted with it. Radii constant over each plane take a
+// separable contraction (the y-terms combine table rows, then the x-terms gather columns); other
+// radii are processed in row chunks of about kChunkBoxes pixels, each pixel's box read from 16
+// table cells (25 under wrap/reflect), with the geometry computed once for the channels that share
+// a radius map. Non-finite inputs stay local as on the CPU: the finite values are summed with those
+// zeroed, NaN, +Inf and -Inf are counted in tables of their own.
+//
+// Backward: the adjoint of every lookup scattered onto a table-shaped buffer (scatter_add), then
+// the reverse SAT; radius gradients are the exact derivatives of the table lookups (box_grads).
+#include <ATen/ATen.h>
+#include <torch/library.h>
+
+#include <limits>
+#include <vector>
+
+#include "ops/box_checks.h"
+#include "ops/common.h"
+#include "ops/generic/box_terms.h"
+
+namespace torchsat {
+namespace generic {
+
+namespace {
+
+// Overlaps smaller than this (in pixel^2) do not count as covering a non-finite pixel (as on the CPU).
+constexpr double kCoverEps = 1e-9;
+
+struct Filter {
+  at::Tensor x;       // (N, C, H, W)
+  at::Tensor ry, rx;  // (N, C, H, W) views of the radii in their own dtypes
+  int64_t N = 0, C = 0, H = 0, W = 0;
+  bool per_plane = false;  // radii constant over each plane
+  bool shared = false;     // radii shared by the channels (geometry once per (n, pixel))
+  at::ScalarType work = at::kDouble;
+};
+
+Filter prepare(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x, const char* fn) {
+  check_filter_shapes(input, radius_y, radius_x, fn);
+  check_nonnegative(radius_y, fn, "radius_y");
+  if (!radius_x.is_same(radius_y)) check_nonnegative(radius_x, fn, "radius_x");
+  Filter f;
+  f.x = to4d(input);
+  f.N = f.x.size(0);
+  f.C = f.x.size(1);
+  f.H = f.x.size(2);
+  f.W = f.x.size(3);
+  f.ry = to4d(radius_y.expand(input.sizes()));
+  f.rx = to4d(radius_x.expand(input.sizes()));
+  f.per_plane = f.ry.stride(2) == 0 && f.ry.stride(3) == 0 && f.rx.stride(2) == 0 && f.rx.stride(3) == 0;
+  f.shared = f.ry.stride(1) == 0 && f.rx.stride(1) == 0;
+  f.work = work_dtype(input.device());
+  return f;
+}
+
+// Padded table (N, C, H+1, W+1) of x: a cumsum in the work dtype, rounded once to dtype.
+at::Tensor table_of(const at::Tensor& x, at::ScalarType work, at::ScalarType dtype) {
+  at::Tensor t = at::zeros({x.size(0), x.size(1), x.size(2) + 1, x.size(3) + 1}, x.options().dtype(work));
+  t.narrow(2, 1, x.size(2)).narrow(3, 1, x.size(3)).copy_(x);
+  t.cumsum_(-1).cumsum_(-2);
+  return t.to(dtype);
+}
+
+struct Tables {
+  at::Tensor value;  // (N, C, H+1, W+1)
+  std::vector<at::Tensor> counts;  // NaN, +Inf and -Inf count tables (non-finite input only)
+  bool nonfinite = false;
+};
+
+Tables build_tables(const Filter& f, at::ScalarType tdt, const at::Tensor& off4) {
+  Tables t;
+  at::Tensor x = f.x;
+  t.nonfinite = !at::isfinite(x).all().item<bool>();
+  if (t.nonfinite) {
+    t.counts = {table_of(at::isnan(x), f.work, f.work), table_of(at::isposinf(x), f.work, f.work),
+                table_of(at::isneginf(x), f.work, f.work)};
+    x = at::where(at::isfinite(x), x, at::zeros({}, x.options()));
+  }
+  if (off4.defined()) x = x.to(f.work) - off4;
+  if (tdt == at::kFloat && x.scalar_type() != at::kFloat) x = x.to(at::kFloat);  // values rounded as on the CPU
+  t.value = table_of(x, f.work, tdt);
+  return t;
+}
+
+// The boxes of a row chunk [i0, i0 + h) of every plane (or of the planes' shared radii).
+struct Chunk {
+  Axis ax, ay;
+  at::Tensor A, inv, live;  // area, 1 / area (0 where there is no box), box present and finite
+  bool separable = false;   // per-plane radii: ax (N, C, 1, W), ay (N, C, h, 1)
+  int64_t i0 = 0, h = 0;
+};
+
+// Per-plane radii: the axis terms of all columns / all rows (computed once per call).
+struct PlaneAxes {
+  Axis ax, ay;  // ax (N, C, 1, W), ay (N, C, H, 1)
+};
+
+PlaneAxes plane_axes(const Filter& f, Border border, bool grads) {
+  const auto opts = f.x.options().dtype(f.work);
+  const at::Tensor rx = f.rx.select(3, 0).select(2, 0).to(f.work).view({f.N, f.C, 1, 1});
+  const at::Tensor ry = f.ry.select(3, 0).select(2, 0).to(f.work).view({f.N, f.C, 1, 1});
+  const at::Tensor cx = (at::arange(f.W, opts) + 0.5).view({1, 1, 1, f.W});
+  const at::Tensor cy = (at::arange(f.H, opts) + 0.5).view({1, 1, f.H, 1});
+  PlaneAxes p;
+  p.ax = make_axis(cx.expand({f.N, f.C, 1, f.W}), rx.expand({f.N, f.C, 1, f.W}), f.W, border, grads);
+  p.ay = make_axis(cy.expand({f.N, f.C, f.H, 1}), ry.expand({f.N, f.C, f.H, 1}), f.H, border, grads);
+  return p;
+}
+
+Axis narrow_axis(const Axis& a, int64_t dim, int64_t start, int64_t len) {
+  Axis o;
+  for (const auto& t : a.idx) o.idx.push_back(t.narrow(dim, start, len));
+  for (const auto& t : a.w) o.w.push_back(t.narrow(dim, start, len));
+  for (auto [src, dst] : {std::pair<const at::Tensor*, at::Tensor*>{&a.L, &o.L}, {&a.Lin, &o.Lin}, {&a.ok, &o.ok},
+                          {&a.deg, &o.deg}, {&a.j0, &o.j0}, {&a.j1, &o.j1}, {&a.s0, &o.s0}, {&a.s1, &o.s1},
+                          {&a.dL0, &o.dL0}, {&a.dL1, &o.dL1}})
+    if (src->defined()) *dst = src->narrow(dim, start, len);
+  return o;
+}
+
+int64_t rows_per_chunk(const Filter& f) {
+  const int64_t per_row = f.N * (f.shared ? 1 : f.C) * f.W;
+  return std::max<int64_t>(1, std::min<int64_t>(f.H, kChunkBoxes / std::max<int64_t>(per_row, 1)));
+}
+
+Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h, Border border, bool grads) {
+  Chunk ch;
+  ch.i0 = i0;
+  ch.h = h;
+  if (planes != nullptr) {
+    ch.separable = true;
+    ch.ax = planes->ax;
+    ch.ay = narrow_axis(planes->ay, 2, i0, h);
+  } else {
+    // (N, Cr, h * W) terms, Cr = 1 for radii shared by the channels
+    const auto opts = f.x.options().dtype(f.work);
+    const int64_t Cr = f.shared ? 1 : f.C;
+    auto rows = [&](const at::Tensor& r) {
+      return r.narrow(1, 0, Cr).narrow(2, i0, h).to(f.work).reshape({f.N, Cr, h * f.W});
+    };
+    const at::Tensor jj = at::arange(f.W, opts).add_(0.5).repeat({h});
+    const at::Tensor ii = at::arange(i0, i0 + h, opts).add_(0.5).repeat_interleave(f.W);
+    ch.ax = make_axis(jj.expand({f.N, Cr, h * f.W}), rows(f.rx), f.W, border, grads);
+    ch.ay = make_axis(ii.expand({f.N, Cr, h * f.W}), rows(f.ry), f.H, border, grads);
+  }
+  ch.A = ch.ax.L * ch.ay.L;
+  ch.live = (ch.A > 0.0) & ch.ax.ok & ch.ay.ok;
+  ch.inv = at::where(ch.live, 1.0 / ch.A, 0.0);
+  return ch;
+}
+
+// Box integrals of a chunk from tab (N, K, H+1, W+1): (N, K, h, W) for separable chunks, (N, K, h * W)
+// otherwise.
+at::Tensor integral(const Chunk& ch, const at::Tensor& tab) {
+  const int64_t N = tab.size(0), K = tab.size(1), ld = tab.size(3), W = ld - 1;
+  if (!ch.separable) return contract(tab.reshape({N, K, -1}), ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w);
+  // y-terms combine table rows, then x-terms gather columns
+  at::Tensor R;
+  for (size_t b = 0; b < ch.ay.idx.size(); ++b) {
+    const at::Tensor rows = tab.gather(2, ch.ay.idx[b].expand({N, K, ch.h, ld})).to(ch.ay.w[b].scalar_type());
+    R = b == 0 ? rows.mul(ch.ay.w[b]) : R.addcmul_(rows, ch.ay.w[b]);
+  }
+  at::Tensor B;
+  for (size_t a = 0; a < ch.ax.idx.size(); ++a) {
+    const at::Tensor cols = R.gather(3, ch.ax.idx[a].expand({N, K, ch.h, W}));
+    B = a == 0 ? cols.mul(ch.ax.w[a]) : B.addcmul_(cols, ch.ax.w[a]);
+  }
+  return B;
+}
+
+// The adjoint of integral: add s (the chunk's shape) times d(integral)/d(tab) into G (N, C, H+1, W+1).
+void scatter_chunk(const Chunk& ch, at::Tensor& G, const at::Tensor& s) {
+  const int64_t N = G.size(0), C = G.size(1), ld = G.size(3), W = ld - 1;
+  if (!ch.separable) {
+    at::Tensor G3 = G.view({N, C, -1});
+    scatter(G3, ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w, s);
+    return;
+  }
+  at::Tensor Radj = at::zeros({N, C, ch.h, ld}, G.options());
+  for (size_t a = 0; a < ch.ax.idx.size(); ++a)
+    Radj.scatter_add_(3, ch.ax.idx[a].expand({N, C, ch.h, W}), s * ch.ax.w[a]);
+  for (size_t b = 0; b < ch.ay.idx.size(); ++b)
+    G.scatter_add_(2, ch.ay.idx[b].expand({N, C, ch.h, ld}), Radj * ch.ay.w[b]);
+}
+
+// Where a chunk's box overlaps non-finite pixels: NaN, +Inf or -Inf (else undefined: finite).
+void apply_counts(const Chunk& ch, const Tables& t, at::Tensor& v) {
+  auto covered = [&](const at::Tensor& tab) { return integral(ch, tab).abs() > kCoverEps; };
+  const at::Tensor nan = covered(t.counts[0]), pos = covered(t.counts[1]), neg = covered(t.counts[2]);
+  const auto o = v.options();
+  const double inf = std::numeric_limits<double>::infinity();
+  v = at::where(pos, at::full({}, inf, o), v);
+  v = at::where(neg, at::full({}, -inf, o), v);
+  v = at::where(nan | (pos & neg), at::full({}, std::numeric_limits<double>::quiet_NaN(), o), v);
+}
+
+// Rows [i0, i0 + h) of a chunk's result (N, C, ...) as (N, C, h, W).
+at::Tensor as_rows(const Chunk& ch, const at::Tensor& v, int64_t N, int64_t C, int64_t W) {
+  return ch.separable ? v : v.view({N, C, ch.h, W});
+}
+
+at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
+                              c10::string_view border_name, c10::optional<at::ScalarType> table_dtype,
+                              const c10::optional<at::Tensor>& offset_in) {
+  const Border border = parse_border(border_name, "box_filter");
+  const Filter f = prepare(input, radius_y, radius_x, "box_filter");
+  // float64 tables where the device has float64; on MPS float32 tables with the per-plane mean
+  // offset (docs/devices.md)
+  const bool f64 = f.work == at::kDouble;
+  const at::ScalarType tdt = check_table_dtype(table_dtype, f64 ? at::kDouble : at::kFloat);
+  c10::optional<at::Tensor> offset = offset_in;
+  at::Tensor off4;
+  if (offset.has_value()) {
+    const std::vector<int64_t> osz = check_offset_shape(input, *offset);
+    off4 = to4d(offset->to(f.work).expand(osz));
+  }
+  at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
+  if (out.numel() == 0) return out;
+  if (!f64 && !offset.has_value() && !table_dtype.has_value()) {
+    const at::Tensor x = f.x.to(f.work);
+    off4 = at::where(at::isfinite(x), x, 0.0).mean({2, 3}, true);
+    offset = off4;
+  }
+  const Tables t = build_tables(f, tdt, off4);
+  at::Tensor out4 = to4d(out);
+  PlaneAxes planes;
+  if (f.per_plane) planes = plane_axes(f, border, false);
+  const int64_t step = f.per_plane ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
+                                   : rows_per_chunk(f);
+  const at::Tensor nan = at::full({}, std::numeric_limits<double>::quiet_NaN(), out.options().dtype(f.work));
+  for (int64_t i0 = 0; i0 < f.H; i0 += step) {
+    const int64_t h = std::min(step, f.H - i0);
+    const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false);
+    at::Tensor v = integral(ch, t.value) * ch.inv;
+    if (offset.has_value()) {
+      // the paper's signed storage: under the zero border only the part inside the image had o removed
+      const at::Tensor o = ch.separable ? off4 : off4.reshape({f.N, f.C, 1});
+      v = border == Border::Zero ? v + o * (ch.ax.Lin * ch.ay.Lin) * ch.inv : v + o;
+    }
+    v = at::where(ch.A > 0.0, v, 0.0);
+    v = at::where(ch.ax.ok & ch.ay.ok, v, nan);
+    if (t.nonfinite) apply_counts(ch, t, v);
+    out4.narrow(2, i0, h).copy_(as_rows(ch, v, f.N, f.C, f.W));
+  }
+  return out;
+}
+
+// d(output)/d(radius_y) and d(output)/d(radius_x) per element times g (N, C, H, W), zero where g is
+// zero or the box is not finite: (N, C, H, W) maps in the work dtype.
+std::pair<at::Tensor, at::Tensor> radius_derivs(const Filter& f, Border border, const at::Tensor& g4) {
+  const Tables t = build_tables(f, f.work, at::Tensor());
+  Filter fe = f;  // geometry per pixel, the radii expanded
+  fe.per_plane = false;
+  at::Tensor gy = at::zeros({f.N, f.C, f.H, f.W}, f.x.options().dtype(f.work));
+  at::Tensor gx = at::zeros_like(gy);
+  const at::Tensor tab = t.value.reshape({f.N, f.C, -1});
+  const int64_t ld = f.W + 1, step = rows_per_chunk(fe);
+  const at::Tensor zero = at::zeros({}, gy.options());
+  for (int64_t i0 = 0; i0 < f.H; i0 += step) {
+    const int64_t h = std::min(step, f.H - i0);
+    const Chunk ch = make_chunk(fe, nullptr, i0, h, border, true);
+    const at::Tensor g = g4.narrow(2, i0, h).reshape({f.N, f.C, h * f.W}).to(f.work);
+    const at::Tensor V = contract(tab, ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w) * ch.inv;
+    const BoxGrads bg = box_grads(tab, ld, ch.ax, ch.ay, V, ch.inv);
+    at::Tensor keep = ch.live & (g != 0.0);
+    if (t.nonfinite) {
+      at::Tensor probe = at::zeros_like(V);
+      apply_counts(ch, t, probe);
+      keep = keep & at::isfinite(probe);
+    }
+    gy.narrow(2, i0, h).copy_(at::where(keep, g * bg.dr_y, zero).view({f.N, f.C, h, f.W}));
+    gx.narrow(2, i0, h).copy_(at::where(keep, g * bg.dr_x, zero).view({f.N, f.C, h, f.W}));
+  }
+  return {gy, gx};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_generic(
+    const at::Tensor& grad_in, const c10::optional<at::Tensor>& input, const at::Tensor& radius_y,
+    const at::Tensor& radius_x, c10::string_view border_name, std::array<bool, 3> mask,
+    const c10::optional<at::Tensor>& deriv_y, const c10::optional<at::Tensor>& deriv_x) {
+  const char* fn = "_box_filter_backward";
+  const Border border = parse_border(border_name, fn);
+  check_filter_backward_args(grad_in, input, deriv_y, deriv_x, mask, fn);
+  auto none = [&](const at::Tensor& like) { return at::empty({0}, grad_in.options().dtype(like.scalar_type())); };
+  if (deriv_y.has_value() || deriv_x.has_value()) {
+    const at::ScalarType work = work_dtype(grad_in.device());
+    auto from_derivs = [&](const at::Tensor& d, const at::Tensor& r) {
+      return at::sum_to(grad_in.to(work) * d.to(work), r.sizes()).to(r.scalar_type());
+    };
+    at::Tensor gi = mask[0] ? std::get<0>(box_filter_backward_generic(grad_in, input, radius_y, radius_x,
+                                                                      border_name, {true, false, false},
+                                                                      c10::nullopt, c10::nullopt))
+                            : none(grad_in);
+    return {gi, mask[1] ? from_derivs(*deriv_y, radius_y) : none(radius_y),
+            mask[2] ? from_derivs(*deriv_x, radius_x) : none(radius_x)};
+  }
+  // the output gradient stands in for the input when only the image gradient is needed
+  const Filter f = prepare(input.has_value() ? *input : grad_in, radius_y, radius_x, fn);
+  at::Tensor g_input = none(grad_in), g_ry = none(radius_y), g_rx = none(radius_x);
+  const at::Tensor g4 = to4d(grad_in);
+  const bool empty = grad_in.numel() == 0;
+  if (mask[0]) {
+    at::Tensor G = at::zeros({f.N, f.C, f.H + 1, f.W + 1}, grad_in.options().dtype(f.work));
+    if (!empty) {
+      PlaneAxes planes;
+      if (f.per_plane) planes = plane_axes(f, border, false);
+      const int64_t step = f.per_plane ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
+                                       : rows_per_chunk(f);
+      for (int64_t i0 = 0; i0 < f.H; i0 += step) {
+        const int64_t h = std::min(step, f.H - i0);
+        const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false);
+        at::Tensor g = g4.narrow(2, i0, h).to(f.work);
+        if (!ch.separable) g = g.reshape({f.N, f.C, h * f.W});
+        scatter_chunk(ch, G, g * ch.inv);
+      }
+    }
+    // the adjoint of the table: grad_input[i, j] = sum of G over rows > i and columns > j
+    const at::Tensor sub = G.narrow(2, 1, f.H).narrow(3, 1, f.W);
+    g_input = sub.flip({-2, -1}).cumsum(-1).cumsum(-2).flip({-2, -1}).to(grad_in.scalar_type()).view(grad_in.sizes());
+  }
+  if (mask[1] || mask[2]) {
+    if (empty) {
+      if (mask[1]) g_ry = at::zeros(radius_y.sizes(), grad_in.options().dtype(radius_y.scalar_type()));
+      if (mask[2]) g_rx = at::zeros(radius_x.sizes(), grad_in.options().dtype(radius_x.scalar_type()));
+    } else {
+      const auto [gy, gx] = radius_derivs(f, border, g4);
+      if (mask[1]) g_ry = at::sum_to(gy.view(grad_in.sizes()), radius_y.sizes()).to(radius_y.scalar_type());
+      if (mask[2]) g_rx = at::sum_to(gx.view(grad_in.sizes()), radius_x.sizes()).to(radius_x.scalar_type());
+    }
+  }
+  return {g_input, g_ry, g_rx};
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_with_derivs_generic(
+    const at::Tensor& input, const at::Tensor& radius_y, const c10::optional<at::Tensor>& radius_x,
+    c10::string_view border_name) {
+  const char* fn = "_box_filter_with_derivs";
+  const Border border = parse_border(border_name, fn);
+  const bool iso = !radius_x.has_value();  // one radius for both axes: one derivative, their sum
+  const at::Tensor& rx = iso ? radius_y : *radius_x;
+  const Filter f = prepare(input, radius_y, rx, fn);
+  const at::ScalarType ddt = input.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
+  const auto opts = input.options().memory_format(at::MemoryFormat::Contiguous);
+  if (input.numel() == 0)
+    return {at::empty(input.sizes(), opts), at::empty(input.sizes(), opts.dtype(ddt)),
+            at::empty(iso ? at::IntArrayRef{0} : input.sizes(), opts.dtype(ddt))};
+  at::Tensor out = box_filter_generic(input, radius_y, rx, border_name, c10::nullopt, c10::nullopt);
+  const auto [dy, dx] = radius_derivs(f, border, at::ones_like(f.x));
+  if (iso) return {out, (dy + dx).to(ddt).view(input.sizes()), at::empty({0}, opts.dtype(ddt))};
+  return {out, dy.to(ddt).view(input.sizes()), dx.to(ddt).view(input.sizes())};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(torchsat, m) {
+  m.def(
+      "_box_filter_generic(Tensor input, Tensor radius_y, Tensor radius_x, str border='normalize', "
+      "ScalarType? table_dtype=None, Tensor? offset=None) -> Tensor");
+  m.def(
+      "_box_filter_with_derivs_generic(Tensor input, Tensor radius_y, Tensor? radius_x, str border='normalize') -> "
+      "(Tensor, Tensor, Tensor)");
+  m.def(
+      "_box_filter_backward_generic(Tensor grad, Tensor? input, Tensor radius_y, Tensor radius_x, str border, "
+      "bool[3] output_mask, Tensor? deriv_y=None, Tensor? deriv_x=None) -> (Tensor, Tensor, Tensor)");
+}
+
+#define TORCHSAT_BOX_FILTER_GENERIC(KEY)                                          \
+  TORCH_LIBRARY_IMPL(torchsat, KEY, m) {                                          \
+    m.impl("_box_filter_generic", &box_filter_generic);                           \
+    m.impl("_box_filter_with_derivs_generic", &box_filter_with_derivs_generic);   \
+    m.impl("_box_filter_backward_generic", &box_filter_backward_generic);         \
+  }
+TORCHSAT_BOX_FILTER_GENERIC(CPU)
+TORCHSAT_BOX_FILTER_GENERIC(CUDA)
+TORCHSAT_BOX_FILTER_GENERIC(MPS)
+TORCHSAT_BOX_FILTER_GENERIC(XPU)
+
+#define TORCHSAT_BOX_FILTER_DEVICE(KEY)                                   \
+  TORCH_LIBRARY_IMPL(torchsat, KEY, m) {                                  \
+    m.impl("box_filter", &box_filter_generic);                            \
+    m.impl("_box_filter_with_derivs", &box_filter_with_derivs_generic);   \
+    m.impl("_box_filter_backward", &box_filter_backward_generic);         \
+  }
+TORCHSAT_BOX_FILTER_DEVICE(CUDA)
+TORCHSAT_BOX_FILTER_DEVICE(MPS)
+TORCHSAT_BOX_FILTER_DEVICE(XPU)
+
+}  // namespace generic
+}  // namespace torchsat

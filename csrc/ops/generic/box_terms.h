@@ -1,0 +1,287 @@
+// Exact box integrals from a padded summed-area table as ATen ops, for the device-generic kernels
+// (box_sample_generic.cpp, box_filter_generic.cpp, glossy_generic.cpp): the tensor form of the
+// per-element rules of cpu/box_common.h, and the one place where the generic path applies a
+// border mode.
+//
+// Along one axis of n pixels the table row T[0..n] is the integral F of the image at integer
+// positions. One box edge x contributes G(x) = wa T[i] + wb T[i + 1] + k T[n] (the border's
+// extension: zero/normalize clamp x to [0, n]; replicate continues linearly; wrap and reflect
+// reduce x modulo n or 2n and count the whole periods in k), so the box integral G(x1) - G(x0)
+// along an axis is 4 terms (5 with the T[n] term of wrap/reflect), and the 2D box integral is
+// the contraction of the two axes' terms with the table (16 or 25 gathers). Where both edges lie
+// in one cell inside [0, n] the weights are +-(x1 - x0) exactly, as on the CPU. Every value
+// check happens on the host (a reduction and .item()); indices are clamped to the table, so a
+// bad value can never become an out-of-range gather (a device-side assert).
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <vector>
+
+#include "ops/box_checks.h"
+#include "ops/common.h"
+
+namespace torchsat {
+namespace generic {
+
+// Under replicate/reflect/wrap, radii beyond 2^40 pixels are clamped (cpu/box_common.h).
+constexpr double kMaxExtendedRadius = 1099511627776.0;
+
+// Elements per chunk of the per-box temporaries (each term's index and weight tensors hold one
+// value per box of the chunk): 2^18 boxes keep a chunk's temporaries near 30 MiB whatever the
+// image size.
+constexpr int64_t kChunkBoxes = int64_t{1} << 18;
+
+// The dtype of coordinates, weights and tables: float64, except on MPS, which has no float64.
+inline at::ScalarType work_dtype(const at::Device& device) {
+  return device.type() == at::kMPS ? at::kFloat : at::kDouble;
+}
+
+// Checks on the host that r is finite and >= 0 (one reduction; the minimum only on failure).
+inline void check_nonnegative(const at::Tensor& r, const char* fn, const char* name) {
+  check_floating_size(r, fn, name);
+  if (r.numel() == 0) return;
+  const at::Tensor bad = at::stack({at::isfinite(r).logical_not().any(), (r < 0).any()}).cpu();
+  const bool nonfinite = bad[0].item<bool>(), negative = bad[1].item<bool>();
+  if (nonfinite || negative) fail_nonnegative(fn, name, nonfinite, nonfinite ? 0.0 : r.min().item<double>());
+}
+
+// One axis of a batch of boxes [c - r, c + r] (all tensors of one shape).
+struct Axis {
+  std::vector<at::Tensor> idx, w;  // terms: positions along the axis (int64, in [0, n]) and weights
+  at::Tensor L;                    // length entering the area (normalize: the part inside the image)
+  at::Tensor Lin;                  // length inside the image (value offsets under the zero border)
+  at::Tensor ok;                   // c and r finite (else the box is NaN, with zero gradients)
+  at::Tensor deg;                  // r == 0: the pixel containing c, zero gradients on this axis
+  // with grads: G'(x0) = s0 (T[j0 + 1] - T[j0]), G'(x1) likewise, dL/dx0, dL/dx1
+  at::Tensor j0, j1, s0, s1, dL0, dL1;
+};
+
+namespace detail {
+
+// floor(u) clamped to the cells [0, n - 1] (u in [0, n]).
+inline at::Tensor cell(const at::Tensor& u, int64_t n) {
+  return at::clamp(at::floor(u), 0.0, static_cast<double>(n - 1));
+}
+
+// x reduced to [0, period) and the number of whole periods below it (cpu::reduce).
+inline void reduce(const at::Tensor& x, double period, at::Tensor& r, at::Tensor& k) {
+  k = at::floor(x / period);
+  r = x - k * period;
+  r = at::clamp_min(r, 0.0);
+  const at::Tensor over = r >= period;
+  r = at::where(over, at::zeros_like(r), r);
+  k = at::where(over, k + 1.0, k);
+}
+
+// G(x) = wa T[i] + wb T[i + 1] + k T[n] (k undefined where the border has no T[n] term).
+struct Edge {
+  at::Tensor i, wa, wb, k;
+};
+
+inline Edge edge(const at::Tensor& x, int64_t n, Border b) {
+  const double nd = static_cast<double>(n);
+  Edge e;
+  switch (b) {
+    case Border::Zero:
+    case Border::Normalize: {
+      const at::Tensor u = at::clamp(x, 0.0, nd);
+      e.i = cell(u, n);
+      e.wb = u - e.i;
+      e.wa = 1.0 - e.wb;
+      break;
+    }
+    case Border::Replicate: {
+      // F continued linearly beyond both ends (with T[0] = 0 below 0, as on the CPU)
+      e.i = cell(x, n);
+      e.wb = x - e.i;
+      e.wa = at::where(x < 0.0, -x, 1.0 - e.wb);
+      break;
+    }
+    case Border::Wrap: {
+      at::Tensor r;
+      reduce(x, nd, r, e.k);
+      e.i = cell(r, n);
+      e.wb = r - e.i;
+      e.wa = 1.0 - e.wb;
+      break;
+    }
+    case Border::Reflect: {
+      at::Tensor r, k;
+      reduce(x, 2.0 * nd, r, k);
+      const at::Tensor hi = r > nd;  // the mirrored half: 2 T[n] - F(2n - r)
+      const at::Tensor u = at::where(hi, 2.0 * nd - r, r);
+      e.i = cell(u, n);
+      const at::Tensor f = u - e.i;
+      const at::Tensor sg = at::where(hi, -1.0, 1.0).to(x.scalar_type());
+      e.wa = sg * (1.0 - f);
+      e.wb = sg * f;
+      e.k = 2.0 * k + at::where(hi, 2.0, 0.0).to(x.scalar_type());
+      break;
+    }
+  }
+  return e;
+}
+
+// The cell j of G'(x) = T[j + 1] - T[j] and whether it is nonzero (cpu::add_dG).
+inline void edge_derivative(const at::Tensor& x, int64_t n, Border b, at::Tensor& j, at::Tensor& s) {
+  const double nd = static_cast<double>(n);
+  switch (b) {
+    case Border::Zero:
+    case Border::Normalize:
+      // edges exactly on the image boundary count as inside (as torch.clamp's gradient does)
+      j = cell(at::clamp(x, 0.0, nd), n);
+      s = ((x >= 0.0) & (x <= nd)).to(x.scalar_type());
+      return;
+    case Border::Replicate:
+      j = cell(at::clamp(x, 0.0, nd), n);
+      break;
+    case Border::Wrap: {
+      at::Tensor r, k;
+      reduce(x, nd, r, k);
+      j = cell(at::where(x == nd, x, r), n);  // x == n: the left derivative, as inside the image
+      break;
+    }
+    case Border::Reflect: {
+      at::Tensor r, k;
+      reduce(x, 2.0 * nd, r, k);
+      j = cell(at::where(r < nd, r, 2.0 * nd - r), n);
+      break;
+    }
+  }
+  s = at::ones_like(x);
+}
+
+}  // namespace detail
+
+// The terms of boxes [c - r, c + r] along an axis of n >= 1 pixels (cpu::make_axis).
+inline Axis make_axis(at::Tensor c, at::Tensor r, int64_t n, Border b, bool grads) {
+  const double nd = static_cast<double>(n);
+  Axis a;
+  a.ok = at::isfinite(c) & at::isfinite(r);
+  c = at::where(a.ok, c, 0.0);
+  r = at::where(a.ok, r, 0.0);
+  if (b == Border::Wrap || b == Border::Reflect) {
+    // far-away centres moved to an equivalent place (exact: the extension is periodic)
+    r = at::clamp_max(r, kMaxExtendedRadius);
+    const double period = b == Border::Wrap ? nd : 2.0 * nd;
+    c = at::fmod(c, period);
+    c = at::where(c < 0.0, c + period, c);
+  } else if (b == Border::Replicate) {
+    r = at::clamp_max(r, kMaxExtendedRadius);
+    c = at::maximum(at::minimum(c, nd + r), -r);
+  }
+  a.deg = r <= 0.0;  // r == 0: the cell containing c
+  const at::Tensor& deg = a.deg;
+  const at::Tensor fl = at::floor(c);
+  const at::Tensor x0 = at::where(deg, fl, c - r), x1 = at::where(deg, fl + 1.0, c + r);
+  const at::Tensor i0f = at::floor(x0);
+  const at::Tensor same = (x0 >= 0.0) & (x1 <= nd) & (i0f == detail::cell(x1, n));
+  const at::Tensor len = x1 - x0;
+  const detail::Edge e1 = detail::edge(x1, n, b), e0 = detail::edge(x0, n, b);
+  const at::Tensor zero = at::zeros_like(len);
+  const at::Tensor i1 = at::where(same, i0f, e1.i).to(at::kLong), i0 = at::where(same, i0f, e0.i).to(at::kLong);
+  a.idx = {i1, i1 + 1, i0, i0 + 1};
+  a.w = {at::where(same, -len, e1.wa), at::where(same, len, e1.wb), at::where(same, zero, -e0.wa),
+         at::where(same, zero, -e0.wb)};
+  if (e1.k.defined()) {
+    a.idx.push_back(at::full_like(i1, n));
+    a.w.push_back(at::where(same, zero, e1.k - e0.k));
+  }
+  const at::Tensor lo = at::clamp(x0, 0.0, nd), hi = at::clamp(x1, 0.0, nd);
+  a.Lin = hi - lo;
+  a.L = b == Border::Normalize ? a.Lin : len;
+  if (grads) {
+    detail::edge_derivative(x0, n, b, a.j0, a.s0);
+    detail::edge_derivative(x1, n, b, a.j1, a.s1);
+    a.j0 = a.j0.to(at::kLong);
+    a.j1 = a.j1.to(at::kLong);
+    if (b == Border::Normalize) {
+      a.dL0 = -((x0 >= 0.0) & (x0 <= nd)).to(len.scalar_type());
+      a.dL1 = ((x1 >= 0.0) & (x1 <= nd)).to(len.scalar_type());
+    } else {
+      a.dL0 = at::full_like(len, -1.0);
+      a.dL1 = at::ones_like(len);
+    }
+  }
+  return a;
+}
+
+// The derivative terms G'(x) = s (T[j + 1] - T[j]) of an axis, as a term list.
+inline void derivative_terms(const at::Tensor& j, const at::Tensor& s, std::vector<at::Tensor>& idx,
+                             std::vector<at::Tensor>& w) {
+  idx = {j, j + 1};
+  w = {-s, s};
+}
+
+// sum_b sum_a wy[b] wx[a] tab[..., iy[b] * ld + ix[a]]: tab (G, C, L) flattened planes; the term
+// tensors (G, 1 or C, M) are broadcast over the channels. Result (G, C, M) in the weights' dtype.
+inline at::Tensor contract(const at::Tensor& tab, int64_t ld, const std::vector<at::Tensor>& iy,
+                           const std::vector<at::Tensor>& wy, const std::vector<at::Tensor>& ix,
+                           const std::vector<at::Tensor>& wx) {
+  const int64_t G = tab.size(0), C = tab.size(1), M = iy[0].size(-1);
+  at::Tensor out;
+  for (size_t b = 0; b < iy.size(); ++b) {
+    const at::Tensor row = iy[b] * ld;
+    at::Tensor sx;
+    for (size_t a = 0; a < ix.size(); ++a) {
+      const at::Tensor v = tab.gather(2, (row + ix[a]).expand({G, C, M})).to(wx[a].scalar_type());
+      sx = a == 0 ? v.mul(wx[a]) : sx.addcmul_(v, wx[a]);
+    }
+    out = b == 0 ? sx.mul_(wy[b]) : out.addcmul_(sx, wy[b]);
+  }
+  return out;
+}
+
+// The adjoint of contract: add s (G, C, M) times d(contract)/d(tab) into grad (G, C, L).
+inline void scatter(at::Tensor& grad, int64_t ld, const std::vector<at::Tensor>& iy, const std::vector<at::Tensor>& wy,
+                    const std::vector<at::Tensor>& ix, const std::vector<at::Tensor>& wx, const at::Tensor& s) {
+  const int64_t G = grad.size(0), C = grad.size(1), M = iy[0].size(-1);
+  for (size_t b = 0; b < iy.size(); ++b) {
+    const at::Tensor row = iy[b] * ld;
+    const at::Tensor sb = s * wy[b];
+    for (size_t a = 0; a < ix.size(); ++a)
+      grad.scatter_add_(2, (row + ix[a]).expand({G, C, M}), (sb * wx[a]).to(grad.scalar_type()));
+  }
+}
+
+// A box's mean and its derivatives with respect to the centre and the half sizes along x and y
+// (cpu::box_grad), from B = contract(D, D) and the table: (dc_x, dr_x, dc_y, dr_y), each (G, C, M).
+struct BoxGrads {
+  at::Tensor dc_x, dr_x, dc_y, dr_y;
+};
+
+inline BoxGrads box_grads(const at::Tensor& tab, int64_t ld, const Axis& ax, const Axis& ay, const at::Tensor& V,
+                          const at::Tensor& inv_area) {
+  std::vector<at::Tensor> pi, pw;
+  BoxGrads g;
+  derivative_terms(ax.j1, ax.s1, pi, pw);
+  const at::Tensor dx1 = (contract(tab, ld, ay.idx, ay.w, pi, pw) - V * (ay.L * ax.dL1)) * inv_area;
+  derivative_terms(ax.j0, ax.s0, pi, pw);
+  const at::Tensor dx0 = (-contract(tab, ld, ay.idx, ay.w, pi, pw) - V * (ay.L * ax.dL0)) * inv_area;
+  derivative_terms(ay.j1, ay.s1, pi, pw);
+  const at::Tensor dy1 = (contract(tab, ld, pi, pw, ax.idx, ax.w) - V * (ax.L * ay.dL1)) * inv_area;
+  derivative_terms(ay.j0, ay.s0, pi, pw);
+  const at::Tensor dy0 = (-contract(tab, ld, pi, pw, ax.idx, ax.w) - V * (ax.L * ay.dL0)) * inv_area;
+  // r == 0 on an axis: zero gradients there
+  const at::Tensor zero = at::zeros({}, V.options());
+  g.dc_x = at::where(ax.deg, zero, dx1 + dx0);
+  g.dr_x = at::where(ax.deg, zero, dx1 - dx0);
+  g.dc_y = at::where(ay.deg, zero, dy1 + dy0);
+  g.dr_y = at::where(ay.deg, zero, dy1 - dy0);
+  return g;
+}
+
+// (N, C, H, W) views of (..., H, W) tensors.
+inline at::Tensor to4d(const at::Tensor& t) {
+  const int64_t d = t.dim();
+  if (d == 2) return t.unsqueeze(0).unsqueeze(0);
+  if (d == 3) return t.unsqueeze(0);
+  if (d == 4) return t;
+  int64_t lead = 1;
+  for (int64_t k = 0; k < d - 3; ++k) lead *= t.size(k);
+  return t.reshape({lead, t.size(-3), t.size(-2), t.size(-1)});
+}
+
+}  // namespace generic
+}  // namespace torchsat
