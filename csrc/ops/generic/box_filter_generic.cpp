@@ -38,13 +38,15 @@ struct Filter {
   bool per_plane = false;  // radii constant over each plane
   bool shared = false;     // radii shared by the channels (geometry once per (n, pixel))
   at::ScalarType work = at::kDouble;
+  Known known;  // what make_axis may rely on
 };
 
 Filter prepare(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x, const char* fn) {
   check_filter_shapes(input, radius_y, radius_x, fn);
-  check_nonnegative(radius_y, fn, "radius_y");
-  if (!radius_x.is_same(radius_y)) check_nonnegative(radius_x, fn, "radius_x");
   Filter f;
+  f.known.finite = true;  // centres j + 0.5, radii checked
+  f.known.positive = check_nonnegative(radius_y, fn, "radius_y");
+  if (!radius_x.is_same(radius_y)) f.known.positive &= check_nonnegative(radius_x, fn, "radius_x");
   f.x = to4d(input);
   f.N = f.x.size(0);
   f.C = f.x.size(1);
@@ -107,8 +109,8 @@ PlaneAxes plane_axes(const Filter& f, Border border, bool grads) {
   const at::Tensor cx = (at::arange(f.W, opts) + 0.5).view({1, 1, 1, f.W});
   const at::Tensor cy = (at::arange(f.H, opts) + 0.5).view({1, 1, f.H, 1});
   PlaneAxes p;
-  p.ax = make_axis(cx.expand({f.N, f.C, 1, f.W}), rx.expand({f.N, f.C, 1, f.W}), f.W, border, grads);
-  p.ay = make_axis(cy.expand({f.N, f.C, f.H, 1}), ry.expand({f.N, f.C, f.H, 1}), f.H, border, grads);
+  p.ax = make_axis(cx.expand({f.N, f.C, 1, f.W}), rx.expand({f.N, f.C, 1, f.W}), f.W, border, grads, f.known);
+  p.ay = make_axis(cy.expand({f.N, f.C, f.H, 1}), ry.expand({f.N, f.C, f.H, 1}), f.H, border, grads, f.known);
   return p;
 }
 
@@ -119,7 +121,7 @@ Axis narrow_axis(const Axis& a, int64_t dim, int64_t start, int64_t len) {
   for (auto [src, dst] : {std::pair<const at::Tensor*, at::Tensor*>{&a.L, &o.L}, {&a.Lin, &o.Lin}, {&a.ok, &o.ok},
                           {&a.deg, &o.deg}, {&a.j0, &o.j0}, {&a.j1, &o.j1}, {&a.s0, &o.s0}, {&a.s1, &o.s1},
                           {&a.dL0, &o.dL0}, {&a.dL1, &o.dL1}})
-    if (src->defined()) *dst = src->narrow(dim, start, len);
+    if (src->defined()) *dst = src->dim() > dim ? src->narrow(dim, start, len) : *src;
   return o;
 }
 
@@ -145,11 +147,11 @@ Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h
     };
     const at::Tensor jj = at::arange(f.W, opts).add_(0.5).repeat({h});
     const at::Tensor ii = at::arange(i0, i0 + h, opts).add_(0.5).repeat_interleave(f.W);
-    ch.ax = make_axis(jj.expand({f.N, Cr, h * f.W}), rows(f.rx), f.W, border, grads);
-    ch.ay = make_axis(ii.expand({f.N, Cr, h * f.W}), rows(f.ry), f.H, border, grads);
+    ch.ax = make_axis(jj.expand({f.N, Cr, h * f.W}), rows(f.rx), f.W, border, grads, f.known);
+    ch.ay = make_axis(ii.expand({f.N, Cr, h * f.W}), rows(f.ry), f.H, border, grads, f.known);
   }
   ch.A = ch.ax.L * ch.ay.L;
-  ch.live = (ch.A > 0.0) & ch.ax.ok & ch.ay.ok;
+  ch.live = f.known.finite ? ch.A > 0.0 : (ch.A > 0.0) & ch.ax.ok & ch.ay.ok;
   ch.inv = at::where(ch.live, 1.0 / ch.A, 0.0);
   return ch;
 }
@@ -232,7 +234,6 @@ at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_
   if (f.per_plane) planes = plane_axes(f, border, false);
   const int64_t step = f.per_plane ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
                                    : rows_per_chunk(f);
-  const at::Tensor nan = at::full({}, std::numeric_limits<double>::quiet_NaN(), out.options().dtype(f.work));
   for (int64_t i0 = 0; i0 < f.H; i0 += step) {
     const int64_t h = std::min(step, f.H - i0);
     const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false);
@@ -241,9 +242,8 @@ at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_
       // the paper's signed storage: under the zero border only the part inside the image had o removed
       const at::Tensor o = ch.separable ? off4 : off4.reshape({f.N, f.C, 1});
       v = border == Border::Zero ? v + o * (ch.ax.Lin * ch.ay.Lin) * ch.inv : v + o;
+      v = at::where(ch.A > 0.0, v, 0.0);  // no box: 0 (without an offset B / A is already 0 there)
     }
-    v = at::where(ch.A > 0.0, v, 0.0);
-    v = at::where(ch.ax.ok & ch.ay.ok, v, nan);
     if (t.nonfinite) apply_counts(ch, t, v);
     out4.narrow(2, i0, h).copy_(as_rows(ch, v, f.N, f.C, f.W));
   }

@@ -21,12 +21,13 @@ struct Sample {
   at::Tensor table, grid, half;  // table (N, C, L); grid, half (N, Q, 2) in the work dtype
   int64_t N, C, H, W, Ho, Wo, Q;
   at::ScalarType work;
+  Known known;  // half sizes > 0 (centres may be NaN)
 };
 
 Sample prepare(const at::Tensor& table, const at::Tensor& grid, const at::Tensor& half_size, const char* fn) {
   check_sample_shapes(table, grid, half_size, fn);
-  check_nonnegative(half_size, fn, "half_size");
   Sample s;
+  s.known.positive = check_nonnegative(half_size, fn, "half_size");
   s.N = table.size(0);
   s.C = table.size(1);
   s.H = table.size(2) - 1;
@@ -45,8 +46,8 @@ Sample prepare(const at::Tensor& table, const at::Tensor& grid, const at::Tensor
 void axes(const Sample& s, int64_t q0, int64_t m, Border border, bool grads, Axis& ax, Axis& ay) {
   const at::Tensor g = s.grid.narrow(1, q0, m).unsqueeze(1), h = s.half.narrow(1, q0, m).unsqueeze(1);
   const double W = static_cast<double>(s.W), H = static_cast<double>(s.H);
-  ax = make_axis((g.select(-1, 0) + 1.0) * (0.5 * W), h.select(-1, 0) * (0.5 * W), s.W, border, grads);
-  ay = make_axis((g.select(-1, 1) + 1.0) * (0.5 * H), h.select(-1, 1) * (0.5 * H), s.H, border, grads);
+  ax = make_axis((g.select(-1, 0) + 1.0) * (0.5 * W), h.select(-1, 0) * (0.5 * W), s.W, border, grads, s.known);
+  ay = make_axis((g.select(-1, 1) + 1.0) * (0.5 * H), h.select(-1, 1) * (0.5 * H), s.H, border, grads, s.known);
 }
 
 at::Tensor box_sample_generic(const at::Tensor& table, const at::Tensor& grid, const at::Tensor& half_size,

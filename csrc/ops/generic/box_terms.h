@@ -38,12 +38,14 @@ inline at::ScalarType work_dtype(const at::Device& device) {
 }
 
 // Checks on the host that r is finite and >= 0 (one reduction; the minimum only on failure).
-inline void check_nonnegative(const at::Tensor& r, const char* fn, const char* name) {
+// Returns whether every value is > 0.
+inline bool check_nonnegative(const at::Tensor& r, const char* fn, const char* name) {
   check_floating_size(r, fn, name);
-  if (r.numel() == 0) return;
-  const at::Tensor bad = at::stack({at::isfinite(r).logical_not().any(), (r < 0).any()}).cpu();
+  if (r.numel() == 0) return true;
+  const at::Tensor bad = at::stack({at::isfinite(r).logical_not().any(), (r < 0).any(), (r == 0).any()}).cpu();
   const bool nonfinite = bad[0].item<bool>(), negative = bad[1].item<bool>();
   if (nonfinite || negative) fail_nonnegative(fn, name, nonfinite, nonfinite ? 0.0 : r.min().item<double>());
+  return !bad[2].item<bool>();
 }
 
 // One axis of a batch of boxes [c - r, c + r] (all tensors of one shape).
@@ -154,13 +156,23 @@ inline void edge_derivative(const at::Tensor& x, int64_t n, Border b, at::Tensor
 
 }  // namespace detail
 
+// What the caller knows of a batch of boxes: c and r finite, r > 0 everywhere (each fact saves the
+// passes that handle its exceptions).
+struct Known {
+  bool finite = false, positive = false;
+};
+
 // The terms of boxes [c - r, c + r] along an axis of n >= 1 pixels (cpu::make_axis).
-inline Axis make_axis(at::Tensor c, at::Tensor r, int64_t n, Border b, bool grads) {
+inline Axis make_axis(at::Tensor c, at::Tensor r, int64_t n, Border b, bool grads, Known known = {}) {
   const double nd = static_cast<double>(n);
   Axis a;
-  a.ok = at::isfinite(c) & at::isfinite(r);
-  c = at::where(a.ok, c, 0.0);
-  r = at::where(a.ok, r, 0.0);
+  if (known.finite) {
+    a.ok = at::ones({}, c.options().dtype(at::kBool));
+  } else {
+    a.ok = at::isfinite(c) & at::isfinite(r);
+    c = at::where(a.ok, c, 0.0);
+    r = at::where(a.ok, r, 0.0);
+  }
   if (b == Border::Wrap || b == Border::Reflect) {
     // far-away centres moved to an equivalent place (exact: the extension is periodic)
     r = at::clamp_max(r, kMaxExtendedRadius);
@@ -171,10 +183,15 @@ inline Axis make_axis(at::Tensor c, at::Tensor r, int64_t n, Border b, bool grad
     r = at::clamp_max(r, kMaxExtendedRadius);
     c = at::maximum(at::minimum(c, nd + r), -r);
   }
-  a.deg = r <= 0.0;  // r == 0: the cell containing c
-  const at::Tensor& deg = a.deg;
-  const at::Tensor fl = at::floor(c);
-  const at::Tensor x0 = at::where(deg, fl, c - r), x1 = at::where(deg, fl + 1.0, c + r);
+  at::Tensor x0 = c - r, x1 = c + r;
+  if (known.positive) {
+    a.deg = at::zeros({}, c.options().dtype(at::kBool));
+  } else {
+    a.deg = r <= 0.0;  // r == 0: the cell containing c
+    const at::Tensor fl = at::floor(c);
+    x0 = at::where(a.deg, fl, x0);
+    x1 = at::where(a.deg, fl + 1.0, x1);
+  }
   const at::Tensor i0f = at::floor(x0);
   const at::Tensor same = (x0 >= 0.0) & (x1 <= nd) & (i0f == detail::cell(x1, n));
   const at::Tensor len = x1 - x0;
@@ -219,16 +236,39 @@ inline void derivative_terms(const at::Tensor& j, const at::Tensor& s, std::vect
 inline at::Tensor contract(const at::Tensor& tab, int64_t ld, const std::vector<at::Tensor>& iy,
                            const std::vector<at::Tensor>& wy, const std::vector<at::Tensor>& ix,
                            const std::vector<at::Tensor>& wx) {
-  const int64_t G = tab.size(0), C = tab.size(1), M = iy[0].size(-1);
-  at::Tensor out;
+  const int64_t G = tab.size(0), C = tab.size(1), M = iy[0].size(-1), Ci = iy[0].size(1);
+  // the weight and the table position of a cell once per box (not per channel)
+  std::vector<at::Tensor> idx, w;
   for (size_t b = 0; b < iy.size(); ++b) {
     const at::Tensor row = iy[b] * ld;
-    at::Tensor sx;
     for (size_t a = 0; a < ix.size(); ++a) {
-      const at::Tensor v = tab.gather(2, (row + ix[a]).expand({G, C, M})).to(wx[a].scalar_type());
-      sx = a == 0 ? v.mul(wx[a]) : sx.addcmul_(v, wx[a]);
+      idx.push_back(row + ix[a]);
+      w.push_back(wy[b] * wx[a]);
     }
-    out = b == 0 ? sx.mul_(wy[b]) : out.addcmul_(sx, wy[b]);
+  }
+  const at::ScalarType wt = w[0].scalar_type();
+  if (M >= 4096 && G * C <= 64) {
+    // long rows of boxes: one index_select per plane and cell (2-3x faster than a gather over
+    // the channels on the CPU)
+    at::Tensor out = at::empty({G, C, M}, tab.options().dtype(wt));
+    for (int64_t g = 0; g < G; ++g)
+      for (int64_t c = 0; c < C; ++c) {
+        const at::Tensor plane = tab[g][c];
+        const int64_t ci = Ci == 1 ? 0 : c;
+        at::Tensor acc = out[g][c];
+        for (size_t t = 0; t < idx.size(); ++t) {
+          const at::Tensor v = plane.index_select(0, idx[t].select(0, g).select(0, ci)).to(wt);
+          const at::Tensor wgc = w[t].select(0, g).select(0, w[t].size(1) == 1 ? 0 : c);
+          if (t == 0) acc.copy_(v.mul_(wgc));
+          else acc.addcmul_(v, wgc);
+        }
+      }
+    return out;
+  }
+  at::Tensor out;
+  for (size_t t = 0; t < idx.size(); ++t) {
+    const at::Tensor v = tab.gather(2, idx[t].expand({G, C, M})).to(wt);
+    out = out.defined() ? out.addcmul_(v, w[t]) : v.mul_(w[t]);
   }
   return out;
 }
