@@ -29,8 +29,12 @@ area are computed exactly as torchsat's "normalize" border defines them. A cross
 A report, never a test. Target (issue 3): the default float32 ``box_filter`` has max absolute
 error ≤ 1e-6 on [0, 1] images up to 4096², for every box size, 1×1 included.
 
+``--generic`` measures the same through ``torch.ops.torchsat._box_filter_generic``, the
+device-generic operator that CUDA, MPS and XPU run (timed on the CPU).
+
 Example:
     .venv/bin/python benchmarks/precision.py --json out.json --plot docs/images/precision.png
+    .venv/bin/python benchmarks/precision.py --generic --sizes 512 1024 2048
     .venv/bin/python benchmarks/precision.py --quick
 """
 
@@ -265,13 +269,28 @@ def cross_check(seed: int = 1) -> list[list[Any]]:
     return rows
 
 
-def measure(sizes: list[int], sides: list[int], hdr: torch.Tensor | None) -> list[dict[str, Any]]:
+def generic_box_filter(x: torch.Tensor, radius: float, table_dtype=None, offset=None) -> torch.Tensor:
+    """``torchsat.box_filter`` through the device-generic operator (the CUDA/MPS/XPU path) on the CPU."""
+    r = torch.tensor(float(radius), dtype=torch.float64)
+    if offset == "mean":
+        x64 = x.to(torch.float64)
+        offset = torch.where(torch.isfinite(x64), x64, 0.0).mean(dim=(-2, -1), keepdim=True)
+    elif offset is not None:
+        offset = torch.tensor(float(offset), dtype=torch.float64)
+    return torch.ops.torchsat._box_filter_generic(x, r, r, "normalize", table_dtype, offset)
+
+
+def measure(
+    sizes: list[int], sides: list[int], hdr: torch.Tensor | None, generic: bool = False
+) -> list[dict[str, Any]]:
     """Measure every (image, size, box side, method) error.
 
     Args:
         sizes: image sides.
         sides: odd box sides below the image size; the whole image (side 2S+1) is always added.
         hdr: HDR image or ``None``.
+        generic: measure the device-generic operator (``torch.ops.torchsat._box_filter_generic``,
+            what CUDA, MPS and XPU run) instead of the native CPU kernel.
 
     Returns:
         One dict per measurement with ``max_abs`` and ``rms`` (``None`` where the call failed,
@@ -282,6 +301,8 @@ def measure(sizes: list[int], sides: list[int], hdr: torch.Tensor | None) -> lis
     fns: dict[str, Callable[[torch.Tensor, float], torch.Tensor]] = {
         name: (lambda x, r, kw=kw: torchsat.box_filter(x, r, border="normalize", **kw)) for name, kw in METHODS.items()
     }
+    if generic:
+        fns = {name: (lambda x, r, kw=kw: generic_box_filter(x, r, **kw)) for name, kw in METHODS.items()}
     last_size = None
     images: dict[str, torch.Tensor] = {}
     tables: dict[str, torch.Tensor] = {}
@@ -433,6 +454,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a PNG plot")
+    parser.add_argument(
+        "--generic", action="store_true", help="measure the device-generic operator (the CUDA/MPS/XPU path)"
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -449,10 +473,16 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "torchsat_error": TORCHSAT_ERROR,
         "hdr": None if hdr_path is None else f"{hdr_path} ({tuple(hdr.shape)}, max {hdr.max().item():.4g})",
-        "settings": {"sizes": sizes, "box_sides": sides, "quick": args.quick, "reference": "exact int64 SAT"},
+        "settings": {
+            "sizes": sizes,
+            "box_sides": sides,
+            "quick": args.quick,
+            "reference": "exact int64 SAT",
+            "path": "generic (torch.ops.torchsat._box_filter_generic, on the CPU)" if args.generic else "native",
+        },
         "checks": cross_check(),
     }
-    data["results"] = measure(sizes, sides, hdr)
+    data["results"] = measure(sizes, sides, hdr, args.generic)
     data["targets"] = report(data)
     if args.json:
         print(f"wrote {write_json(args.json, data)}")

@@ -133,7 +133,7 @@ def test_box_sample_dtypes_strides_and_broadcast_half(border: str) -> None:
 
 
 def test_box_sample_chunks() -> None:
-    # more lookups than one chunk (2^18 / (N C) output positions)
+    # more lookups than one chunk (2^16 / (N C) output positions)
     table, grid, half = sample_inputs(5, 2, 4, 7, 9, 200, 200)
     assert_match(ops._box_sample_generic(table, grid, half, "reflect"), ops.box_sample(table, grid, half, "reflect"),
                  table.abs().max().item())  # fmt: skip
@@ -268,7 +268,7 @@ def test_box_filter_nonfinite_locality(border: str, kind: str) -> None:
 
 
 def test_box_filter_chunks() -> None:
-    # more rows than one chunk (2^18 pixels of the shared radius map per chunk)
+    # more rows than one chunk (2^16 pixels of the shared radius map per chunk)
     g = gen(16)
     x = torch.rand(1, 2, 700, 400, dtype=F64, generator=g)
     r = torch.rand(1, 1, 700, 400, dtype=F64, generator=g) * 6

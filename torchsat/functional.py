@@ -147,6 +147,11 @@ def box_filter(
         >>> box_filter(x, (0.5, r), border="zero").sum().backward()
         >>> r.grad.shape
         torch.Size([1, 3])
+
+    Note:
+        On CUDA, MPS and XPU tensors the operator runs as ATen ops (``docs/devices.md``): its peak
+        memory is the table (8 bytes per pixel and plane; float32 on MPS), the output and about
+        20 MiB of per-chunk temporaries, whatever the image size.
     """
     if isinstance(radius, (tuple, list)):
         if len(radius) != 2:

@@ -27,10 +27,10 @@ namespace generic {
 // Under replicate/reflect/wrap, radii beyond 2^40 pixels are clamped (cpu/box_common.h).
 constexpr double kMaxExtendedRadius = 1099511627776.0;
 
-// Elements per chunk of the per-box temporaries (each term's index and weight tensors hold one
-// value per box of the chunk): 2^18 boxes keep a chunk's temporaries near 30 MiB whatever the
-// image size.
-constexpr int64_t kChunkBoxes = int64_t{1} << 18;
+// Boxes per chunk of the per-box temporaries (each term's index and weight tensors hold one value
+// per box of the chunk, about 40 of them are alive at a time): 2^16 boxes keep a chunk's
+// temporaries near 20 MiB whatever the image size (and each of them within a core's L2 cache).
+constexpr int64_t kChunkBoxes = int64_t{1} << 16;
 
 // The dtype of coordinates, weights and tables: float64, except on MPS, which has no float64.
 inline at::ScalarType work_dtype(const at::Device& device) {
@@ -237,38 +237,31 @@ inline at::Tensor contract(const at::Tensor& tab, int64_t ld, const std::vector<
                            const std::vector<at::Tensor>& wy, const std::vector<at::Tensor>& ix,
                            const std::vector<at::Tensor>& wx) {
   const int64_t G = tab.size(0), C = tab.size(1), M = iy[0].size(-1), Ci = iy[0].size(1);
-  // the weight and the table position of a cell once per box (not per channel)
-  std::vector<at::Tensor> idx, w;
+  const at::ScalarType wt = wx[0].scalar_type();
+  // long rows of boxes: one index_select per plane and cell (2-3x faster than a gather over the
+  // channels on the CPU); otherwise one gather per cell
+  const bool by_plane = M >= 4096 && G * C <= 64;
+  at::Tensor out = by_plane ? at::empty({G, C, M}, tab.options().dtype(wt)) : at::Tensor();
+  bool first = true;
   for (size_t b = 0; b < iy.size(); ++b) {
     const at::Tensor row = iy[b] * ld;
-    for (size_t a = 0; a < ix.size(); ++a) {
-      idx.push_back(row + ix[a]);
-      w.push_back(wy[b] * wx[a]);
-    }
-  }
-  const at::ScalarType wt = w[0].scalar_type();
-  if (M >= 4096 && G * C <= 64) {
-    // long rows of boxes: one index_select per plane and cell (2-3x faster than a gather over
-    // the channels on the CPU)
-    at::Tensor out = at::empty({G, C, M}, tab.options().dtype(wt));
-    for (int64_t g = 0; g < G; ++g)
-      for (int64_t c = 0; c < C; ++c) {
-        const at::Tensor plane = tab[g][c];
-        const int64_t ci = Ci == 1 ? 0 : c;
-        at::Tensor acc = out[g][c];
-        for (size_t t = 0; t < idx.size(); ++t) {
-          const at::Tensor v = plane.index_select(0, idx[t].select(0, g).select(0, ci)).to(wt);
-          const at::Tensor wgc = w[t].select(0, g).select(0, w[t].size(1) == 1 ? 0 : c);
-          if (t == 0) acc.copy_(v.mul_(wgc));
-          else acc.addcmul_(v, wgc);
-        }
+    for (size_t a = 0; a < ix.size(); ++a, first = false) {
+      // the weight and the table position of a cell once per box, not per channel
+      const at::Tensor idx = row + ix[a], w = wy[b] * wx[a];
+      if (!by_plane) {
+        const at::Tensor v = tab.gather(2, idx.expand({G, C, M})).to(wt);
+        out = first ? v.mul_(w) : out.addcmul_(v, w);
+        continue;
       }
-    return out;
-  }
-  at::Tensor out;
-  for (size_t t = 0; t < idx.size(); ++t) {
-    const at::Tensor v = tab.gather(2, idx[t].expand({G, C, M})).to(wt);
-    out = out.defined() ? out.addcmul_(v, w[t]) : v.mul_(w[t]);
+      for (int64_t g = 0; g < G; ++g)
+        for (int64_t c = 0; c < C; ++c) {
+          const int64_t ci = Ci == 1 ? 0 : c;
+          const at::Tensor v = tab[g][c].index_select(0, idx[g][ci]).to(wt);
+          at::Tensor acc = out[g][c];
+          if (first) at::mul_out(acc, v, w[g][w.size(1) == 1 ? 0 : c]);
+          else acc.addcmul_(v, w[g][w.size(1) == 1 ? 0 : c]);
+        }
+    }
   }
   return out;
 }
