@@ -29,6 +29,7 @@ import torch
 from _util import GiB, address_space_limit
 
 import torchsat
+from torchsat.ops import generic_name
 
 ops = torch.ops.torchsat
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "errors.md"
@@ -688,6 +689,7 @@ def _bs_cases() -> list[Bad]:
     for f, bs in (
         ("torchsat.box_sample", torchsat.box_sample),
         ("torch.ops.torchsat.box_sample", ops.box_sample),
+        ("torch.ops.torchsat._box_sample_generic", ops._box_sample_generic),
     ):
         cases += [
             Bad(
@@ -1395,7 +1397,36 @@ def _envmap_edges() -> list[Edge]:
     ]
 
 
-BAD: list[Bad] = _sat_cases() + _bf_cases() + _bs_cases() + _envmap_cases()
+class _GenericOps:
+    """``torch.ops.torchsat`` with each operator that has a device-generic twin replaced by the twin."""
+
+    def __getattr__(self, name: str) -> Any:
+        twin = generic_name(name)
+        return getattr(torch.ops.torchsat, twin if hasattr(torch.ops.torchsat, twin) else name)
+
+
+def _generic_twins(cases: list[Bad]) -> list[Bad]:
+    """The ``torch.ops.torchsat.<op>(...)`` rows again, run through ``_<op>_generic`` (same errors)."""
+    twins = []
+    for case in cases:
+        op = case.func.removeprefix("torch.ops.torchsat.")
+        if op == case.func or not hasattr(torch.ops.torchsat, generic_name(op)) or op.endswith("_generic"):
+            continue
+
+        def call(case: Bad = case) -> Any:
+            global ops
+            saved, ops = ops, _GenericOps()
+            try:
+                return case.call()
+            finally:
+                ops = saved
+
+        twins.append(dataclasses.replace(case, func=f"torch.ops.torchsat.{generic_name(op)}", call=call))
+    return twins
+
+
+_BF_CASES = _bf_cases()
+BAD: list[Bad] = _sat_cases() + _BF_CASES + _generic_twins(_BF_CASES) + _bs_cases() + _envmap_cases()
 EDGE: list[Edge] = _sat_edges() + _bf_edges() + _bs_edges() + _envmap_edges()
 
 
