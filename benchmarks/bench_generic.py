@@ -173,6 +173,32 @@ def report(data: dict[str, Any]) -> None:
                 print(f"| {m['method']} | {m['peak_extra_kib'] / 1024:.0f} | {m['peak_over_input']:.2f} |")
 
 
+def results_layout(data: dict[str, Any]) -> dict[str, Any]:
+    """Add the layout of ``benchmarks/results/`` (``levels`` -> records with a ``timing``) that
+    ``scripts/gen_docs.py`` renders; the run's own keys stay as they are."""
+    level = torchsat.build_config()["simd"]
+    records = []
+    for r in data["timings"]:
+        for mode, key in (("forward", "forward_s"), ("forward+backward", "forward_backward_s")):
+            if r[key] is not None:
+                records.append({"case": r["case"], "mode": mode, "method": r["method"],
+                                "timing": {"median_s": r[key]}})  # fmt: skip
+    by = {(r["case"], r["method"]): r["forward_s"] for r in data["timings"]}
+    case = "box_filter per-pixel r∈[0,31]"
+    targets = [
+        {"target": f"{case}, forward: generic / native ≤ 3", "measured": by[(case, "generic")] / by[(case, "native")],
+         "met": by[(case, "generic")] / by[(case, "native")] <= 3},
+        {"target": f"{case}, forward: cumsum+gather / generic ≥ 5",
+         "measured": by[(case, "cumsum+gather")] / by[(case, "generic")],
+         "met": by[(case, "cumsum+gather")] / by[(case, "generic")] >= 5},
+    ]  # fmt: skip
+    for m in data.get("memory", []):
+        if m.get("method") == "generic" and "peak_over_input" in m:
+            targets.append({"target": "per-pixel forward, generic: peak extra memory ≤ 4× the input",
+                            "measured": m["peak_over_input"], "met": m["peak_over_input"] <= 4})  # fmt: skip
+    return {**data, "levels": {level: {"timings": records, "targets": targets}}}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="512² image, 128² frame from 64² faces, 2 repeats")
@@ -201,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         }
     data["memory"] = [] if args.no_memory else memory(size, args.threads)
     report(data)
+    data = results_layout(data)
     if args.json:
         print(f"wrote {write_json(args.json, data)}")
     return 0
