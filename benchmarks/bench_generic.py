@@ -174,8 +174,10 @@ def report(data: dict[str, Any]) -> None:
 
 
 def results_layout(data: dict[str, Any]) -> dict[str, Any]:
-    """Add the layout of ``benchmarks/results/`` (``levels`` -> records with a ``timing``) that
-    ``scripts/gen_docs.py`` renders; the run's own keys stay as they are."""
+    """Add the ``benchmarks/results/`` layout that ``scripts/gen_docs.py`` renders.
+
+    That is ``levels`` -> records with a ``timing``, and the targets; the run's own keys stay.
+    """
     level = torchsat.build_config()["simd"]
     records = []
     for r in data["timings"]:
