@@ -137,8 +137,9 @@ def _axis_weights(c: float, r: float, n: int, border: str) -> tuple[np.ndarray, 
     """Weights, normaliser for zero/replicate/reflect/wrap, and inside length for one axis."""
     if r < 0 or math.isnan(r):
         raise ValueError(f"radius must be >= 0, got {r}")
-    if r == 0.0:
-        # The limit r -> 0: the pixel containing the centre, weight 1, normaliser 1.
+    if r == 0.0 or math.floor(c - r) == math.floor(c + r):
+        # The limit r -> 0, and any box inside one cell: the cell containing the centre, weight 1,
+        # normaliser 1 (the mean of a box inside one cell is that cell, whatever its length).
         w = np.zeros(n, dtype=np.float64)
         k = math.floor(c)
         src = _map_index(k, n, border)

@@ -714,14 +714,9 @@ def test_box_filter_forward_large_image_plain_tolerance(level: str) -> None:
     assert_agree("forward, image-sized table, S = 0", got[1], ref[1])
 
 
-@pytest.mark.parametrize(
-    "level",
-    _plain_xfail(
-        "box_filter d/d(radius) at sub-pixel radii (1e-4..1e-3 px) differs by up to about 2e-10 x max|grad| "
-        "(avx2 vs scalar): rounding noise around the exact 0 (about 1e-13 / r), rounded differently per level"
-    ),
-)
+@pytest.mark.parametrize("level", OTHER_LEVELS)
 def test_box_filter_radius_grad_sub_pixel_plain_tolerance(level: str) -> None:
+    """Sub-pixel radii (boxes inside their pixel) have the exact gradient 0 at every level."""
     g = torch.Generator().manual_seed(0)
     x = torch.rand(1, 2, 37, 41, generator=g, dtype=torch.float64)
     tiny = 1e-4 + 9e-4 * torch.rand(1, 2, 37, 41, generator=g, dtype=torch.float64)
@@ -735,6 +730,7 @@ def test_box_filter_radius_grad_sub_pixel_plain_tolerance(level: str) -> None:
 
     ref, got = at_scalar_and(level, run)
     assert_agree("d/d(radius), S = 0", got[0], ref[0])
+    assert torch.equal(got[0][r < 0.5], torch.zeros_like(got[0][r < 0.5]))
 
 
 @pytest.mark.parametrize(

@@ -89,6 +89,17 @@ TS_INLINE void axis_cell_weights(double x0, double x1, I n, I& i0, I& i1, double
   w3 = same ? 0.0 : -f0;
 }
 
+// A box filter's box of radius r around a pixel centre lies inside its pixel when r < 0.5: its mean
+// is the pixel and its derivatives are 0 -- the limit r -> 0, which r = 0 returns. The kernels read
+// such a box as the pixel itself (the box of r = 0.5) with zero gradient: the box of the rounded
+// edges c - r, c + r has length 0 for r below half a float64 step of c, and 0 / 0 was NaN.
+TS_INLINE bool within_pixel(double r) { return !(r >= 0.5); }
+TS_INLINE double pixel_half(double r) { return r >= 0.5 ? r : 0.5; }
+
+// Both edges of a box in one cell of the (border-extended) axis: its mean along that axis is the
+// cell's value whatever its length, and its derivatives along that axis are 0.
+TS_INLINE bool one_cell(double x0, double x1) { return std::floor(x0) == std::floor(x1); }
+
 constexpr int kMaxTerms = 8;
 
 struct Terms {
@@ -241,7 +252,7 @@ struct Axis {
   double dL0 = 0.0;  // dL/dx0
   double dL1 = 0.0;  // dL/dx1
   double Lin = 0.0;  // length inside the image (for value offsets under the zero border)
-  bool degenerate = false;  // r == 0: the pixel containing c, zero gradients on this axis
+  bool degenerate = false;  // a box inside one cell (r == 0 included): that cell, zero gradients on this axis
 };
 
 // Under replicate/reflect/wrap, radii beyond this many pixels are clamped: the box mean then
@@ -268,7 +279,7 @@ inline bool make_axis(Axis& a, double c, double r, int64_t n, Border b, bool gra
     c = std::min(std::max(c, -r), nd + r);
   }
   double x0 = c - r, x1 = c + r;
-  a.degenerate = !(r > 0.0);
+  a.degenerate = !(r > 0.0) || one_cell(x0, x1);
   if (a.degenerate) {
     x0 = std::floor(c);
     x1 = x0 + 1.0;
@@ -391,6 +402,7 @@ struct InteriorBox {
   inline bool init(int64_t W, int64_t H, double cx, double rx, double cy, double ry) {
     if (!(rx > 0.0 && ry > 0.0)) return false;
     const double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
+    if (one_cell(x0, x1) || one_cell(y0, y1)) return false;  // make_axis: that cell, zero gradients
     if (!(x0 >= 0.0 && y0 >= 0.0 && x1 <= static_cast<double>(W) && y1 <= static_cast<double>(H))) return false;
     axis(x0, x1, W, xi, xw, &nx, &cx0, &cx1);
     axis(y0, y1, H, yi, yw, &ny, &cy0, &cy1);

@@ -359,7 +359,7 @@ TS_INLINE void pixel_block(const View4& ryv, const View4& rxv, int64_t n, int64_
     const double rx = rxv(n, c, i, jb + k), ry = ryv(n, c, i, jb + k);
     const double cx = static_cast<double>(jb + k) + 0.5;
     double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
-    const bool in = rx > 0.0 && ry > 0.0 && x0 >= 0.0 && y0 >= 0.0 && x1 <= Wd && y1 <= Hd;
+    const bool in = !within_pixel(rx) && !within_pixel(ry) && x0 >= 0.0 && y0 >= 0.0 && x1 <= Wd && y1 <= Hd;
     inside[k] = in;
     x0 = in ? x0 : 0.0;
     x1 = in ? x1 : 1.0;

@@ -120,8 +120,8 @@ TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, 
   int32_t* __restrict oy3 = b.oy[3];
   // two loops (x, then y): one with every store does not vectorise
   for (int k = 0; k < cnt; ++k) {
-    // r = 0 is the limit r -> 0: the pixel itself, i.e. the box of r = 0.5
-    const double dx = rx[k] > 0.0 ? rx[k] : 0.5;
+    // r < 0.5 (r = 0 included) is the limit r -> 0: the pixel itself, i.e. the box of r = 0.5
+    const double dx = pixel_half(rx[k]);
     const double cx = cx0 + static_cast<double>(k);
     gcx[k] = cxg + static_cast<double>(k);
     const double x0 = cx - dx, x1 = cx + dx;
@@ -137,7 +137,7 @@ TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, 
     ox1[k] = a1 * CL;
   }
   for (int k = 0; k < cnt; ++k) {
-    const double dy = ry[k] > 0.0 ? ry[k] : 0.5;
+    const double dy = pixel_half(ry[k]);
     const double y0 = cy - dy, y1 = cy + dy;
     const double Ly = std::min(y1, yhi) - std::max(y0, ylo);
     gLy[k] = Ly;
@@ -413,8 +413,8 @@ TS_INLINE bool grad_terms(const LocalFilter& f, int64_t i, int cnt, const Block&
   const double cy = static_cast<double>(i) + 0.5;
   int32_t at_n = 0;
   for (int k = 0; k < cnt; ++k) {
-    const double rx = b.rx[k], dx = rx > 0.0 ? rx : 0.5;
-    gb.ix[k] = rx > 0.0 ? b.inv[k] : 0.0;
+    const double rx = b.rx[k], dx = pixel_half(rx);
+    gb.ix[k] = within_pixel(rx) ? 0.0 : b.inv[k];
     const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
     const double e1 = (!norm || (x1 >= 0.0 && x1 <= Wd)) ? 1.0 : 0.0;
     const double e0 = (!norm || (x0 >= 0.0 && x0 <= Wd)) ? 1.0 : 0.0;
@@ -422,8 +422,8 @@ TS_INLINE bool grad_terms(const LocalFilter& f, int64_t i, int cnt, const Block&
     at_n |= x1 == Wd ? 1 : 0;
   }
   for (int k = 0; k < cnt; ++k) {
-    const double ry = b.ry[k], dy = ry > 0.0 ? ry : 0.5;
-    gb.iy[k] = ry > 0.0 ? b.inv[k] : 0.0;
+    const double ry = b.ry[k], dy = pixel_half(ry);
+    gb.iy[k] = within_pixel(ry) ? 0.0 : b.inv[k];
     const double y0 = cy - dy, y1 = cy + dy;
     const double e1 = (!norm || (y1 >= 0.0 && y1 <= Hd)) ? 1.0 : 0.0;
     const double e0 = (!norm || (y0 >= 0.0 && y0 <= Hd)) ? 1.0 : 0.0;
@@ -444,7 +444,7 @@ TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int 
   const int32_t last = static_cast<int32_t>(fr.npx) - 1;
   const double cy = static_cast<double>(i) + 0.5;
   for (int k = 0; k < cnt; ++k) {
-    const double dx = b.rx[k] > 0.0 ? b.rx[k] : 0.5;
+    const double dx = pixel_half(b.rx[k]);
     const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
     const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
     // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
@@ -453,7 +453,7 @@ TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int 
     gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
   }
   for (int k = 0; k < cnt; ++k) {
-    const double dy = b.ry[k] > 0.0 ? b.ry[k] : 0.5;
+    const double dy = pixel_half(b.ry[k]);
     const double y0 = cy - dy, y1 = cy + dy;
     const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
     const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);

@@ -124,7 +124,7 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   const int64_t n = p / f.C, c = p % f.C;
   const T* plane = x + p * H * W;
   const double rx = f.rx(n, c, 0, 0), ry = f.ry(n, c, 0, 0);
-  const double dx = rx > 0.0 ? rx : 0.5, dy = ry > 0.0 ? ry : 0.5;  // r = 0: the pixel itself
+  const double dx = pixel_half(rx), dy = pixel_half(ry);  // r < 0.5: the pixel itself
   const bool norm = f.border == Border::Normalize;
   // local frame: extended column ox + u, extended row oy + r (origins keep all edges positive)
   const int64_t ox = j0 - Rx, npx = (j1 - j0) + 2 * Rx, S = j1 - j0, oy = i0 - Ry - 1;
