@@ -138,7 +138,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--focus", type=float, default=0.45, help="sharp row (fraction of height), dof")
     parser.add_argument(
         "--border",
-        choices=("zero", "normalize", "replicate", "reflect", "wrap"),
+        choices=("zeros", "normalize", "replicate", "reflect", "symmetric", "circular"),
         default="normalize",
         help="box_filter border mode",
     )

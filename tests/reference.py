@@ -19,7 +19,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-BORDERS: tuple[str, ...] = ("zero", "normalize", "replicate", "reflect", "wrap")
+BORDERS: tuple[str, ...] = ("zeros", "normalize", "replicate", "reflect", "symmetric", "circular")
+#: Earlier names of two modes, still accepted.
+ALIASES: dict[str, str] = {"zero": "zeros", "wrap": "circular"}
 
 _INTEGER_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)
 
@@ -73,14 +75,20 @@ def sat_backward_ref(grad: torch.Tensor) -> torch.Tensor:
 
 def _map_index(k: int, n: int, border: str) -> int | None:
     """Source pixel of extended integer cell ``k`` on an axis of length ``n`` (None: dropped)."""
-    if border in ("zero", "normalize"):
+    border = ALIASES.get(border, border)
+    if border in ("zeros", "normalize"):
         return k if 0 <= k < n else None
     if border == "replicate":
         return min(max(k, 0), n - 1)
-    if border == "reflect":
+    if border == "symmetric":  # the edge pixel repeated: ... 1 0 | 0 1 ... n-1 | n-1 n-2 ...
         m = k % (2 * n)
         return m if m < n else 2 * n - 1 - m
-    if border == "wrap":
+    if border == "reflect":  # the edge pixel not repeated: ... 2 1 | 0 1 ... n-1 | n-2 ...
+        if n == 1:
+            return 0
+        m = k % (2 * n - 2)
+        return m if m < n else 2 * n - 2 - m
+    if border == "circular":
         return k % n
     raise ValueError(f"border must be one of {BORDERS}, got {border!r}")
 
@@ -103,9 +111,11 @@ def box_weights_1d(lo: float, hi: float, n: int, border: str) -> tuple[np.ndarra
     """Per-source-pixel overlap of the interval [lo, hi] on an axis of ``n`` pixels.
 
     Iterates over the extended integer cells k = floor(lo) .. ceil(hi) - 1, adds the length of
-    [k, k+1) ∩ [lo, hi] to the source pixel that cell k maps to under ``border``: "zero" and
-    "normalize" drop cells outside [0, n); "replicate" clamps k; "reflect" is half-sample
-    symmetric (period 2n, scipy.ndimage 'reflect'); "wrap" is periodic (period n).
+    [k, k+1) ∩ [lo, hi] to the source pixel that cell k maps to under ``border``: "zeros" and
+    "normalize" drop cells outside [0, n); "replicate" clamps k; "symmetric" mirrors with the
+    edge pixel repeated (period 2n, numpy's 'symmetric', scipy.ndimage's 'reflect'); "reflect"
+    mirrors without it (period 2n - 2, ``F.pad``'s 'reflect', scipy's 'mirror'); "circular" is
+    periodic (period n).
 
     Args:
         lo: left edge of the interval, in pixel coordinates.
@@ -119,13 +129,15 @@ def box_weights_1d(lo: float, hi: float, n: int, border: str) -> tuple[np.ndarra
         of [lo, hi] ∩ [0, n] (the normaliser used by "normalize").
 
     Example:
-        >>> w, inside = box_weights_1d(-1.5, 1.5, 3, "reflect")
+        >>> w, inside = box_weights_1d(-1.5, 1.5, 3, "symmetric")
         >>> w.tolist(), inside
         ([2.0, 1.0, 0.0], 1.5)
-        >>> box_weights_1d(-1.5, 1.5, 3, "zero")[0].tolist()
+        >>> box_weights_1d(-1.5, 1.5, 3, "reflect")[0].tolist()
+        [1.0, 1.5, 0.5]
+        >>> box_weights_1d(-1.5, 1.5, 3, "zeros")[0].tolist()
         [1.0, 0.5, 0.0]
     """
-    if border not in BORDERS:
+    if border not in BORDERS and border not in ALIASES:
         raise ValueError(f"border must be one of {BORDERS}, got {border!r}")
     if not hi >= lo:
         raise ValueError(f"box_weights_1d: need hi >= lo, got lo={lo}, hi={hi}")
@@ -172,9 +184,9 @@ def box_mean_ref(image: torch.Tensor | np.ndarray, cy: float, cx: float, ry: flo
 
     Example:
         >>> img = torch.arange(6.0).reshape(2, 3)
-        >>> box_mean_ref(img, 0.5, 1.5, 0.5, 0.5, "zero")  # the pixel itself
+        >>> box_mean_ref(img, 0.5, 1.5, 0.5, 0.5, "zeros")  # the pixel itself
         1.0
-        >>> box_mean_ref(img, 1.0, 1.5, 1.0, 1.5, "zero")  # the whole image
+        >>> box_mean_ref(img, 1.0, 1.5, 1.0, 1.5, "zeros")  # the whole image
         2.5
         >>> box_mean_ref(img, 1.5, 0.5, 0.5, 1.0, "normalize")  # (3 * 1 + 4 * 0.5) / 1.5
         3.3333333333333335
@@ -223,7 +235,7 @@ def box_filter_ref(
         >>> x = torch.tensor([[1.0, 2.0, 3.0]])
         >>> box_filter_ref(x, 0.5, 1.5, "normalize")
         tensor([[1.5000, 2.0000, 2.5000]], dtype=torch.float64)
-        >>> box_filter_ref(x, 0.5, 1.5, "wrap")
+        >>> box_filter_ref(x, 0.5, 1.5, "circular")
         tensor([[2., 2., 2.]], dtype=torch.float64)
     """
     x = input.detach().cpu().double()
@@ -260,7 +272,7 @@ def box_sample_ref(
     table_or_image: torch.Tensor,
     grid: torch.Tensor,
     half_size: torch.Tensor | float,
-    border: str = "zero",
+    border: str = "zeros",
     *,
     is_table: bool = False,
 ) -> torch.Tensor:
@@ -285,7 +297,7 @@ def box_sample_ref(
     Example:
         >>> img = torch.arange(4.0).reshape(1, 1, 2, 2)
         >>> grid = torch.tensor([[[[0.0, 0.0], [0.5, 0.5]]]])  # image centre; centre of pixel (1, 1)
-        >>> box_sample_ref(img, grid, 1.0, "zero")  # 2x2-pixel boxes: whole image; partly outside
+        >>> box_sample_ref(img, grid, 1.0, "zeros")  # 2x2-pixel boxes: whole image; partly outside
         tensor([[[[1.5000, 1.1250]]]], dtype=torch.float64)
     """
     img = image_from_table(table_or_image) if is_table else table_or_image.detach().cpu().double()

@@ -14,7 +14,13 @@ import torchsat
 
 ERRORS = (RuntimeError, ValueError, TypeError)
 FLOAT_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
-SCIPY_MODES = {"zero": "constant", "replicate": "nearest", "reflect": "reflect", "wrap": "wrap"}
+SCIPY_MODES = {
+    "zeros": "constant",
+    "replicate": "nearest",
+    "reflect": "mirror",
+    "symmetric": "reflect",
+    "circular": "wrap",
+}
 
 
 def fractional_radii(shape: tuple[int, ...], gen: torch.Generator, lo: int = 0, hi: int = 3) -> torch.Tensor:
@@ -141,9 +147,9 @@ def test_half_precision_gradients(dtype: torch.dtype, gen: torch.Generator) -> N
     torch.testing.assert_close(gr.double(), er, rtol=rtol, atol=4 * atol)
 
 
-def test_integer_input_rejected() -> None:
+def test_complex_input_rejected() -> None:
     with pytest.raises(ERRORS, match=r"(?i)input"):
-        torchsat.box_filter(torch.ones(4, 4, dtype=torch.int32), 1.5)
+        torchsat.box_filter(torch.ones(4, 4, dtype=torch.complex64), 1.5)
 
 
 @pytest.mark.parametrize("border", ["normalize", "zero", "wrap"])

@@ -40,7 +40,7 @@ from torch.autograd import gradcheck
 
 import torchsat
 
-BORDERS = ("zero", "normalize", "replicate", "reflect", "wrap")
+BORDERS = ("zeros", "normalize", "replicate", "reflect", "symmetric", "circular")
 EPS64 = 2.0**-52
 F32_ATOL = 1e-6
 GRAD_RTOL, GRAD_ATOL = 1e-9, 1e-10

@@ -83,7 +83,14 @@ def test_pixel_boxes_reproduce_image(border: str, gen: torch.Generator) -> None:
 
 
 @pytest.mark.parametrize(
-    "border, mode", [("zero", "constant"), ("replicate", "nearest"), ("reflect", "reflect"), ("wrap", "wrap")]
+    "border, mode",
+    [
+        ("zeros", "constant"),
+        ("replicate", "nearest"),
+        ("reflect", "mirror"),
+        ("symmetric", "reflect"),
+        ("circular", "wrap"),
+    ],
 )
 def test_integer_boxes_vs_scipy(border: str, mode: str, gen: torch.Generator) -> None:
     h, w = 9, 12
@@ -124,15 +131,15 @@ def test_matches_avg_pool2d(gen: torch.Generator) -> None:
     torch.testing.assert_close(out, F.avg_pool2d(x, k), rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("border", ["reflect", "wrap", "replicate", "normalize", "zero"])
+@pytest.mark.parametrize("border", ["reflect", "symmetric", "wrap", "replicate", "normalize", "zero"])
 def test_boxes_larger_than_image(border: str, gen: torch.Generator) -> None:
     x = torch.rand(1, 2, 3, 4, generator=gen, dtype=torch.float64)
     grid = torch.rand(1, 4, 4, 2, generator=gen, dtype=torch.float64) * 4 - 2
     half = 2.0 + torch.rand(1, 4, 4, 2, generator=gen, dtype=torch.float64) * 6  # 2x to 8x the image
     out = torchsat.box_sample(torchsat.sat(x), grid, half, border=border)
     torch.testing.assert_close(out, box_sample_ref(x, grid, half, border), rtol=1e-10, atol=1e-10)
-    # A box of whole reflect periods (2W x 2H, or 4W here) is the image mean, for wrap too.
-    if border in ("wrap", "reflect"):
+    # A box of whole symmetric periods (2W x 2H, or 4W here) is the image mean, for wrap too.
+    if border in ("wrap", "symmetric"):
         grid = torch.rand(1, 3, 3, 2, generator=gen, dtype=torch.float64) * 2 - 1
         out = torchsat.box_sample(torchsat.sat(x), grid, torch.tensor([4.0, 2.0], dtype=torch.float64), border=border)
         torch.testing.assert_close(out, x.mean((-2, -1), keepdim=True).expand_as(out), rtol=1e-12, atol=1e-12)

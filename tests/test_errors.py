@@ -288,9 +288,17 @@ def _sat_edges() -> list[Edge]:
 def _huge_box_check(image: torch.Tensor, border: str) -> Callable[[torch.Tensor], None]:
     """Value check for a box ~1e300 pixels wide centred on the image: the limit of the box mean."""
     planes = image.reshape(-1, *image.shape[-2:])
-    if border in ("normalize", "reflect", "wrap"):
+    if border in ("normalize", "symmetric", "wrap", "circular"):
         # Whole periods of the (mirrored) image, or the whole image for normalize: the mean.
         limit = planes.mean((-2, -1))
+    elif border == "reflect":
+        # Whole periods of the mirror without the edge pixels: edges count once, the rest twice.
+        def weights(n: int) -> torch.Tensor:
+            w = torch.full((n,), 2.0, dtype=image.dtype)
+            w[0] = w[-1] = 1.0
+            return w / w.sum()
+
+        limit = torch.einsum("pij,i,j->p", planes, weights(planes.shape[-2]), weights(planes.shape[-1]))
     elif border == "replicate":
         # The replicated corner pixels fill all but a vanishing part of the box.
         limit = planes[:, [0, 0, -1, -1], [0, -1, 0, -1]].mean(-1)
@@ -321,17 +329,31 @@ def _bf_cases() -> list[Bad]:
         ),
         Bad(
             f,
-            "int64 input",
-            lambda: bf(_int(1, 1, 4, 4, dtype=torch.int64), 1.0),
-            RuntimeError,
-            pre + r"expected input of a floating dtype .*but got torch.int64",
+            "dtype=float64 for float32 input",
+            lambda: bf(x, 1.0, dtype=torch.float64),
+            TypeError,
+            pre + r"dtype=torch.float64 is for integer input; floating input keeps its dtype \(torch.float32\)",
         ),
         Bad(
             f,
-            "bool input",
-            lambda: bf(_int(1, 1, 4, 4, dtype=torch.bool), 1.0),
+            "dtype=int32 for uint8 input",
+            lambda: bf(_int(1, 1, 4, 4), 1.0, dtype=torch.int32),
+            TypeError,
+            pre + r"expected dtype to be None or a floating dtype, but got torch.int32",
+        ),
+        Bad(
+            f,
+            "NaN shift",
+            lambda: bf(x, 1.0, shift=float("nan")),
             RuntimeError,
-            pre + r"expected input of a floating dtype .*but got torch.bool",
+            pre + r"expected shift to be finite, but it contains NaN or Inf",
+        ),
+        Bad(
+            f,
+            "negative radius with a shift",
+            lambda: bf(x, -1.0, shift=0.5),
+            RuntimeError,
+            pre + r"expected radius_y to be finite and >= 0, but got a minimum of -1.0",
         ),
         Bad(
             f,
@@ -467,7 +489,8 @@ def _bf_cases() -> list[Bad]:
             "unknown border",
             lambda: bf(x, 1.0, border="clamp"),
             RuntimeError,
-            pre + r"border must be one of 'zero', 'normalize', 'replicate', 'reflect', 'wrap', but got 'clamp'",
+            pre + r"border must be one of 'zeros', 'normalize', 'replicate', 'reflect', 'symmetric', 'circular' "
+            r"\(or the aliases 'zero', 'wrap'\), but got 'clamp'",
         ),
         Bad(
             f,
@@ -674,7 +697,7 @@ def _bf_edges() -> list[Edge]:
             torch.float64,
             check=_huge_box_check(_r(1, 1, 6, 7, dtype=torch.float64), b),
         )
-        for b in ("zero", "normalize", "replicate", "reflect", "wrap")
+        for b in ("zeros", "normalize", "replicate", "reflect", "symmetric", "circular")
     ]
 
 
@@ -830,8 +853,8 @@ def _bs_cases() -> list[Bad]:
                 "unknown border",
                 lambda bs=bs: bs(tab, grid, hs, border="clamp"),
                 RuntimeError,
-                pre + r"border must be one of 'zero', 'normalize', 'replicate', 'reflect', 'wrap', "
-                r"but got 'clamp'",
+                pre + r"border must be one of 'zeros', 'normalize', 'replicate', 'reflect', 'symmetric', "
+                r"'circular' \(or the aliases 'zero', 'wrap'\), but got 'clamp'",
             ),
             Bad(
                 f,
@@ -1001,7 +1024,7 @@ def _bs_edges() -> list[Edge]:
             torch.float64,
             check=_huge_box_check(image, b),
         )
-        for b in ("normalize", "replicate", "reflect", "wrap")
+        for b in ("normalize", "replicate", "reflect", "symmetric", "circular")
     ]
     return edges
 

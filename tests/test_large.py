@@ -66,10 +66,13 @@ def test_box_filter_long_axis(shape: tuple[int, ...], border: str, gen: torch.Ge
     # the ends of the axis the border's own continuation (none for zero/normalize/replicate,
     # where the cut-out's end is the image's end and the reference applies the same rule).
     pad = 3
-    if border == "wrap":
+    if border == "circular":
         ext = torch.cat([x.narrow(axis, LONG - pad, pad), x, x.narrow(axis, 0, pad)], axis)
-    elif border == "reflect":  # half-sample symmetric: x[-1] = x[0], x[N] = x[N-1]
+    elif border == "symmetric":  # half-sample symmetric: x[-1] = x[0], x[N] = x[N-1]
         head, tail = x.narrow(axis, 0, pad).flip(axis), x.narrow(axis, LONG - pad, pad).flip(axis)
+        ext = torch.cat([head, x, tail], axis)
+    elif border == "reflect":  # whole-sample symmetric: x[-1] = x[1], x[N] = x[N-2]
+        head, tail = x.narrow(axis, 1, pad).flip(axis), x.narrow(axis, LONG - pad - 1, pad).flip(axis)
         ext = torch.cat([head, x, tail], axis)
     else:
         ext = None

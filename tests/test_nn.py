@@ -13,7 +13,7 @@ import torchsat
 from torchsat import envmap
 from torchsat.nn import SAT, BoxFilter2d, BoxSample
 
-BORDERS = ["zero", "normalize", "replicate", "reflect", "wrap"]
+BORDERS = ["zeros", "normalize", "replicate", "reflect", "symmetric", "circular"]
 
 
 def rand(*shape: int, seed: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -204,7 +204,6 @@ def test_box_filter2d_to_dtype_moves_radius() -> None:
             r"radius: expected a number or a pair \(ry, rx\), got a value of shape \(3,\)",
         ),
         ({"radius": 0.0, "learnable": True}, r"radius: a learnable radius .* must be > 0, got 0.0"),
-        ({"border": "mirror"}, r"border: expected one of .*'wrap'.*, got 'mirror'"),
         ({"per_channel": 0}, r"per_channel: expected None or an int >= 1, got 0"),
         ({"per_channel": 2.0}, r"per_channel: expected None or an int >= 1, got 2.0"),
     ],
@@ -212,6 +211,13 @@ def test_box_filter2d_to_dtype_moves_radius() -> None:
 def test_box_filter2d_bad_arguments(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         BoxFilter2d(**kwargs)
+
+
+def test_box_filter2d_bad_border() -> None:
+    """The border rule of the functions (ops._check_border): one wording, one error type."""
+    with pytest.raises(RuntimeError, match=r"BoxFilter2d\(\): border must be one of .*'circular'.*, but got 'mirror'"):
+        BoxFilter2d(1.0, border="mirror")
+    assert BoxFilter2d(1.0, border="wrap").border == "circular"
 
 
 def test_box_filter2d_per_channel_mismatch() -> None:
@@ -269,9 +275,9 @@ def test_box_sample_module_whole_image_mean() -> None:
 
 
 def test_box_sample_module_repr_and_errors() -> None:
-    assert repr(BoxSample()) == "BoxSample(border='zero')"
-    assert repr(BoxSample("wrap")) == "BoxSample(border='wrap')"
-    with pytest.raises(ValueError, match=r"border: expected one of .*, got 'clamp'"):
+    assert repr(BoxSample()) == "BoxSample(border='zeros')"
+    assert repr(BoxSample("wrap")) == "BoxSample(border='circular')"
+    with pytest.raises(RuntimeError, match=r"BoxSample\(\): border must be one of .*, but got 'clamp'"):
         BoxSample("clamp")
 
 

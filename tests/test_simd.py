@@ -726,7 +726,7 @@ def test_box_filter_radius_grad_sub_pixel_plain_tolerance(level: str) -> None:
 
     def run() -> tuple:
         leaf = r.clone().requires_grad_()
-        return torch.autograd.grad(torchsat.box_filter(x, leaf, border="zero"), leaf, up)
+        return torch.autograd.grad(torchsat.box_filter(x, leaf, border="zeros"), leaf, up)
 
     ref, got = at_scalar_and(level, run)
     assert_agree("d/d(radius), S = 0", got[0], ref[0])

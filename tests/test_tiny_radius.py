@@ -89,8 +89,16 @@ def test_box_filter_tiny_radius_low_precision(dtype: torch.dtype, gen: torch.Gen
 
 def cell_centres(n: int, ho: int, wo: int, gen: torch.Generator) -> torch.Tensor:
     """Random grid points at least 0.1 pixel from any cell boundary of a 5 x 7 image."""
-    px = torch.randint(0, 7, (n, ho, wo), generator=gen) + 0.1 + 0.8 * torch.rand(n, ho, wo, generator=gen, dtype=torch.float64)
-    py = torch.randint(0, 5, (n, ho, wo), generator=gen) + 0.1 + 0.8 * torch.rand(n, ho, wo, generator=gen, dtype=torch.float64)
+    px = (
+        torch.randint(0, 7, (n, ho, wo), generator=gen)
+        + 0.1
+        + 0.8 * torch.rand(n, ho, wo, generator=gen, dtype=torch.float64)
+    )
+    py = (
+        torch.randint(0, 5, (n, ho, wo), generator=gen)
+        + 0.1
+        + 0.8 * torch.rand(n, ho, wo, generator=gen, dtype=torch.float64)
+    )
     return torch.stack([px / 7 * 2 - 1, py / 5 * 2 - 1], -1)
 
 

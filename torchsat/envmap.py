@@ -905,7 +905,7 @@ def _glossy_lookup_composite(
             halves.append(h)
     grid, half = torch.cat(grids, 1).unsqueeze(1), torch.cat(halves, 1).unsqueeze(1)
     # one call for all boxes (the op reads the coordinates in float64 whatever their dtype)
-    out = torchsat.box_sample(table, grid, half, border="zero")[:, :, 0].reshape(n_batch, c + 1, len(widths), -1)
+    out = torchsat.box_sample(table, grid, half, border="zeros")[:, :, 0].reshape(n_batch, c + 1, len(widths), -1)
     mean = 0
     for k, wk in enumerate(weights):
         mean = mean + out[:, :c, k, :p] * (wk / out[:, c, k, :p]).unsqueeze(1)

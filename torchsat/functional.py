@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import Tensor
 
@@ -86,7 +88,11 @@ def box_filter(
     radius: float | Tensor | tuple[float | Tensor, float | Tensor],
     *,
     border: str = "normalize",
+    normalized: bool = True,
+    shift: float | Tensor | tuple[float | Tensor, float | Tensor] | None = None,
+    dtype: torch.dtype | None = None,
     table_dtype: torch.dtype | None = None,
+    value_offset: float | str | Tensor | None = None,
     offset: float | str | Tensor | None = None,
 ) -> Tensor:
     r"""Spatially varying box filter: every pixel averaged over its own box, four table reads a box.
@@ -97,7 +103,8 @@ def box_filter(
     table built inside the call (the caller never holds it; on the CPU, for radii up to 128, only
     the table rows a strip of boxes reads exist at a time). ``r = 0.5`` is the pixel itself,
     ``r = k + 0.5`` the ``(2k+1)``-pixel box; as ``r -> 0`` the mean tends to the pixel containing
-    the centre, and ``r = 0`` returns exactly that (with zero radius gradient). Gradients: the image
+    the centre, and every ``r < 0.5`` (a box inside the pixel) returns exactly that, with zero radius
+    gradient. Gradients: the image
     gradient costs O(1) per pixel whatever the box size (a scatter onto box corners and a reverse
     SAT), radius gradients are exact derivatives of the bilinear table lookups. When a radius map
     that varies over ``H`` or ``W`` requires a gradient (and grad mode is on, with the default
@@ -120,23 +127,40 @@ def box_filter(
             float32 and float64 maps are read as they are (float32 ones are copied to float64
             only when the call falls back to the image-sized table); other dtypes and strides
             are copied to float64 once per call.
-        border: ``"normalize"`` (mean over the part of the box inside the image), ``"zero"``
-            (outside counts as 0, divided by the full box area), ``"replicate"``, ``"reflect"``
-            (half-sample symmetric, scipy's ``"reflect"``) or ``"wrap"`` (periodic). Boxes wider
-            than the image are exact in every mode.
+        border: named as PyTorch names them: ``"normalize"`` (mean over the part of the box
+            inside the image), ``"zeros"`` (outside counts as 0, divided by the full box area),
+            ``"replicate"``, ``"reflect"`` (mirrored without repeating the edge pixel, as
+            ``F.pad(mode="reflect")``, numpy's and kornia's ``"reflect"``, cv2's
+            ``BORDER_REFLECT_101``), ``"symmetric"`` (mirrored with the edge pixel repeated,
+            numpy's ``"symmetric"``, scipy's ``"reflect"``, cv2's ``BORDER_REFLECT``) or
+            ``"circular"`` (periodic); ``"zero"`` and ``"wrap"`` are aliases of ``"zeros"`` and
+            ``"circular"``. Boxes wider than the image are exact in every mode.
+        normalized: True (the default) for box means, False for box sums: the mean times the
+            box area ``(2 ry)(2 rx)``, cv2's ``normalize=False`` (under ``"normalize"``, whose
+            extension is zero, the sum of the part inside the image).
+        shift: the box centre's offset from the pixel centre in pixels, a number, a tensor
+            broadcastable to ``input.shape``, or a pair ``(sy, sx)``; None for centred boxes.
+            Even box sizes and off-centre anchors are one call: kornia's even kernel ``k`` is
+            ``radius=k / 2, shift=0.5``, cv2's ``anchor=a`` is ``shift=k / 2 - a - 0.5``,
+            scipy's ``origin=o`` is ``shift=-o`` (odd sizes) or ``-0.5 - o`` (even sizes).
+            Shift tensors receive gradients.
+        dtype: output dtype for integer (and bool) input: None for float32; any floating dtype.
+            Floating input keeps its dtype (``dtype`` must then be None or that dtype).
         table_dtype: internal table dtype for the forward values: None (float64, the default,
             float32-rounding-level results) or ``torch.float32`` (a plain float32 table, for
             precision studies). Gradients always use a float64 table.
-        offset: the paper's signed storage: a number ``c`` subtracted from the values before
+        value_offset: the paper's signed storage: a number ``c`` subtracted from the values before
             summing and added back after, ``"mean"`` for the per-plane mean, a tensor broadcastable
             to ``input.shape[:-2] + (1, 1)``, or None.
+        offset: the former name of ``value_offset`` (deprecated: it reads as a box offset).
 
     Returns:
-        The filtered image, same shape and dtype as ``input``.
+        The filtered image, same shape and dtype as ``input`` (integer input: float32 or ``dtype``).
 
     Shape:
         - input: :math:`(*, H, W)`
         - radius: a number, :math:`(*, H, W)`-broadcastable, or a pair of those
+        - shift: as radius
         - output: :math:`(*, H, W)`
 
     Example:
@@ -144,26 +168,121 @@ def box_filter(
         >>> box_filter(x, (0.5, 1.5))
         tensor([[1.5000, 3.0000, 4.5000]])
         >>> r = torch.full((1, 3), 1.5, requires_grad=True)
-        >>> box_filter(x, (0.5, r), border="zero").sum().backward()
+        >>> box_filter(x, (0.5, r), border="zeros").sum().backward()
         >>> r.grad.shape
         torch.Size([1, 3])
+        >>> box_filter(x, (0.5, 1.5), border="zeros", normalized=False)   # box sums
+        tensor([[3., 9., 9.]])
+        >>> box_filter(x, (0.5, 1.0), shift=(0.0, 0.5), border="replicate")  # an even 2-pixel box
+        tensor([[1.5000, 4.5000, 6.0000]])
+        >>> box_filter(torch.tensor([[0, 255, 255]], dtype=torch.uint8), (0.5, 1.5))
+        tensor([[127.5000, 170.0000, 255.0000]])
+
+    Note:
+        Integer input is read as float64, an input-sized copy: its table sums are exact below
+        2**53, and the output is within one float64 rounding of the exact mean (or sum). A
+        ``shift`` takes :func:`box_sample_image`'s path: a float64 table and a float64 grid of box
+        centres, 24 bytes a pixel, and no fused fast path; the same boxes without a shift cost a
+        fraction of that.
     """
-    if isinstance(radius, (tuple, list)):
-        if len(radius) != 2:
-            raise ValueError(
-                f"box_filter(): expected radius as a number, a tensor or a pair (ry, rx), but got a "
-                f"sequence of length {len(radius)}"
-            )
-        ry = _as_tensor(radius[0], "radius[0] (ry)", "box_filter", input, torch.float64)
-        rx = _as_tensor(radius[1], "radius[1] (rx)", "box_filter", input, torch.float64)
+    if offset is not None:
+        if value_offset is not None:
+            raise TypeError("box_filter(): got both value_offset and its deprecated name offset")
+        warnings.warn(
+            "box_filter(): offset= is deprecated, use value_offset= (the same meaning)", FutureWarning, stacklevel=2
+        )
+        value_offset = offset
+    input, out_dtype = _checked_filter_input(input, dtype)
+    ry, rx = _radius_pair(radius, "radius", input)
+    if not normalized and border == "normalize":
+        border = "zeros"  # the same extension (zero); only the divisor differed
+    if shift is not None:
+        sy, sx = _radius_pair(shift, "shift", input)
+        out = _shifted_box_filter(input, ry, rx, sy, sx, border)
     else:
-        ry = rx = _as_tensor(radius, "radius", "box_filter", input, torch.float64)
+        out = _box_filter_centred(input, ry, rx, border, table_dtype, value_offset)
+    if not normalized:
+        out = out * ((2.0 * ry) * (2.0 * rx)).to(out.dtype)
+    return out if out_dtype is None else out.to(out_dtype)
+
+
+def _radius_pair(value, name: str, input: Tensor) -> tuple[Tensor, Tensor]:
+    """``(y, x)`` tensors from a number, a tensor or a pair of those (the radius and shift rule)."""
+    if isinstance(value, (tuple, list)):
+        if len(value) != 2:
+            raise ValueError(
+                f"box_filter(): expected {name} as a number, a tensor or a pair (y, x), but got a "
+                f"sequence of length {len(value)}"
+            )
+        return (
+            _as_tensor(value[0], f"{name}[0] ({name} y)", "box_filter", input, torch.float64),
+            _as_tensor(value[1], f"{name}[1] ({name} x)", "box_filter", input, torch.float64),
+        )
+    t = _as_tensor(value, name, "box_filter", input, torch.float64)
+    return t, t
+
+
+def _checked_filter_input(input: Tensor, dtype: torch.dtype | None) -> tuple[Tensor, torch.dtype | None]:
+    """Integer input as float64 and the output dtype it gets (None: keep the input's)."""
+    if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise TypeError(f"box_filter(): expected dtype to be None or a floating dtype, but got {dtype}")
+    if input.dtype.is_floating_point:
+        if dtype is not None and dtype != input.dtype:
+            raise TypeError(
+                f"box_filter(): dtype={dtype} is for integer input; floating input keeps its dtype ({input.dtype})"
+            )
+        return input, None
+    if input.dtype.is_complex:
+        return input, None  # the operator's own error names the dtype
+    return input.to(torch.float64), dtype or torch.float32
+
+
+def _shifted_box_filter(input: Tensor, ry: Tensor, rx: Tensor, sy: Tensor, sx: Tensor, border: str) -> Tensor:
+    """Boxes centred at ``(i + 0.5 + sy, j + 0.5 + sx)``, read by box_sample_image (grid units)."""
+    if input.dim() < 2:
+        raise RuntimeError(
+            f"box_filter(): expected input with at least 2 dimensions (..., H, W), but got {input.dim()} "
+            f"dimension(s) with shape {list(input.shape)}"
+        )
+    for t, name, nonneg in ((ry, "radius_y", True), (rx, "radius_x", True), (sy, "shift", False), (sx, "shift", False)):
+        want = "finite and >= 0" if nonneg else "finite"
+        if not t.dtype.is_floating_point:
+            raise RuntimeError(f"box_filter(): expected {name} to be a floating tensor, but got {t.dtype}")
+        if not bool(torch.isfinite(t.detach()).all()):
+            raise RuntimeError(f"box_filter(): expected {name} to be {want}, but it contains NaN or Inf")
+        if nonneg and t.numel() and float(t.detach().min()) < 0:
+            low = float(t.detach().min())
+            raise RuntimeError(f"box_filter(): expected {name} to be {want}, but got a minimum of {low}")
+    shape = input.shape
+    h, w = shape[-2:]
+    planes = input.reshape(-1, 1, h, w)
+    p = planes.shape[0]
+    dev = input.device
+    cy = torch.arange(h, dtype=torch.float64, device=dev).view(h, 1) + 0.5
+    cx = torch.arange(w, dtype=torch.float64, device=dev).view(1, w) + 0.5
+
+    def per_plane(t: Tensor) -> Tensor:
+        return t.to(torch.float64).expand(shape).reshape(p, h, w)
+
+    gx = (cx + per_plane(sx)) * (2.0 / w) - 1.0
+    gy = (cy + per_plane(sy)) * (2.0 / h) - 1.0
+    grid = torch.stack([gx, gy], -1)
+    half = torch.stack([per_plane(rx) * (2.0 / w), per_plane(ry) * (2.0 / h)], -1)
+    out = box_sample_image(planes, grid, half, border=border)
+    return out.reshape(shape).to(input.dtype)
+
+
+def _box_filter_centred(
+    input: Tensor, ry: Tensor, rx: Tensor, border: str, table_dtype: torch.dtype | None, offset
+) -> Tensor:
     off: Tensor | None
     if offset is None:
         off = None
     elif isinstance(offset, str):
         if offset != "mean":
-            raise ValueError(f"box_filter(): offset must be None, a number, 'mean' or a tensor, but got '{offset}'")
+            raise ValueError(
+                f"box_filter(): value_offset must be None, a number, 'mean' or a tensor, but got '{offset}'"
+            )
         # Any finite constant is exact; the plane mean keeps the sums smallest. Non-finite values
         # count as 0 here (they are handled separately by the kernel).
         x64 = input.detach().to(torch.float64)
@@ -174,7 +293,8 @@ def box_filter(
         off = torch.tensor(float(offset), dtype=torch.float64, device=input.device)
     else:
         raise TypeError(
-            f"box_filter(): expected offset to be None, a number, 'mean' or a tensor, but got {type(offset).__name__}"
+            "box_filter(): expected value_offset to be None, a number, 'mean' or a tensor, but got "
+            f"{type(offset).__name__}"
         )
     if off is None and table_dtype is None and torch.is_grad_enabled() and _per_pixel_radius_grad(ry, rx):
         # a training step: the forward also returns d(output)/d(radius), read from the same table
@@ -191,7 +311,7 @@ def _per_pixel_radius_grad(ry: Tensor, rx: Tensor) -> bool:
     return any(r.requires_grad and r.dim() >= 1 and r.shape[-2:].numel() > 1 for r in (ry, rx))
 
 
-def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero") -> Tensor:
+def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zeros") -> Tensor:
     r"""Box-filtered lookups from a summed-area table at arbitrary centres (the paper's lookup).
 
     Like :func:`torch.nn.functional.grid_sample`, but each output averages the image over an
@@ -199,8 +319,9 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
     ``grid_sample``'s normalised coordinates with ``align_corners=False``: ``x = -1`` is the left
     edge of pixel 0 and ``x = +1`` the right edge of pixel ``W - 1``, so a half size ``h`` in x
     spans ``h * W / 2`` pixels. The box mean is exact for real-valued edges (bilinear reads of the
-    table), and differentiable in the table, the centres and the half sizes. A half size of 0 on
-    an axis returns the pixel containing the centre; a centre that is NaN gives NaN. The table
+    table), and differentiable in the table, the centres and the half sizes. A box inside one pixel
+    on an axis (a half size of 0 included) returns that pixel on that axis, with zero gradients
+    there; a centre that is NaN gives NaN. The table
     is a running sum, so a NaN or Inf in the image makes every table entry below and to the right
     of it non-finite; use :func:`box_sample_image` for lookups that keep non-finite pixels local.
 
@@ -210,8 +331,8 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
         grid: ``(N, Ho, Wo, 2)`` box centres ``(x, y)``.
         half_size: half widths ``(hx, hy)``, a number or a tensor broadcastable to
             ``(N, Ho, Wo, 2)``, finite and >= 0, same dtype as ``grid``.
-        border: ``"zero"``, ``"normalize"``, ``"replicate"``, ``"reflect"`` or ``"wrap"`` (see
-            :func:`box_filter`).
+        border: ``"zeros"``, ``"normalize"``, ``"replicate"``, ``"reflect"``, ``"symmetric"`` or
+            ``"circular"`` (see :func:`box_filter`).
 
     Returns:
         ``(N, C, Ho, Wo)`` box means, dtype of ``table``.
@@ -234,7 +355,7 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
     return _lib.box_sample(table, grid, _as_tensor(half_size, "half_size", "box_sample", grid, grid.dtype), border)
 
 
-def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zero") -> Tensor:
+def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, border: str = "zeros") -> Tensor:
     r"""Box-filtered lookups straight from an image, with non-finite values kept local.
 
     Builds the float64 table of ``input`` and calls :func:`box_sample`. A table is a running sum,
@@ -284,7 +405,7 @@ def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, 
 
     # Box means of indicator images: > 0 exactly when the box overlaps such a pixel (up to rounding).
     def covered(mask: Tensor) -> Tensor:
-        mean = _lib.box_sample(sat(mask, dtype=torch.float64), grid.detach(), half_size.detach(), "zero")
+        mean = _lib.box_sample(sat(mask, dtype=torch.float64), grid.detach(), half_size.detach(), "zeros")
         return mean > 1e-10
 
     nan = covered(torch.isnan(input))

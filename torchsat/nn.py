@@ -23,18 +23,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchsat
-from torchsat.ops import ALGORITHMS, BORDERS
+from torchsat.ops import ALGORITHMS, _check_border
 
 __all__ = ["SAT", "BoxFilter2d", "BoxSample"]
 
 
 RadiusLike = float | Tensor | tuple[float | Tensor, float | Tensor]
-
-
-def _check_border(border: str) -> str:
-    if border not in BORDERS:
-        raise ValueError(f"border: expected one of {BORDERS}, got {border!r}")
-    return border
 
 
 def _inverse_softplus(value: Tensor) -> Tensor:
@@ -84,8 +78,9 @@ class BoxFilter2d(nn.Module):
         per_channel: number of channels ``C`` for one radius per channel (initialised to ``radius``);
             ``None`` for one radius shared by all channels. The input then needs ``C`` channels at
             dim -3.
-        border: border handling of :func:`torchsat.box_filter`: ``"zero"``, ``"normalize"``,
-            ``"replicate"``, ``"reflect"`` or ``"wrap"``.
+        border: border handling of :func:`torchsat.box_filter`: ``"zeros"``, ``"normalize"``,
+            ``"replicate"``, ``"reflect"``, ``"symmetric"`` or ``"circular"`` (aliases ``"zero"``,
+            ``"wrap"``; stored by its canonical name).
         table_dtype: passed to :func:`torchsat.box_filter` (``None``: its default float64 table).
         offset: passed to :func:`torchsat.box_filter` (``None``, a float or ``"mean"``).
 
@@ -145,7 +140,7 @@ class BoxFilter2d(nn.Module):
             value = value.expand(per_channel, *value.shape).clone()
         if offset is not None and not isinstance(offset, (int, float, str)):
             raise TypeError(f"offset: expected None, a float or 'mean', got {type(offset).__name__}")
-        self.border = _check_border(border)
+        self.border = _check_border(border, type(self).__name__)
         self.learnable = bool(learnable)
         self.per_channel = per_channel
         self.anisotropic = value.dim() == (2 if per_channel is not None else 1)
@@ -272,7 +267,8 @@ class BoxSample(nn.Module):
     interpolating one point: the paper's glossy lookup primitive.
 
     Args:
-        border: ``"zero"``, ``"normalize"``, ``"replicate"``, ``"reflect"`` or ``"wrap"``.
+        border: ``"zeros"``, ``"normalize"``, ``"replicate"``, ``"reflect"``, ``"symmetric"`` or
+            ``"circular"`` (see :func:`torchsat.box_filter`).
 
     Shape:
         - table: :math:`(N, C, H + 1, W + 1)`, float32/float64, from :func:`torchsat.sat`.
@@ -285,9 +281,9 @@ class BoxSample(nn.Module):
         >>> import torch
         >>> import torchsat
         >>> from torchsat.nn import BoxSample
-        >>> sample = BoxSample(border="zero")
+        >>> sample = BoxSample(border="zeros")
         >>> sample
-        BoxSample(border='zero')
+        BoxSample(border='zeros')
         >>> image = torch.arange(16.0).reshape(1, 1, 4, 4)
         >>> table = torchsat.sat(image)
         >>> centre = torch.zeros(1, 1, 1, 2)  # the image centre
@@ -297,9 +293,9 @@ class BoxSample(nn.Module):
         7.5
     """
 
-    def __init__(self, border: str = "zero") -> None:
+    def __init__(self, border: str = "zeros") -> None:
         super().__init__()
-        self.border = _check_border(border)
+        self.border = _check_border(border, type(self).__name__)
 
     def forward(self, table: Tensor, grid: Tensor, half_size: Tensor) -> Tensor:
         """Return the box means of the image whose table is ``table``, at ``grid`` with ``half_size``.

@@ -19,7 +19,10 @@ _lib = torch.ops.torchsat
 _FLOATING_TO_F32 = (torch.float16, torch.bfloat16, torch.float32)
 _INTEGRAL = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)
 ALGORITHMS = ("auto", "doubling")
-BORDERS = ("zero", "normalize", "replicate", "reflect", "wrap")
+#: Border modes, named as PyTorch names them (see the README's border table).
+BORDERS = ("zeros", "normalize", "replicate", "reflect", "symmetric", "circular")
+#: Other accepted names: torchsat's earlier names of two modes (same meaning).
+BORDER_ALIASES = {"zero": "zeros", "wrap": "circular"}
 
 
 def sat_result_dtype(in_dtype: torch.dtype, dtype: torch.dtype | None) -> torch.dtype:
@@ -172,11 +175,16 @@ def _nonempty(t: Tensor | None) -> bool:
     return t is not None and t.numel() > 0
 
 
-def _check_border(border: str, fn: str) -> None:
-    if border not in BORDERS:
-        raise RuntimeError(
-            f"{fn}(): border must be one of 'zero', 'normalize', 'replicate', 'reflect', 'wrap', but got '{border}'"
-        )
+def _check_border(border: str, fn: str) -> str:
+    """The canonical name of ``border`` (an alias resolved); the C++ ``parse_border`` rule and wording."""
+    if border in BORDERS:
+        return border
+    if border in BORDER_ALIASES:
+        return BORDER_ALIASES[border]
+    raise RuntimeError(
+        f"{fn}(): border must be one of 'zeros', 'normalize', 'replicate', 'reflect', 'symmetric', 'circular' "
+        f"(or the aliases 'zero', 'wrap'), but got '{border}'"
+    )
 
 
 def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) -> None:
@@ -218,7 +226,7 @@ def _check_sample_args(table: Tensor, grid: Tensor, half_size: Tensor, fn: str) 
 
 
 @torch.library.register_fake("torchsat::box_sample")
-def _box_sample_fake(table: Tensor, grid: Tensor, half_size: Tensor, border: str = "zero") -> Tensor:
+def _box_sample_fake(table: Tensor, grid: Tensor, half_size: Tensor, border: str = "zeros") -> Tensor:
     _check_border(border, "box_sample")
     _check_sample_args(table, grid, half_size, "box_sample")
     return table.new_empty((table.shape[0], table.shape[1], grid.shape[1], grid.shape[2]))

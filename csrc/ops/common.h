@@ -74,16 +74,21 @@ inline SatAlgorithm parse_algorithm(c10::string_view algorithm) {
               std::string(algorithm), "'");
 }
 
-enum class Border { Zero, Normalize, Replicate, Reflect, Wrap };
+// Border modes, named as PyTorch names them: Reflect mirrors without repeating the edge pixel
+// (F.pad's "reflect", cv2's BORDER_REFLECT_101), Symmetric repeats it (numpy's "symmetric", scipy's
+// "reflect"), Wrap is "circular". "zero" and "wrap" are accepted as aliases of "zeros" and
+// "circular".
+enum class Border { Zero, Normalize, Replicate, Reflect, Symmetric, Wrap };
 
 inline Border parse_border(c10::string_view border, const char* fn) {
-  if (border == "zero") return Border::Zero;
+  if (border == "zeros" || border == "zero") return Border::Zero;
   if (border == "normalize") return Border::Normalize;
   if (border == "replicate") return Border::Replicate;
   if (border == "reflect") return Border::Reflect;
-  if (border == "wrap") return Border::Wrap;
-  TORCH_CHECK(false, fn, "(): border must be one of 'zero', 'normalize', 'replicate', 'reflect', "
-              "'wrap', but got '", std::string(border), "'");
+  if (border == "symmetric") return Border::Symmetric;
+  if (border == "circular" || border == "wrap") return Border::Wrap;
+  TORCH_CHECK(false, fn, "(): border must be one of 'zeros', 'normalize', 'replicate', 'reflect', "
+              "'symmetric', 'circular' (or the aliases 'zero', 'wrap'), but got '", std::string(border), "'");
 }
 
 }  // namespace torchsat

@@ -4,7 +4,8 @@
 // image at integer positions; linear interpolation gives F exactly at real positions. A border
 // mode extends the image beyond [0, n]; the integral G of the extended image is again a short
 // linear combination of table entries (zero/normalize: F(clamp(x)); replicate: linear
-// continuation; wrap: k*T[n] + F(r); reflect: period 2n, mirrored second half). The box integral
+// continuation; wrap: k*T[n] + F(r); symmetric: period 2n, mirrored second half; reflect: period
+// 2n - 2, the second half mirrored without the edge pixels). The box integral
 // G(x1) - G(x0) along each axis is therefore a list of at most kMaxTerms (index, weight) pairs,
 // and the 2D box integral is the outer product of the two lists contracted with the table:
 // exact (up to rounding) for any real box, boxes wider than the image included. Derivatives
@@ -134,10 +135,17 @@ inline int64_t border_index(int64_t m, int64_t n, Border b) {
       const int64_t r = m % n;
       return r < 0 ? r + n : r;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       int64_t r = m % (2 * n);
       if (r < 0) r += 2 * n;
       return r < n ? r : 2 * n - 1 - r;
+    }
+    case Border::Reflect: {
+      if (n == 1) return 0;
+      const int64_t p = 2 * n - 2;
+      int64_t r = m % p;
+      if (r < 0) r += p;
+      return r < n ? r : p - r;
     }
   }
   return -1;
@@ -203,7 +211,7 @@ inline void add_G(Terms& t, double x, double s, int64_t n, Border b) {
       add_F(t, r, s, n);
       break;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       double k;
       const double r = reduce(x, 2.0 * nd, &k);
       t.add(n, s * 2.0 * k);
@@ -212,6 +220,23 @@ inline void add_G(Terms& t, double x, double s, int64_t n, Border b) {
       } else {
         t.add(n, 2.0 * s);
         add_F(t, 2.0 * nd - r, -s, n);
+      }
+      break;
+    }
+    case Border::Reflect: {
+      // n >= 2 (make_axis takes n = 1 as replicate): [n, 2n - 2] is [1, n - 1] mirrored about
+      // n - 1/2, and one period integrates to T[n] + T[n-1] - T[1].
+      double k;
+      const double r = reduce(x, 2.0 * nd - 2.0, &k);
+      t.add(n, s * k);
+      t.add(n - 1, s * k);
+      t.add(1, -s * k);
+      if (r <= nd) {
+        add_F(t, r, s, n);
+      } else {
+        t.add(n, s);
+        t.add(n - 1, s);
+        add_F(t, 2.0 * nd - 1.0 - r, -s, n);
       }
       break;
     }
@@ -235,10 +260,16 @@ inline void add_dG(Terms& t, double x, double s, int64_t n, Border b) {
       add_dF(t, x == nd ? nd : reduce(x, nd, &k), s, n);  // x == n: the left one, as inside the image
       break;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       double k;
       const double r = reduce(x, 2.0 * nd, &k);
       add_dF(t, r < nd ? r : 2.0 * nd - r, s, n);
+      break;
+    }
+    case Border::Reflect: {  // as symmetric: the left derivative at the integers of the mirrored half
+      double k;
+      const double r = reduce(x, 2.0 * nd - 2.0, &k);
+      add_dF(t, r < nd ? r : 2.0 * nd - 1.0 - r, s, n);
       break;
     }
   }
@@ -255,7 +286,7 @@ struct Axis {
   bool degenerate = false;  // a box inside one cell (r == 0 included): that cell, zero gradients on this axis
 };
 
-// Under replicate/reflect/wrap, radii beyond this many pixels are clamped: the box mean then
+// Under replicate/reflect/symmetric/wrap, radii beyond this many pixels are clamped: the box mean then
 // differs from its limit by O(n / kMaxExtendedRadius) relative, and the weights stay far from
 // overflow.
 constexpr double kMaxExtendedRadius = 1099511627776.0;  // 2^40
@@ -266,12 +297,13 @@ inline bool make_axis(Axis& a, double c, double r, int64_t n, Border b, bool gra
   a.P0.clear();
   a.P1.clear();
   if (!std::isfinite(c) || !std::isfinite(r)) return false;
+  if (b == Border::Reflect && n == 1) b = Border::Replicate;  // the mirror of one pixel is that pixel
   const double nd = static_cast<double>(n);
   // Move far-away centres to an equivalent place (exact: fmod is exact, the extension is periodic
   // or constant there), so that huge coordinates do not cancel.
-  if (b == Border::Wrap || b == Border::Reflect) {
+  if (b == Border::Wrap || b == Border::Symmetric || b == Border::Reflect) {
     r = std::min(r, kMaxExtendedRadius);
-    const double period = b == Border::Wrap ? nd : 2.0 * nd;
+    const double period = b == Border::Wrap ? nd : b == Border::Symmetric ? 2.0 * nd : 2.0 * nd - 2.0;
     c = std::fmod(c, period);
     if (c < 0.0) c += period;
   } else if (b == Border::Replicate) {

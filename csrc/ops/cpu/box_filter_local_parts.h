@@ -390,18 +390,24 @@ struct GradBlock {
 };
 
 // The cell whose table difference is G'(x) at edge x (local cell a = floor(x - origin)): the
-// right derivative, except the left one at x == n (zero, normalize, wrap) and, under reflect, at
-// the integers of the mirrored half periods. Branch-free; the reflect test (a division) is only
-// compiled into the reflect instance.
+// right derivative, except the left one at x == n (zero, normalize, wrap) and, under reflect and
+// symmetric, at the integers of the mirrored half periods. Branch-free; the mirror test (a
+// division) is only compiled into the mirror instance.
 template <bool Reflect>
-TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, bool left_at_n) {
+TS_INLINE int32_t deriv_cell(double xg, int32_t a, double nd, double period, bool left_at_n) {
   bool left = left_at_n && xg == nd;
   if constexpr (Reflect) {
     const bool integral = xg == std::floor(xg);
-    const double r = xg - 2.0 * nd * std::floor(xg / (2.0 * nd));
+    const double r = xg - period * std::floor(xg / period);
     left = left || (integral && r >= nd);
   }
   return left ? a - 1 : a;
+}
+
+// The period of a mirrored extension of n pixels: 2n (symmetric) or 2n - 2 (reflect; 2 for n = 1,
+// whose extension is constant, so that either derivative cell reads the same value).
+inline double mirror_period(Border b, int64_t n) {
+  return b == Border::Symmetric ? 2.0 * static_cast<double>(n) : std::max(2.0, 2.0 * static_cast<double>(n) - 2.0);
 }
 
 // ix, iy, kx, ky of a block, from the global box edges (as box_common.h computes them); x, then y
@@ -442,13 +448,14 @@ TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int 
   const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H);
   const int32_t mask = static_cast<int32_t>(fr.mask), ld = static_cast<int32_t>(fr.ld), CL = fr.CL;
   const int32_t last = static_cast<int32_t>(fr.npx) - 1;
+  const double px = mirror_period(f.border, f.W), py = mirror_period(f.border, f.H);
   const double cy = static_cast<double>(i) + 0.5;
   for (int k = 0; k < cnt; ++k) {
     const double dx = pixel_half(b.rx[k]);
     const double x0 = b.cx[k] - dx, x1 = b.cx[k] + dx;
     const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
     // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
-    const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, left_at_n);
+    const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, px, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, px, left_at_n);
     gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
     gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
   }
@@ -456,7 +463,7 @@ TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int 
     const double dy = pixel_half(b.ry[k]);
     const double y0 = cy - dy, y1 = cy + dy;
     const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
-    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, left_at_n);
+    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, py, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, py, left_at_n);
     gb.dy1[0][k] = (r1 & mask) * ld;
     gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
     gb.dy0[0][k] = (r0 & mask) * ld;
@@ -473,7 +480,7 @@ TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int 
 TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
                              GradBlock& gb) {
   const bool plain = grad_terms(f, i, cnt, b, gb);
-  if (f.border == Border::Reflect) return grad_cells<true>(f, fr, i, cnt, b, gb);
+  if (f.border == Border::Reflect || f.border == Border::Symmetric) return grad_cells<true>(f, fr, i, cnt, b, gb);
   return plain || grad_cells<false>(f, fr, i, cnt, b, gb);
 }
 
