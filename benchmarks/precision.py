@@ -5,9 +5,9 @@ max and RMS absolute error of ``torchsat.box_filter(x, radius)`` (float32 input 
 ``border="normalize"``, box side ``b`` odd, ``radius = b / 2``) for
 
 - ``float32 table``: ``table_dtype=torch.float32`` (a plain float32 SAT, as on a GPU in 2005);
-- ``float32, offset 0.5``: ``table_dtype=torch.float32, offset=0.5`` (the paper's remedy: store
+- ``float32, offset 0.5``: ``table_dtype=torch.float32, value_offset=0.5`` (the paper's remedy: store
   ``x - 0.5`` so that the table stays small and signed, add 0.5 back after);
-- ``float32, mean offset``: ``table_dtype=torch.float32, offset="mean"`` (subtract each plane's mean);
+- ``float32, mean offset``: ``table_dtype=torch.float32, value_offset="mean"`` (subtract each plane's mean);
 - ``float64 table``: ``table_dtype=torch.float64``;
 - ``default``: no options (what a user gets).
 
@@ -63,8 +63,8 @@ BOX_SIDES = [1, 3, 7, 15, 63, 255, 1023, 4095]
 QUICK_BOX_SIDES = [1, 3, 15, 63]
 METHODS: dict[str, dict[str, Any]] = {
     "float32 table": {"table_dtype": torch.float32},
-    "float32, offset 0.5": {"table_dtype": torch.float32, "offset": 0.5},
-    "float32, mean offset": {"table_dtype": torch.float32, "offset": "mean"},
+    "float32, offset 0.5": {"table_dtype": torch.float32, "value_offset": 0.5},
+    "float32, mean offset": {"table_dtype": torch.float32, "value_offset": "mean"},
     "float64 table": {"table_dtype": torch.float64},
     "default": {},
 }

@@ -451,7 +451,7 @@ def test_bad_radius_names_the_axis() -> None:
 
 def test_bad_offset_shape() -> None:
     with pytest.raises(ERRORS, match=r"(?i)offset"):
-        torchsat.box_filter(torch.rand(1, 1, 4, 4), 1.0, offset=torch.ones(3, 1, 1))
+        torchsat.box_filter(torch.rand(1, 1, 4, 4), 1.0, value_offset=torch.ones(3, 1, 1))
 
 
 def test_bad_radius_container() -> None:
@@ -483,4 +483,4 @@ def test_bad_table_options() -> None:
     with pytest.raises(ERRORS, match=r"(?i)table_dtype"):
         torchsat.box_filter(x, 1.0, table_dtype=torch.float16)
     with pytest.raises(ERRORS, match=r"(?i)offset"):
-        torchsat.box_filter(x, 1.0, offset="median")
+        torchsat.box_filter(x, 1.0, value_offset="median")

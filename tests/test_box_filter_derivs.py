@@ -139,7 +139,7 @@ def test_functional_picks_the_route(gen: torch.Generator) -> None:
     per_plane = torch.tensor([[[[1.2]], [[0.7]]]], requires_grad=True)
     assert not called(lambda: torchsat.box_filter(x, per_plane))  # the backward handles a plane radius well
     assert not called(lambda: torchsat.box_filter(x, rmap, table_dtype=torch.float32))
-    assert not called(lambda: torchsat.box_filter(x, rmap, offset="mean"))
+    assert not called(lambda: torchsat.box_filter(x, rmap, value_offset="mean"))
 
 
 def test_opcheck(gen: torch.Generator) -> None:

@@ -113,7 +113,7 @@ def test_box_outside_the_image(border: str, gen: torch.Generator) -> None:
     out = torchsat.box_sample(torchsat.sat(x), grid, half, border=border)
     ref = box_sample_ref(x, grid, half, border)
     torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
-    if border in ("zero", "normalize"):
+    if border in ("zeros", "normalize"):
         assert torch.count_nonzero(out) == 0  # a box not meeting the image gives 0
     else:
         assert torch.count_nonzero(out) == out.numel()

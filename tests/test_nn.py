@@ -147,7 +147,7 @@ def test_learnable_radius_moves_to_target() -> None:
 
 def test_box_filter2d_repr() -> None:
     assert repr(BoxFilter2d()) == "BoxFilter2d(radius=1, border='normalize')"
-    assert repr(BoxFilter2d(2.5, border="wrap")) == "BoxFilter2d(radius=2.5, border='wrap')"
+    assert repr(BoxFilter2d(2.5, border="wrap")) == "BoxFilter2d(radius=2.5, border='circular')"
     assert repr(BoxFilter2d((1.0, 3.0), learnable=True)) == (
         "BoxFilter2d(radius=[1, 3], learnable=True, border='normalize')"
     )

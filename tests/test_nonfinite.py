@@ -107,7 +107,7 @@ def test_table_dtype_and_offset(
     table_dtype: torch.dtype | None, offset: float | str | None, gen: torch.Generator
 ) -> None:
     x = _poison(torch.rand(2, 1, 12, 12, generator=gen), gen, 2, 2, 1)
-    out = torchsat.box_filter(x, 1.5, border="normalize", table_dtype=table_dtype, offset=offset)
+    out = torchsat.box_filter(x, 1.5, border="normalize", table_dtype=table_dtype, value_offset=offset)
     _check(out, direct_sum_ref(x, 1.5, 1.5, "normalize"), torch.float32)
 
 
@@ -145,13 +145,13 @@ def test_nonfinite_planes_do_not_leak_into_other_planes(gen: torch.Generator) ->
     x = torch.rand(3, 4, 8, 8, generator=gen)
     x[1, 2] = float("nan")
     x[2, 0, 0, 0] = float("inf")
-    out = torchsat.box_filter(x, 40.0, border="wrap", offset="mean")
+    out = torchsat.box_filter(x, 40.0, border="wrap", value_offset="mean")
     assert torch.isnan(out[1, 2]).all()
     assert (out[2, 0] == float("inf")).all()  # a box larger than the image covers the Inf
     mask = torch.ones(3, 4, dtype=torch.bool)
     mask[1, 2] = mask[2, 0] = False
     assert torch.isfinite(out[mask]).all()
-    clean = torchsat.box_filter(torch.where(torch.isfinite(x), x, 0.0), 40.0, border="wrap", offset="mean")
+    clean = torchsat.box_filter(torch.where(torch.isfinite(x), x, 0.0), 40.0, border="wrap", value_offset="mean")
     torch.testing.assert_close(out[mask], clean[mask])
 
 

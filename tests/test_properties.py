@@ -285,7 +285,7 @@ def test_box_filter_matches_reference(
     assume(math.prod(shape[:-2]) <= 1 if max(shape[-2:]) > 4096 else math.prod(shape) <= 1500)
     x = make_tensor(shape, dtype, layout, seed)
     radius, ry, rx = data.draw(radius_args(shape, seed))
-    out = torchsat.box_filter(x, radius, border=border, table_dtype=table_dtype, offset=offset)
+    out = torchsat.box_filter(x, radius, border=border, table_dtype=table_dtype, value_offset=offset)
     assert out.shape == x.shape and out.dtype == x.dtype
     if x.numel() == 0:
         return

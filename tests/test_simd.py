@@ -456,7 +456,7 @@ def test_box_filter_table_options_levels_agree(
 
     def run() -> tuple:
         with torch.no_grad():
-            return (torchsat.box_filter(x, radius, border=border, table_dtype=table_dtype, offset=offset),)
+            return (torchsat.box_filter(x, radius, border=border, table_dtype=table_dtype, value_offset=offset),)
 
     ref, got = at_scalar_and(level, run)
     scale, _ = box_filter_scales(x, torch.zeros(shape), ry, rx, ())

@@ -65,7 +65,7 @@ def _cases(seed: int) -> dict[str, Case]:
         "box_filter_pair_f32_table": lambda: (
             torchsat.box_filter(img64, (2.5, 7.25), border="wrap", table_dtype=torch.float32),
         ),
-        "box_filter_offset_mean": lambda: (torchsat.box_filter(img32, 3.0, offset="mean"),),
+        "box_filter_offset_mean": lambda: (torchsat.box_filter(img32, 3.0, value_offset="mean"),),
         "box_sample": lambda: (torchsat.box_sample(table, grid, half, border="replicate"),),
         "sat_grad": sat_grad,
         "box_filter_grad": box_filter_grad,

@@ -209,14 +209,15 @@ def box_filter(
 def _radius_pair(value, name: str, input: Tensor) -> tuple[Tensor, Tensor]:
     """``(y, x)`` tensors from a number, a tensor or a pair of those (the radius and shift rule)."""
     if isinstance(value, (tuple, list)):
+        y, x = f"{name[0]}y", f"{name[0]}x"  # (ry, rx), (sy, sx)
         if len(value) != 2:
             raise ValueError(
-                f"box_filter(): expected {name} as a number, a tensor or a pair (y, x), but got a "
+                f"box_filter(): expected {name} as a number, a tensor or a pair ({y}, {x}), but got a "
                 f"sequence of length {len(value)}"
             )
         return (
-            _as_tensor(value[0], f"{name}[0] ({name} y)", "box_filter", input, torch.float64),
-            _as_tensor(value[1], f"{name}[1] ({name} x)", "box_filter", input, torch.float64),
+            _as_tensor(value[0], f"{name}[0] ({y})", "box_filter", input, torch.float64),
+            _as_tensor(value[1], f"{name}[1] ({x})", "box_filter", input, torch.float64),
         )
     t = _as_tensor(value, name, "box_filter", input, torch.float64)
     return t, t
