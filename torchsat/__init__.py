@@ -25,6 +25,7 @@ except ImportError as exc:  # pragma: no cover - only hit on a broken install
 # ops registers the fake kernels and autograd formulas of torch.ops.torchsat.*.
 from torchsat import functional, nn, ops  # noqa: E402,F401
 from torchsat.functional import box_filter, box_sample, box_sample_image, sat  # noqa: E402
+from torchsat.guided import guided_filter  # noqa: E402
 
 __version__: str = _C.__version__
 
@@ -71,5 +72,6 @@ __all__ = [
     "box_sample",
     "box_sample_image",
     "build_config",
+    "guided_filter",
     "sat",
 ]

@@ -16,6 +16,7 @@ compose with ``nn.Sequential``, ``state_dict``, ``.to()``, ``DistributedDataPara
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -25,7 +26,7 @@ from torch import Tensor, nn
 import torchsat
 from torchsat.ops import ALGORITHMS, _check_border
 
-__all__ = ["SAT", "BoxFilter2d", "BoxSample"]
+__all__ = ["SAT", "BoxConv2d", "BoxFilter2d", "BoxSample", "GuidedFilter", "box_conv2d"]
 
 
 RadiusLike = float | Tensor | tuple[float | Tensor, float | Tensor]
@@ -186,7 +187,9 @@ class BoxFilter2d(nn.Module):
             The filtered image, same shape and dtype as ``input``.
         """
         r = self._stored_radius(input) if radius is None else radius
-        return torchsat.box_filter(input, r, border=self.border, table_dtype=self.table_dtype, offset=self.offset)
+        return torchsat.box_filter(
+            input, r, border=self.border, table_dtype=self.table_dtype, value_offset=self.offset
+        )
 
     def extra_repr(self) -> str:
         """Radius (current value), learnability, channels and border, as shown by ``repr``."""
@@ -313,3 +316,221 @@ class BoxSample(nn.Module):
     def extra_repr(self) -> str:
         """Border mode, as shown by ``repr``."""
         return f"border={self.border!r}"
+
+
+class GuidedFilter(nn.Module):
+    r"""He et al.'s guided filter as a module (twin of :func:`torchsat.guided_filter`).
+
+    Args:
+        radius: window radius in pixels (He et al.'s ``r``: ``2 r + 1`` pixels), a number >= 0.
+        eps: regularisation, a number > 0.
+        learnable: make ``radius`` and ``eps`` trainable (softplus parametrisation: both stay
+            positive; ``radius`` must then be > 0).
+        border: any :func:`torchsat.box_filter` border.
+        subsample: the fast guided filter's factor (1: exact).
+
+    Shape:
+        - guide: :math:`(N, C_g, H, W)`
+        - input: :math:`(N, C, H, W)`
+        - Output: :math:`(N, C, H, W)`
+
+    Example:
+        >>> import torch
+        >>> from torchsat.nn import GuidedFilter
+        >>> gf = GuidedFilter(4, 1e-2, learnable=True)
+        >>> gf
+        GuidedFilter(radius=4.0, eps=0.01, learnable=True, border='reflect')
+        >>> img = torch.rand(1, 3, 16, 16)
+        >>> gf(img, img).sum().backward()
+        >>> gf.raw_radius.grad is not None and gf.raw_eps.grad is not None
+        True
+    """
+
+    def __init__(
+        self, radius: float, eps: float, *, learnable: bool = False, border: str = "reflect", subsample: int = 1
+    ) -> None:
+        super().__init__()
+        if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not math.isfinite(radius) or radius < 0:
+            raise RuntimeError(f"GuidedFilter(): expected radius to be a finite number >= 0, but got {radius!r}")
+        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps <= 0:
+            raise RuntimeError(f"GuidedFilter(): expected eps to be a finite number > 0, but got {eps!r}")
+        if learnable and radius <= 0:
+            raise RuntimeError("GuidedFilter(): expected radius > 0 when learnable (softplus parametrisation)")
+        self.border = _check_border(border, type(self).__name__)
+        self.subsample = subsample
+        self.learnable = learnable
+        if learnable:
+            self.raw_radius = nn.Parameter(_inverse_softplus(torch.tensor(float(radius), dtype=torch.float64)))
+            self.raw_eps = nn.Parameter(_inverse_softplus(torch.tensor(float(eps), dtype=torch.float64)))
+        else:
+            self.register_buffer("raw_radius", torch.tensor(float(radius), dtype=torch.float64))
+            self.register_buffer("raw_eps", torch.tensor(float(eps), dtype=torch.float64))
+
+    @property
+    def radius(self) -> Tensor:
+        """The current radius in pixels."""
+        return F.softplus(self.raw_radius) if self.learnable else self.raw_radius
+
+    @property
+    def eps(self) -> Tensor:
+        """The current regularisation."""
+        return F.softplus(self.raw_eps) if self.learnable else self.raw_eps
+
+    def forward(self, guide: Tensor, input: Tensor) -> Tensor:
+        """Return :func:`torchsat.guided_filter` of ``input`` guided by ``guide``."""
+        eps = self.eps.to(torch.promote_types(guide.dtype, input.dtype))
+        return torchsat.guided_filter(guide, input, self.radius, eps, border=self.border, subsample=self.subsample)
+
+    def extra_repr(self) -> str:
+        """Radius, eps, learnability, border (and subsample), as shown by ``repr``."""
+        parts = [f"radius={round(float(self.radius.detach()), 6)}", f"eps={round(float(self.eps.detach()), 9)}"]
+        if self.learnable:
+            parts.append("learnable=True")
+        parts.append(f"border={self.border!r}")
+        if self.subsample != 1:
+            parts.append(f"subsample={self.subsample}")
+        return ", ".join(parts)
+
+
+
+def _box_axis(cum: Tensor, lo: Tensor, hi: Tensor, n: int) -> Tensor:
+    """``F(i + hi) - F(i + lo)`` for every position ``i < n`` along dim 2 and every plane.
+
+    ``cum`` is ``(N, C, n + 1, L)``: prefix sums along dim 2 (zero first entry); ``lo`` and ``hi``
+    are ``(C, F)`` box edges relative to the position. ``F`` is the piecewise-linear interpolation
+    of ``cum`` clamped to ``[0, n]`` (zero outside the image), so fractional edges are exact.
+    Returns ``(N, C, F, n, L)``.
+    """
+    c = lo.shape[0]
+    pos = torch.arange(n, dtype=cum.dtype, device=cum.device)
+    ci = torch.arange(c, device=cum.device).view(c, 1, 1)
+
+    def interp(edge: Tensor) -> Tensor:
+        p = (pos + edge.to(cum.dtype).unsqueeze(-1)).clamp(0.0, float(n))  # (C, F, n)
+        k = p.detach().floor().clamp(max=n - 1).long()
+        w = (p - k.to(cum.dtype)).unsqueeze(-1)
+        below, above = cum[:, ci, k], cum[:, ci, k + 1]  # (N, C, F, n, L)
+        return below + w * (above - below)
+
+    return interp(hi) - interp(lo)
+
+
+def box_conv2d(
+    input: Tensor, x_min: Tensor, x_max: Tensor, y_min: Tensor, y_max: Tensor, *, normalized: bool = True
+) -> Tensor:
+    r"""Box convolution (Burkov and Lempitsky 2018): every channel filtered by its own boxes.
+
+    Channel ``c``, filter ``f`` sums the zero-extended image over rows
+    ``[i + x_min[c, f], i + x_max[c, f] + 1]`` and columns ``[j + y_min[c, f], j + y_max[c, f] + 1]``
+    around pixel ``(i, j)`` (box-convolutions' convention: ``x`` is the row axis), fractional
+    edges exact, divided by the box area ``(x_max - x_min + 1)(y_max - y_min + 1)`` when
+    ``normalized``. Differentiable in the image and the four coordinates.
+
+    Args:
+        input: ``(N, C, H, W)`` floating image.
+        x_min: ``(C, F)`` top edges, rows relative to the pixel (``x_max >= x_min - 1``).
+        x_max: ``(C, F)`` bottom edges (the box ends at ``x_max + 1``).
+        y_min: ``(C, F)`` left edges, columns relative to the pixel.
+        y_max: ``(C, F)`` right edges (the box ends at ``y_max + 1``).
+        normalized: box means (True) or box sums (False).
+
+    Returns:
+        ``(N, C F, H, W)``: channel ``c F + f`` is channel ``c`` through filter ``f``.
+
+    Shape:
+        - input: :math:`(N, C, H, W)`
+        - x_min, x_max, y_min, y_max: :math:`(C, F)`
+        - output: :math:`(N, C F, H, W)`
+
+    Example:
+        >>> x = torch.arange(9.0).reshape(1, 1, 3, 3)
+        >>> zero = torch.zeros(1, 1)
+        >>> box_conv2d(x, zero - 1, zero + 1, zero - 1, zero + 1, normalized=False)[0, 0, 1, 1]  # 3 x 3 sum
+        tensor(36.)
+
+    Note:
+        Separable prefix sums in float64 read at the boxes' edges by per-plane index arithmetic:
+        O(1) per output pixel for any box size, but through tensor ops (a few output-sized float64
+        temporaries), not a fused kernel.
+    """
+    if input.dim() != 4 or not input.dtype.is_floating_point:
+        raise RuntimeError(
+            f"box_conv2d(): expected a floating input of shape (N, C, H, W), but got {list(input.shape)}"
+        )
+    c = input.shape[1]
+    for t, name in ((x_min, "x_min"), (x_max, "x_max"), (y_min, "y_min"), (y_max, "y_max")):
+        if t.dim() != 2 or t.shape[0] != c or t.shape != x_min.shape:
+            raise RuntimeError(
+                f"box_conv2d(): expected {name} of shape (C, F) = ({c}, F), the same for all four, "
+                f"but got {list(t.shape)}"
+            )
+        if not bool(torch.isfinite(t.detach()).all()):
+            raise RuntimeError(f"box_conv2d(): expected {name} to be finite, but it contains NaN or Inf")
+    if bool((x_max.detach() - x_min.detach() < -1).any()) or bool((y_max.detach() - y_min.detach() < -1).any()):
+        raise RuntimeError("box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)")
+    n, _, h, w = input.shape
+    nf = x_min.shape[1]
+    rows = F.pad(input.to(torch.float64).cumsum(-2), (0, 0, 1, 0))  # (N, C, H + 1, W)
+    sy = _box_axis(rows, x_min, x_max + 1, h)  # (N, C, F, H, W): the column sums of each box
+    cols = F.pad(sy.cumsum(-1), (1, 0)).flatten(1, 2).transpose(-1, -2)  # (N, C F, W + 1, H)
+    out = _box_axis(cols, y_min.reshape(-1, 1), (y_max + 1).reshape(-1, 1), w)[:, :, 0].transpose(-1, -2)
+    if normalized:
+        area = ((x_max - x_min + 1) * (y_max - y_min + 1)).reshape(1, c * nf, 1, 1).to(out.dtype)
+        out = out / area
+    return out.to(input.dtype)
+
+
+class BoxConv2d(nn.Module):
+    r"""A learnable box-convolution layer (Burkov and Lempitsky 2018; twin of :func:`box_conv2d`).
+
+    Each of the ``in_channels`` input channels is filtered by ``num_filters`` boxes with learnable
+    edges ``x_min, x_max, y_min, y_max`` (rows, then columns, relative to the pixel, as in
+    box-convolutions), exact for fractional edges; the output has ``in_channels * num_filters``
+    channels.
+
+    Args:
+        in_channels: input channels ``C``.
+        num_filters: boxes per channel ``F``.
+        max_size: ``(h, w)``, the initial boxes' scale: centres uniform in ``[-h/4, h/4]`` (rows)
+            and ``[-w/4, w/4]`` (columns), sizes uniform in ``[1, h/2]`` and ``[1, w/2]``.
+        normalized: box means (True, default) or box sums.
+
+    Shape:
+        - Input: :math:`(N, C, H, W)`
+        - Output: :math:`(N, C F, H, W)`
+
+    Example:
+        >>> import torch
+        >>> from torchsat.nn import BoxConv2d
+        >>> layer = BoxConv2d(3, 4, (32, 32))
+        >>> layer
+        BoxConv2d(in_channels=3, num_filters=4, normalized=True)
+        >>> layer(torch.rand(2, 3, 32, 32)).shape
+        torch.Size([2, 12, 32, 32])
+    """
+
+    def __init__(
+        self, in_channels: int, num_filters: int, max_size: tuple[int, int], *, normalized: bool = True
+    ) -> None:
+        super().__init__()
+        for v, name in ((in_channels, "in_channels"), (num_filters, "num_filters")):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise RuntimeError(f"BoxConv2d(): expected {name} to be an int >= 1, but got {v!r}")
+        self.in_channels, self.num_filters, self.normalized = in_channels, num_filters, normalized
+        h, w = max_size
+        shape = (in_channels, num_filters)
+        cy, cx = (torch.rand(shape) - 0.5) * (h / 2), (torch.rand(shape) - 0.5) * (w / 2)
+        sh, sw = 1 + torch.rand(shape) * max(h / 2 - 1, 0), 1 + torch.rand(shape) * max(w / 2 - 1, 0)
+        # a box of size s around centre c spans [c - s/2, c + s/2] = [x_min, x_max + 1]
+        self.x_min = nn.Parameter(cy - sh / 2)
+        self.x_max = nn.Parameter(cy + sh / 2 - 1)
+        self.y_min = nn.Parameter(cx - sw / 2)
+        self.y_max = nn.Parameter(cx + sw / 2 - 1)
+
+    def forward(self, input: Tensor) -> Tensor:
+        """Return :func:`box_conv2d` of ``input`` with the layer's boxes."""
+        return box_conv2d(input, self.x_min, self.x_max, self.y_min, self.y_max, normalized=self.normalized)
+
+    def extra_repr(self) -> str:
+        """Channels, filters and normalisation, as shown by ``repr``."""
+        return f"in_channels={self.in_channels}, num_filters={self.num_filters}, normalized={self.normalized}"
