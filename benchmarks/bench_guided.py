@@ -46,7 +46,17 @@ def guided_cumsum(guide: torch.Tensor, p: torch.Tensor, r: int, eps: float) -> t
     mi, mp = mean(guide), mean(p)
     cov = torch.stack([mean(guide[:, i : i + 1] * p) - mi[:, i : i + 1] * mp for i in range(c)], 1)
     var = torch.stack(
-        [torch.stack([mean(guide[:, i] * guide[:, j]) - mi[:, i] * mi[:, j] for j in range(c)], 1) for i in range(c)], 1
+        [
+            torch.cat(
+                [
+                    mean(guide[:, i : i + 1] * guide[:, j : j + 1]) - mi[:, i : i + 1] * mi[:, j : j + 1]
+                    for j in range(c)
+                ],
+                1,
+            )
+            for i in range(c)
+        ],
+        1,
     )
     m = var + eps * torch.eye(c, dtype=guide.dtype).view(1, c, c, 1, 1)
     a = torch.linalg.solve(m.permute(0, 3, 4, 1, 2), cov.permute(0, 3, 4, 1, 2)).permute(0, 3, 4, 1, 2)
