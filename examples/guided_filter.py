@@ -12,6 +12,7 @@ Example::
 
     python examples/guided_filter.py
     python examples/guided_filter.py --radius 4 --eps 1e-3 --noise 0.05
+    python examples/guided_filter.py --downsample 2 --radius 3      # the README picture
 """
 
 from __future__ import annotations
@@ -40,13 +41,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--noise", type=float, default=0.06, help="standard deviation of the added noise")
     parser.add_argument("--border", default="reflect", help="box_filter border mode")
     parser.add_argument("--seed", type=int, default=0, help="noise seed")
+    parser.add_argument("--downsample", type=int, default=1, help="average-pool the image by this factor first")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "guided_filter.png", help="output PNG")
     parser.add_argument(
         "--docs", type=str, default=str(ROOT / "docs" / "images" / "guided_filter.png"), help="README copy; '' to skip"
     )
     args = parser.parse_args(argv)
-    if args.radius < 0 or args.eps <= 0 or args.noise < 0:
-        parser.error("--radius must be >= 0, --eps > 0 and --noise >= 0")
+    if args.radius < 0 or args.eps <= 0 or args.noise < 0 or args.downsample < 1:
+        parser.error("--radius must be >= 0, --eps > 0, --noise >= 0 and --downsample >= 1")
     return args
 
 
@@ -58,6 +60,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         image = image.expand(3, -1, -1)
     operator = "reinhard" if float(image.max()) > 1 else "clamp"
     clean = tio.tonemap(image, operator=operator).unsqueeze(0)  # display values in [0, 1]
+    clean = torch.nn.functional.avg_pool2d(clean, args.downsample) if args.downsample > 1 else clean
     g = torch.Generator().manual_seed(args.seed)
     noisy = clean + args.noise * torch.randn(clean.shape, generator=g)
     t0 = time.perf_counter()
