@@ -247,7 +247,7 @@ def test_radius_zero_gradient(gen: torch.Generator) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"table_dtype": torch.float32}, {"offset": 0.5}, {"offset": "mean"}, {"table_dtype": torch.float64}],
+    [{"table_dtype": torch.float32}, {"value_offset": 0.5}, {"value_offset": "mean"}, {"table_dtype": torch.float64}],
 )
 def test_table_options(kwargs: dict, gen: torch.Generator) -> None:
     x = torch.rand(2, 3, 20, 24, generator=gen)
@@ -262,7 +262,7 @@ def test_offset_improves_plain_float32_table(gen: torch.Generator) -> None:
     x = torch.rand(1, 1, 512, 512, generator=gen) * 0.2 + 0.4
     ref = scipy_box(x, 1, 1, "normalize")
     err = {}
-    for name, kw in {"plain": {}, "half": {"offset": 0.5}, "mean": {"offset": "mean"}}.items():
+    for name, kw in {"plain": {}, "half": {"value_offset": 0.5}, "mean": {"value_offset": "mean"}}.items():
         out = torchsat.box_filter(x, 1.5, table_dtype=torch.float32, **kw)
         err[name] = (out.double() - ref).abs().max().item()
     default = (torchsat.box_filter(x, 1.5).double() - ref).abs().max().item()
