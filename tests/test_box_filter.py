@@ -14,7 +14,13 @@ import torchsat
 
 ERRORS = (RuntimeError, ValueError, TypeError)
 FLOAT_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
-SCIPY_MODES = {"zero": "constant", "replicate": "nearest", "reflect": "reflect", "wrap": "wrap"}
+SCIPY_MODES = {
+    "zeros": "constant",
+    "replicate": "nearest",
+    "reflect": "mirror",
+    "symmetric": "reflect",
+    "circular": "wrap",
+}
 
 
 def fractional_radii(shape: tuple[int, ...], gen: torch.Generator, lo: int = 0, hi: int = 3) -> torch.Tensor:
@@ -141,9 +147,9 @@ def test_half_precision_gradients(dtype: torch.dtype, gen: torch.Generator) -> N
     torch.testing.assert_close(gr.double(), er, rtol=rtol, atol=4 * atol)
 
 
-def test_integer_input_rejected() -> None:
+def test_complex_input_rejected() -> None:
     with pytest.raises(ERRORS, match=r"(?i)input"):
-        torchsat.box_filter(torch.ones(4, 4, dtype=torch.int32), 1.5)
+        torchsat.box_filter(torch.ones(4, 4, dtype=torch.complex64), 1.5)
 
 
 @pytest.mark.parametrize("border", ["normalize", "zero", "wrap"])
@@ -241,7 +247,7 @@ def test_radius_zero_gradient(gen: torch.Generator) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"table_dtype": torch.float32}, {"offset": 0.5}, {"offset": "mean"}, {"table_dtype": torch.float64}],
+    [{"table_dtype": torch.float32}, {"value_offset": 0.5}, {"value_offset": "mean"}, {"table_dtype": torch.float64}],
 )
 def test_table_options(kwargs: dict, gen: torch.Generator) -> None:
     x = torch.rand(2, 3, 20, 24, generator=gen)
@@ -256,7 +262,7 @@ def test_offset_improves_plain_float32_table(gen: torch.Generator) -> None:
     x = torch.rand(1, 1, 512, 512, generator=gen) * 0.2 + 0.4
     ref = scipy_box(x, 1, 1, "normalize")
     err = {}
-    for name, kw in {"plain": {}, "half": {"offset": 0.5}, "mean": {"offset": "mean"}}.items():
+    for name, kw in {"plain": {}, "half": {"value_offset": 0.5}, "mean": {"value_offset": "mean"}}.items():
         out = torchsat.box_filter(x, 1.5, table_dtype=torch.float32, **kw)
         err[name] = (out.double() - ref).abs().max().item()
     default = (torchsat.box_filter(x, 1.5).double() - ref).abs().max().item()
@@ -445,7 +451,7 @@ def test_bad_radius_names_the_axis() -> None:
 
 def test_bad_offset_shape() -> None:
     with pytest.raises(ERRORS, match=r"(?i)offset"):
-        torchsat.box_filter(torch.rand(1, 1, 4, 4), 1.0, offset=torch.ones(3, 1, 1))
+        torchsat.box_filter(torch.rand(1, 1, 4, 4), 1.0, value_offset=torch.ones(3, 1, 1))
 
 
 def test_bad_radius_container() -> None:
@@ -477,4 +483,4 @@ def test_bad_table_options() -> None:
     with pytest.raises(ERRORS, match=r"(?i)table_dtype"):
         torchsat.box_filter(x, 1.0, table_dtype=torch.float16)
     with pytest.raises(ERRORS, match=r"(?i)offset"):
-        torchsat.box_filter(x, 1.0, offset="median")
+        torchsat.box_filter(x, 1.0, value_offset="median")

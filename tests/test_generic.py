@@ -26,7 +26,8 @@ from torchsat.ops import generic_name
 
 ops = torch.ops.torchsat
 F64 = torch.float64
-BORDERS = ["zero", "normalize", "replicate", "reflect", "wrap"]
+# every mode, and the two aliases on the side
+BORDERS = ["zeros", "normalize", "replicate", "reflect", "symmetric", "circular"]
 
 PUBLIC = [
     "sat",
@@ -121,7 +122,7 @@ def test_box_sample_matches_cpu(border: str, shape: tuple, raw_table: bool) -> N
             assert_match(got, exp, scale * max(shape[2:4]))
 
 
-@pytest.mark.parametrize("border", ["zero", "wrap"])
+@pytest.mark.parametrize("border", ["zero", "wrap", "reflect"])
 def test_box_sample_dtypes_strides_and_broadcast_half(border: str) -> None:
     table, grid, half = sample_inputs(3, 2, 3, 6, 8, 5, 4)
     scale = table.abs().max().item()
@@ -193,6 +194,32 @@ def test_box_filter_matches_cpu(border: str, shape: tuple, kind: str) -> None:
         exp = ops._box_filter_with_derivs(x, ryo.expand(shape), rxo, border)
         for a, b in zip(got, exp):
             assert_match(a, b, scale * max(shape[2:]))
+
+
+@pytest.mark.parametrize("border", BORDERS)
+def test_tiny_radii_match_cpu(border: str) -> None:
+    # radii below a float64 step of the centre, and every r < 0.5: the pixel, zero radius gradient
+    g = gen(len(border) + 90)
+    x = torch.rand(1, 2, 4, 5, dtype=F64, generator=g)
+    tiny = torch.tensor([0.0, 1e-300, 1e-20, 1e-17, 1e-12, 0.25, 0.4999999, 0.5], dtype=F64)
+    r = tiny[torch.randint(len(tiny), (1, 1, 4, 5), generator=g)]
+    for ry, rx in ((r, r), (torch.tensor(1e-20, dtype=F64), r), (r, torch.tensor(0.5, dtype=F64))):
+        out = ops._box_filter_generic(x, ry, rx, border)
+        assert torch.isfinite(out).all()
+        assert_match(out, ops.box_filter(x, ry, rx, border), 1.0)
+        gr = torch.randn(x.shape, dtype=F64, generator=g)
+        for got, exp in zip(
+            ops._box_filter_backward_generic(gr, x, ry, rx, border, [True, True, True]),
+            ops._box_filter_backward(gr, x, ry, rx, border, [True, True, True]),
+        ):
+            assert torch.isfinite(got).all()
+            assert_match(got, exp, 20.0)
+    table = torchsat.sat(x, dtype=F64)
+    grid = torch.rand(1, 3, 4, 2, dtype=F64, generator=g) * 2 - 1
+    half = torch.tensor([0.0, 1e-17, 1e-300], dtype=F64).view(1, 3, 1, 1).expand(1, 3, 4, 2)
+    got = ops._box_sample_generic(table, grid, half, border)
+    assert torch.isfinite(got).all()
+    assert_match(got, ops.box_sample(table, grid, half, border), 1.0)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])

@@ -4,7 +4,8 @@
 // image at integer positions; linear interpolation gives F exactly at real positions. A border
 // mode extends the image beyond [0, n]; the integral G of the extended image is again a short
 // linear combination of table entries (zero/normalize: F(clamp(x)); replicate: linear
-// continuation; wrap: k*T[n] + F(r); reflect: period 2n, mirrored second half). The box integral
+// continuation; wrap: k*T[n] + F(r); symmetric: period 2n, mirrored second half; reflect: period
+// 2n - 2, the second half mirrored without the edge pixels). The box integral
 // G(x1) - G(x0) along each axis is therefore a list of at most kMaxTerms (index, weight) pairs,
 // and the 2D box integral is the outer product of the two lists contracted with the table:
 // exact (up to rounding) for any real box, boxes wider than the image included. Derivatives
@@ -85,6 +86,17 @@ TS_INLINE void axis_cell_weights(double x0, double x1, I n, I& i0, I& i1, double
   w3 = same ? 0.0 : -f0;
 }
 
+// A box filter's box of radius r around a pixel centre lies inside its pixel when r < 0.5: its mean
+// is the pixel and its derivatives are 0 -- the limit r -> 0, which r = 0 returns. The kernels read
+// such a box as the pixel itself (the box of r = 0.5) with zero gradient: the box of the rounded
+// edges c - r, c + r has length 0 for r below half a float64 step of c, and 0 / 0 was NaN.
+TS_INLINE bool within_pixel(double r) { return !(r >= 0.5); }
+TS_INLINE double pixel_half(double r) { return r >= 0.5 ? r : 0.5; }
+
+// Both edges of a box in one cell of the (border-extended) axis: its mean along that axis is the
+// cell's value whatever its length, and its derivatives along that axis are 0.
+TS_INLINE bool one_cell(double x0, double x1) { return std::floor(x0) == std::floor(x1); }
+
 constexpr int kMaxTerms = 8;
 
 struct Terms {
@@ -119,10 +131,17 @@ inline int64_t border_index(int64_t m, int64_t n, Border b) {
       const int64_t r = m % n;
       return r < 0 ? r + n : r;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       int64_t r = m % (2 * n);
       if (r < 0) r += 2 * n;
       return r < n ? r : 2 * n - 1 - r;
+    }
+    case Border::Reflect: {
+      if (n == 1) return 0;
+      const int64_t p = 2 * n - 2;
+      int64_t r = m % p;
+      if (r < 0) r += p;
+      return r < n ? r : p - r;
     }
   }
   return -1;
@@ -188,7 +207,7 @@ inline void add_G(Terms& t, double x, double s, int64_t n, Border b) {
       add_F(t, r, s, n);
       break;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       double k;
       const double r = reduce(x, 2.0 * nd, &k);
       t.add(n, s * 2.0 * k);
@@ -197,6 +216,23 @@ inline void add_G(Terms& t, double x, double s, int64_t n, Border b) {
       } else {
         t.add(n, 2.0 * s);
         add_F(t, 2.0 * nd - r, -s, n);
+      }
+      break;
+    }
+    case Border::Reflect: {
+      // n >= 2 (make_axis takes n = 1 as replicate): [n, 2n - 2] is [1, n - 1] mirrored about
+      // n - 1/2, and one period integrates to T[n] + T[n-1] - T[1].
+      double k;
+      const double r = reduce(x, 2.0 * nd - 2.0, &k);
+      t.add(n, s * k);
+      t.add(n - 1, s * k);
+      t.add(1, -s * k);
+      if (r <= nd) {
+        add_F(t, r, s, n);
+      } else {
+        t.add(n, s);
+        t.add(n - 1, s);
+        add_F(t, 2.0 * nd - 1.0 - r, -s, n);
       }
       break;
     }
@@ -220,10 +256,16 @@ inline void add_dG(Terms& t, double x, double s, int64_t n, Border b) {
       add_dF(t, x == nd ? nd : reduce(x, nd, &k), s, n);  // x == n: the left one, as inside the image
       break;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       double k;
       const double r = reduce(x, 2.0 * nd, &k);
       add_dF(t, r < nd ? r : 2.0 * nd - r, s, n);
+      break;
+    }
+    case Border::Reflect: {  // as symmetric: the left derivative at the integers of the mirrored half
+      double k;
+      const double r = reduce(x, 2.0 * nd - 2.0, &k);
+      add_dF(t, r < nd ? r : 2.0 * nd - 1.0 - r, s, n);
       break;
     }
   }
@@ -237,10 +279,10 @@ struct Axis {
   double dL0 = 0.0;  // dL/dx0
   double dL1 = 0.0;  // dL/dx1
   double Lin = 0.0;  // length inside the image (for value offsets under the zero border)
-  bool degenerate = false;  // r == 0: the pixel containing c, zero gradients on this axis
+  bool degenerate = false;  // a box inside one cell (r == 0 included): that cell, zero gradients on this axis
 };
 
-// Under replicate/reflect/wrap, radii beyond this many pixels are clamped: the box mean then
+// Under replicate/reflect/symmetric/wrap, radii beyond this many pixels are clamped: the box mean then
 // differs from its limit by O(n / kMaxExtendedRadius) relative, and the weights stay far from
 // overflow.
 constexpr double kMaxExtendedRadius = 1099511627776.0;  // 2^40
@@ -251,12 +293,13 @@ inline bool make_axis(Axis& a, double c, double r, int64_t n, Border b, bool gra
   a.P0.clear();
   a.P1.clear();
   if (!std::isfinite(c) || !std::isfinite(r)) return false;
+  if (b == Border::Reflect && n == 1) b = Border::Replicate;  // the mirror of one pixel is that pixel
   const double nd = static_cast<double>(n);
   // Move far-away centres to an equivalent place (exact: fmod is exact, the extension is periodic
   // or constant there), so that huge coordinates do not cancel.
-  if (b == Border::Wrap || b == Border::Reflect) {
+  if (b == Border::Wrap || b == Border::Symmetric || b == Border::Reflect) {
     r = std::min(r, kMaxExtendedRadius);
-    const double period = b == Border::Wrap ? nd : 2.0 * nd;
+    const double period = b == Border::Wrap ? nd : b == Border::Symmetric ? 2.0 * nd : 2.0 * nd - 2.0;
     c = std::fmod(c, period);
     if (c < 0.0) c += period;
   } else if (b == Border::Replicate) {
@@ -264,7 +307,7 @@ inline bool make_axis(Axis& a, double c, double r, int64_t n, Border b, bool gra
     c = std::min(std::max(c, -r), nd + r);
   }
   double x0 = c - r, x1 = c + r;
-  a.degenerate = !(r > 0.0);
+  a.degenerate = !(r > 0.0) || one_cell(x0, x1);
   if (a.degenerate) {
     x0 = std::floor(c);
     x1 = x0 + 1.0;
@@ -387,6 +430,7 @@ struct InteriorBox {
   inline bool init(int64_t W, int64_t H, double cx, double rx, double cy, double ry) {
     if (!(rx > 0.0 && ry > 0.0)) return false;
     const double x0 = cx - rx, x1 = cx + rx, y0 = cy - ry, y1 = cy + ry;
+    if (one_cell(x0, x1) || one_cell(y0, y1)) return false;  // make_axis: that cell, zero gradients
     if (!(x0 >= 0.0 && y0 >= 0.0 && x1 <= static_cast<double>(W) && y1 <= static_cast<double>(H))) return false;
     axis(x0, x1, W, xi, xw, &nx, &cx0, &cx1);
     axis(y0, y1, H, yi, yw, &ny, &cy0, &cy1);

@@ -16,6 +16,7 @@
 
 #include <ATen/ATen.h>
 
+#include <utility>
 #include <vector>
 
 #include "ops/box_checks.h"
@@ -54,7 +55,7 @@ struct Axis {
   at::Tensor L;                    // length entering the area (normalize: the part inside the image)
   at::Tensor Lin;                  // length inside the image (value offsets under the zero border)
   at::Tensor ok;                   // c and r finite (else the box is NaN, with zero gradients)
-  at::Tensor deg;                  // r == 0: the pixel containing c, zero gradients on this axis
+  at::Tensor deg;                  // a box inside one cell (r == 0 included): that cell, zero gradients
   // with grads: G'(x0) = s0 (T[j0 + 1] - T[j0]), G'(x1) likewise, dL/dx0, dL/dx1
   at::Tensor j0, j1, s0, s1, dL0, dL1;
 };
@@ -76,9 +77,11 @@ inline void reduce(const at::Tensor& x, double period, at::Tensor& r, at::Tensor
   k = at::where(over, k + 1.0, k);
 }
 
-// G(x) = wa T[i] + wb T[i + 1] + k T[n] (k undefined where the border has no T[n] term).
+// G(x) = wa T[i] + wb T[i + 1] + sum of w T[index] over the extra terms (whole periods of the
+// periodic borders: T[n] for circular and symmetric, T[n] + T[n - 1] - T[1] for reflect).
 struct Edge {
-  at::Tensor i, wa, wb, k;
+  at::Tensor i, wa, wb;
+  std::vector<std::pair<int64_t, at::Tensor>> extra;
 };
 
 inline Edge edge(const at::Tensor& x, int64_t n, Border b) {
@@ -101,14 +104,15 @@ inline Edge edge(const at::Tensor& x, int64_t n, Border b) {
       break;
     }
     case Border::Wrap: {
-      at::Tensor r;
-      reduce(x, nd, r, e.k);
+      at::Tensor r, k;
+      reduce(x, nd, r, k);
       e.i = cell(r, n);
       e.wb = r - e.i;
       e.wa = 1.0 - e.wb;
+      e.extra = {{n, k}};
       break;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       at::Tensor r, k;
       reduce(x, 2.0 * nd, r, k);
       const at::Tensor hi = r > nd;  // the mirrored half: 2 T[n] - F(2n - r)
@@ -118,7 +122,23 @@ inline Edge edge(const at::Tensor& x, int64_t n, Border b) {
       const at::Tensor sg = at::where(hi, -1.0, 1.0).to(x.scalar_type());
       e.wa = sg * (1.0 - f);
       e.wb = sg * f;
-      e.k = 2.0 * k + at::where(hi, 2.0, 0.0).to(x.scalar_type());
+      e.extra = {{n, 2.0 * k + at::where(hi, 2.0, 0.0).to(x.scalar_type())}};
+      break;
+    }
+    case Border::Reflect: {
+      // n >= 2 (make_axis takes n = 1 as replicate): period 2n - 2, [n, 2n - 2] is [1, n - 1]
+      // mirrored about n - 1/2: G = T[n] + T[n - 1] - F(2n - 1 - r) there (cpu::add_G)
+      at::Tensor r, k;
+      reduce(x, 2.0 * nd - 2.0, r, k);
+      const at::Tensor hi = r > nd;
+      const at::Tensor u = at::where(hi, 2.0 * nd - 1.0 - r, r);
+      e.i = cell(u, n);
+      const at::Tensor f = u - e.i;
+      const at::Tensor sg = at::where(hi, -1.0, 1.0).to(x.scalar_type());
+      e.wa = sg * (1.0 - f);
+      e.wb = sg * f;
+      const at::Tensor top = k + hi.to(x.scalar_type());
+      e.extra = {{n, top}, {n - 1, top}, {1, -k}};
       break;
     }
   }
@@ -144,10 +164,16 @@ inline void edge_derivative(const at::Tensor& x, int64_t n, Border b, at::Tensor
       j = cell(at::where(x == nd, x, r), n);  // x == n: the left derivative, as inside the image
       break;
     }
-    case Border::Reflect: {
+    case Border::Symmetric: {
       at::Tensor r, k;
       reduce(x, 2.0 * nd, r, k);
       j = cell(at::where(r < nd, r, 2.0 * nd - r), n);
+      break;
+    }
+    case Border::Reflect: {  // as symmetric: the left derivative at the integers of the mirrored half
+      at::Tensor r, k;
+      reduce(x, 2.0 * nd - 2.0, r, k);
+      j = cell(at::where(r < nd, r, 2.0 * nd - 1.0 - r), n);
       break;
     }
   }
@@ -173,10 +199,11 @@ inline Axis make_axis(at::Tensor c, at::Tensor r, int64_t n, Border b, bool grad
     c = at::where(a.ok, c, 0.0);
     r = at::where(a.ok, r, 0.0);
   }
-  if (b == Border::Wrap || b == Border::Reflect) {
+  if (b == Border::Reflect && n == 1) b = Border::Replicate;  // the mirror of one pixel is that pixel
+  if (b == Border::Wrap || b == Border::Symmetric || b == Border::Reflect) {
     // far-away centres moved to an equivalent place (exact: the extension is periodic)
     r = at::clamp_max(r, kMaxExtendedRadius);
-    const double period = b == Border::Wrap ? nd : 2.0 * nd;
+    const double period = b == Border::Wrap ? nd : b == Border::Symmetric ? 2.0 * nd : 2.0 * nd - 2.0;
     c = at::fmod(c, period);
     c = at::where(c < 0.0, c + period, c);
   } else if (b == Border::Replicate) {
@@ -184,14 +211,13 @@ inline Axis make_axis(at::Tensor c, at::Tensor r, int64_t n, Border b, bool grad
     c = at::maximum(at::minimum(c, nd + r), -r);
   }
   at::Tensor x0 = c - r, x1 = c + r;
-  if (known.positive) {
-    a.deg = at::zeros({}, c.options().dtype(at::kBool));
-  } else {
-    a.deg = r <= 0.0;  // r == 0: the cell containing c
-    const at::Tensor fl = at::floor(c);
-    x0 = at::where(a.deg, fl, x0);
-    x1 = at::where(a.deg, fl + 1.0, x1);
-  }
+  // r == 0, or both edges in one cell (tiny boxes included, whose edges may round to one value):
+  // the cell containing c, zero gradients on this axis (cpu::one_cell)
+  a.deg = at::floor(x0) == at::floor(x1);
+  if (!known.positive) a.deg = a.deg | (r <= 0.0);
+  const at::Tensor fl = at::floor(c);
+  x0 = at::where(a.deg, fl, x0);
+  x1 = at::where(a.deg, fl + 1.0, x1);
   const at::Tensor i0f = at::floor(x0);
   const at::Tensor same = (x0 >= 0.0) & (x1 <= nd) & (i0f == detail::cell(x1, n));
   const at::Tensor len = x1 - x0;
@@ -201,9 +227,9 @@ inline Axis make_axis(at::Tensor c, at::Tensor r, int64_t n, Border b, bool grad
   a.idx = {i1, i1 + 1, i0, i0 + 1};
   a.w = {at::where(same, -len, e1.wa), at::where(same, len, e1.wb), at::where(same, zero, -e0.wa),
          at::where(same, zero, -e0.wb)};
-  if (e1.k.defined()) {
-    a.idx.push_back(at::full_like(i1, n));
-    a.w.push_back(at::where(same, zero, e1.k - e0.k));
+  for (size_t t = 0; t < e1.extra.size(); ++t) {
+    a.idx.push_back(at::full_like(i1, e1.extra[t].first));
+    a.w.push_back(at::where(same, zero, e1.extra[t].second - e0.extra[t].second));
   }
   const at::Tensor lo = at::clamp(x0, 0.0, nd), hi = at::clamp(x1, 0.0, nd);
   a.Lin = hi - lo;
