@@ -80,8 +80,8 @@ def glossy_inputs(size: int, frame: int, seed: int = 0):
 def glossy_methods(size: int) -> dict[str, Any]:
     extent = 1.0 + E.DEFAULT_MARGIN
     widths, weights = E.BOX_MIXTURES[1]
-    sa = E._solid_angle(size, extent)
-    sc = (extent, E.seam_band(E.DEFAULT_MARGIN), E.MIN_BOX_TEXELS, E.MAX_HALF_ANGLE, E._MIN_DEN, list(widths),
+    sa = E.lookup._solid_angle(size, extent)
+    sc = (extent, E.seam_band(E.DEFAULT_MARGIN), E.MIN_BOX_TEXELS, E.MAX_HALF_ANGLE, E._common._MIN_DEN, list(widths),
           list(weights))  # fmt: skip
     return {
         "native": lambda f, d, n: ops._glossy_lookup(f, sa, d, n, *sc)[0],

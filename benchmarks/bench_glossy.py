@@ -222,7 +222,7 @@ class Bench:
         run, zero = self.fwd_bwd(self.via_reflect(E.glossy_lookup))
         self.record(res, "  torchsat, reflect in Python: forward+backward", run, setup=zero)
         extent = 1 + E.DEFAULT_MARGIN
-        sa = E._solid_angle(self.args.face_size, extent)
+        sa = E.lookup._solid_angle(self.args.face_size, extent)
         no_dirs = torch.zeros(1, 0, 3)
         self.record(
             res,
@@ -236,12 +236,12 @@ class Bench:
                 E.seam_band(),
                 E.MIN_BOX_TEXELS,
                 E.MAX_HALF_ANGLE,
-                E._MIN_DEN,
+                E._common._MIN_DEN,
                 [1.0],
                 [1.0],
             ),
         )
-        table = E._build_table(self.faces, extent)
+        table = E.lookup._build_table(self.faces, extent)
         grid = torch.rand(1, 1, self.pixels, 2, dtype=torch.float64) * 2 - 1
         half = torch.rand(1, 1, self.pixels, 2, dtype=torch.float64) * 0.02
         self.record(

@@ -88,7 +88,7 @@ def test_faces_integrate_to_four_pi() -> None:
     # both unit discs, with the texels straddling the rim cut by 8x8 supersampled coverage
     size, k = 128, 8
     w = E.face_texel_solid_angle(size, margin=0.25)
-    uv = E._face_texel_centres(size, 1.25, F64, None, supersample=k)
+    uv = E.mapping._face_texel_centres(size, 1.25, F64, None, supersample=k)
     cover = F.avg_pool2d(((uv**2).sum(-1) <= 1).to(F64)[None, None], k)[0, 0]
     assert abs(2 * float((w * cover).sum()) - 4 * math.pi) < 1e-4
     # a face with a huge margin covers the whole sphere but 4 pi / (1 + M²) near its far pole
@@ -126,14 +126,14 @@ def test_equirect_to_paraboloid_matches_direct_evaluation() -> None:
     env = smooth_env(E.equirect_directions(64, dtype=F64))[None, None].expand(2, 3, -1, -1)
     faces = E.equirect_to_paraboloid(env, 32, supersample=1)
     assert faces.shape == (2, 2, 3, 32, 32) and faces.dtype == F64
-    uv = E._face_texel_centres(32, 1 + E.DEFAULT_MARGIN, F64, None)
+    uv = E.mapping._face_texel_centres(32, 1 + E.DEFAULT_MARGIN, F64, None)
     for f in (0, 1):
         direct = smooth_env(E.paraboloid_to_direction(uv, f))
         assert (faces[:, f] - direct).abs().max() < 1e-3  # measured 4.5e-4 (bilinear, 64 x 128 map)
 
 
 def test_paraboloid_to_equirect_matches_direct_evaluation() -> None:
-    uv = E._face_texel_centres(32, 1 + E.DEFAULT_MARGIN, F64, None)
+    uv = E.mapping._face_texel_centres(32, 1 + E.DEFAULT_MARGIN, F64, None)
     faces = torch.stack([smooth_env(E.paraboloid_to_direction(uv, f)) for f in (0, 1)])[None, :, None]
     back = E.paraboloid_to_equirect(faces, 32)
     assert back.shape == (1, 1, 32, 64)
@@ -362,14 +362,14 @@ def test_gradcheck_render_normals_and_mipmap() -> None:
 def test_prefiltered_levels_against_closed_form() -> None:
     # L = 2 + ω·e on the faces: every prefiltered texel at direction R is 2 + (R·e) (n + 1) / (n + 2)
     size, extent = 64, 1.25
-    uv = E._face_texel_centres(size, extent, F64, None)
+    uv = E.mapping._face_texel_centres(size, extent, F64, None)
     om = torch.stack([E.paraboloid_to_direction(uv, 0), E.paraboloid_to_direction(uv, 1)])  # (2, S, S, 3)
     faces = (2 + om @ E1)[None, :, None]
     pre = E.prefilter_glossy(faces, (10.0, 100.0))
     # measured max relative errors 5.8e-4 (n = 10) and 2.2e-3 (n = 100): texel-centre sampling
     for lv, n in zip(pre.levels, pre.exponents):
         s = lv.shape[-1]
-        tuv = E._face_texel_centres(s, extent, F64, None)
+        tuv = E.mapping._face_texel_centres(s, extent, F64, None)
         r = torch.stack([E.paraboloid_to_direction(tuv, 0), E.paraboloid_to_direction(tuv, 1)])
         exact = 2 + (r @ E1) * (n + 1) / (n + 2)
         assert ((lv[0, :, 0] - exact).abs() / exact).max() < 5e-3
@@ -414,7 +414,7 @@ def test_compile_path_equals_eager_path(margin: float, boxes: int) -> None:
     weight = torch.rand(2, 3, 60, dtype=F64, generator=gen(42))
     results = []
     for both in (False, True):
-        out = E._glossy_lookup(faces, d, n, margin, boxes, both_faces=both)
+        out = E.lookup._glossy_lookup(faces, d, n, margin, boxes, both_faces=both)
         results.append((out, torch.autograd.grad((out * weight).sum(), (faces, d, n))))
     (out0, grads0), (out1, grads1) = results
     torch.testing.assert_close(out1, out0, rtol=0, atol=0)

@@ -1,6 +1,6 @@
 """Tests for the fused CPU glossy lookup (torch.ops.torchsat._glossy_lookup and its backward).
 
-The reference is ``envmap._glossy_lookup_composite``: the same arithmetic as tensor ops over the
+The reference is ``envmap.lookup._glossy_lookup_composite``: the same arithmetic as tensor ops over the
 side-by-side float64 SAT (itself tested against brute force in test_envmap.py).
 """
 
@@ -47,8 +47,10 @@ def inputs(
 def op_args(s: int, margin: float, boxes: int) -> tuple:
     extent = 1 + margin
     widths, weights = E.BOX_MIXTURES[boxes]
-    sa = E._solid_angle(s, extent)
-    scalars = (extent, E.seam_band(margin), E.MIN_BOX_TEXELS, E.MAX_HALF_ANGLE, E._MIN_DEN, list(widths), list(weights))
+    sa = E.lookup._solid_angle(s, extent)
+    scalars = (
+        extent, E.seam_band(margin), E.MIN_BOX_TEXELS, E.MAX_HALF_ANGLE, E._common._MIN_DEN, list(widths), list(weights)
+    )
     return sa, scalars
 
 
@@ -57,8 +59,8 @@ def op_args(s: int, margin: float, boxes: int) -> tuple:
 @pytest.mark.parametrize("c", [1, 3, 4, 9])  # C + 1 = 2, 4 (one group of 4), 5 (one of 8), 10 (two of 8)
 def test_fused_matches_composite(boxes: int, margin: float, c: int) -> None:
     faces, d, n = inputs(2, c, 12, 150, seed=c * 10 + boxes)
-    ref = E._glossy_lookup_composite(faces, d, n, margin, boxes, both_faces=False)
-    got = E._glossy_lookup(faces, d, n, margin, boxes, both_faces=False)
+    ref = E.lookup._glossy_lookup_composite(faces, d, n, margin, boxes, both_faces=False)
+    got = E.lookup._glossy_lookup(faces, d, n, margin, boxes, both_faces=False)
     torch.testing.assert_close(got, ref, rtol=1e-11, atol=1e-11)
 
 
@@ -69,7 +71,7 @@ def test_fused_gradients_match_composite(boxes: int, c: int) -> None:
     leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
     g = torch.randn(1, c, 90, dtype=F64, generator=gen(3))
     grads = []
-    for fn in (E._glossy_lookup, E._glossy_lookup_composite):
+    for fn in (E.lookup._glossy_lookup, E.lookup._glossy_lookup_composite):
         out = fn(*leaves, 0.25, boxes, both_faces=False)
         grads.append(torch.autograd.grad(out, leaves, g))
     for got, ref in zip(*grads):
@@ -80,7 +82,7 @@ def test_fused_gradients_match_composite(boxes: int, c: int) -> None:
 @pytest.mark.parametrize("dir_dtype", [torch.float32, torch.float64])
 def test_dtypes(face_dtype: torch.dtype, dir_dtype: torch.dtype) -> None:
     faces, d, n = inputs(1, 3, 16, 200, seed=11)
-    ref = E._glossy_lookup_composite(faces, d, n, 0.25, 1, both_faces=False)
+    ref = E.lookup._glossy_lookup_composite(faces, d, n, 0.25, 1, both_faces=False)
     out = E.glossy_lookup(faces.to(face_dtype), d.to(dir_dtype), n.to(dir_dtype))
     assert out.dtype == face_dtype
     # float32 inputs: the rounding of the inputs moves the boxes a little
@@ -142,10 +144,10 @@ def test_simd_levels_agree(simd_level: str) -> None:
     leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
     out = E.glossy_lookup(*leaves, boxes=3)
     grads = torch.autograd.grad(out.sum(), leaves)
-    ref = E._glossy_lookup_composite(faces, d, n, 0.25, 3, both_faces=False)
+    ref = E.lookup._glossy_lookup_composite(faces, d, n, 0.25, 3, both_faces=False)
     torch.testing.assert_close(out, ref, rtol=1e-11, atol=1e-11)
     leaves = [t.clone().requires_grad_() for t in (faces, d, n)]
-    ref_grads = torch.autograd.grad(E._glossy_lookup_composite(*leaves, 0.25, 3, False).sum(), leaves)
+    ref_grads = torch.autograd.grad(E.lookup._glossy_lookup_composite(*leaves, 0.25, 3, False).sum(), leaves)
     for a, b in zip(grads, ref_grads):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
 
@@ -163,7 +165,7 @@ def test_nan_inputs_give_nan_not_a_crash() -> None:
 def test_empty_and_tiny() -> None:
     faces, d, n = inputs(1, 3, 1, 5, seed=3)  # a 1x1 face
     out = E.glossy_lookup(faces, d, n)
-    ref = E._glossy_lookup_composite(faces, d, n, 0.25, 1, both_faces=False)
+    ref = E.lookup._glossy_lookup_composite(faces, d, n, 0.25, 1, both_faces=False)
     torch.testing.assert_close(out, ref, rtol=1e-11, atol=1e-11)
     faces = faces.requires_grad_()
     out = E.glossy_lookup(faces, d[:, :0], n[:, :0])
@@ -217,7 +219,7 @@ def test_render_reflects_inside_the_operator(view_shape: tuple, boxes: int) -> N
     leaves = [t.clone().requires_grad_() for t in (faces, normals, expo)]
     out = E.render_glossy(leaves[0], leaves[1], view, leaves[2], boxes=boxes)
     r = E.reflect(view, leaves[1])
-    ref = E._glossy_lookup_composite(leaves[0], r, leaves[2], E.DEFAULT_MARGIN, boxes, both_faces=False)
+    ref = E.lookup._glossy_lookup_composite(leaves[0], r, leaves[2], E.DEFAULT_MARGIN, boxes, both_faces=False)
     torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
     w = torch.randn_like(out)
     for got, want in zip(torch.autograd.grad(out, leaves, w), torch.autograd.grad(ref, leaves, w)):

@@ -646,7 +646,7 @@ def test_glossy_lookup_levels_agree(
     # cancellation factor of each direction's smallest box (module docstring), (N, P)
     m = 1.0 + margin
     unit = torch.nn.functional.normalize(d.detach().double(), dim=-1)
-    a = E._half_angle(expo.detach().double())
+    a = E.lookup._half_angle(expo.detach().double())
     h = torch.sin(a) / (unit[..., 2].abs() + torch.cos(a)) * min(E.BOX_MIXTURES[boxes][0])
     k = 2 * (2 * m) ** 2 / (2 * h.clamp(min=E.MIN_BOX_TEXELS * 2 * m / s)) ** 2
     floor = float(faces.abs().amax()) * float(up.abs().amax())
@@ -816,7 +816,7 @@ def test_glossy_lookup_level_vs_reference(simd_level: str, boxes: int) -> None:
     out = E.glossy_lookup(*leaves, boxes=boxes)
     grads = torch.autograd.grad(out.sum(), leaves)
     with simd("scalar"):
-        ref = E._glossy_lookup_composite(*leaves, 0.25, boxes, both_faces=False)
+        ref = E.lookup._glossy_lookup_composite(*leaves, 0.25, boxes, both_faces=False)
         ref_grads = torch.autograd.grad(ref.sum(), leaves)
     torch.testing.assert_close(out, ref, rtol=1e-11, atol=1e-11)
     for got, want in zip(grads, ref_grads):

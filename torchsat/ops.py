@@ -928,7 +928,7 @@ def _glossy_bwd_setup_context(ctx, inputs, output) -> None:
 def _glossy_bwd_backward(ctx, *grads, ops: _OpSet | None = None):
     raise NotImplementedError(
         "glossy_lookup: double backward is not supported by the glossy lookup operator; the tensor-op path "
-        "(torchsat.envmap._glossy_lookup_composite) is twice differentiable through the faces"
+        "(torchsat.envmap.lookup._glossy_lookup_composite) is twice differentiable through the faces"
     )
 
 
