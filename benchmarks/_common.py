@@ -1,4 +1,6 @@
-"""Shared helpers for the torchsat benchmarks: timing, machine info, threads, SIMD levels, tables, JSON, plots.
+"""Shared helpers for the torchsat benchmarks: timing, machine info, threads, tables, JSON.
+
+The SIMD helpers live in ``_simd.py`` and the charts in ``_plots.py``; both are re-exported here.
 
 Every benchmark script in this folder imports this module (``from _common import ...`` works
 when the script is run as ``python benchmarks/<name>.py``, because Python puts the script's
@@ -18,7 +20,6 @@ torch version. :func:`machine_info` records the same at the top of every JSON fi
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -32,6 +33,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
+from _plots import plot_grouped_bars, plot_lines  # noqa: F401  (re-exported)
+from _simd import SIMD_LEVELS, _cpu_model, add_simd_argument, level_title, resolve_simd, simd, simd_config, simd_levels  # noqa: F401
 
 T = TypeVar("T")
 
@@ -208,17 +211,6 @@ def calibrate_number(fn: Callable[[], Any], *, target_s: float = 2e-3, max_numbe
     return int(min(max_number, max(1, round(target_s / dt))))
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _parallel_backend() -> str:
     for line in torch.__config__.parallel_info().splitlines():
         if line.startswith("ATen parallel backend:"):
@@ -226,179 +218,7 @@ def _parallel_backend() -> str:
     return "unknown"
 
 
-SIMD_LEVELS: tuple[str, ...] = ("scalar", "avx2", "avx512f")
 """torchsat's SIMD levels, lowest first (the names ``torchsat._C.set_simd`` takes)."""
-
-
-def simd_config() -> dict[str, Any] | None:
-    """Return torchsat's SIMD state, or ``None`` when the extension is not importable.
-
-    Returns:
-        dict with ``simd`` (the level in use now), ``simd_supported`` (the best level torchsat
-        may use: the CPU's best, or lower where the environment variable ``TORCHSAT_SIMD`` caps
-        it), ``simd_cpu`` (the CPU's own best level; ``simd_supported`` on builds that do not
-        report it) and ``simd_available`` (every level torchsat may use, lowest first).
-
-    Example:
-        >>> cfg = simd_config()
-        >>> cfg is None or cfg["simd_available"][0] == "scalar"
-        True
-    """
-    try:
-        import torchsat
-
-        cfg = dict(torchsat._C.build_config())
-    except Exception:  # noqa: BLE001 - the extension may not be built yet
-        return None
-    supported = cfg["simd_supported"]
-    return {
-        "simd": cfg["simd"],
-        "simd_supported": supported,
-        "simd_cpu": cfg.get("simd_cpu", supported),
-        "simd_available": list(SIMD_LEVELS[: SIMD_LEVELS.index(supported) + 1]),
-    }
-
-
-def simd_levels(arg: str | None = None) -> list[str]:
-    """Return the SIMD levels a ``--simd`` value asks for, lowest first.
-
-    Args:
-        arg: ``None`` (the level in use now, i.e. today's single run), ``"all"`` (every level
-            torchsat may use on this CPU, ``"scalar"`` up to ``simd_supported``) or one level
-            name from :data:`SIMD_LEVELS`.
-
-    Returns:
-        The levels to measure; empty when ``arg`` is ``None`` and torchsat is not importable
-        (the peers are still measured).
-
-    Raises:
-        ValueError: if ``arg`` names an unknown level or one this CPU (or ``TORCHSAT_SIMD``)
-            does not allow, or is not ``None`` while torchsat is not importable. The message
-            says what the CPU supports.
-
-    Example:
-        >>> levels = simd_levels("all")
-        >>> levels[0], simd_levels("scalar")
-        ('scalar', ['scalar'])
-    """
-    cfg = simd_config()
-    if cfg is None:
-        if arg is None:
-            return []
-        raise ValueError(f"{arg!r} cannot be measured: torchsat's extension is not importable")
-    if arg is None:
-        return [cfg["simd"]]
-    if arg == "all":
-        return list(cfg["simd_available"])
-    if arg not in SIMD_LEVELS:
-        raise ValueError(f"unknown SIMD level {arg!r}: expected one of {', '.join(SIMD_LEVELS)} or all")
-    if arg not in cfg["simd_available"]:
-        cap = ""
-        if cfg["simd_supported"] != cfg["simd_cpu"]:
-            cap = f", capped to {cfg['simd_supported']!r} by TORCHSAT_SIMD={os.environ.get('TORCHSAT_SIMD', '?')}"
-        raise ValueError(
-            f"{arg!r} is not supported here: this CPU ({_cpu_model()}) supports up to {cfg['simd_cpu']!r}{cap}; "
-            f"choose from {', '.join(cfg['simd_available'])} or all"
-        )
-    return [arg]
-
-
-def add_simd_argument(parser: argparse.ArgumentParser) -> None:
-    """Add the ``--simd LEVEL|all`` option every benchmark takes (checked by :func:`resolve_simd`).
-
-    Args:
-        parser: the script's parser.
-
-    Example:
-        >>> p = argparse.ArgumentParser()
-        >>> add_simd_argument(p)
-        >>> p.parse_args(["--simd", "all"]).simd
-        'all'
-    """
-    parser.add_argument(
-        "--simd",
-        metavar="LEVEL|all",
-        choices=[*SIMD_LEVELS, "all"],
-        default=None,
-        help="torchsat SIMD level to measure (scalar, avx2, avx512f), or all: every level this CPU "
-        "supports, scalar first, one report block each (default: the level in use, i.e. the best "
-        "supported one unless TORCHSAT_SIMD caps it)",
-    )
-
-
-def resolve_simd(parser: argparse.ArgumentParser, value: str | None) -> list[str]:
-    """Return :func:`simd_levels` of a parsed ``--simd`` value, or exit with an argparse error.
-
-    Args:
-        parser: the script's parser (its ``error`` prints the usage and exits with status 2).
-        value: ``args.simd``.
-
-    Returns:
-        The levels to measure, lowest first.
-
-    Example:
-        >>> resolve_simd(argparse.ArgumentParser(), "scalar")
-        ['scalar']
-    """
-    try:
-        return simd_levels(value)
-    except ValueError as exc:
-        parser.error(f"argument --simd: {exc}")
-    raise AssertionError("unreachable")  # parser.error exits
-
-
-@contextlib.contextmanager
-def simd(level: str | None) -> Iterator[str | None]:
-    """Run a block with torchsat forced onto one SIMD level; restore the previous level on exit.
-
-    Args:
-        level: a name from :data:`SIMD_LEVELS`; ``None`` leaves the level alone (no torchsat).
-
-    Yields:
-        ``level``.
-
-    Raises:
-        RuntimeError: if this CPU (or ``TORCHSAT_SIMD``) does not allow ``level``.
-
-    Example:
-        >>> before = simd_config()
-        >>> with simd("scalar"):
-        ...     simd_config()["simd"]
-        'scalar'
-        >>> simd_config() == before
-        True
-    """
-    if level is None:
-        yield None
-        return
-    from torchsat import _C
-
-    previous = _C.set_simd(level)
-    try:
-        yield level
-    finally:
-        _C.set_simd(previous)
-
-
-def level_title(title: str, level: str | None, threads: int | None = None) -> str:
-    """Return a report block's title naming the SIMD level (and the thread count, where one).
-
-    Args:
-        title: what the block shows.
-        level: the SIMD level the block measured (``None``: torchsat not importable).
-        threads: the block's thread count, or ``None`` when the table has a threads column.
-
-    Returns:
-        e.g. ``"Median times — SIMD avx2, 2 threads"``.
-
-    Example:
-        >>> level_title("Median times", "avx2", 2)
-        'Median times — SIMD avx2, 2 threads'
-    """
-    text = f"{title} — SIMD {level or 'n/a'}"
-    if threads is not None:
-        text += f", {threads} thread{'s' if threads != 1 else ''}"
-    return text
 
 
 def _threads_value(threads: int | Sequence[int]) -> int | list[int]:
@@ -721,156 +541,6 @@ def write_json(path: str | os.PathLike[str], data: Any) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n", encoding="utf-8")
-    return p
-
-
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_grouped_bars(
-    path: str | os.PathLike[str],
-    categories: Sequence[str],
-    series: dict[str, Sequence[float | None]],
-    *,
-    title: str = "",
-    ylabel: str = "time [ms]",
-    log: bool = True,
-    panels: dict[str, tuple[Sequence[str], dict[str, Sequence[float | None]]]] | None = None,
-) -> Path:
-    """Save a grouped bar chart (one group per category, one bar per series) as a PNG.
-
-    Missing values (``None`` or NaN) leave a gap. A series keeps its colour in every panel, and
-    the first panel's legend lists all series.
-
-    Args:
-        path: output PNG file (parent folders are created).
-        categories: group labels along x.
-        series: bar label -> one value per category.
-        title: figure title.
-        ylabel: y-axis label.
-        log: logarithmic y axis.
-        panels: optional extra subplots, title -> ``(categories, series)``, drawn side by side
-            after the main one (the main one is titled ``title`` then).
-
-    Returns:
-        The path written.
-
-    Example:
-        >>> import tempfile
-        >>> p = plot_grouped_bars(Path(tempfile.mkdtemp()) / "b.png", ["a", "b"],
-        ...                       {"x": [1.0, 2.0], "y": [3.0, None]})
-        >>> p.stat().st_size > 0
-        True
-    """
-    plt = _pyplot()
-    all_panels = [(title, categories, series)] + [(t, c, s) for t, (c, s) in (panels or {}).items()]
-    labels = list(dict.fromkeys(label for _, _, ser in all_panels for label in ser))
-    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    colour = {label: palette[i % len(palette)] for i, label in enumerate(labels)}
-    fig, axes = plt.subplots(
-        1,
-        len(all_panels),
-        figsize=(max(6.0, 1.2 * sum(len(c) for _, c, _ in all_panels) + 3), 4.5),
-        squeeze=False,
-    )
-    for ax, (t, cats, ser) in zip(axes[0], all_panels):
-        n = max(len(ser), 1)
-        width = 0.8 / n
-        for k, (label, vals) in enumerate(ser.items()):
-            xs = [i + (k - (n - 1) / 2) * width for i in range(len(cats))]
-            ys = [float("nan") if v is None else float(v) for v in vals]
-            ax.bar(xs, ys, width=width, label=label, color=colour[label])
-        ax.set_xticks(range(len(cats)))
-        ax.set_xticklabels(cats, rotation=20, ha="right", fontsize=8)
-        ax.set_ylabel(ylabel)
-        if log:
-            ax.set_yscale("log")
-        if t:
-            ax.set_title(t, fontsize=10)
-        ax.grid(axis="y", alpha=0.3, which="both")
-    handles = [plt.Rectangle((0, 0), 1, 1, color=colour[label]) for label in labels]
-    axes[0][0].legend(handles, labels, fontsize=7)
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    return p
-
-
-def plot_lines(
-    path: str | os.PathLike[str],
-    panels: dict[str, dict[str, tuple[Sequence[float], Sequence[float]]]],
-    *,
-    xlabel: str = "",
-    ylabel: str = "",
-    logx: bool = True,
-    logy: bool = True,
-    ncols: int = 2,
-    suptitle: str = "",
-    styles: dict[str, dict[str, Any]] | None = None,
-    hlines: dict[str, float] | None = None,
-) -> Path:
-    """Save a grid of line plots as a PNG.
-
-    Args:
-        path: output PNG file (parent folders are created).
-        panels: panel title -> (line label -> ``(xs, ys)``).
-        xlabel: x-axis label of every panel.
-        ylabel: y-axis label of every panel.
-        logx: logarithmic x axis.
-        logy: logarithmic y axis (non-positive values are clipped by matplotlib).
-        ncols: panels per row.
-        suptitle: figure title.
-        styles: line label -> extra ``Axes.plot`` keyword arguments (e.g. ``{"linestyle": "--"}``),
-            applied in every panel.
-        hlines: label -> y value of a dotted horizontal reference line drawn in every panel
-            (e.g. a target).
-
-    Returns:
-        The path written.
-
-    Example:
-        >>> import tempfile
-        >>> p = plot_lines(Path(tempfile.mkdtemp()) / "l.png", {"p": {"a": ([1, 2], [1e-7, 1e-6])}})
-        >>> p.stat().st_size > 0
-        True
-    """
-    plt = _pyplot()
-    n = max(len(panels), 1)
-    ncols = min(ncols, n)
-    nrows = (n + ncols - 1) // ncols
-    fig, axes = plt.subplots(nrows, ncols, figsize=(5.0 * ncols, 3.6 * nrows), squeeze=False)
-    for ax in axes.flat[n:]:
-        ax.set_visible(False)
-    for ax, (t, lines) in zip(axes.flat, panels.items()):
-        for label, (xs, ys) in lines.items():
-            kw = {"marker": "o", "markersize": 3, **(styles or {}).get(label, {})}
-            ax.plot(list(xs), list(ys), label=label, **kw)
-        for label, y in (hlines or {}).items():
-            ax.axhline(y, color="black", linestyle=":", linewidth=1, label=label)
-        if logx:
-            ax.set_xscale("log", base=2)
-        if logy:
-            ax.set_yscale("log")
-        ax.set_title(t, fontsize=9)
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3, which="both")
-    axes.flat[0].legend(fontsize=7)
-    if suptitle:
-        fig.suptitle(suptitle)
-    fig.tight_layout()
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
     return p
 
 
