@@ -241,7 +241,7 @@ std::tuple<at::Tensor, at::Tensor> glossy_lookup_generic(const at::Tensor& faces
       const at::Tensor val = integral(read_cells(p, flat, nb, b), b, nullptr);
       const at::Tensor Iw = val.select(-1, 0);
       // a sliver at the face's edge whose dw rounds to <= 0 is skipped (NaN weights propagate)
-      const at::Tensor skip = (b.wgt == 0.0) | ((Iw <= 0.0 | Iw.isnan()) & (b.wgt == b.wgt));
+      const at::Tensor skip = (b.wgt == 0.0) | (((Iw <= 0.0) | Iw.isnan()) & (b.wgt == b.wgt));
       acc = acc + at::where(skip.unsqueeze(-1), 0.0, (b.wgt / Iw).unsqueeze(-1) * val);
     }
     out.narrow(2, q0, m).copy_(acc.narrow(2, 1, p.C).permute({0, 2, 1}));
