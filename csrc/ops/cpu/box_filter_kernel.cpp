@@ -47,16 +47,6 @@ namespace {
 // Overlaps smaller than this (in pixel^2) do not count as covering a non-finite pixel.
 constexpr double kCoverEps = 1e-9;
 
-at::Tensor to4d(const at::Tensor& t) {
-  const int64_t d = t.dim();
-  if (d == 2) return t.unsqueeze(0).unsqueeze(0);
-  if (d == 3) return t.unsqueeze(0);
-  if (d == 4) return t;
-  int64_t lead = 1;
-  for (int64_t k = 0; k < d - 3; ++k) lead *= t.size(k);
-  return t.reshape({lead, t.size(-3), t.size(-2), t.size(-1)});
-}
-
 struct FilterArgs {
   at::Tensor x;       // (N, C, H, W)
   at::Tensor ry, rx;  // float64 (or contiguous float32 before to_double), expanded to (N, C, H, W)

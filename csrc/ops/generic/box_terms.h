@@ -331,16 +331,5 @@ inline BoxGrads box_grads(const at::Tensor& tab, int64_t ld, const Axis& ax, con
   return g;
 }
 
-// (N, C, H, W) views of (..., H, W) tensors.
-inline at::Tensor to4d(const at::Tensor& t) {
-  const int64_t d = t.dim();
-  if (d == 2) return t.unsqueeze(0).unsqueeze(0);
-  if (d == 3) return t.unsqueeze(0);
-  if (d == 4) return t;
-  int64_t lead = 1;
-  for (int64_t k = 0; k < d - 3; ++k) lead *= t.size(k);
-  return t.reshape({lead, t.size(-3), t.size(-2), t.size(-1)});
-}
-
 }  // namespace generic
 }  // namespace torchsat
