@@ -93,6 +93,7 @@ from _common import (
     add_simd_argument,
     machine_info,
     num_threads,
+    print_compare,
     progress,
     resolve_simd,
     simd,
@@ -386,7 +387,9 @@ def time_case(
                     xg.grad = None
                     rg.grad = None
 
-            row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget, setup=setup)
+            row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget, setup=setup,
+                                    label=f"box_filter {case}, {size}²×3", sub_label=f"{method}, {mode}",
+                                    description=level or "peer")
     return rows
 
 
@@ -529,6 +532,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--memory-only", action="store_true", help="measure peak memory only, no timings")
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a PNG bar chart")
+    parser.add_argument("--compare", action="store_true", help="also print torch.utils.benchmark's Compare table")
     parser.add_argument("--radius-sweep", action="store_true", help="time per pixel against the box size instead")
     parser.add_argument("--memory-child", metavar="SPEC", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -585,6 +589,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_memory:
         data["memory"] = measure_memory(memory_specs(args.quick, size, args.threads, memory_level))
     report(data)
+    if args.compare:
+        print_compare("torch.utils.benchmark.Compare (median per call)")
     if args.json:
         print(f"wrote {write_json(args.json, data)}")
     if args.plot:

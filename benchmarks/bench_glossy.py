@@ -70,6 +70,7 @@ from _common import (
     machine_summary,
     num_threads,
     plot_grouped_bars,
+    print_compare,
     print_table,
     resolve_simd,
     run_caption,
@@ -103,6 +104,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
     p.add_argument("--plot", type=Path, default=None, help="write a PNG bar chart")
+    p.add_argument("--compare", action="store_true", help="also print torch.utils.benchmark's Compare table")
     args = p.parse_args(argv)
     for key, value in (QUICK if args.quick else DEFAULTS).items():
         if getattr(args, key) is None:
@@ -133,6 +135,7 @@ class Bench:
 
     def __init__(self, args: argparse.Namespace) -> None:
         self.args = args
+        self.level: str | None = None  # the SIMD level being measured (None: the peers)
         path = Path(args.env) if Path(args.env).suffix else Path(str(files("torchsat") / "data" / f"{args.env}.exr"))
         self.path = path
         self.env = read_image(path)[None, :3]
@@ -178,7 +181,8 @@ class Bench:
         note: str = "",
     ) -> None:
         """Time ``fn`` and store ``median_s``, ``iqr_s`` (both times ``scale``), the timing and ``note``."""
-        t = time_fn(fn, warmup=self.args.warmup, repeats=self.args.repeats, setup=setup, max_total_s=20.0)
+        t = time_fn(fn, warmup=self.args.warmup, repeats=self.args.repeats, setup=setup, max_total_s=20.0,
+                    label=f"glossy {self.args.size}² frame", sub_label=name.strip(), description=self.level or "peer")
         results[name] = {
             "median_s": t.median * scale,
             "iqr_s": t.iqr * scale,
@@ -375,8 +379,11 @@ def main(argv: list[str] | None = None) -> None:
         data["peers"] = bench.peers()
         for lvl in args.levels:
             with simd(lvl):
+                bench.level = lvl
                 data["levels"][lvl] = {"simd": lvl, "threads": args.threads, "results": bench.torchsat_rows()}
     report(data)
+    if args.compare:
+        print_compare("torch.utils.benchmark.Compare (median per call)")
     if args.json is not None:
         print(f"wrote {write_json(args.json, data)}")
     if args.plot is not None:

@@ -58,13 +58,13 @@ import numpy as np
 import torch
 from _common import (
     add_simd_argument,
-    calibrate_number,
     format_time,
     level_title,
     machine_info,
     machine_summary,
     num_threads,
     plot_grouped_bars,
+    print_compare,
     print_table,
     progress,
     resolve_simd,
@@ -257,9 +257,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if fn is None:
             row["timing"] = None
         else:
-            number = calibrate_number(fn, target_s=2e-3, max_number=200)
-            row["number"] = number
-            row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget, number=number)
+            column = f"{row.get('simd', 'peer')}, {row['threads']} thr"
+            row["timing"] = time_fn(fn, warmup=warmup, repeats=repeats, max_total_s=budget,
+                                    label=f"sat {row['case']} {row['dtype']}", sub_label=row["method"],
+                                    description=column)
         return row
 
     cases = [(c, d, t) for c in shapes for d in DTYPES for t in args.threads]
@@ -551,6 +552,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="+", metavar="TEXT", help="only cases whose name contains TEXT (e.g. 4096 8x3)")
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     parser.add_argument("--plot", metavar="PATH", help="write a PNG bar chart")
+    parser.add_argument("--compare", action="store_true", help="also print torch.utils.benchmark's Compare table")
     args = parser.parse_args(argv)
     if any(t < 1 for t in args.threads):
         parser.error(f"argument --threads: expected counts >= 1, got {args.threads}")
@@ -558,6 +560,8 @@ def main(argv: list[str] | None = None) -> int:
     args.started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     data = run(args)
     report(data)
+    if args.compare:
+        print_compare("torch.utils.benchmark.Compare (median per call)")
     if args.json:
         print(f"wrote {write_json(args.json, data)}")
     if args.plot:
