@@ -64,16 +64,19 @@ def main(argv: list[str] | None = None) -> int:
         sum(torchsat.box_filter(x, r, border="zeros").sum() for r in radii).backward()
 
     out_bytes = 8 * 16 * 4 * s * s * 4
-    rows = []
+    rows, times = [], {}
     with num_threads(args.threads):
         for name, fn in (("BoxConv2d", box_conv), ("4 x box_filter", box_filters)):
             t = time_fn(fn, repeats=args.repeats)
+            times[name] = t.median
             child = "box_conv" if name == "BoxConv2d" else "box_filter"
             cmd = [sys.executable, __file__, "--child", child, "--size", str(s)]
             peak = int(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip())
             rows.append([name, format_time(t.median), peak / out_bytes])
+    for row in rows:
+        row.insert(2, times[row[0]] / times["4 x box_filter"])
     print_table(
-        ["method", "forward + backward", "peak memory / output size"],
+        ["method", "forward + backward", "time / 4 x box_filter", "peak memory / output size"],
         rows,
         title=f"box convolution, 8×16×{s}² float32, 4 filters per channel",
         caption=run_caption(info, info.get("simd_default"), args.threads),

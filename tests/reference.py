@@ -285,14 +285,16 @@ def box_sample_ref(
     Args:
         table_or_image: (N, C, H, W) image, or with ``is_table=True`` an (N, C, H+1, W+1) padded
             table as returned by ``sat`` (the image is then recovered by differencing).
-        grid: (N, Ho, Wo, 2) centres (x, y) in normalised coordinates.
-        half_size: number or tensor broadcastable to (N, Ho, Wo, 2): half sizes (x, y), same
+        grid: (N or 1, Ho, Wo, 2) centres (x, y) in normalised coordinates, one box per position
+            for all channels; or (N or 1, K, Ho, Wo, 2), K = C F, per-channel grids: output
+            channel k reads channel k // F.
+        half_size: number or tensor broadcastable to (N, [K,] Ho, Wo, 2): half sizes (x, y), same
             units.
         border: one of :data:`BORDERS`.
         is_table: whether ``table_or_image`` is a padded table.
 
     Returns:
-        float64 tensor (N, C, Ho, Wo).
+        float64 tensor (N, C or K, Ho, Wo).
 
     Example:
         >>> img = torch.arange(4.0).reshape(1, 1, 2, 2)
@@ -305,25 +307,36 @@ def box_sample_ref(
         raise ValueError(f"box_sample_ref: expected a 4-D source, got shape {tuple(img.shape)}")
     n, c, h, w = img.shape
     g = grid.detach().cpu().double()
-    if g.dim() != 4 or g.shape[0] != n or g.shape[-1] != 2:
-        raise ValueError(f"box_sample_ref: grid must be (N={n}, Ho, Wo, 2), got {tuple(g.shape)}")
-    ho, wo = g.shape[1:3]
+    per_channel = g.dim() == 5
+    if g.dim() not in (4, 5) or g.shape[0] not in (n, 1) or g.shape[-1] != 2:
+        raise ValueError(f"box_sample_ref: grid must be (N={n}, [K,] Ho, Wo, 2), got {tuple(g.shape)}")
+    ho, wo = g.shape[-3:-1]
+    k = g.shape[1] if per_channel else c
+    if per_channel and (k % c if c else k):
+        raise ValueError(f"box_sample_ref: per-channel grid K = {k} is not a multiple of C = {c}")
+    f = k // c if per_channel and c else 1
+    full = (n, k, ho, wo, 2)
     hs = (
         half_size.detach().cpu().double()
         if isinstance(half_size, torch.Tensor)
         else torch.tensor(float(half_size), dtype=torch.float64)
     )
-    hs = hs.expand(n, ho, wo, 2).numpy()
-    gn = g.numpy()
+    # every lookup (n, k, i, j) with its own centre and half size
+    if per_channel:
+        gn, hs = g.expand(full).numpy(), hs.expand(full).numpy()
+    else:
+        gn = g.expand(n, ho, wo, 2).unsqueeze(1).expand(full).numpy()
+        hs = hs.expand(n, ho, wo, 2).unsqueeze(1).expand(full).numpy()
     x = img.numpy()
-    out = np.zeros((n, c, ho, wo), dtype=np.float64)
+    out = np.zeros((n, k, ho, wo), dtype=np.float64)
     for b in range(n):
-        for i in range(ho):
-            for j in range(wo):
-                cx = (gn[b, i, j, 0] + 1.0) * w / 2.0
-                cy = (gn[b, i, j, 1] + 1.0) * h / 2.0
-                rx = hs[b, i, j, 0] * w / 2.0
-                ry = hs[b, i, j, 1] * h / 2.0
-                for ch in range(c):
-                    out[b, ch, i, j] = box_mean_ref(x[b, ch], cy, cx, ry, rx, border)
+        for ch in range(k):
+            src = x[b, ch // f]
+            for i in range(ho):
+                for j in range(wo):
+                    cx = (gn[b, ch, i, j, 0] + 1.0) * w / 2.0
+                    cy = (gn[b, ch, i, j, 1] + 1.0) * h / 2.0
+                    rx = hs[b, ch, i, j, 0] * w / 2.0
+                    ry = hs[b, ch, i, j, 1] * h / 2.0
+                    out[b, ch, i, j] = box_mean_ref(src, cy, cx, ry, rx, border)
     return torch.from_numpy(out)

@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+import torchsat.nn
 from torchsat.nn import BoxConv2d, box_conv2d
 
 
@@ -73,6 +74,81 @@ def test_gradcheck(gen: torch.Generator) -> None:
     params = [p.requires_grad_() for p in random_boxes(2, 2, 5, 6, gen)]
     assert torch.autograd.gradcheck(lambda *a: box_conv2d(*a, normalized=True), (x, *params))
     assert torch.autograd.gradcheck(lambda *a: box_conv2d(*a, normalized=False), (x, *params))
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 5])
+def test_chunks_and_gradients_vs_reference(chunk: int, monkeypatch: pytest.MonkeyPatch, gen: torch.Generator) -> None:
+    # every chunking of the input channels: values, the image gradient against autograd through the
+    # explicit kernels, and the edge gradients against central differences of them
+    monkeypatch.setattr(torchsat.nn, "_BOX_CONV_CHUNK", chunk)
+    x = torch.rand(2, 3, 6, 7, generator=gen, dtype=torch.float64, requires_grad=True)
+    params = [p.requires_grad_() for p in random_boxes(3, 2, 6, 7, gen)]
+    for normalized in (True, False):
+        out = box_conv2d(x, *params, normalized=normalized)
+        ref = box_conv_ref(x, *params, normalized)
+        torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+        g = torch.rand(out.shape, generator=gen, dtype=torch.float64)
+        got = torch.autograd.grad((out * g).sum(), (x, *params))
+        (gx,) = torch.autograd.grad((ref * g).sum(), x)
+        torch.testing.assert_close(got[0], gx, rtol=1e-12, atol=1e-12)
+        eps = 1e-6
+        for p, gp in zip(params, got[1:]):
+            fd = torch.zeros_like(p)
+            for i in range(p.numel()):
+                e = torch.zeros_like(p).view(-1)
+                e[i] = eps
+                e = e.view_as(p)
+                with torch.no_grad():
+                    p += e
+                    hi = (box_conv_ref(x, *params, normalized) * g).sum()
+                    p -= 2 * e
+                    lo = (box_conv_ref(x, *params, normalized) * g).sum()
+                    p += e
+                fd.view(-1)[i] = (hi - lo) / (2 * eps)
+            torch.testing.assert_close(gp, fd, rtol=1e-6, atol=1e-6)
+
+
+def test_box_of_size_zero(gen: torch.Generator) -> None:
+    # x_max = x_min - 1: a box of height 0; its sum is 0, its mean the limit (the pixel row under it)
+    x = torch.rand(1, 1, 5, 5, generator=gen, dtype=torch.float64)
+    lo = torch.tensor([[0.5]], dtype=torch.float64)
+    y0, y1 = torch.tensor([[0.0]], dtype=torch.float64), torch.tensor([[0.0]], dtype=torch.float64)
+    summed = box_conv2d(x, lo, lo - 1, y0, y1, normalized=False)
+    assert torch.equal(summed, torch.zeros_like(summed))
+    mean = box_conv2d(x, lo, lo - 1, y0, y1)
+    torch.testing.assert_close(mean[0, 0, :-1], x[0, 0, :-1], rtol=0, atol=1e-12)  # row i + 0.5: pixel row i
+    assert torch.isfinite(mean).all()
+
+
+def test_empty(gen: torch.Generator) -> None:
+    x = torch.rand(0, 2, 4, 4, requires_grad=True)
+    params = [p.float().requires_grad_() for p in random_boxes(2, 3, 4, 4, gen)]
+    out = box_conv2d(x, *params)
+    assert out.shape == (0, 6, 4, 4)
+    grads = torch.autograd.grad(out.sum(), (x, *params))
+    assert all((g == 0).all() for g in grads)
+
+
+def test_compile(gen: torch.Generator) -> None:
+    torch._dynamo.reset()
+    x = torch.rand(2, 3, 8, 9, generator=gen, requires_grad=True)
+    params = [p.float().requires_grad_() for p in random_boxes(3, 2, 8, 9, gen)]
+    f = lambda *a: box_conv2d(*a, normalized=False)  # noqa: E731
+    cf = torch.compile(f, fullgraph=True)
+    out, ref = cf(x, *params), f(x, *params)
+    torch.testing.assert_close(out, ref)
+    g = torch.rand(out.shape, generator=gen)
+    leaves = (x, *params)
+    for a, b in zip(torch.autograd.grad((out * g).sum(), leaves), torch.autograd.grad((ref * g).sum(), leaves)):
+        torch.testing.assert_close(a, b)
+
+
+def test_double_backward_is_a_clear_error(gen: torch.Generator) -> None:
+    x = torch.rand(1, 1, 5, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    params = random_boxes(1, 1, 5, 5, gen)
+    (gx,) = torch.autograd.grad(box_conv2d(x, *params).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable|does not require grad"):
+        torch.autograd.grad(gx.sum(), x)
 
 
 def test_module_trains(gen: torch.Generator) -> None:

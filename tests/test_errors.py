@@ -727,14 +727,14 @@ def _bs_cases() -> list[Bad]:
                 "3-D grid",
                 lambda bs=bs: bs(tab, grid[0], hs),
                 RuntimeError,
-                pre + r"expected grid of shape \(N, Ho, Wo, 2\), but got shape \[4, 5, 2\]",
+                pre + r"expected grid of shape \(N, Ho, Wo, 2\) or \(N, K, Ho, Wo, 2\), but got shape \[4, 5, 2\]",
             ),
             Bad(
                 f,
                 "grid with last dimension 3",
                 lambda bs=bs: bs(tab, _r(2, 4, 5, 3), hs),
                 RuntimeError,
-                pre + r"expected grid of shape \(N, Ho, Wo, 2\), but got shape \[2, 4, 5, 3\]",
+                pre + r"expected grid of shape \(N, Ho, Wo, 2\) or \(N, K, Ho, Wo, 2\), but got shape \[2, 4, 5, 3\]",
             ),
             Bad(
                 f,
@@ -805,7 +805,31 @@ def _bs_cases() -> list[Bad]:
                 "grid batch 3, table batch 2",
                 lambda bs=bs: bs(tab, _r(3, 4, 5, 2), hs),
                 RuntimeError,
-                pre + r"expected grid batch size 2 \(the batch size of table\), but got 3",
+                pre + r"expected grid batch size 2 \(the batch size of table\) or 1, but got 3",
+            ),
+            Bad(
+                f,
+                "per-channel grid with K = 4 boxes for C = 3 channels",
+                lambda bs=bs: bs(tab, _r(2, 4, 4, 5, 2), hs),
+                RuntimeError,
+                pre + r"expected per-channel grid \(N, K, Ho, Wo, 2\) with K a multiple of the table's C = 3 "
+                r"\(K / C boxes per channel\), but got K = 4",
+            ),
+            Bad(
+                f,
+                "per-channel grid, half_size of another K",
+                lambda bs=bs: bs(tab, _r(2, 6, 4, 5, 2), torch.full((2, 3, 4, 5, 2), 0.1)),
+                RuntimeError,
+                pre + r"expected half_size broadcastable to \(N, K, Ho, Wo, 2\) = \[2, 6, 4, 5, 2\], "
+                r"but got shape \[2, 3, 4, 5, 2\]",
+            ),
+            Bad(
+                f,
+                "6-D grid",
+                lambda bs=bs: bs(tab, _r(2, 1, 3, 4, 5, 2), hs),
+                RuntimeError,
+                pre + r"expected grid of shape \(N, Ho, Wo, 2\) or \(N, K, Ho, Wo, 2\), but got shape "
+                r"\[2, 1, 3, 4, 5, 2\]",
             ),
             Bad(
                 f,
@@ -899,6 +923,16 @@ def _bs_cases() -> list[Bad]:
             RuntimeError,
             r"_box_sample_backward\(\): expected grad of shape \(N, C, Ho, Wo\) = \(2, 3, 4, 5\), "
             r"but got shape \[2, 3, 4, 4\]",
+        ),
+        Bad(
+            b,
+            "grad shape differs from a per-channel output",
+            lambda: ops._box_sample_backward(
+                _r(2, 3, 4, 5), tab, _r(2, 6, 4, 5, 2), hs, "zero", [True, True, True]
+            ),
+            RuntimeError,
+            r"_box_sample_backward\(\): expected grad of shape \(N, K, Ho, Wo\) = \(2, 6, 4, 5\), "
+            r"but got shape \[2, 3, 4, 5\]",
         ),
         Bad(
             b,

@@ -92,6 +92,28 @@ CASES = [
         twice=(0,),
     ),
     Case(
+        "box_sample_per_channel",
+        lambda t, c, h: torchsat.box_sample(t, c, h, border="symmetric"),
+        lambda g: (
+            torchsat.sat(_u(g, 2, 2, 6, 7)),
+            _u(g, 2, 4, 3, 4, 2, lo=-0.8, hi=0.8),  # two boxes per channel
+            _u(g, 2, 4, 3, 4, 2, lo=0.1, hi=0.4),
+        ),
+        _lib.box_sample.default,
+        twice=(0,),
+    ),
+    Case(
+        "box_sample_per_channel_shared",
+        lambda t, c, h: torchsat.box_sample(t, c, h, border="normalize"),
+        lambda g: (
+            torchsat.sat(_u(g, 2, 2, 6, 7)),
+            _u(g, 1, 2, 3, 4, 2, lo=-0.8, hi=0.8),  # one grid for the batch
+            _u(g, 1, 2, 1, 1, 2, lo=0.1, hi=0.4),  # one half size per channel
+        ),
+        _lib.box_sample.default,
+        twice=(0,),
+    ),
+    Case(
         "box_sample_image",
         torchsat.box_sample_image,
         lambda g: (_u(g, 2, 2, 6, 7), _u(g, 2, 3, 4, 2, lo=-0.8, hi=0.8), _u(g, 1, 3, 4, 1, lo=0.1, hi=0.4)),
@@ -416,6 +438,17 @@ def test_vmap_box_sample_float32_one_table_many_grids(dtype: torch.dtype, gen: t
     got = vmap(torchsat.box_sample, in_dims=(None, 0, 0))(table, grids, half)
     expected = torch.stack([torchsat.box_sample(table, g, h) for g, h in zip(grids, half)])
     torch.testing.assert_close(got, expected, rtol=TOLERANCES[dtype][0], atol=TOLERANCES[dtype][1])
+
+
+@pytest.mark.parametrize("grid_batch", [2, 1])
+def test_vmap_box_sample_per_channel_one_table_many_grids(grid_batch: int, gen: torch.Generator) -> None:
+    """A shared table with per-sample per-channel grids (folded into the output rows)."""
+    table = torchsat.sat(_u(gen, 2, 3, 5, 9))
+    grids = _u(gen, B, grid_batch, 6, 2, 7, 2, lo=-1.2, hi=1.2)
+    half = _u(gen, B, 1, 6, 1, 1, 2, lo=0.0, hi=0.7)
+    got = vmap(torchsat.box_sample, in_dims=(None, 0, 0))(table, grids, half)
+    expected = torch.stack([torchsat.box_sample(table, g, h) for g, h in zip(grids, half)])
+    torch.testing.assert_close(got, expected, **TOL)
 
 
 def test_operators_compose_directly(gen: torch.Generator) -> None:

@@ -328,23 +328,31 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
     is a running sum, so a NaN or Inf in the image makes every table entry below and to the right
     of it non-finite; use :func:`box_sample_image` for lookups that keep non-finite pixels local.
 
+    Per-channel grids: a grid ``(N, K, Ho, Wo, 2)`` with ``K = C F`` gives every channel ``F`` boxes
+    of its own per position, all read from that channel's table: output channel ``k`` reads table
+    channel ``k // F`` (``K = C``: one grid per channel). A grid of batch size 1 is shared by the
+    batch (its gradient is summed over the batch, and never expanded to it).
+
     Args:
         table: ``(N, C, H+1, W+1)`` float32/float64 table from :func:`sat` (use
             ``dtype=torch.float64`` for large or HDR images).
-        grid: ``(N, Ho, Wo, 2)`` box centres ``(x, y)``.
+        grid: ``(N, Ho, Wo, 2)`` box centres ``(x, y)``, one box per position for all channels;
+            or ``(N, K, Ho, Wo, 2)`` per-channel grids, ``K`` a multiple of ``C``. Batch size
+            ``N`` or 1.
         half_size: half widths ``(hx, hy)``, a number or a tensor broadcastable to
-            ``(N, Ho, Wo, 2)``, finite and >= 0, same dtype as ``grid``.
+            ``(N, Ho, Wo, 2)`` (``(N, K, Ho, Wo, 2)`` with per-channel grids), finite and >= 0,
+            same dtype as ``grid``.
         border: ``"zeros"``, ``"normalize"``, ``"replicate"``, ``"reflect"``, ``"symmetric"`` or
             ``"circular"`` (see :func:`box_filter`).
 
     Returns:
-        ``(N, C, Ho, Wo)`` box means, dtype of ``table``.
+        ``(N, C, Ho, Wo)`` box means (``(N, K, Ho, Wo)`` with per-channel grids), dtype of ``table``.
 
     Shape:
         - table: :math:`(N, C, H + 1, W + 1)`
-        - grid: :math:`(N, H_o, W_o, 2)`
-        - half_size: broadcastable to :math:`(N, H_o, W_o, 2)`
-        - output: :math:`(N, C, H_o, W_o)`
+        - grid: :math:`(N, H_o, W_o, 2)` or :math:`(N, K, H_o, W_o, 2)`, :math:`K = C F`
+        - half_size: broadcastable to :math:`(N, H_o, W_o, 2)` or :math:`(N, K, H_o, W_o, 2)`
+        - output: :math:`(N, C, H_o, W_o)` or :math:`(N, K, H_o, W_o)`
 
     Example:
         >>> img = torch.arange(16.0).reshape(1, 1, 4, 4)
@@ -354,6 +362,13 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
         tensor([[[[7.5000]]]], dtype=torch.float64)
         >>> box_sample(table, centre, 0.25)                             # the central 2x2 pixels
         tensor([[[[7.5000]]]], dtype=torch.float64)
+        >>> two = torch.tensor([[[[[-0.5, -0.5]]], [[[0.5, 0.5]]]]], dtype=torch.float64)  # (1, 2, 1, 1, 2)
+        >>> box_sample(table, two, 0.5).flatten()                       # two boxes of channel 0
+        tensor([ 2.5000, 12.5000], dtype=torch.float64)
+
+    Note:
+        Per lookup: 16 table reads inside the image (up to 64 at borders), whatever the box size;
+        with one grid for all channels the box is set up once per position.
     """
     return _lib.box_sample(table, grid, _as_tensor(half_size, "half_size", "box_sample", grid, grid.dtype), border)
 

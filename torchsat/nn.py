@@ -393,28 +393,6 @@ class GuidedFilter(nn.Module):
 
 
 
-def _box_axis(cum: Tensor, lo: Tensor, hi: Tensor, n: int) -> Tensor:
-    """``F(i + hi) - F(i + lo)`` for every position ``i < n`` along dim 2 and every plane.
-
-    ``cum`` is ``(N, C, n + 1, L)``: prefix sums along dim 2 (zero first entry); ``lo`` and ``hi``
-    are ``(C, F)`` box edges relative to the position. ``F`` is the piecewise-linear interpolation
-    of ``cum`` clamped to ``[0, n]`` (zero outside the image), so fractional edges are exact.
-    Returns ``(N, C, F, n, L)``.
-    """
-    c = lo.shape[0]
-    pos = torch.arange(n, dtype=cum.dtype, device=cum.device)
-    ci = torch.arange(c, device=cum.device).view(c, 1, 1)
-
-    def interp(edge: Tensor) -> Tensor:
-        p = (pos + edge.to(cum.dtype).unsqueeze(-1)).clamp(0.0, float(n))  # (C, F, n)
-        k = p.detach().floor().clamp(max=n - 1).long()
-        w = (p - k.to(cum.dtype)).unsqueeze(-1)
-        below, above = cum[:, ci, k], cum[:, ci, k + 1]  # (N, C, F, n, L)
-        return below + w * (above - below)
-
-    return interp(hi) - interp(lo)
-
-
 def box_conv2d(
     input: Tensor, x_min: Tensor, x_max: Tensor, y_min: Tensor, y_max: Tensor, *, normalized: bool = True
 ) -> Tensor:
@@ -449,9 +427,10 @@ def box_conv2d(
         tensor(36.)
 
     Note:
-        Separable prefix sums in float64 read at the boxes' edges by per-plane index arithmetic:
-        O(1) per output pixel for any box size, but through tensor ops (a few output-sized float64
-        temporaries), not a fused kernel.
+        One float64 table of the input and one :func:`torchsat.box_sample` with per-channel grids
+        (16 table reads per output pixel for any box size; every filter of a channel reads that
+        channel's table). The grid of box centres, ``(C F, H, W, 2)`` float64, is built once per
+        call. A box of size 0 gives its limit when ``normalized`` (the pixel under it), 0 otherwise.
     """
     if input.dim() != 4 or not input.dtype.is_floating_point:
         raise RuntimeError(
@@ -468,16 +447,112 @@ def box_conv2d(
             raise RuntimeError(f"box_conv2d(): expected {name} to be finite, but it contains NaN or Inf")
     if bool((x_max.detach() - x_min.detach() < -1).any()) or bool((y_max.detach() - y_min.detach() < -1).any()):
         raise RuntimeError("box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)")
-    n, _, h, w = input.shape
-    nf = x_min.shape[1]
-    rows = F.pad(input.to(torch.float64).cumsum(-2), (0, 0, 1, 0))  # (N, C, H + 1, W)
-    sy = _box_axis(rows, x_min, x_max + 1, h)  # (N, C, F, H, W): the column sums of each box
-    cols = F.pad(sy.cumsum(-1), (1, 0)).flatten(1, 2).transpose(-1, -2)  # (N, C F, W + 1, H)
-    out = _box_axis(cols, y_min.reshape(-1, 1), (y_max + 1).reshape(-1, 1), w)[:, :, 0].transpose(-1, -2)
-    if normalized:
-        area = ((x_max - x_min + 1) * (y_max - y_min + 1)).reshape(1, c * nf, 1, 1).to(out.dtype)
-        out = out / area
-    return out.to(input.dtype)
+    return _box_conv_sample(input, x_min, x_max, y_min, y_max, normalized)
+
+
+# Input channels per box_sample call of box_conv2d: the call's grid (F boxes per channel, float64,
+# (cc F, H, W, 2)) and float64 output exist per chunk, not for the whole output.
+_BOX_CONV_CHUNK = 1
+
+
+def _box_conv_boxes(p: Tensor, h: int, w: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The per-channel grid, half sizes and areas of the boxes ``p`` at every pixel.
+
+    ``p`` is ``(K, 4)`` float64 ``(x_min, x_max, y_min, y_max)``; the grid is ``(1, K, H, W, 2)``,
+    the half sizes ``(1, K, 1, 1, 2)``, the areas ``(K,)``. The box of output ``(i, j)`` covers
+    rows ``[i + x_min, i + x_max + 1]`` and columns ``[j + y_min, j + y_max + 1]``.
+    """
+    x_min, x_max, y_min, y_max = p.unbind(-1)
+    rows = torch.arange(h, dtype=p.dtype, device=p.device)
+    cols = torch.arange(w, dtype=p.dtype, device=p.device)
+    gx = (2.0 * cols + (y_min + y_max + 1.0).unsqueeze(-1)) / w - 1.0  # (K, W) normalised centres
+    gy = (2.0 * rows + (x_min + x_max + 1.0).unsqueeze(-1)) / h - 1.0  # (K, H)
+    grid = torch.stack(torch.broadcast_tensors(gx.unsqueeze(1), gy.unsqueeze(2)), -1).unsqueeze(0)
+    sx, sy = y_max - y_min + 1.0, x_max - x_min + 1.0  # box sizes in pixels
+    half = torch.stack((sx / w, sy / h), -1).view(1, -1, 1, 1, 2)
+    return grid, half, sx * sy
+
+
+class _BoxConv(torch.autograd.Function):
+    """box_conv2d: per-channel-grid ``box_sample`` calls on one float64 table of the input.
+
+    Output channel ``c F + f`` reads table channel ``c``. The work goes in chunks of
+    ``_BOX_CONV_CHUNK`` input channels, so that the grid of box centres and the float64 results
+    exist for one chunk at a time; the backward rebuilds the table and each chunk's grid and sums
+    the grid and half-size gradients (``(1, cc F, H, W, 2)``, already summed over the batch by the
+    operator) to the four edges of each box.
+    """
+
+    @staticmethod
+    def forward(ctx, input: Tensor, params: Tensor, normalized: bool) -> Tensor:
+        n, c, h, w = input.shape
+        nf = params.shape[1]
+        out = input.new_empty((n, c * nf, h, w))
+        if out.numel():
+            table = torchsat.sat(input, dtype=torch.float64)
+            p = params.detach().to(torch.float64)
+            for c0 in range(0, c, _BOX_CONV_CHUNK):
+                c1 = min(c, c0 + _BOX_CONV_CHUNK)
+                grid, half, area = _box_conv_boxes(p[c0:c1].reshape(-1, 4), h, w)
+                o = torch.ops.torchsat.box_sample(table[:, c0:c1], grid, half, "zeros")
+                if not normalized:
+                    o.mul_(area.view(1, -1, 1, 1))
+                out[:, c0 * nf : c1 * nf].copy_(o)
+        ctx.save_for_backward(input, params)
+        ctx.normalized = normalized
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor):
+        input, params = ctx.saved_tensors
+        n, c, h, w = input.shape
+        nf = params.shape[1]
+        need_input, need_params = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        g_input = torch.zeros_like(input) if need_input else None
+        g_params = torch.zeros_like(params) if need_params else None
+        if input.numel() == 0 or params.numel() == 0:
+            return g_input, g_params, None
+        table = torchsat.sat(input.detach(), dtype=torch.float64)
+        p = params.detach().to(torch.float64)
+        g_table = torch.zeros_like(table) if need_input else None
+        g_p = torch.zeros(c, nf, 4, dtype=torch.float64, device=input.device) if need_params else None
+        mask = [need_input, need_params, need_params]
+        for c0 in range(0, c, _BOX_CONV_CHUNK):
+            c1 = min(c, c0 + _BOX_CONV_CHUNK)
+            pc = p[c0:c1].reshape(-1, 4)
+            grid, half, area = _box_conv_boxes(pc, h, w)
+            tab = table[:, c0:c1]
+            g = grad[:, c0 * nf : c1 * nf]
+            if not ctx.normalized:  # out = mean * area
+                g = g.to(torch.float64) * area.view(1, -1, 1, 1)
+            gt, gg, gh = torch.ops.torchsat._box_sample_backward(g, tab, grid, half, "zeros", mask)
+            if need_input:
+                g_table[:, c0:c1] = gt
+            if need_params:
+                gx, gy = gg.sum((0, 2, 3)).unbind(-1)  # d/d(normalised centre), (cc F,)
+                hx, hy = gh.sum((0, 2, 3)).unbind(-1)  # d/d(normalised half size)
+                # centre (2 j + y_min + y_max + 1) / w - 1, half (y_max - y_min + 1) / w; rows alike
+                d = torch.stack(((gy - hy) / h, (gy + hy) / h, (gx - hx) / w, (gx + hx) / w), -1)
+                if not ctx.normalized:  # + d(area) * sum(grad * mean)
+                    mean = torch.ops.torchsat.box_sample(tab, grid, half, "zeros")
+                    s = (grad[:, c0 * nf : c1 * nf].to(torch.float64) * mean).sum((0, 2, 3))
+                    sx, sy = pc[:, 3] - pc[:, 2] + 1.0, pc[:, 1] - pc[:, 0] + 1.0
+                    d = d + torch.stack((-sx * s, sx * s, -sy * s, sy * s), -1)
+                g_p[c0:c1] = d.view(c1 - c0, nf, 4)
+        del table
+        if need_input:
+            g_input = torch.ops.torchsat._sat_backward(g_table).to(input.dtype)
+        if need_params:
+            g_params = g_p.to(params.dtype)
+        return g_input, g_params, None
+
+
+def _box_conv_sample(input: Tensor, x_min: Tensor, x_max: Tensor, y_min: Tensor, y_max: Tensor, normalized: bool):
+    """box_conv2d through :class:`_BoxConv` (the four edges stacked as ``(C, F, 4)``)."""
+    params = torch.stack((x_min, x_max, y_min, y_max), -1)
+    dtype = torch.promote_types(params.dtype, torch.float32)
+    return _BoxConv.apply(input, params.to(dtype), normalized)
 
 
 class BoxConv2d(nn.Module):

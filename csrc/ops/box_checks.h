@@ -1,4 +1,5 @@
-// Argument checks of box_sample, box_filter and the glossy lookup that do not read tensor values:
+// Argument checks of box_filter and the glossy lookup that do not read tensor values (box_sample's
+// are in sample_checks.h):
 // shared by the CPU kernels and the device-generic ones (csrc/ops/generic/), so that both raise
 // the same error, word for word, for the same mistake.
 #pragma once
@@ -36,45 +37,6 @@ inline void check_floating_size(const at::Tensor& r, const char* fn, const char*
 [[noreturn]] inline void fail_nonnegative(const char* fn, const char* name, bool nonfinite, double minimum) {
   if (nonfinite) TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but it contains NaN or Inf");
   TORCH_CHECK(false, fn, "(): expected ", name, " to be finite and >= 0, but got a minimum of ", minimum);
-}
-
-// table (N, C, H+1, W+1), grid (N, Ho, Wo, 2), half_size broadcastable to (N, Ho, Wo, 2).
-inline void check_sample_shapes(const at::Tensor& table, const at::Tensor& grid, const at::Tensor& half_size,
-                                const char* fn) {
-  TORCH_CHECK(table.dim() == 4, fn, "(): expected table of shape (N, C, H+1, W+1), but got shape ",
-              table.sizes());
-  TORCH_CHECK(table.scalar_type() == at::kFloat || table.scalar_type() == at::kDouble, fn,
-              "(): expected table of dtype torch.float32 or torch.float64, but got ",
-              dtype_name(table.scalar_type()), " (build it with torchsat.sat(x, dtype=torch.float64))");
-  TORCH_CHECK(grid.dim() == 4 && grid.size(3) == 2, fn,
-              "(): expected grid of shape (N, Ho, Wo, 2), but got shape ", grid.sizes());
-  TORCH_CHECK(grid.scalar_type() == at::kFloat || grid.scalar_type() == at::kDouble, fn,
-              "(): expected grid of dtype torch.float32 or torch.float64, but got ", dtype_name(grid.scalar_type()));
-  TORCH_CHECK(half_size.scalar_type() == grid.scalar_type(), fn, "(): expected half_size of dtype ",
-              dtype_name(grid.scalar_type()), " (the dtype of grid), but got ", dtype_name(half_size.scalar_type()));
-  TORCH_CHECK(grid.size(0) == table.size(0), fn, "(): expected grid batch size ", table.size(0),
-              " (the batch size of table), but got ", grid.size(0));
-  TORCH_CHECK(table.device() == grid.device() && grid.device() == half_size.device(), fn,
-              "(): expected table, grid and half_size on the same device, but got ", table.device(), ", ",
-              grid.device(), " and ", half_size.device());
-  TORCH_CHECK(table.size(2) >= 1 && table.size(3) >= 1, fn,
-              "(): expected table of shape (N, C, H+1, W+1) with H+1 >= 1 and W+1 >= 1, but got shape ",
-              table.sizes());
-  const std::vector<int64_t> full{grid.size(0), grid.size(1), grid.size(2), 2};
-  TORCH_CHECK(at::is_expandable_to(half_size.sizes(), full), fn,
-              "(): expected half_size broadcastable to (N, Ho, Wo, 2) = ", at::IntArrayRef(full),
-              ", but got shape ", half_size.sizes());
-  const bool has_output = table.size(0) * table.size(1) * grid.size(1) * grid.size(2) > 0;
-  TORCH_CHECK(!has_output || (table.size(2) >= 2 && table.size(3) >= 2), fn,
-              "(): expected table of an image with H >= 1 and W >= 1 (table shape (N, C, H+1, W+1) with "
-              "H+1, W+1 >= 2), but got shape ", table.sizes());
-}
-
-inline void check_sample_grad(const at::Tensor& grad, const at::Tensor& table, const at::Tensor& grid) {
-  const int64_t N = table.size(0), C = table.size(1), Ho = grid.size(1), Wo = grid.size(2);
-  TORCH_CHECK(grad.dim() == 4 && grad.size(0) == N && grad.size(1) == C && grad.size(2) == Ho && grad.size(3) == Wo,
-              "_box_sample_backward(): expected grad of shape (N, C, Ho, Wo) = (", N, ", ", C, ", ", Ho, ", ", Wo,
-              "), but got shape ", grad.sizes());
 }
 
 // input (..., H, W) floating; radius_y / radius_x floating, on input's device, broadcastable to it.
