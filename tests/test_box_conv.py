@@ -32,7 +32,7 @@ def box_conv_ref(x: torch.Tensor, x_min, x_max, y_min, y_max, normalized: bool) 
     out = torch.empty(n, c * nf, h, w, dtype=torch.float64)
     for ci in range(c):
         for f in range(nf):
-            p = [float(t[ci, f]) for t in (x_min, x_max, y_min, y_max)]
+            p = [float(t[ci, f].detach()) for t in (x_min, x_max, y_min, y_max)]
             k = explicit_kernel(*p)
             ph, pw = k.shape[0] // 2, k.shape[1] // 2
             o = torch.nn.functional.conv2d(x[:, ci : ci + 1].double(), k[None, None], padding=(ph, pw))

@@ -303,7 +303,7 @@ def test_second_order_unsupported_paths_raise(gen: torch.Generator) -> None:
         jacrev(jacrev(lambda r: torchsat.box_filter(x, r).sum()))(r)
     with pytest.raises(NotImplementedError, match="radius"):
         jacfwd(jacrev(lambda r: torchsat.box_filter(x, r).sum()))(r)
-    faces, d, n = CASES[6].make(gen)
+    faces, d, n = next(c for c in CASES if c.name == "glossy_lookup").make(gen)
     with pytest.raises(NotImplementedError, match="double backward|forward-mode derivatives of its gradients"):
         jacfwd(jacrev(lambda f: envmap.glossy_lookup(f, d, n).sum()))(faces)
 

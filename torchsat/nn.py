@@ -443,10 +443,15 @@ def box_conv2d(
                 f"box_conv2d(): expected {name} of shape (C, F) = ({c}, F), the same for all four, "
                 f"but got {list(t.shape)}"
             )
-        if not bool(torch.isfinite(t.detach()).all()):
-            raise RuntimeError(f"box_conv2d(): expected {name} to be finite, but it contains NaN or Inf")
-    if bool((x_max.detach() - x_min.detach() < -1).any()) or bool((y_max.detach() - y_min.detach() < -1).any()):
-        raise RuntimeError("box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)")
+    # value checks (skipped while compiling: box_sample then rejects a negative or non-finite size)
+    if not torch.compiler.is_compiling():
+        for t, name in ((x_min, "x_min"), (x_max, "x_max"), (y_min, "y_min"), (y_max, "y_max")):
+            if not bool(torch.isfinite(t.detach()).all()):
+                raise RuntimeError(f"box_conv2d(): expected {name} to be finite, but it contains NaN or Inf")
+        if bool((x_max.detach() - x_min.detach() < -1).any()) or bool((y_max.detach() - y_min.detach() < -1).any()):
+            raise RuntimeError(
+                "box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)"
+            )
     return _box_conv_sample(input, x_min, x_max, y_min, y_max, normalized)
 
 
