@@ -427,10 +427,11 @@ def box_conv2d(
         tensor(36.)
 
     Note:
-        One float64 table of the input and one :func:`torchsat.box_sample` with per-channel grids
-        (16 table reads per output pixel for any box size; every filter of a channel reads that
-        channel's table). The grid of box centres, ``(C F, H, W, 2)`` float64, is built once per
-        call. A box of size 0 gives its limit when ``normalized`` (the pixel under it), 0 otherwise.
+        :func:`torchsat.box_sample` with per-channel grids on float64 tables of the input, one
+        channel at a time: 16 table reads per output pixel for any box size, every filter of a
+        channel reading that channel's one table; the tables, box grids and float64 results exist
+        for one channel at a time. Double backward is not supported. A box of size 0 gives its
+        limit when ``normalized`` (the pixel under it), 0 otherwise.
     """
     if input.dim() != 4 or not input.dtype.is_floating_point:
         raise RuntimeError(
@@ -455,8 +456,9 @@ def box_conv2d(
     return _box_conv_sample(input, x_min, x_max, y_min, y_max, normalized)
 
 
-# Input channels per box_sample call of box_conv2d: the call's grid (F boxes per channel, float64,
-# (cc F, H, W, 2)) and float64 output exist per chunk, not for the whole output.
+# Input channels per box_sample call of box_conv2d: the call's float64 table (cc channels), grid
+# ((cc F, H, W, 2), float64) and float64 result exist for one chunk at a time, never for the whole
+# input or output.
 _BOX_CONV_CHUNK = 1
 
 
@@ -479,13 +481,13 @@ def _box_conv_boxes(p: Tensor, h: int, w: int) -> tuple[Tensor, Tensor, Tensor]:
 
 
 class _BoxConv(torch.autograd.Function):
-    """box_conv2d: per-channel-grid ``box_sample`` calls on one float64 table of the input.
+    """box_conv2d: per-channel-grid ``box_sample`` calls, each channel's ``F`` filters reading its one table.
 
     Output channel ``c F + f`` reads table channel ``c``. The work goes in chunks of
-    ``_BOX_CONV_CHUNK`` input channels, so that the grid of box centres and the float64 results
-    exist for one chunk at a time; the backward rebuilds the table and each chunk's grid and sums
-    the grid and half-size gradients (``(1, cc F, H, W, 2)``, already summed over the batch by the
-    operator) to the four edges of each box.
+    ``_BOX_CONV_CHUNK`` input channels: the chunk's float64 table, grid of box centres and float64
+    result exist one chunk at a time. The backward rebuilds each chunk's table and grid, takes the
+    image gradient through the table's adjoint per chunk, and sums the grid and half-size gradients
+    (``(1, cc F, H, W, 2)``, already summed over the batch by the operator) to the four edges.
     """
 
     @staticmethod
@@ -494,12 +496,12 @@ class _BoxConv(torch.autograd.Function):
         nf = params.shape[1]
         out = input.new_empty((n, c * nf, h, w))
         if out.numel():
-            table = torchsat.sat(input, dtype=torch.float64)
             p = params.detach().to(torch.float64)
             for c0 in range(0, c, _BOX_CONV_CHUNK):
                 c1 = min(c, c0 + _BOX_CONV_CHUNK)
                 grid, half, area = _box_conv_boxes(p[c0:c1].reshape(-1, 4), h, w)
-                o = torch.ops.torchsat.box_sample(table[:, c0:c1], grid, half, "zeros")
+                table = torchsat.sat(input[:, c0:c1], dtype=torch.float64)
+                o = torch.ops.torchsat.box_sample(table, grid, half, "zeros")
                 if not normalized:
                     o.mul_(area.view(1, -1, 1, 1))
                 out[:, c0 * nf : c1 * nf].copy_(o)
@@ -518,38 +520,30 @@ class _BoxConv(torch.autograd.Function):
         g_params = torch.zeros_like(params) if need_params else None
         if input.numel() == 0 or params.numel() == 0:
             return g_input, g_params, None
-        table = torchsat.sat(input.detach(), dtype=torch.float64)
         p = params.detach().to(torch.float64)
-        g_table = torch.zeros_like(table) if need_input else None
-        g_p = torch.zeros(c, nf, 4, dtype=torch.float64, device=input.device) if need_params else None
         mask = [need_input, need_params, need_params]
         for c0 in range(0, c, _BOX_CONV_CHUNK):
             c1 = min(c, c0 + _BOX_CONV_CHUNK)
             pc = p[c0:c1].reshape(-1, 4)
             grid, half, area = _box_conv_boxes(pc, h, w)
-            tab = table[:, c0:c1]
+            table = torchsat.sat(input[:, c0:c1].detach(), dtype=torch.float64)
             g = grad[:, c0 * nf : c1 * nf]
             if not ctx.normalized:  # out = mean * area
                 g = g.to(torch.float64) * area.view(1, -1, 1, 1)
-            gt, gg, gh = torch.ops.torchsat._box_sample_backward(g, tab, grid, half, "zeros", mask)
+            gt, gg, gh = torch.ops.torchsat._box_sample_backward(g, table, grid, half, "zeros", mask)
             if need_input:
-                g_table[:, c0:c1] = gt
+                g_input[:, c0:c1] = torch.ops.torchsat._sat_backward(gt)
             if need_params:
                 gx, gy = gg.sum((0, 2, 3)).unbind(-1)  # d/d(normalised centre), (cc F,)
                 hx, hy = gh.sum((0, 2, 3)).unbind(-1)  # d/d(normalised half size)
                 # centre (2 j + y_min + y_max + 1) / w - 1, half (y_max - y_min + 1) / w; rows alike
                 d = torch.stack(((gy - hy) / h, (gy + hy) / h, (gx - hx) / w, (gx + hx) / w), -1)
                 if not ctx.normalized:  # + d(area) * sum(grad * mean)
-                    mean = torch.ops.torchsat.box_sample(tab, grid, half, "zeros")
+                    mean = torch.ops.torchsat.box_sample(table, grid, half, "zeros")
                     s = (grad[:, c0 * nf : c1 * nf].to(torch.float64) * mean).sum((0, 2, 3))
                     sx, sy = pc[:, 3] - pc[:, 2] + 1.0, pc[:, 1] - pc[:, 0] + 1.0
                     d = d + torch.stack((-sx * s, sx * s, -sy * s, sy * s), -1)
-                g_p[c0:c1] = d.view(c1 - c0, nf, 4)
-        del table
-        if need_input:
-            g_input = torch.ops.torchsat._sat_backward(g_table).to(input.dtype)
-        if need_params:
-            g_params = g_p.to(params.dtype)
+                g_params[c0:c1] = d.view(c1 - c0, nf, 4).to(params.dtype)
         return g_input, g_params, None
 
 
