@@ -275,10 +275,13 @@ class BoxSample(nn.Module):
 
     Shape:
         - table: :math:`(N, C, H + 1, W + 1)`, float32/float64, from :func:`torchsat.sat`.
-        - grid: :math:`(N, H_o, W_o, 2)`, box centres ``(x, y)`` in normalised coordinates.
-        - half_size: broadcastable to :math:`(N, H_o, W_o, 2)`, half width and half height in the
-          same normalised units (``half_size_x * W / 2`` pixels).
-        - Output: :math:`(N, C, H_o, W_o)`, dtype of the table.
+        - grid: :math:`(N, H_o, W_o, 2)`, box centres ``(x, y)`` in normalised coordinates; or
+          :math:`(N, K, H_o, W_o, 2)` with :math:`K = C F`, per-channel grids (output channel
+          ``k`` reads table channel ``k // F``). Batch size ``N`` or 1.
+        - half_size: broadcastable to :math:`(N, [K,] H_o, W_o, 2)`, half width and half height in
+          the same normalised units (``half_size_x * W / 2`` pixels).
+        - Output: :math:`(N, C, H_o, W_o)` (:math:`(N, K, H_o, W_o)` with per-channel grids),
+          dtype of the table.
 
     Example:
         >>> import torch
