@@ -17,6 +17,13 @@ from hypothesis import HealthCheck, settings
 
 from torchsat import _C
 
+# Inductor's on-disk graph cache is shared by every checkout on a machine (/tmp/torchinductor_$USER),
+# and its key does not cover a custom op's fake kernel: a graph compiled in another checkout, whose
+# fake kernels give other shapes, would be replayed here. Each checkout gets its own cache.
+os.environ.setdefault(
+    "TORCHINDUCTOR_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(__file__)), "build", "inductor-cache")
+)
+
 settings.register_profile(
     "ci",
     derandomize=True,
