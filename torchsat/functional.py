@@ -1,4 +1,9 @@
-"""Public functional API of torchsat."""
+"""The public functions: summed-area tables, spatially varying box filters and box lookups.
+
+:func:`sat` builds the padded table, :func:`box_filter` gives every pixel the mean of its own box,
+:func:`box_sample` and :func:`box_sample_image` read boxes at arbitrary centres. Each calls one
+``torch.ops.torchsat`` operator (autograd, fake kernels and ``torch.func`` rules come with it).
+"""
 
 from __future__ import annotations
 
@@ -104,17 +109,8 @@ def box_filter(
     the table rows a strip of boxes reads exist at a time). ``r = 0.5`` is the pixel itself,
     ``r = k + 0.5`` the ``(2k+1)``-pixel box; as ``r -> 0`` the mean tends to the pixel containing
     the centre, and every ``r < 0.5`` (a box inside the pixel) returns exactly that, with zero radius
-    gradient. Gradients: the image
-    gradient costs O(1) per pixel whatever the box size (a scatter onto box corners and a reverse
-    SAT), radius gradients are exact derivatives of the bilinear table lookups. When a radius map
-    that varies over ``H`` or ``W`` requires a gradient (and grad mode is on, with the default
-    table), the forward pass also computes ``d(output)/d(radius)`` from the table cells it reads
-    anyway (``torch.ops.torchsat._box_filter_with_derivs``) and keeps it for the backward pass,
-    which then needs no second pass over a table: about 1.5x faster forward+backward, for one
-    extra input-sized buffer (float32 for float32 input, float64 for float64) per radius map until
-    the backward pass (one for an isotropic radius tensor, two for a pair of maps).
-    ``torch.ops.torchsat.box_filter`` itself always recomputes in the backward pass instead and keeps
-    no such buffer. Non-finite inputs
+    gradient. Differentiable in the image, the radii and the shifts; radius gradients are exact
+    derivatives of the bilinear table lookups. Non-finite inputs
     stay local: a box is NaN only if it overlaps a NaN (or both infinities), +-Inf if it overlaps
     only infinities of one sign, finite otherwise.
 
@@ -179,6 +175,16 @@ def box_filter(
         tensor([[127.5000, 170.0000, 255.0000]])
 
     Note:
+        O(1) per pixel whatever the box size, forward and backward (the image gradient is a
+        scatter onto box corners and a reverse SAT). When a radius map that varies over ``H`` or
+        ``W`` requires a gradient (grad mode on, default table), the forward pass also computes
+        ``d(output)/d(radius)`` from the table cells it reads anyway
+        (``torch.ops.torchsat._box_filter_with_derivs``) and keeps it for the backward pass, which
+        then needs no second pass over a table: about 1.5x faster forward+backward, for one extra
+        input-sized buffer (float32 for float32 input, float64 for float64) per radius map until
+        the backward pass (one for an isotropic radius tensor, two for a pair of maps).
+        ``torch.ops.torchsat.box_filter`` itself recomputes in the backward pass and keeps no
+        such buffer. Measured times per SIMD level: ``docs/benchmarks.md``.
         Integer input is read as float64, an input-sized copy: its table sums are exact below
         2**53, and the output is within one float64 rounding of the exact mean (or sum). A
         ``shift`` takes :func:`box_sample_image`'s path: a float64 table and a float64 grid of box
@@ -368,7 +374,8 @@ def box_sample(table: Tensor, grid: Tensor, half_size: Tensor | float, *, border
 
     Note:
         Per lookup: 16 table reads inside the image (up to 64 at borders), whatever the box size;
-        with one grid for all channels the box is set up once per position.
+        with one grid for all channels the box is set up once per position. The backward
+        scatters onto the same cells, a table-sized gradient.
     """
     return _lib.box_sample(table, grid, _as_tensor(half_size, "half_size", "box_sample", grid, grid.dtype), border)
 
@@ -405,6 +412,11 @@ def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, 
         >>> grid = torch.tensor([[[[-0.75, -0.75], [0.75, 0.75]]]], dtype=torch.float64)
         >>> box_sample_image(img, grid, 0.2).isnan()  # only the box over the NaN pixel is NaN
         tensor([[[[ True, False]]]])
+
+    Note:
+        A finiteness check, one float64 table of the image (8 bytes per pixel and channel) and one
+        :func:`box_sample`. An image with non-finite values, or any image under
+        ``torch.compile``, costs three more tables and lookups (NaN, +Inf and -Inf indicators).
     """
     half_size = _as_tensor(half_size, "half_size", "box_sample_image", grid, grid.dtype)
     if input.dim() != 4:

@@ -47,6 +47,9 @@ def srgb_encode(linear: Tensor) -> Tensor:
     Example:
         >>> srgb_encode(torch.tensor([0.0, 0.0031308, 0.5, 1.0]))
         tensor([0.0000, 0.0404, 0.7354, 1.0000])
+
+    Note:
+        Elementwise.
     """
     x = linear.clamp(0.0, 1.0)
     return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp(min=0.0031308) ** (1 / 2.4) - 0.055)
@@ -64,6 +67,9 @@ def srgb_decode(encoded: Tensor) -> Tensor:
     Example:
         >>> srgb_decode(srgb_encode(torch.tensor([0.25, 0.75])))
         tensor([0.2500, 0.7500])
+
+    Note:
+        Elementwise.
     """
     x = encoded.clamp(0.0, 1.0)
     return torch.where(x <= 0.04045, x / 12.92, ((x.clamp(min=0.04045) + 0.055) / 1.055) ** 2.4)
@@ -87,6 +93,9 @@ def tonemap(image: Tensor, *, exposure: float = 0.0, operator: str = "reinhard")
     Example:
         >>> tonemap(torch.tensor([0.0, 1.0, 1000.0]))
         tensor([0.0000, 0.7354, 0.9996])
+
+    Note:
+        Elementwise.
     """
     if operator not in _TONEMAPS:
         raise ValueError(f"operator must be one of {_TONEMAPS}, got {operator!r}")
@@ -119,6 +128,10 @@ def read_image(path: str | os.PathLike, *, dtype: torch.dtype = torch.float32) -
         >>> env = read_image(files("torchsat") / "data" / "studio.exr")
         >>> env.shape, env.dtype
         (torch.Size([3, 512, 1024]), torch.float32)
+
+    Note:
+        One OpenImageIO read and a copy into a tensor; needs OpenImageIO (pip install
+        'torchsat[io]').
     """
     path = Path(path)
     if not path.is_file():
@@ -175,6 +188,9 @@ def write_image(
         ...     back = read_image(write_image(Path(tmp) / "x.exr", img, dtype=torch.float32))
         >>> torch.equal(back, img)
         True
+
+    Note:
+        One OpenImageIO write of a CPU copy; needs OpenImageIO (pip install 'torchsat[io]').
     """
     if not isinstance(image, Tensor) or image.ndim != 3 or not image.is_floating_point():
         got = tuple(image.shape) if isinstance(image, Tensor) else type(image).__name__

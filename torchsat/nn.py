@@ -8,10 +8,14 @@
 * :class:`SAT` wraps :func:`torchsat.sat` (the padded summed-area table).
 * :class:`BoxSample` wraps :func:`torchsat.box_sample` (box means at arbitrary centres, read from a
   table).
+* :class:`GuidedFilter` wraps :func:`torchsat.guided_filter`, with an optionally learnable radius
+  and ``eps``.
+* :class:`BoxConv2d` is a box-convolution layer (Burkov & Lempitsky): ``num_filters`` learnable
+  boxes per input channel, computed by :func:`box_conv2d`.
 
-The modules hold no state besides the box radius of :class:`BoxFilter2d`; they exist so that the ops
-compose with ``nn.Sequential``, ``state_dict``, ``.to()``, ``DistributedDataParallel`` and
-``torch.compile`` like any other layer.
+The modules hold no state besides their learnable or fixed parameters (radius, ``eps``, box
+edges); they exist so that the ops compose with ``nn.Sequential``, ``state_dict``, ``.to()``,
+``DistributedDataParallel`` and ``torch.compile`` like any other layer.
 """
 
 from __future__ import annotations
@@ -110,6 +114,10 @@ class BoxFilter2d(nn.Module):
         >>> radius_map = torch.linspace(0, 4, 16).expand(2, 3, 16, 16)  # per pixel, overrides
         >>> blur(x, radius_map).shape
         torch.Size([2, 3, 16, 16])
+
+    Note:
+        The cost of :func:`torchsat.box_filter`: O(1) per pixel for any radius; a learnable radius
+        adds the softplus and a reduction of the radius gradient to the parameter's shape.
     """
 
     fixed_radius: Tensor
@@ -235,6 +243,9 @@ class SAT(nn.Module):
         tensor([[ 0.,  0.,  0.,  0.],
                 [ 0.,  0.,  1.,  3.],
                 [ 0.,  3.,  8., 15.]], dtype=torch.float64)
+
+    Note:
+        The cost of :func:`torchsat.sat`: one read of the input and one write of the table.
     """
 
     def __init__(self, dtype: torch.dtype | None = None, algorithm: str = "auto") -> None:
@@ -297,6 +308,9 @@ class BoxSample(nn.Module):
         7.5
         >>> sample(table, centre, torch.full((2,), 0.5)).item()  # the 2 x 2 middle box
         7.5
+
+    Note:
+        The cost of :func:`torchsat.box_sample`: O(1) per box whatever its size.
     """
 
     def __init__(self, border: str = "zeros") -> None:
@@ -322,7 +336,7 @@ class BoxSample(nn.Module):
 
 
 class GuidedFilter(nn.Module):
-    r"""He et al.'s guided filter as a module (twin of :func:`torchsat.guided_filter`).
+    r"""Edge-preserving smoothing steered by a guide image (twin of :func:`torchsat.guided_filter`).
 
     Args:
         radius: window radius in pixels (He et al.'s ``r``: ``2 r + 1`` pixels), a number >= 0.
@@ -347,6 +361,10 @@ class GuidedFilter(nn.Module):
         >>> gf(img, img).sum().backward()
         >>> gf.raw_radius.grad is not None and gf.raw_eps.grad is not None
         True
+
+    Note:
+        The cost of :func:`torchsat.guided_filter`: two box filters over stacked statistics,
+        O(1) per pixel for any radius.
     """
 
     def __init__(
@@ -584,6 +602,9 @@ class BoxConv2d(nn.Module):
         BoxConv2d(in_channels=3, num_filters=4, normalized=True)
         >>> layer(torch.rand(2, 3, 32, 32)).shape
         torch.Size([2, 12, 32, 32])
+
+    Note:
+        The cost of :func:`box_conv2d`: O(1) per output pixel for any box size, through tensor ops.
     """
 
     def __init__(

@@ -37,9 +37,7 @@ direction ``R`` is replaced by a square box. Its angular half-width is the equal
 ``a² / 3``, and the normalised lobe has the per-axis variance ``1 / (n + 2)`` (from ``E[cos θ] =
 (n + 1) / (n + 2)`` and ``1 - cos θ ≈ θ² / 2``; for large ``n`` this is the familiar ``sqrt(3 /
 n)``). It is clamped to ``MAX_HALF_ANGLE`` (exponents below ``3 / MAX_HALF_ANGLE² - 2`` give the
-widest box). Against :func:`brute_force_glossy` on the shipped maps, rules ``a = sqrt(k / (n +
-2))`` with ``k`` = 2.5 and 3 were the best of ``k`` in 2, 2.5, 3, 4, within about 20 % of each
-other (``benchmarks/glossy_accuracy.py --rule-k``); the equal-variance 3 is kept. The cone of
+widest box). The cone of
 half-angle ``a`` around ``R`` maps, in closed form, to the disc of centre ``(x, y) / (|z| + cos
 a)`` and radius ``sin a / (|z| + cos a)`` on the face of ``R``; the box is that disc's bounding
 square (for small ``a`` its half-width is ``a (1 + r²) / 2``, the conformal factor), narrowed to

@@ -69,6 +69,11 @@ def mipmap_glossy_lookup(
         >>> out = mipmap_glossy_lookup(faces, torch.randn(1, 4, 3), 50.0)
         >>> torch.allclose(out, torch.full_like(out, 2.5))
         True
+
+    Note:
+        Builds the pyramid at every call (4/3 of the faces' texels), then 8 gathers per direction
+        (two levels, four texels each) through tensor ops: 97 ms for bench_glossy.py's 512² frame on
+        2 cores of an AMD EPYC, 8x torchsat's avx2 lookup (docs/benchmarks.md).
     """
     _check_faces(faces)
     extent = _check_margin(margin)
@@ -164,6 +169,12 @@ def brute_force_glossy(
         tensor([[[0.5000, 0.5000],
                  [0.5000, 0.5000],
                  [0.5000, 0.5000]]])
+
+    Note:
+        O(directions × texels × supersample²) float64 work, in chunks of ``chunk_elements``
+        weights: a reference for accuracy studies, not a renderer (bench_glossy.py: 4.68 s for a
+        512² frame over the 1024×512 map, timed on 256 pixels and scaled, on 2 cores of an AMD
+        EPYC).
     """
     _check_equirect(equirect)
     _check_directions("directions", directions, min_ndim=2)
@@ -213,6 +224,11 @@ class PrefilteredGlossy(NamedTuple):
         levels: one ``(N, 2, C, S_k, S_k)`` tensor per exponent, sharper lobes at higher resolution.
         exponents: the Phong exponent of each level, increasing.
         margin: the margin of the faces (and of every level).
+
+    Example:
+        >>> pre = prefilter_glossy(torch.ones(1, 2, 3, 16, 16), (4.0, 64.0))
+        >>> pre.exponents, [tuple(level.shape) for level in pre.levels]
+        ((4.0, 64.0), [(1, 2, 3, 16, 16), (1, 2, 3, 16, 16)])
     """
 
     levels: tuple[Tensor, ...]
@@ -268,9 +284,10 @@ def prefilter_glossy(
         True
 
     Note:
-        The rebuild costs ``O(level texels × face texels)`` per level — seconds for 256² faces,
-        which is why renderers prefilter offline or once per capture; the levels are fixed, so
-        exponents between them are interpolated and exponents beyond the last are clamped to it.
+        The rebuild costs ``O(level texels × face texels)`` per level — 91–155 s per shipped map
+        with 256² faces on 2 cores of an AMD EPYC (``docs/design/glossy.md``), which is why
+        renderers prefilter offline or once per capture; the levels are fixed, so exponents
+        between them are interpolated and exponents beyond the last are clamped to it.
     """
     _check_faces(faces)
     extent = _check_margin(margin)
@@ -380,6 +397,10 @@ def prefiltered_glossy_lookup(
         >>> out = prefiltered_glossy_lookup(pre, torch.randn(1, 5, 3), 20.0)
         >>> out.shape, torch.allclose(out, torch.full_like(out, 2.0))
         (torch.Size([1, 3, 5]), True)
+
+    Note:
+        One bilinear sample of every level per direction (six levels by default) through tensor ops;
+        the cost is in prefilter_glossy, once per environment.
     """
     if not isinstance(prefiltered, PrefilteredGlossy):
         raise TypeError(f"prefiltered must be what prefilter_glossy returned, got {type(prefiltered).__name__}")

@@ -153,12 +153,6 @@ def glossy_lookup(
     ``boxes`` lookups per direction and is closer to brute force on the shipped maps
     (``benchmarks/glossy_accuracy.py --boxes 1 2 3``).
 
-    The SAT rebuild and all the lookups run in one operator (``torch.ops.torchsat._glossy_lookup``,
-    with a registered backward ``_glossy_lookup_backward``; its double backward is not
-    supported). On the CPU it is one fused pass per direction, no intermediate tensors,
-    deterministic gradients for a given thread count; on CUDA, MPS and XPU the same arithmetic
-    runs as ATen ops in chunks of directions (``docs/devices.md``).
-
     It can be compiled with ``torch.compile(fullgraph=True)``; while compiling, the checks of the
     values (finite directions, exponents ``>= 0``) are skipped.
 
@@ -186,6 +180,15 @@ def glossy_lookup(
         (torch.Size([1, 3, 5]), True)
         >>> torch.allclose(glossy_lookup(faces, d, 50.0, boxes=3), torch.full((1, 3, 5), 2.5))
         True
+
+    Note:
+        The SAT rebuild and all the lookups run in one operator (``torch.ops.torchsat._glossy_lookup``,
+        with a registered backward ``_glossy_lookup_backward``; its double backward is not
+        supported): O(1) per direction and box whatever the exponent, plus the rebuild of
+        ``2 (C + 1)`` float64 tables of ``(S + 1)²`` cells. On the CPU it is one fused pass per
+        direction, no intermediate tensors, deterministic gradients for a given thread count; on
+        CUDA, MPS and XPU the same arithmetic runs as ATen ops in chunks of directions
+        (``docs/devices.md``). Measured frame times: :func:`render_glossy`.
     """
     n = _checked_lookup_args(faces, directions, exponent, margin, boxes, "directions")
     # torch.compile cannot trace the data-dependent gather of the seam band: look up every

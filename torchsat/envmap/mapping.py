@@ -46,6 +46,9 @@ def direction_to_paraboloid(directions: Tensor) -> tuple[Tensor, Tensor]:
                 [0.4142, 0.0000]])
         >>> face
         tensor([0, 1])
+
+    Note:
+        Elementwise: a normalisation and a division per direction.
     """
     _check_directions("directions", directions)
     d = F.normalize(directions, dim=-1, eps=1e-30)
@@ -76,6 +79,9 @@ def paraboloid_to_direction(uv: Tensor, face: Tensor | int) -> Tensor:
         >>> paraboloid_to_direction(torch.tensor([[0.0, 0.0], [1.0, 0.0]]), torch.tensor([1, 0]))
         tensor([[ 0.,  0., -1.],
                 [ 1.,  0.,  0.]])
+
+    Note:
+        Elementwise: a few tensor ops per coordinate pair.
     """
     _check_floating("uv", uv)
     if uv.ndim < 1 or uv.shape[-1] != 2:
@@ -131,6 +137,10 @@ def face_texel_solid_angle(
         >>> w = face_texel_solid_angle(64, margin=0.0)
         >>> round(float(w.sum()), 6)  # the square [-1, 1]², a bit more than the disc's 2π
         6.963358
+
+    Note:
+        Closed form, four corner terms per texel, computed once per size and margin (cached) and
+        then copied to dtype and device.
     """
     if int(size) != size or size < 1:
         raise ValueError(f"size must be a positive integer, got {size}")
@@ -172,6 +182,9 @@ def equirect_directions(
         torch.Size([2, 4, 3])
         >>> torch.allclose(d.norm(dim=-1), torch.ones(2, 4))
         True
+
+    Note:
+        Closed form, one direction per texel.
     """
     width = 2 * height if width is None else width
     if int(height) != height or height < 1 or int(width) != width or width < 1:
@@ -208,6 +221,9 @@ def equirect_solid_angle(
         >>> w = equirect_solid_angle(8)
         >>> round(float(w.sum() / math.pi), 12)
         4.0
+
+    Note:
+        Closed form, one value per row, expanded (a view) across the columns before the dtype cast.
     """
     width = 2 * height if width is None else width
     if int(height) != height or height < 1 or int(width) != width or width < 1:
@@ -268,6 +284,9 @@ def sample_equirect(equirect: Tensor, directions: Tensor) -> Tensor:
         >>> env = torch.arange(8.0).view(1, 1, 2, 4)
         >>> sample_equirect(env, torch.tensor([[[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]]))
         tensor([[[1.5000, 5.5000]]])
+
+    Note:
+        One bilinear sample (four texel reads) per direction, through kornia's remap.
     """
     _check_equirect(equirect)
     _check_directions("directions", directions, min_ndim=2)
@@ -306,6 +325,10 @@ def equirect_to_paraboloid(
         >>> env = torch.rand(1, 3, 16, 32)
         >>> equirect_to_paraboloid(env, 8).shape
         torch.Size([1, 2, 3, 8, 8])
+
+    Note:
+        2 S² supersample² bilinear samples of the equirectangular map (kornia's remap) and, for
+        supersample > 1, an average pooling per face; tensor ops, no table.
     """
     _check_equirect(equirect)
     extent = _check_margin(margin)
@@ -353,6 +376,10 @@ def paraboloid_to_equirect(faces: Tensor, height: int, *, margin: float = DEFAUL
         >>> faces = torch.ones(1, 2, 3, 8, 8)
         >>> paraboloid_to_equirect(faces, 4).shape
         torch.Size([1, 3, 4, 8])
+
+    Note:
+        One bilinear sample of each face per output texel (both faces are sampled, the hemisphere
+        picks one).
     """
     _check_faces(faces)
     extent = _check_margin(margin)

@@ -1,4 +1,4 @@
-"""nn.Module wrappers of the envmap functions."""
+"""``nn.Module`` twins of the envmap functions: the equirectangular warp and the glossy renderer."""
 
 from __future__ import annotations
 
@@ -11,12 +11,16 @@ from torchsat.envmap.shading import render_glossy, roughness_to_exponent
 
 
 class EquirectToParaboloid(nn.Module):
-    """Module twin of :func:`equirect_to_paraboloid`.
+    """Warp an equirectangular environment to dual-paraboloid faces (twin of :func:`equirect_to_paraboloid`).
 
     Args:
         size: face resolution.
         margin: band beyond the unit disc.
         supersample: sub-samples per texel and axis.
+
+    Shape:
+        - Input: :math:`(N, C, H, 2H)`
+        - Output: :math:`(N, 2, C, S, S)` with ``S = size``
 
     Example:
         >>> warp = EquirectToParaboloid(8)
@@ -24,6 +28,9 @@ class EquirectToParaboloid(nn.Module):
         EquirectToParaboloid(size=8, margin=0.25, supersample=2)
         >>> warp(torch.rand(1, 3, 8, 16)).shape
         torch.Size([1, 2, 3, 8, 8])
+
+    Note:
+        The cost of :func:`equirect_to_paraboloid`: ``2 S² supersample²`` bilinear samples.
     """
 
     def __init__(self, size: int, margin: float = DEFAULT_MARGIN, supersample: int = 2) -> None:
@@ -40,7 +47,7 @@ class EquirectToParaboloid(nn.Module):
 
 
 class GlossyRenderer(nn.Module):
-    """Module twin of :func:`render_glossy`, taking an exponent or a roughness.
+    """Render glossy reflections from normals and an exponent or a roughness (twin of :func:`render_glossy`).
 
     Args:
         margin: the margin of the faces it will be given.
@@ -48,6 +55,12 @@ class GlossyRenderer(nn.Module):
             (``forward`` takes a roughness α, converted by :func:`roughness_to_exponent`).
         cutoff: GGX cutoff for :func:`roughness_to_exponent`.
         boxes: boxes per lookup (see :func:`glossy_lookup`).
+
+    Shape:
+        - faces: :math:`(N, 2, C, S, S)`
+        - normals: :math:`(N, H, W, 3)`; view_dirs broadcastable to it
+        - glossiness: broadcastable to :math:`(N, H, W)`
+        - Output: :math:`(N, C, H, W)`
 
     Example:
         >>> renderer = GlossyRenderer(roughness_model="ggx")
@@ -57,6 +70,10 @@ class GlossyRenderer(nn.Module):
         >>> normals = torch.randn(1, 4, 4, 3)
         >>> renderer(faces, normals, torch.tensor([0.0, 0.0, -1.0]), torch.full((1, 4, 4), 0.2)).shape
         torch.Size([1, 3, 4, 4])
+
+    Note:
+        The cost of :func:`render_glossy` (one operator call per frame), plus an elementwise
+        roughness conversion.
     """
 
     def __init__(

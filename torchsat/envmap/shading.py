@@ -44,6 +44,9 @@ def roughness_to_exponent(roughness: Tensor | float, model: str = "beckmann", *,
     Example:
         >>> roughness_to_exponent(torch.tensor([0.05, 0.5]))
         tensor([199.5000,   1.5000])
+
+    Note:
+        Elementwise.
     """
     if isinstance(roughness, (str, bytes)) or (isinstance(roughness, Tensor) and roughness.is_complex()):
         kind = f"dtype {roughness.dtype}" if isinstance(roughness, Tensor) else type(roughness).__name__
@@ -86,6 +89,9 @@ def reflect(view: Tensor, normal: Tensor) -> Tensor:
     Example:
         >>> reflect(torch.tensor([1.0, -1.0, 0.0]), torch.tensor([0.0, 2.0, 0.0]))
         tensor([0.7071, 0.7071, 0.0000])
+
+    Note:
+        Elementwise: a dot product and a multiply-add per direction.
     """
     _check_directions("view", view)
     _check_directions("normal", normal)
@@ -143,6 +149,12 @@ def render_glossy(
         >>> view = torch.tensor([0.0, 0.0, -1.0])
         >>> render_glossy(faces, normals, view, 100.0).shape
         torch.Size([1, 3, 4, 5])
+
+    Note:
+        One glossy_lookup operator call (the table rebuild included) per frame. A 512² frame from
+        two 256² three-channel faces (benchmarks/bench_glossy.py): forward 11.8 ms at the avx2 level
+        and 24.8 ms at scalar, forward+backward 39.9 ms and 102 ms, on 2 cores of an AMD EPYC (2
+        threads, docs/benchmarks.md).
     """
     _check_directions("normals", normals)
     if normals.ndim != 4:

@@ -54,7 +54,23 @@ BORDER_ALIASES = {"zero": "zeros", "wrap": "circular"}
 
 
 def sat_result_dtype(in_dtype: torch.dtype, dtype: torch.dtype | None) -> torch.dtype:
-    """Output dtype of ``sat`` for an input dtype and an optional requested dtype (C++ mirror)."""
+    """Output dtype of ``sat`` for an input dtype and an optional requested dtype (C++ mirror).
+
+    Args:
+        in_dtype: the input's dtype.
+        dtype: the requested output dtype, or None for the default.
+
+    Returns:
+        float32 for float16, bfloat16 and float32 input, float64 for float64, int64 for integers
+        and bool; ``dtype`` when it is that default or float64 above a float32 or int64 default.
+
+    Raises:
+        RuntimeError: for complex input or an output dtype ``sat`` cannot give.
+
+    Example:
+        >>> sat_result_dtype(torch.uint8, None), sat_result_dtype(torch.float16, torch.float64)
+        (torch.int64, torch.float64)
+    """
     if in_dtype.is_complex:
         raise RuntimeError(f"sat(): expected input to be a real floating, integer or bool tensor, but got {in_dtype}")
     if in_dtype in _FLOATING_TO_F32:

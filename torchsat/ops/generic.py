@@ -55,7 +55,18 @@ _GENERIC_TWINS = {
 
 
 def generic_name(op: str) -> str:
-    """The name of the device-generic twin of ``torchsat::<op>`` (``box_filter`` -> ``_box_filter_generic``)."""
+    """The name of the device-generic twin of the operator ``torchsat::<op>``.
+
+    Args:
+        op: an operator name, with or without its leading underscore.
+
+    Returns:
+        ``_<op>_generic``, the name under ``torch.ops.torchsat``.
+
+    Example:
+        >>> generic_name("box_filter"), generic_name("_sat_backward")
+        ('_box_filter_generic', '_sat_backward_generic')
+    """
     return f"_{op.lstrip('_')}_generic"
 
 
