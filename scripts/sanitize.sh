@@ -31,7 +31,7 @@ WORK=${TORCHSAT_SANITIZE_DIR:-${TMPDIR:-/tmp}/torchsat-sanitize-$(id -u)}
 DEFAULT_TESTS=(
   tests/test_sat.py tests/test_box_sample.py tests/test_box_filter.py tests/test_ops.py
   tests/test_functional.py tests/test_errors.py tests/test_nonfinite.py tests/test_threads.py
-  tests/test_large.py tests/test_glossy_op.py tests/test_box_filter_local.py tests/test_box_filter_derivs.py
+  tests/test_large.py tests/test_glossy_op.py
   tests/test_simd.py
 )
 

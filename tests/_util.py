@@ -29,6 +29,16 @@ TOLERANCES: dict[torch.dtype, tuple[float, float]] = {
 }
 
 
+@contextlib.contextmanager
+def local_tables(enabled: bool) -> Iterator[None]:
+    """Run the body with box_filter's strip-local tables enabled or disabled; restore the previous setting."""
+    prev = _C.set_local_tables(enabled)
+    try:
+        yield
+    finally:
+        _C.set_local_tables(prev)
+
+
 #: Every SIMD level torchsat knows, lowest first.
 SIMD_LEVELS = ("scalar", "avx2", "avx512f")
 #: The levels this machine may run: up to the CPU's best, or to TORCHSAT_SIMD where that caps it.

@@ -123,7 +123,7 @@ def test_aliases_mean_the_same(alias: str, gen: torch.Generator) -> None:
 @pytest.mark.parametrize("border", BORDERS)
 def test_wide_fractional_boxes_with_gradients(border: str, local: bool, simd_level: str, gen: torch.Generator) -> None:
     """Per-pixel radii up to 3x the image, fractional: values against the reference, gradcheck."""
-    from test_box_filter_local import local_tables
+    from _util import local_tables
 
     x = torch.rand(1, 2, 3, 4, generator=gen, dtype=torch.float64)
     ry = (torch.rand(1, 1, 3, 4, generator=gen, dtype=torch.float64) * 9 + 0.05).requires_grad_()

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _util import local_tables
 from reference import BORDERS, box_filter_ref, box_sample_ref
-from test_box_filter_local import local_tables
 
 import torchsat
 
