@@ -172,3 +172,12 @@ def test_errors() -> None:
         box_conv2d(x, z, z, z + float("nan"), z)
     with pytest.raises(RuntimeError, match=r"BoxConv2d\(\): expected num_filters to be an int >= 1"):
         BoxConv2d(2, 0, (8, 8))
+    with pytest.raises(RuntimeError, match=r"BoxConv2d\(\): expected in_channels to be an int >= 1, but got True"):
+        BoxConv2d(True, 2, (8, 8))
+    nchw = r"box_conv2d\(\): expected input of shape \(N, C, H, W\), but got "
+    with pytest.raises(RuntimeError, match=nchw + r"\[2, 4, 4\]"):
+        box_conv2d(x[0], z, z, z, z)
+    with pytest.raises(RuntimeError, match=r"box_conv2d\(\): expected input to be floating, but got torch.int64"):
+        box_conv2d(x.long(), z, z, z, z)
+    with pytest.raises(RuntimeError, match=nchw + "list"):
+        box_conv2d([[1.0]], z, z, z, z)

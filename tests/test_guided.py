@@ -149,5 +149,14 @@ def test_module(gen: torch.Generator) -> None:
     assert float(learn.radius.detach()) != 2.0 and float(learn.eps.detach()) != 1e-2
     with pytest.raises(RuntimeError, match=r"GuidedFilter\(\): expected eps to be a finite number > 0"):
         torchsat.nn.GuidedFilter(2, -1.0)
+    with pytest.raises(RuntimeError, match=r"GuidedFilter\(\): expected eps to be a finite number > 0, but got 0"):
+        torchsat.nn.GuidedFilter(2, 0)
+    radius = r"GuidedFilter\(\): expected radius to be a finite number >= 0, but got "
+    with pytest.raises(RuntimeError, match=radius + "nan"):
+        torchsat.nn.GuidedFilter(float("nan"), 1.0)
+    with pytest.raises(RuntimeError, match=radius + "'2'"):
+        torchsat.nn.GuidedFilter("2", 1.0)
+    with pytest.raises(RuntimeError, match=r"GuidedFilter\(\): expected radius > 0 when learnable"):
+        torchsat.nn.GuidedFilter(0, 1.0, learnable=True)
     with pytest.raises(RuntimeError, match=r"GuidedFilter\(\): border must be one of"):
         torchsat.nn.GuidedFilter(2, 1.0, border="mirror")

@@ -14,28 +14,25 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torchsat import _checks
 from torchsat.functional import box_filter
 
 __all__ = ["guided_filter"]
 
 
 def _check(guide: Tensor, input: Tensor, eps: float | Tensor, subsample: int) -> None:
-    for t, name in ((guide, "guide"), (input, "input")):
-        if not isinstance(t, Tensor) or t.dim() != 4:
-            shape = list(t.shape) if isinstance(t, Tensor) else type(t).__name__
-            raise RuntimeError(f"guided_filter(): expected {name} of shape (N, C, H, W), but got {shape}")
-        if not t.dtype.is_floating_point:
-            raise RuntimeError(f"guided_filter(): expected {name} to be floating, but got {t.dtype}")
+    _checks.image(guide, "guide", "guided_filter")
+    _checks.image(input, "input", "guided_filter")
     if guide.shape[0] != input.shape[0] or guide.shape[-2:] != input.shape[-2:]:
-        raise RuntimeError(
-            "guided_filter(): expected guide and input with the same N, H and W, but got shapes "
-            f"{list(guide.shape)} and {list(input.shape)}"
+        _checks.fail(
+            "guided_filter",
+            f"expected guide and input with the same N, H and W, but got shapes {list(guide.shape)} and "
+            f"{list(input.shape)}",
         )
     e = torch.as_tensor(eps)
     if not bool(torch.isfinite(e).all()) or bool((e <= 0).any()):
-        raise RuntimeError("guided_filter(): expected eps to be finite and > 0")
-    if isinstance(subsample, bool) or not isinstance(subsample, int) or subsample < 1:
-        raise RuntimeError(f"guided_filter(): expected subsample to be an integer >= 1, but got {subsample!r}")
+        _checks.fail("guided_filter", "expected eps to be finite and > 0")
+    _checks.count(subsample, "subsample", "guided_filter", what="an integer")
 
 
 def _solve(cov: Tensor, var: Tensor, eps: Tensor, c: int) -> Tensor:

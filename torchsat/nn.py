@@ -20,7 +20,6 @@ edges); they exist so that the ops compose with ``nn.Sequential``, ``state_dict`
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -28,7 +27,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import torchsat
-from torchsat.ops import ALGORITHMS, _check_border
+from torchsat import _checks
+from torchsat.ops import ALGORITHMS
 
 __all__ = ["SAT", "BoxConv2d", "BoxFilter2d", "BoxSample", "GuidedFilter", "box_conv2d"]
 
@@ -149,7 +149,7 @@ class BoxFilter2d(nn.Module):
             value = value.expand(per_channel, *value.shape).clone()
         if offset is not None and not isinstance(offset, (int, float, str)):
             raise TypeError(f"offset: expected None, a float or 'mean', got {type(offset).__name__}")
-        self.border = _check_border(border, type(self).__name__)
+        self.border = _checks.border(border, type(self).__name__)
         self.learnable = bool(learnable)
         self.per_channel = per_channel
         self.anisotropic = value.dim() == (2 if per_channel is not None else 1)
@@ -315,7 +315,7 @@ class BoxSample(nn.Module):
 
     def __init__(self, border: str = "zeros") -> None:
         super().__init__()
-        self.border = _check_border(border, type(self).__name__)
+        self.border = _checks.border(border, type(self).__name__)
 
     def forward(self, table: Tensor, grid: Tensor, half_size: Tensor) -> Tensor:
         """Return the box means of the image whose table is ``table``, at ``grid`` with ``half_size``.
@@ -371,13 +371,11 @@ class GuidedFilter(nn.Module):
         self, radius: float, eps: float, *, learnable: bool = False, border: str = "reflect", subsample: int = 1
     ) -> None:
         super().__init__()
-        if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not math.isfinite(radius) or radius < 0:
-            raise RuntimeError(f"GuidedFilter(): expected radius to be a finite number >= 0, but got {radius!r}")
-        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps <= 0:
-            raise RuntimeError(f"GuidedFilter(): expected eps to be a finite number > 0, but got {eps!r}")
+        _checks.number(radius, "radius", "GuidedFilter")
+        _checks.number(eps, "eps", "GuidedFilter", positive=True)
         if learnable and radius <= 0:
-            raise RuntimeError("GuidedFilter(): expected radius > 0 when learnable (softplus parametrisation)")
-        self.border = _check_border(border, type(self).__name__)
+            _checks.fail("GuidedFilter", "expected radius > 0 when learnable (softplus parametrisation)")
+        self.border = _checks.border(border, type(self).__name__)
         self.subsample = subsample
         self.learnable = learnable
         if learnable:
@@ -454,10 +452,7 @@ def box_conv2d(
         for one channel at a time. Double backward is not supported. A box of size 0 gives its
         limit when ``normalized`` (the pixel under it), 0 otherwise.
     """
-    if input.dim() != 4 or not input.dtype.is_floating_point:
-        raise RuntimeError(
-            f"box_conv2d(): expected a floating input of shape (N, C, H, W), but got {list(input.shape)}"
-        )
+    _checks.image(input, "input", "box_conv2d")
     c = input.shape[1]
     for t, name in ((x_min, "x_min"), (x_max, "x_max"), (y_min, "y_min"), (y_max, "y_max")):
         if t.dim() != 2 or t.shape[0] != c or t.shape != x_min.shape:
@@ -468,8 +463,7 @@ def box_conv2d(
     # value checks (skipped while compiling: box_sample then rejects a negative or non-finite size)
     if not torch.compiler.is_compiling():
         for t, name in ((x_min, "x_min"), (x_max, "x_max"), (y_min, "y_min"), (y_max, "y_max")):
-            if not bool(torch.isfinite(t.detach()).all()):
-                raise RuntimeError(f"box_conv2d(): expected {name} to be finite, but it contains NaN or Inf")
+            _checks.finite(t, name, "box_conv2d")
         if bool((x_max.detach() - x_min.detach() < -1).any()) or bool((y_max.detach() - y_min.detach() < -1).any()):
             raise RuntimeError(
                 "box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)"
@@ -612,8 +606,7 @@ class BoxConv2d(nn.Module):
     ) -> None:
         super().__init__()
         for v, name in ((in_channels, "in_channels"), (num_filters, "num_filters")):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise RuntimeError(f"BoxConv2d(): expected {name} to be an int >= 1, but got {v!r}")
+            _checks.count(v, name, "BoxConv2d")
         self.in_channels, self.num_filters, self.normalized = in_channels, num_filters, normalized
         h, w = max_size
         shape = (in_channels, num_filters)

@@ -8,6 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from torchsat import _checks
+
 _lib = torch.ops.torchsat
 
 
@@ -45,12 +47,8 @@ _INTEGRAL = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, tor
 ALGORITHMS = ("auto", "doubling")
 
 
-#: Border modes, named as PyTorch names them (see the README's border table).
-BORDERS = ("zeros", "normalize", "replicate", "reflect", "symmetric", "circular")
-
-
-#: Other accepted names: torchsat's earlier names of two modes (same meaning).
-BORDER_ALIASES = {"zero": "zeros", "wrap": "circular"}
+# The border names and their rule live with the other argument checks (torchsat._checks).
+BORDERS, BORDER_ALIASES, _check_border = _checks.BORDERS, _checks.BORDER_ALIASES, _checks.border
 
 
 def sat_result_dtype(in_dtype: torch.dtype, dtype: torch.dtype | None) -> torch.dtype:
@@ -123,14 +121,3 @@ def _expandable(shape, target) -> bool:
 def _nonempty(t: Tensor | None) -> bool:
     return t is not None and t.numel() > 0
 
-
-def _check_border(border: str, fn: str) -> str:
-    """The canonical name of ``border`` (an alias resolved); the C++ ``parse_border`` rule and wording."""
-    if border in BORDERS:
-        return border
-    if border in BORDER_ALIASES:
-        return BORDER_ALIASES[border]
-    raise RuntimeError(
-        f"{fn}(): border must be one of 'zeros', 'normalize', 'replicate', 'reflect', 'symmetric', 'circular' "
-        f"(or the aliases 'zero', 'wrap'), but got '{border}'"
-    )

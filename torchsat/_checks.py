@@ -1,0 +1,75 @@
+"""Argument checks of the public API: each rule once, in the operators' wording.
+
+A failed check raises ``RuntimeError("<fn>(): expected <name> to be <what>, but got <what came>")``,
+the wording and the type of the C++ operators' ``TORCH_CHECK`` messages, so that a mistake reads
+the same whether Python or C++ catches it. ``fn`` is the function or module the user called.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NoReturn
+
+import torch
+from torch import Tensor
+
+#: The border modes, in PyTorch's names (``F.pad`` / ``grid_sample``).
+BORDERS: tuple[str, ...] = ("zeros", "normalize", "replicate", "reflect", "symmetric", "circular")
+
+#: Other accepted names: torchsat's earlier names of two modes (same meaning).
+BORDER_ALIASES = {"zero": "zeros", "wrap": "circular"}
+
+
+def fail(fn: str, message: str) -> NoReturn:
+    """Raise the error of a failed check: ``RuntimeError("<fn>(): <message>")``."""
+    raise RuntimeError(f"{fn}(): {message}")
+
+
+def border(value: str, fn: str) -> str:
+    """The canonical name of a border mode (an alias resolved); the C++ ``parse_border`` rule and wording."""
+    if value in BORDERS:
+        return value
+    if value in BORDER_ALIASES:
+        return BORDER_ALIASES[value]
+    fail(
+        fn,
+        "border must be one of 'zeros', 'normalize', 'replicate', 'reflect', 'symmetric', 'circular' "
+        f"(or the aliases 'zero', 'wrap'), but got '{value}'",
+    )
+
+
+def image(x: object, name: str, fn: str) -> Tensor:
+    """A floating ``(N, C, H, W)`` tensor, returned as is."""
+    if not isinstance(x, Tensor) or x.dim() != 4:
+        got = list(x.shape) if isinstance(x, Tensor) else type(x).__name__
+        fail(fn, f"expected {name} of shape (N, C, H, W), but got {got}")
+    if not x.dtype.is_floating_point:
+        fail(fn, f"expected {name} to be floating, but got {x.dtype}")
+    return x
+
+
+def number(value: object, name: str, fn: str, *, positive: bool = False) -> float:
+    """A finite Python number, ``>= 0`` (or ``> 0`` with ``positive``), returned as a float."""
+    bound = "> 0" if positive else ">= 0"
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or value < 0
+        or (positive and value == 0)
+    ):
+        fail(fn, f"expected {name} to be a finite number {bound}, but got {value!r}")
+    return float(value)
+
+
+def count(value: object, name: str, fn: str, *, what: str = "an int") -> int:
+    """A Python int ``>= 1`` (not a bool), returned as is."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        fail(fn, f"expected {name} to be {what} >= 1, but got {value!r}")
+    return value
+
+
+def finite(x: Tensor, name: str, fn: str) -> None:
+    """No NaN or Inf in ``x`` (read without recording autograd)."""
+    if not bool(torch.isfinite(x.detach()).all()):
+        fail(fn, f"expected {name} to be finite, but it contains NaN or Inf")
