@@ -196,20 +196,33 @@ def test_box_filter2d_to_dtype_moves_radius() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"radius": -1.0}, r"radius: expected finite values >= 0"),
-        ({"radius": float("nan")}, r"radius: expected finite values >= 0"),
-        ({"radius": (1.0, float("inf"))}, r"radius: expected finite values >= 0"),
-        (
-            {"radius": (1.0, 2.0, 3.0)},
-            r"radius: expected a number or a pair \(ry, rx\), got a value of shape \(3,\)",
-        ),
-        ({"radius": 0.0, "learnable": True}, r"radius: a learnable radius .* must be > 0, got 0.0"),
-        ({"per_channel": 0}, r"per_channel: expected None or an int >= 1, got 0"),
-        ({"per_channel": 2.0}, r"per_channel: expected None or an int >= 1, got 2.0"),
+        ({"radius": -1.0}, r"expected radius to be finite and >= 0, but got -1.0"),
+        ({"radius": float("nan")}, r"expected radius to be finite and >= 0, but got nan"),
+        ({"radius": (1.0, float("inf"))}, r"expected radius to be finite and >= 0, but got \(1.0, inf\)"),
+        ({"radius": (1.0, 2.0, 3.0)}, r"expected radius as a number or a pair \(ry, rx\), but got shape \(3,\)"),
+        ({"radius": 0.0, "learnable": True}, r"expected radius > 0 when learnable \(softplus .*\), but got 0.0"),
+        ({"per_channel": 0}, r"expected per_channel to be None or an int >= 1, but got 0"),
+        ({"per_channel": 2.0}, r"expected per_channel to be None or an int >= 1, but got 2.0"),
+        ({"per_channel": True}, r"expected per_channel to be None or an int >= 1, but got True"),
     ],
 )
 def test_box_filter2d_bad_arguments(kwargs: dict, match: str) -> None:
-    with pytest.raises(ValueError, match=match):
+    """Wrong values: the functions' error type (RuntimeError) and wording, naming the module."""
+    with pytest.raises(RuntimeError, match=r"^BoxFilter2d\(\): " + match):
+        BoxFilter2d(**kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"radius": "1.5"}, r"expected radius to be a number or a pair \(ry, rx\), but got str"),
+        ({"radius": None}, r"expected radius to be a number or a pair \(ry, rx\), but got NoneType"),
+        ({"offset": [0.5]}, r"expected offset to be None, a number or 'mean', but got list"),
+    ],
+)
+def test_box_filter2d_bad_argument_types(kwargs: dict, match: str) -> None:
+    """Arguments of the wrong Python type: TypeError, in the same wording."""
+    with pytest.raises(TypeError, match=r"^BoxFilter2d\(\): " + match):
         BoxFilter2d(**kwargs)
 
 
@@ -222,9 +235,10 @@ def test_box_filter2d_bad_border() -> None:
 
 def test_box_filter2d_per_channel_mismatch() -> None:
     module = BoxFilter2d(1.0, per_channel=3)
-    with pytest.raises(ValueError, match=r"input: BoxFilter2d\(per_channel=3\) expected .* got \(2, 4, 5, 5\)"):
+    want = r"BoxFilter2d\(per_channel=3\)\(\): expected input of shape \(\.\.\., 3, H, W\), but got "
+    with pytest.raises(RuntimeError, match=want + r"\(2, 4, 5, 5\)"):
         module(torch.rand(2, 4, 5, 5))
-    with pytest.raises(ValueError, match=r"got \(5, 5\)"):
+    with pytest.raises(RuntimeError, match=want + r"\(5, 5\)"):
         module(torch.rand(5, 5))
 
 
@@ -248,9 +262,12 @@ def test_sat_module_equals_functional(algorithm: str, dtype: torch.dtype | None)
 def test_sat_module_repr_and_errors() -> None:
     assert repr(SAT()) == "SAT(dtype=None, algorithm='auto')"
     assert repr(SAT(torch.float64, "doubling")) == "SAT(dtype=torch.float64, algorithm='doubling')"
-    with pytest.raises(ValueError, match=r"algorithm: expected one of \('auto', 'doubling'\), got 'scan'"):
+    # the rule and wording of torchsat.sat's own check, naming the module
+    with pytest.raises(RuntimeError, match=r"^SAT\(\): algorithm must be 'auto' or 'doubling', but got 'scan'"):
         SAT(algorithm="scan")
-    with pytest.raises(TypeError, match=r"dtype: expected None or a torch.dtype, got str"):
+    with pytest.raises(RuntimeError, match=r"^sat\(\): algorithm must be 'auto' or 'doubling', but got 'scan'"):
+        torchsat.sat(torch.ones(2, 2), algorithm="scan")
+    with pytest.raises(TypeError, match=r"^SAT\(\): expected dtype to be None or a torch.dtype, but got str"):
         SAT(dtype="float64")  # type: ignore[arg-type]
 
 

@@ -1,8 +1,10 @@
 """Argument checks of the public API: each rule once, in the operators' wording.
 
-A failed check raises ``RuntimeError("<fn>(): expected <name> to be <what>, but got <what came>")``,
-the wording and the type of the C++ operators' ``TORCH_CHECK`` messages, so that a mistake reads
-the same whether Python or C++ catches it. ``fn`` is the function or module the user called.
+A failed check says ``"<fn>(): expected <name> to be <what>, but got <what came>"``, the wording of
+the C++ operators' ``TORCH_CHECK`` messages, so that a mistake reads the same whether Python or C++
+catches it; ``fn`` is the function or module the user called. The error type follows the kind of
+mistake: ``TypeError`` for an argument of the wrong Python type (a string where a number goes),
+``RuntimeError`` for a wrong value, shape or dtype (what the operators raise for those).
 """
 
 from __future__ import annotations
@@ -19,10 +21,25 @@ BORDERS: tuple[str, ...] = ("zeros", "normalize", "replicate", "reflect", "symme
 #: Other accepted names: torchsat's earlier names of two modes (same meaning).
 BORDER_ALIASES = {"zero": "zeros", "wrap": "circular"}
 
+#: The algorithms of :func:`torchsat.sat`.
+ALGORITHMS: tuple[str, ...] = ("auto", "doubling")
+
 
 def fail(fn: str, message: str) -> NoReturn:
     """Raise the error of a failed check: ``RuntimeError("<fn>(): <message>")``."""
     raise RuntimeError(f"{fn}(): {message}")
+
+
+def fail_type(fn: str, message: str) -> NoReturn:
+    """Raise the error of an argument of the wrong Python type: ``TypeError("<fn>(): <message>")``."""
+    raise TypeError(f"{fn}(): {message}")
+
+
+def algorithm(value: str, fn: str) -> str:
+    """One of the table algorithms, ``"auto"`` or ``"doubling"``, returned as is."""
+    if value not in ALGORITHMS:
+        fail(fn, f"algorithm must be 'auto' or 'doubling', but got '{value}'")
+    return value
 
 
 def border(value: str, fn: str) -> str:

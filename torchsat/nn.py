@@ -28,7 +28,6 @@ from torch import Tensor, nn
 
 import torchsat
 from torchsat import _checks
-from torchsat.ops import ALGORITHMS
 
 __all__ = ["SAT", "BoxConv2d", "BoxFilter2d", "BoxSample", "GuidedFilter", "box_conv2d"]
 
@@ -133,23 +132,22 @@ class BoxFilter2d(nn.Module):
         offset: float | str | None = None,
     ) -> None:
         super().__init__()
+        fn = type(self).__name__
+        if isinstance(radius, (str, bytes)) or radius is None:
+            _checks.fail_type(fn, f"expected radius to be a number or a pair (ry, rx), but got {type(radius).__name__}")
         value = torch.as_tensor(radius, dtype=torch.float64).detach().clone()
         if value.dim() > 1 or (value.dim() == 1 and value.numel() != 2):
-            raise ValueError(f"radius: expected a number or a pair (ry, rx), got a value of shape {tuple(value.shape)}")
+            _checks.fail(fn, f"expected radius as a number or a pair (ry, rx), but got shape {tuple(value.shape)}")
         if not bool(torch.isfinite(value).all()) or bool((value < 0).any()):
-            raise ValueError(f"radius: expected finite values >= 0, got {radius!r}")
+            _checks.fail(fn, f"expected radius to be finite and >= 0, but got {radius!r}")
         if learnable and bool((value <= 0).any()):
-            raise ValueError(
-                f"radius: a learnable radius is parametrised as softplus(raw) > 0, so its initial "
-                f"value must be > 0, got {radius!r}"
-            )
+            _checks.fail(fn, f"expected radius > 0 when learnable (softplus parametrisation), but got {radius!r}")
         if per_channel is not None:
-            if isinstance(per_channel, bool) or not isinstance(per_channel, int) or per_channel < 1:
-                raise ValueError(f"per_channel: expected None or an int >= 1, got {per_channel!r}")
+            _checks.count(per_channel, "per_channel", fn, what="None or an int")
             value = value.expand(per_channel, *value.shape).clone()
         if offset is not None and not isinstance(offset, (int, float, str)):
-            raise TypeError(f"offset: expected None, a float or 'mean', got {type(offset).__name__}")
-        self.border = _checks.border(border, type(self).__name__)
+            _checks.fail_type(fn, f"expected offset to be None, a number or 'mean', but got {type(offset).__name__}")
+        self.border = _checks.border(border, fn)
         self.learnable = bool(learnable)
         self.per_channel = per_channel
         self.anisotropic = value.dim() == (2 if per_channel is not None else 1)
@@ -172,9 +170,9 @@ class BoxFilter2d(nn.Module):
         if self.per_channel is not None:
             channels = input.shape[-3] if input.dim() >= 3 else None
             if channels != self.per_channel:
-                raise ValueError(
-                    f"input: BoxFilter2d(per_channel={self.per_channel}) expected an input of shape "
-                    f"(..., {self.per_channel}, H, W), got {tuple(input.shape)}"
+                _checks.fail(
+                    f"BoxFilter2d(per_channel={self.per_channel})",
+                    f"expected input of shape (..., {self.per_channel}, H, W), but got {tuple(input.shape)}",
                 )
             # (C,) -> (C, 1, 1) and (C, 2) -> (C, 1, 1, 2): broadcast over (..., C, H, W).
             r = r.reshape(self.per_channel, 1, 1, *r.shape[1:])
@@ -251,9 +249,8 @@ class SAT(nn.Module):
     def __init__(self, dtype: torch.dtype | None = None, algorithm: str = "auto") -> None:
         super().__init__()
         if dtype is not None and not isinstance(dtype, torch.dtype):
-            raise TypeError(f"dtype: expected None or a torch.dtype, got {type(dtype).__name__}")
-        if algorithm not in ALGORITHMS:
-            raise ValueError(f"algorithm: expected one of {ALGORITHMS}, got {algorithm!r}")
+            _checks.fail_type("SAT", f"expected dtype to be None or a torch.dtype, but got {type(dtype).__name__}")
+        _checks.algorithm(algorithm, "SAT")
         self.dtype = dtype
         self.algorithm = algorithm
 

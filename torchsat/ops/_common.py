@@ -44,7 +44,7 @@ _FLOATING_TO_F32 = (torch.float16, torch.bfloat16, torch.float32)
 _INTEGRAL = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)
 
 
-ALGORITHMS = ("auto", "doubling")
+ALGORITHMS = _checks.ALGORITHMS
 
 
 # The border names and their rule live with the other argument checks (torchsat._checks).
@@ -91,8 +91,7 @@ def sat_result_dtype(in_dtype: torch.dtype, dtype: torch.dtype | None) -> torch.
 
 
 def _check_algorithm(algorithm: str) -> None:
-    if algorithm not in ALGORITHMS:
-        raise RuntimeError(f"sat(): algorithm must be 'auto' or 'doubling', but got '{algorithm}'")
+    _checks.algorithm(algorithm, "sat")
 
 
 def _check_sat_input(input: Tensor) -> None:
