@@ -595,7 +595,7 @@ class BoxConv2d(nn.Module):
         torch.Size([2, 12, 32, 32])
 
     Note:
-        The cost of :func:`box_conv2d`: O(1) per output pixel for any box size, through tensor ops.
+        The cost of :func:`box_conv2d`: 16 table reads per output pixel for any box size.
     """
 
     def __init__(
