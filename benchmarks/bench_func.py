@@ -10,8 +10,11 @@
 
 Each for a scalar radius (2.5) and a per-pixel radius map per sample (``(B, 1, H, W)``, vmapped
 with the images). Also forward+backward: ``vmap(grad(loss))`` per-sample image gradients against
-``grad`` of the batch loss, and a channels-last batch against a contiguous one (the result keeps
-the layout). The target of the issue: ``vmap`` <= 1.1x ``one call``.
+``grad`` of the batch loss, and a channels-last batch against a contiguous one (the result and
+the gradients keep the layout): ``box_filter`` forward and forward+backward (the image gradient,
+and for the radius map its gradient too, from an output gradient in the image's layout) for a
+scalar radius and a per-pixel map, and ``sat``. The targets: ``vmap`` <= 1.1x ``one call``, and
+channels-last <= 1.1x contiguous.
 
 The methods of a case are timed in turns, one call each per round (``--repeats`` rounds after
 ``--warmup`` untimed calls each), so that a change of load on a shared machine moves them
@@ -60,7 +63,7 @@ import torchsat
 
 DEFAULTS = {"batch": 64, "size": 128, "repeats": 15, "warmup": 3}
 QUICK = {"batch": 8, "size": 64, "repeats": 3, "warmup": 1}
-TARGET = 1.1  # vmap / one call
+TARGET = 1.1  # vmap / one call, channels-last / contiguous
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -90,6 +93,13 @@ def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
     radius_map = torch.rand(args.batch, 1, args.size, args.size, generator=gen, dtype=torch.float64) * 4
     w = torch.randn(x.shape, generator=gen)
     x_cl = x.contiguous(memory_format=torch.channels_last)
+    w_cl = w.contiguous(memory_format=torch.channels_last)
+    x_req, x_cl_req = x.clone().requires_grad_(), x_cl.clone().requires_grad_()
+    r_req = radius_map.clone().requires_grad_()
+
+    def fwd_bwd(xi: torch.Tensor, r: torch.Tensor | float, wi: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        leaves = (xi, r) if isinstance(r, torch.Tensor) else (xi,)
+        return torch.autograd.grad(torchsat.box_filter(xi, r), leaves, wi)
 
     def loss(xi: torch.Tensor, r: torch.Tensor | float, wi: torch.Tensor) -> torch.Tensor:
         return (torchsat.box_filter(xi, r) * wi).sum()
@@ -112,6 +122,12 @@ def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
         ("channels-last, scalar radius", "channels-last", lambda: torchsat.box_filter(x_cl, 2.5)),
         ("channels-last, per-pixel radius", "contiguous", lambda: torchsat.box_filter(x, radius_map)),
         ("channels-last, per-pixel radius", "channels-last", lambda: torchsat.box_filter(x_cl, radius_map)),
+        ("channels-last, fwd+bwd, scalar radius", "contiguous", lambda: fwd_bwd(x_req, 2.5, w)),
+        ("channels-last, fwd+bwd, scalar radius", "channels-last", lambda: fwd_bwd(x_cl_req, 2.5, w_cl)),
+        ("channels-last, fwd+bwd, per-pixel radius", "contiguous", lambda: fwd_bwd(x_req, r_req, w)),
+        ("channels-last, fwd+bwd, per-pixel radius", "channels-last", lambda: fwd_bwd(x_cl_req, r_req, w_cl)),
+        ("channels-last, sat", "contiguous", lambda: torchsat.sat(x)),
+        ("channels-last, sat", "channels-last", lambda: torchsat.sat(x_cl)),
     ]
     # the methods of a case are timed in turns (one call each per round), so that a change of load
     # on a shared machine moves them together and their ratios stay meaningful
@@ -131,13 +147,14 @@ def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def targets(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The ratio of vmap to one call, per case with both (the ``targets`` layout of the other scripts)."""
+    """The ratios vmap / one call and channels-last / contiguous, per case with both (``targets``)."""
     med = {(r["case"], r["method"]): r["median_s"] for r in results}
     out = []
     for case in dict.fromkeys(r["case"] for r in results):
-        if (case, "vmap") in med and (case, "one call") in med:
-            ratio = med[(case, "vmap")] / med[(case, "one call")]
-            out.append({"target": f"vmap / one call, {case} <= {TARGET}", "measured": ratio, "met": ratio <= TARGET})
+        for num, den in (("vmap", "one call"), ("channels-last", "contiguous")):
+            if (case, num) in med and (case, den) in med:
+                ratio = med[(case, num)] / med[(case, den)]
+                out.append({"target": f"{num} / {den}, {case} <= {TARGET}", "measured": ratio, "met": ratio <= TARGET})
     return out
 
 

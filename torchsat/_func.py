@@ -180,6 +180,11 @@ def is_channels_last(x: Tensor) -> bool:
     return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
 
 
+def memory_format(x: Tensor) -> torch.memory_format:
+    """The memory format of an op's image-shaped results for an image ``x`` (the C++ ``result_format``)."""
+    return torch.channels_last if is_channels_last(x) else torch.contiguous_format
+
+
 def to_channels_last(x: Tensor | None, channels_last: bool) -> Tensor | None:
     """``x`` in the channels-last layout when ``channels_last`` (the layout of the tensor it belongs to)."""
     return x.contiguous(memory_format=torch.channels_last) if channels_last and x is not None else x

@@ -311,8 +311,8 @@ def _box_filter_centred(
         out = _lib._box_filter_with_derivs(input, ry, None if rx is ry else rx, border)[0]
     else:
         out = _lib.box_filter(input, ry, rx, border, table_dtype, off)
-    # PyTorch ops keep the memory format: a channels-last image gives a channels-last result
-    return _func.to_channels_last(out, _func.is_channels_last(input))
+    # the operators keep the memory format: a channels-last image gives a channels-last result
+    return out
 
 
 def _per_pixel_radius_grad(ry: Tensor, rx: Tensor) -> bool:

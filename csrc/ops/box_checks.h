@@ -26,6 +26,18 @@ inline at::Tensor to4d(const at::Tensor& t) {
   return t.reshape({lead, t.size(-3), t.size(-2), t.size(-1)});
 }
 
+// Whether a tensor is 4-d, channels-last and not also contiguous (torchsat/_func.py's
+// is_channels_last): box_filter then reads it as it is and gives channels-last results, as PyTorch
+// ops keep the memory format.
+inline bool is_channels_last(const at::Tensor& t) {
+  return t.dim() == 4 && t.is_contiguous(at::MemoryFormat::ChannelsLast) && !t.is_contiguous();
+}
+
+// The memory format of the results of an op on `t`: channels-last for a channels-last `t`.
+inline at::MemoryFormat result_format(const at::Tensor& t) {
+  return is_channels_last(t) ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
+}
+
 // A radius or half size must be floating; finite and >= 0 is checked on its values
 // (fail_nonnegative words the failure).
 inline void check_floating_size(const at::Tensor& r, const char* fn, const char* name) {

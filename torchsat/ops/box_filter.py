@@ -51,7 +51,7 @@ def _box_filter_fake(input, radius_y, radius_x, border="normalize", table_dtype=
         raise RuntimeError(
             f"box_filter(): expected table_dtype None, torch.float32 or torch.float64, but got {table_dtype}"
         )
-    return torch.empty(input.shape, dtype=input.dtype, device=input.device)
+    return torch.empty(input.shape, dtype=input.dtype, device=input.device, memory_format=_func.memory_format(input))
 
 
 @torch.library.register_fake("torchsat::_box_filter_with_derivs")
@@ -59,9 +59,14 @@ def _box_filter_with_derivs_fake(input, radius_y, radius_x=None, border="normali
     _check_border(border, "_box_filter_with_derivs")
     _check_filter_args(input, radius_y, radius_y if radius_x is None else radius_x, "_box_filter_with_derivs")
     ddt = torch.float64 if input.dtype == torch.float64 else torch.float32
-    out = torch.empty(input.shape, dtype=input.dtype, device=input.device)
-    deriv_y = torch.empty(input.shape, dtype=ddt, device=input.device)
-    deriv_x = torch.empty((0,) if radius_x is None else input.shape, dtype=ddt, device=input.device)
+    fmt = _func.memory_format(input)
+    out = torch.empty(input.shape, dtype=input.dtype, device=input.device, memory_format=fmt)
+    deriv_y = torch.empty(input.shape, dtype=ddt, device=input.device, memory_format=fmt)
+    deriv_x = (
+        torch.empty((0,), dtype=ddt, device=input.device)
+        if radius_x is None
+        else torch.empty(input.shape, dtype=ddt, device=input.device, memory_format=fmt)
+    )
     return out, deriv_y, deriv_x
 
 
@@ -81,7 +86,12 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
     if (output_mask[1] or output_mask[2]) and input is None and deriv_y is None:
         raise RuntimeError("_box_filter_backward(): input is required for the radius gradients")
     _check_filter_args(input if input is not None else grad, radius_y, radius_x, "_box_filter_backward")
-    g_input = torch.empty(grad.shape, dtype=grad.dtype, device=grad.device) if output_mask[0] else grad.new_empty((0,))
+    # the image gradient has the output gradient's layout
+    g_input = (
+        torch.empty(grad.shape, dtype=grad.dtype, device=grad.device, memory_format=_func.memory_format(grad))
+        if output_mask[0]
+        else grad.new_empty((0,))
+    )
     # radius gradients come summed to the radii's own shapes
     g_ry = (
         grad.new_empty(radius_y.shape, dtype=radius_y.dtype)
@@ -112,10 +122,12 @@ def _box_filter_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None
     mask = list(ctx.needs_input_grad[:3])
     if grad is None or not any(mask):
         return None, None, None, None, None, None
-    # the radius gradients come back in the radii's own shapes
+    # the radius gradients come back in the radii's own shapes; the image gradient in the layout of
+    # the output gradient, made the image's
+    grad = _func.to_channels_last(grad, ctx.channels_last and mask[0])
     g_in, g_ry, g_rx = ops.box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
     return (
-        _func.to_channels_last(g_in, ctx.channels_last) if mask[0] else None,
+        g_in if mask[0] else None,
         g_ry if mask[1] else None,
         g_rx if mask[2] else None,
         None,
@@ -193,10 +205,10 @@ def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx, *, 
         radius_x, mask[2] = radius_y, False
     if grad is None or not any(mask):
         return None, None, None, None
+    grad = _func.to_channels_last(grad, ctx.channels_last)  # the image gradient takes grad's layout
     g_in, g_ry, g_rx = ops.box_filter_backward(
         grad, input, radius_y, radius_x, ctx.border, mask, deriv_y=deriv_y, deriv_x=deriv_x
     )
-    g_in = _func.to_channels_last(g_in, ctx.channels_last)
     return (g_in if mask[0] else None, g_ry if mask[1] else None, g_rx if mask[2] else None, None)
 
 

@@ -14,7 +14,10 @@ def _sat_fake(input: Tensor, dtype: torch.dtype | None = None, algorithm: str = 
     out_dtype = sat_result_dtype(input.dtype, dtype)
     _check_algorithm(algorithm)
     *lead, h, w = input.shape
-    return input.new_empty((*lead, h + 1, w + 1), dtype=out_dtype)
+    # a channels-last input gives a channels-last table
+    return torch.empty(
+        (*lead, h + 1, w + 1), dtype=out_dtype, device=input.device, memory_format=_func.memory_format(input)
+    )
 
 
 torch.library.register_fake("torchsat::sat")(_sat_fake)
@@ -39,7 +42,8 @@ torch.library.register_fake("torchsat::sat.out")(_sat_out_fake)
 def _sat_backward_fake(grad: Tensor) -> Tensor:
     _check_sat_grad(grad)
     *lead, h1, w1 = grad.shape
-    return grad.new_empty((*lead, h1 - 1, w1 - 1))
+    fmt = _func.memory_format(grad)
+    return torch.empty((*lead, h1 - 1, w1 - 1), dtype=grad.dtype, device=grad.device, memory_format=fmt)
 
 
 torch.library.register_fake("torchsat::_sat_backward")(_sat_backward_fake)
@@ -49,13 +53,15 @@ def _sat_setup_context(ctx, inputs, output) -> None:
     input, _dtype, algorithm = inputs
     ctx.input_dtype = input.dtype
     ctx.algorithm = algorithm
+    ctx.channels_last = _func.is_channels_last(input)
 
 
 def _sat_backward_formula(ctx, grad: Tensor):
     if not ctx.needs_input_grad[0]:
         return None, None, None
-    g = _lib._sat_backward(grad.to(torch.promote_types(grad.dtype, torch.float32)))
-    return g.to(ctx.input_dtype), None, None
+    # _sat_backward keeps grad's layout: a channels-last input gets a channels-last gradient
+    grad = _func.to_channels_last(grad.to(torch.promote_types(grad.dtype, torch.float32)), ctx.channels_last)
+    return _lib._sat_backward(grad).to(ctx.input_dtype), None, None
 
 
 def _sat_jvp(ctx, inputs, output, t_input, *_):

@@ -109,6 +109,10 @@ LocalFilter local_filter(const FilterArgs& a, Border border) {
   f.C = a.C;
   f.H = a.H;
   f.W = a.W;
+  f.sn = a.C * a.H * a.W;  // contiguous until set_layout
+  f.sc = a.H * a.W;
+  f.sh = a.W;
+  f.sw = 1;
   f.border = border;
   f.per_plane = a.per_plane;
   for (auto [m, r, mx] : {std::tuple<RadiusMap*, const at::Tensor*, double>{&f.ry, &a.ry, a.ry_max},
@@ -572,16 +576,21 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
     off4 = to4d(offset->to(at::kDouble).expand(osz)).contiguous();
     offp = off4.reshape({-1});
   }
-  at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
+  // a channels-last image gives a channels-last result, which the local routes write directly
+  const at::MemoryFormat fmt = result_format(input);
+  at::Tensor out = at::empty(input.sizes(), input.options().memory_format(fmt));
   if (out.numel() == 0) return out;
   advise_huge_pages(out);
   if (tdt == at::kDouble && !offset.has_value()) {
-    const LocalFilter lf = local_filter(a, border);
+    LocalFilter lf = local_filter(a, border);
     if (local_filter_applies(lf, /*forward=*/true)) {
       at::Tensor out4 = to4d(out);
-      if (local_filter_forward(lf, a.x.contiguous(), out4)) return out;
+      lf.set_layout(out4);
+      if (local_filter_forward(lf, a.x.contiguous(fmt), out4)) return out;
     }
   }
+  // the image-sized tables: planes in the contiguous layout (a channels-last result is copied)
+  if (fmt != at::MemoryFormat::Contiguous) out = at::empty(input.sizes(), input.options());
   a.to_double();
   const Tables tabs = build_tables(a, tdt, offset, off4);
   const double* off = offset.has_value() ? offp.const_data_ptr<double>() : nullptr;
@@ -593,7 +602,7 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
       filter_forward<float, out_t>(a, tabs, border, off, out.mutable_data_ptr<out_t>());
     }
   });
-  return out;
+  return out.contiguous(fmt);
 }
 
 // sum_to(grad * deriv, radius's shape) in the radius's dtype. A radius of shape (..., [1 or C], H,
@@ -613,8 +622,13 @@ at::Tensor radius_grad_from_derivs(const at::Tensor& grad, const at::Tensor& der
                     (grad.scalar_type() == at::kFloat || grad.scalar_type() == at::kDouble) &&
                     deriv.scalar_type() == grad.scalar_type();
   if (!fast) return at::sum_to(grad.to(deriv.scalar_type()) * deriv, radius.sizes()).to(radius.scalar_type());
-  const at::Tensor g4 = to4d(grad).contiguous(), d4 = to4d(deriv).contiguous();
+  // grad and deriv as they are when both are channels-last (pixel k of plane (n, c) at
+  // n sn + c sc + k C), else contiguous
+  const bool cl = is_channels_last(grad) && is_channels_last(deriv);
+  const at::MemoryFormat fmt = cl ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
+  const at::Tensor g4 = to4d(grad).contiguous(fmt), d4 = to4d(deriv).contiguous(fmt);
   const int64_t N = g4.size(0), C = g4.size(1), HW = g4.size(2) * g4.size(3);
+  const int64_t sn = g4.stride(0), sc = cl ? 1 : HW, sk = cl ? C : 1;
   const int64_t No = lead_all ? N : 1, Co = rs[d - 3];
   at::Tensor out = at::empty({No, Co, HW}, radius.options());
   advise_huge_pages(out);
@@ -632,12 +646,25 @@ at::Tensor radius_grad_from_derivs(const at::Tensor& grad, const at::Tensor& der
           const int64_t q = t / chunks, p0 = (t % chunks) * kChunk, np = std::min(kChunk, HW - p0);
           const int64_t no = q / Co, co = q % Co;
           std::fill(acc.begin(), acc.begin() + np, 0.0);
-          for (int64_t n = (No == 1 ? 0 : no); n < (No == 1 ? N : no + 1); ++n)
-            for (int64_t c = (Co == 1 ? 0 : co); c < (Co == 1 ? C : co + 1); ++c) {
-              const int64_t o = (n * C + c) * HW + p0;
-              for (int64_t k = 0; k < np; ++k)
-                acc[k] += static_cast<double>(gp[o + k]) * static_cast<double>(dp[o + k]);
+          for (int64_t n = (No == 1 ? 0 : no); n < (No == 1 ? N : no + 1); ++n) {
+            const int64_t ca = Co == 1 ? 0 : co, cb = Co == 1 ? C : co + 1;
+            if (cl && Co == 1) {
+              // channels-last, a map shared by the channels: each pixel's channels are adjacent
+              const int64_t o = n * sn + p0 * sk;
+              for (int64_t k = 0; k < np; ++k) {
+                double v = acc[k];
+                for (int64_t c = 0; c < C; ++c)
+                  v += static_cast<double>(gp[o + k * sk + c]) * static_cast<double>(dp[o + k * sk + c]);
+                acc[k] = v;
+              }
+              continue;
             }
+            for (int64_t c = ca; c < cb; ++c) {
+              const int64_t o = n * sn + c * sc + p0 * sk;
+              for (int64_t k = 0; k < np; ++k)
+                acc[k] += static_cast<double>(gp[o + k * sk]) * static_cast<double>(dp[o + k * sk]);
+            }
+          }
           for (int64_t k = 0; k < np; ++k) op[q * HW + p0 + k] = static_cast<R>(acc[k]);
         }
       });
@@ -684,14 +711,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       const bool rsum = local_channel_sum(lf);
       std::vector<int64_t> rsizes = grad_in.sizes().vec();
       if (rsum) rsizes[rsizes.size() - 3] = 1;
-      at::Tensor gi = mask[0] ? at::empty(grad_in.sizes(), grad_in.options()) : at::Tensor();
+      // the image gradient has the layout of the output gradient (channels-last read directly)
+      const at::MemoryFormat fmt = result_format(grad_in);
+      at::Tensor gi = mask[0] ? at::empty(grad_in.sizes(), grad_in.options().memory_format(fmt)) : at::Tensor();
       at::Tensor gy = mask[1] ? at::empty(rsizes, ropt) : at::Tensor();
       at::Tensor gx = mask[2] ? at::empty(rsizes, ropt) : at::Tensor();
       for (const at::Tensor* t : {&gi, &gy, &gx})
         if (t->defined()) advise_huge_pages(*t);
       at::Tensor gi4 = mask[0] ? to4d(gi) : gi, gy4 = mask[1] ? to4d(gy) : gy, gx4 = mask[2] ? to4d(gx) : gx;
-      const at::Tensor x4 = want_r ? a.x.contiguous() : at::Tensor();
-      if (local_filter_backward(lf, x4, to4d(grad_in).contiguous(), mask[0] ? &gi4 : nullptr,
+      const at::Tensor x4 = want_r ? a.x.contiguous(fmt) : at::Tensor();
+      const at::Tensor g4 = to4d(grad_in).contiguous(fmt);
+      LocalFilter lfl = lf;
+      lfl.set_layout(g4);
+      if (local_filter_backward(lfl, x4, g4, mask[0] ? &gi4 : nullptr,
                                 mask[1] ? &gy4 : nullptr, mask[2] ? &gx4 : nullptr, rsum)) {
         auto none = [&](at::ScalarType t) { return at::empty({0}, grad_in.options().dtype(t)); };
         return {mask[0] ? gi : none(gdt),
@@ -763,7 +795,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
         }
       });
     }
-    g_input = sat_backward_planes(G).to(grad_in.scalar_type()).view(grad_in.sizes());
+    g_input = sat_backward_planes(G).to(grad_in.scalar_type()).view(grad_in.sizes()).contiguous(result_format(grad_in));
   }
 
   if (mask[1] || mask[2]) {
@@ -833,18 +865,21 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_with_derivs_cpu(const 
   const at::Tensor& rx = iso ? radius_y : *radius_x;
   FilterArgs a = check_filter_args(input, radius_y, rx, fn);
   const at::ScalarType ddt = input.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
-  const auto opts = input.options().memory_format(at::MemoryFormat::Contiguous);
+  // the value and the derivatives keep a channels-last image's layout
+  const at::MemoryFormat fmt = result_format(input);
+  const auto opts = input.options().memory_format(fmt);
   at::Tensor out = at::empty(input.sizes(), opts);
   at::Tensor vy = at::empty(input.sizes(), opts.dtype(ddt));
-  at::Tensor vx = at::empty(iso ? at::IntArrayRef{0} : input.sizes(), opts.dtype(ddt));
+  at::Tensor vx = iso ? at::empty({0}, input.options().dtype(ddt)) : at::empty(input.sizes(), opts.dtype(ddt));
   if (out.numel() == 0) return {out, vy, vx};
   for (at::Tensor* t : {&out, &vy, &vx})
     if (t->numel() > 0) advise_huge_pages(*t);
   if (input.scalar_type() == ddt) {
-    const LocalFilter lf = local_filter(a, border);
+    LocalFilter lf = local_filter(a, border);
     if (local_filter_applies(lf)) {
       at::Tensor out4 = to4d(out), vy4 = to4d(vy), vx4 = iso ? vx : to4d(vx);
-      if (local_filter_forward(lf, a.x.contiguous(), out4, &vy4, iso ? nullptr : &vx4)) return {out, vy, vx};
+      lf.set_layout(out4);
+      if (local_filter_forward(lf, a.x.contiguous(fmt), out4, &vy4, iso ? nullptr : &vx4)) return {out, vy, vx};
     }
   }
   // the other paths: the value, then the derivatives as the radius gradients of a unit grad with
@@ -854,8 +889,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_with_derivs_cpu(const 
   const at::Tensor fx = iso ? fy : rx.expand(input.sizes()).contiguous();
   auto [gi, gy, gx] = box_filter_backward_cpu(at::ones_like(input), input, fy, fx, border_name, {false, true, true},
                                               c10::nullopt, c10::nullopt);
-  if (iso) return {out, (gy.to(at::kDouble) + gx.to(at::kDouble)).to(ddt), vx};
-  return {out, gy.to(ddt), gx.to(ddt)};
+  if (iso) return {out, (gy.to(at::kDouble) + gx.to(at::kDouble)).to(ddt).contiguous(fmt), vx};
+  return {out, gy.to(ddt).contiguous(fmt), gx.to(ddt).contiguous(fmt)};
 }
 
 TORCH_LIBRARY_IMPL(torchsat, CPU, m) {

@@ -40,6 +40,19 @@ struct LocalFilter {
   RadiusMap ry, rx;
   Border border = Border::Normalize;
   bool per_plane = false;  // radii constant over each plane (strides 0 along H and W)
+  // The strides of the image-shaped tensors (input, output, output gradient, image gradient,
+  // derivatives): contiguous (C H W, H W, W, 1) or channels-last (H W C, 1, W C, C), set_layout.
+  int64_t sn = 0, sc = 0, sh = 0, sw = 1;
+  inline int64_t at(int64_t n, int64_t c, int64_t i, int64_t j) const { return n * sn + c * sc + i * sh + j * sw; }
+  // The layout of `t` (N, C, H, W), contiguous or channels-last: every image-shaped tensor a
+  // kernel reads or writes has it.
+  void set_layout(const at::Tensor& t) {
+    sn = t.stride(0);
+    sc = t.stride(1);
+    sh = t.stride(2);
+    sw = t.stride(3);
+  }
+  bool channels_last() const { return sc == 1 && C > 1; }
 };
 
 // Whether box_filter may use the local tables (default true; false forces the image-sized table,
@@ -52,7 +65,7 @@ bool set_local_tables(bool enabled);
 // plane_filter_forward, whose cost per pixel does not grow with the box).
 bool local_filter_applies(const LocalFilter& f, bool forward = false);
 
-// out = box_filter(x) for x (N, C, H, W) contiguous and out of its dtype and shape; with vy and vx
+// out = box_filter(x) for x (N, C, H, W) and out of its dtype and shape, both in f's layout; with vy and vx
 // (float32 or float64 x only: tensors like out) also the derivatives dout/dry and dout/drx, the
 // factors of the radius gradients (vy only: dout/dry + dout/drx, for one radius on both axes). Returns false when an input is not finite (or a float64 sum
 // overflowed): the outputs are then incomplete and the caller takes the path that keeps non-finite
@@ -69,9 +82,9 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
 // backward can then sum the radius gradients over the channels itself (rsum below).
 bool local_channel_sum(const LocalFilter& f);
 
-// The gradients of box_filter for x and g (N, C, H, W) contiguous of one dtype, float32 or float64
-// (x is only read for the radius gradients): gin (g's dtype) and gry, grx (float32 or float64),
-// each (N, C, H, W) contiguous, or (N, 1, H, W) with rsum (the sums over the channels), or null
+// The gradients of box_filter for x and g (N, C, H, W) in f's layout, of one dtype, float32 or
+// float64 (x is only read for the radius gradients): gin (g's dtype, f's layout) and gry, grx
+// (float32 or float64), each (N, C, H, W) contiguous, or (N, 1, H, W) with rsum (the sums over the channels), or null
 // when not wanted. Returns false when an input is not finite: the outputs are then incomplete.
 bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::Tensor& g, at::Tensor* gin,
                            at::Tensor* gry, at::Tensor* grx, bool rsum = false);

@@ -98,11 +98,13 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   s.cols.resize(static_cast<size_t>(fr.npx));
   for (int64_t u = 0; u < fr.npx; ++u) s.cols[u] = border_index(fr.ox + u, W, f.border);
   s.vals.resize(static_cast<size_t>(kBlk * CL));
-  Planes<T> src;
-  src.cl = cl;
-  for (int c = 0; c < cl; ++c) src.p[c] = x ? x + (n * C + c0 + c) * H * W : nullptr;
-  const T* gp[4];
-  for (int c = 0; c < cl; ++c) gp[c] = g + (n * C + c0 + c) * H * W;
+  Planes<T> src, gsrc;
+  src.cl = gsrc.cl = cl;
+  src.sy = gsrc.sy = f.sh;
+  src.sx = gsrc.sx = f.sw;
+  for (int c = 0; c < cl; ++c) src.p[c] = x ? x + f.at(n, c0 + c, 0, 0) : nullptr;
+  const T* const* gp = gsrc.p;
+  for (int c = 0; c < cl; ++c) gsrc.p[c] = g + f.at(n, c0 + c, 0, 0);
   double* ring = nullptr;
   int64_t built = H + Ry;  // table row H + Ry: the origin of a table summed from the bottom
   if (want_r) {
@@ -127,8 +129,8 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   auto emit = [&](int64_t py, const double* vals) TS_INLINE_LAMBDA {
     T* gin = static_cast<T*>(o.gin);
     T* orow[4];
-    for (int c = 0; c < cl; ++c) orow[c] = gin + ((n * C + c0 + c) * H + py) * W + da;
-    store_lanes<L, CL, T, true>(vals + (da - fr.ox) * CL, static_cast<int>(db - da), cl, orow);
+    for (int c = 0; c < cl; ++c) orow[c] = gin + f.at(n, c0 + c, py, da);
+    store_lanes<L, CL, T, true>(vals + (da - fr.ox) * CL, static_cast<int>(db - da), cl, orow, f.sw);
     // the other owned columns, one at a time: [ma, da) and [db, mb)
     for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{ma, da}, std::pair<int64_t, int64_t>{db, mb}}) {
       for (int64_t m = lo; m < hi; ++m) {
@@ -138,7 +140,7 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
         if (ec.virt(m)) {
           for (int c = 0; c < cl; ++c) o.frame[((n * C + c0 + c) * H + py) * ec.slots() + ec.slot(m)] = v[c];
         } else {
-          for (int c = 0; c < cl; ++c) gin[((n * C + c0 + c) * H + py) * W + px] = static_cast<T>(v[c]);
+          for (int c = 0; c < cl; ++c) gin[f.at(n, c0 + c, py, px)] = static_cast<T>(v[c]);
         }
       }
     }
@@ -177,16 +179,13 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
         build_row<L, CL, T>(fr, src, H, W, f.border, s.cols.data(), s.ext.data(), ring, built - 1, -1);
     const int64_t pa = want_gin ? qa : j0, pb = want_gin ? qb : j1;
     if (i >= kAhead) prefetch_radii(f, n, c0, i - kAhead, want_gin ? qa : j0, want_gin ? qb : j1);
-    if (i >= kAhead)
-      for (int c = 0; c < cl; ++c)
-        for (int64_t m = pa; m < pb; m += 64 / static_cast<int64_t>(sizeof(T)))
-          __builtin_prefetch(gp[c] + (i - kAhead) * W + m);
+    if (i >= kAhead) prefetch_row(gsrc, i - kAhead, pa, pb);
     for (int64_t jb = pa; jb < pb; jb += kBlk) {
       const int cnt = static_cast<int>(std::min<int64_t>(kBlk, pb - jb));
       block_geometry(f, fr, n, c0, i, jb, cnt, b);
       const T* grows[4];
-      for (int c = 0; c < cl; ++c) grows[c] = gp[c] + i * W + jb;
-      load_lanes<L, CL, T>(grows, cl, 0, cnt, gbuf);
+      for (int c = 0; c < cl; ++c) grows[c] = gp[c] + i * f.sh + jb * f.sw;
+      load_lanes<L, CL, T>(grows, cl, 0, cnt, gbuf, f.sw);
       if (want_gin)
         for (int k = 0; k < cnt; ++k) box_scatter<CL>(G, b, k, vload<CL>(gbuf + k * CL) * b.inv[k]);
       if (!want_r) continue;
@@ -301,11 +300,12 @@ bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::
     at::parallel_for(0, f.N * f.C * f.H, 64, [&](int64_t r0, int64_t r1) {
       for (int64_t r = r0; r < r1; ++r) {
         const double* row = fp + r * slots;
+        const int64_t n = r / (f.C * f.H), c = (r / f.H) % f.C, i = r % f.H;
         for (int64_t px = 0; px < f.W; ++px) {
           if (!ec.real(px)) continue;
           double v = 0.0;
           for (const int64_t sl : from[px]) v += row[sl];
-          gi[r * f.W + px] = static_cast<T>(v);
+          gi[f.at(n, c, i, px)] = static_cast<T>(v);
         }
       }
     });

@@ -21,7 +21,7 @@ using namespace local;
 template <Simd L, int CL, typename T, bool DER>
 TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T* out, T* vy, T* vx, int64_t n,
                             int64_t c0, int cl, int64_t j0, int64_t j1, int64_t i0, int64_t i1, Scratch& s) {
-  const int64_t H = f.H, W = f.W, C = f.C;
+  const int64_t H = f.H, W = f.W;
   Frame fr;
   fr.ox = j0 - pl.Rx;
   fr.oy = i0 - pl.Ry;
@@ -36,7 +36,9 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
   for (int64_t u = 0; u < fr.npx; ++u) s.cols[u] = border_index(fr.ox + u, W, f.border);
   Planes<T> src;
   src.cl = cl;
-  for (int c = 0; c < cl; ++c) src.p[c] = x + (n * C + c0 + c) * H * W;
+  src.sy = f.sh;
+  src.sx = f.sw;
+  for (int c = 0; c < cl; ++c) src.p[c] = x + f.at(n, c0 + c, 0, 0);
   std::fill(ring, ring + fr.ld, 0.0);  // table row oy: the origin
   int64_t built = fr.oy;
   auto build_to = [&](int64_t t) TS_INLINE_LAMBDA {
@@ -59,17 +61,17 @@ TS_INLINE bool forward_task(const LocalFilter& f, const Plan& pl, const T* x, T*
         double* dyv = dvals;
         double* dxv = dvals + kBlk * CL;
         block_derivs<CL>(ring, b, gb, usual, 0, cnt, vals, dyv, vx ? dxv : nullptr);
-        for (int c = 0; c < cl; ++c) o[c] = vy + ((n * C + c0 + c) * H + i) * W + jb;
-        store_lanes<L, CL, T, true>(dyv, cnt, cl, o);
+        for (int c = 0; c < cl; ++c) o[c] = vy + f.at(n, c0 + c, i, jb);
+        store_lanes<L, CL, T, true>(dyv, cnt, cl, o, f.sw);
         if (vx) {
-          for (int c = 0; c < cl; ++c) o[c] = vx + ((n * C + c0 + c) * H + i) * W + jb;
-          store_lanes<L, CL, T, true>(dxv, cnt, cl, o);
+          for (int c = 0; c < cl; ++c) o[c] = vx + f.at(n, c0 + c, i, jb);
+          store_lanes<L, CL, T, true>(dxv, cnt, cl, o, f.sw);
         }
       } else {
         for (int k = 0; k < cnt; ++k) box_mean<L, CL>(ring, b, k, vals + k * CL);
       }
-      for (int c = 0; c < cl; ++c) o[c] = out + ((n * C + c0 + c) * H + i) * W + jb;
-      store_lanes<L, CL, T, true>(vals, cnt, cl, o);
+      for (int c = 0; c < cl; ++c) o[c] = out + f.at(n, c0 + c, i, jb);
+      store_lanes<L, CL, T, true>(vals, cnt, cl, o, f.sw);
     }
   }
   stream_fence();  // the streaming stores are visible before the task ends

@@ -218,19 +218,42 @@ struct Scratch {
   Block blk;
 };
 
-// The rows of the extended image a task reads: sources of up to four planes sharing radii.
+// The rows of the extended image a task reads: sources of up to four planes sharing radii, pixel
+// (i, j) of plane c at p[c][i * sy + j * sx] (contiguous: sx = 1; channels-last: sx = C).
 template <typename T>
 struct Planes {
   const T* p[4];
   int cl;
+  int64_t sy, sx;
 };
+
+// Whether cells of CL lanes are stored as they are in memory: channels-last with the task's cl
+// planes adjacent and filling the lanes (C = CL), so that lane c of pixel k is src[0][k * CL + c].
+template <int CL, typename T>
+TS_INLINE bool packed_lanes(const T* const* src, int cl, int64_t sx) {
+  return sx == CL && cl == CL && src[CL - 1] == src[0] + (CL - 1);
+}
 
 // dst[k * CL + c] = src[c][k] for k in [k0, k1) and the cl lanes (with four lanes, eight cells at
 // a time at AVX-512, four at AVX2, in registers; plain loops at the baseline, whose two-double
 // registers would take the shuffles through the stack; the other lanes of dst are left as they
 // are, except that the vector loop writes zeros to lanes >= cl).
+//
+// sx: the pixel stride of the sources (channels-last: C). Channels-last cells whose lanes are
+// the pixel's channels are converted as one run (packed_lanes); others are gathered pixel by
+// pixel, each pixel's channels adjacent in memory.
 template <Simd L, int CL, typename T>
-TS_INLINE void load_lanes(const T* const* src, int cl, int64_t k0, int64_t k1, double* dst) {
+TS_INLINE void load_lanes(const T* const* src, int cl, int64_t k0, int64_t k1, double* dst, int64_t sx = 1) {
+  if (sx != 1) {
+    if (packed_lanes<CL>(src, cl, sx)) {
+      const T* s = src[0];
+      for (int64_t q = k0 * CL; q < k1 * CL; ++q) dst[q] = static_cast<double>(s[q]);
+      return;
+    }
+    for (int64_t kk = k0; kk < k1; ++kk)
+      for (int c = 0; c < cl; ++c) dst[kk * CL + c] = static_cast<double>(src[c][kk * sx]);
+    return;
+  }
   int64_t k = k0;
   if constexpr (L != Simd::Scalar && CL == 4 && (std::is_same_v<T, float> || std::is_same_v<T, double>)) {
     if constexpr (lanes8<L>()) {
@@ -251,6 +274,20 @@ TS_INLINE void load_lanes(const T* const* src, int cl, int64_t k0, int64_t k1, d
     for (int64_t kk = k; kk < k1; ++kk) dst[kk * CL + c] = static_cast<double>(src[c][kk]);
 }
 
+// Prefetch pixels [lo, hi) of row y of the sources (channels-last: the planes share the lines).
+template <typename T>
+TS_INLINE void prefetch_row(const Planes<T>& src, int64_t y, int64_t lo, int64_t hi) {
+  constexpr int64_t line = 64 / static_cast<int64_t>(sizeof(T));
+  if (src.sx == 1) {
+    for (int c = 0; c < src.cl; ++c)
+      for (int64_t m = lo; m < hi; m += line) __builtin_prefetch(src.p[c] + y * src.sy + m);
+    return;
+  }
+  const T* a = src.p[0] + y * src.sy + lo * src.sx;
+  const T* b = src.p[src.cl - 1] + y * src.sy + (hi - 1) * src.sx;
+  for (const T* q = a; q <= b; q += line) __builtin_prefetch(q);
+}
+
 // Table row t = table row t - 1 + the prefix sums of extended row t - 1 (all lanes at once).
 template <Simd L, int CL, typename T>
 TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64_t W, Border border,
@@ -264,9 +301,7 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
   const int64_t yp = border_index(dir > 0 ? t - 1 + kAhead : t - kAhead, H, border);
   if (yp >= 0) {
     const int64_t lo = std::max<int64_t>(fr.ox, 0), hi = std::min<int64_t>(fr.ox + npx, W);
-    for (int c = 0; c < src.cl; ++c)
-      for (int64_t m = lo; m < hi; m += 64 / static_cast<int64_t>(sizeof(T)))
-        __builtin_prefetch(src.p[c] + yp * W + m);
+    prefetch_row(src, yp, lo, hi);
   }
   if (ys < 0) {
     std::copy(prev, prev + fr.ld, cur);
@@ -275,17 +310,18 @@ TS_INLINE void build_row(const Frame& fr, const Planes<T>& src, int64_t H, int64
   // inside the image the extended row is the row itself: [ua, ub) in local columns
   const int64_t ua = std::min(std::max<int64_t>(-fr.ox, 0), npx), ub = std::max(std::min(W - fr.ox, npx), ua);
   const T* rows[4];
-  for (int c = 0; c < src.cl; ++c) rows[c] = src.p[c] + ys * W + fr.ox;
-  load_lanes<L, CL, T>(rows, src.cl, ua, ub, ext);
+  const int64_t sx = src.sx;
+  for (int c = 0; c < src.cl; ++c) rows[c] = src.p[c] + ys * src.sy + fr.ox * sx;
+  load_lanes<L, CL, T>(rows, src.cl, ua, ub, ext, sx);
   for (int c = 0; c < src.cl; ++c) {
-    const T* row = src.p[c] + ys * W;
+    const T* row = src.p[c] + ys * src.sy;
     for (int64_t u = 0; u < ua; ++u) {
       const int64_t m = cols[u];
-      ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
+      ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m * sx]) : 0.0;
     }
     for (int64_t u = ub; u < npx; ++u) {
       const int64_t m = cols[u];
-      ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m]) : 0.0;
+      ext[u * CL + c] = m >= 0 ? static_cast<double>(row[m * sx]) : 0.0;
     }
   }
   // The prefix sum is a chain of dependent additions: two chains, over the two halves of the row,
@@ -338,8 +374,19 @@ TS_INLINE void store_lane_sums(const double* vals, int cnt, T* out) {
 // out[c][k] = vals[k * CL + c] for the cl lanes of cnt cells (with four lanes, eight cells at a
 // time at AVX-512, four at AVX2, in registers; plain loops at the baseline). NT: float32 rows bypass the caches (the output
 // is written once, not read; stream_fence() before the task ends).
+// os: the pixel stride of the outputs (channels-last: C), packed or gathered as in load_lanes.
 template <Simd L, int CL, typename T, bool NT = false>
-TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out) {
+TS_INLINE void store_lanes(const double* vals, int cnt, int cl, T* const* out, int64_t os = 1) {
+  if (os != 1) {
+    if (packed_lanes<CL>(out, cl, os)) {
+      T* o = out[0];
+      for (int q = 0; q < cnt * CL; ++q) o[q] = static_cast<T>(vals[q]);
+      return;
+    }
+    for (int kk = 0; kk < cnt; ++kk)
+      for (int c = 0; c < cl; ++c) out[c][kk * os] = static_cast<T>(vals[kk * CL + c]);
+    return;
+  }
   int k = 0;
   if constexpr (L != Simd::Scalar && CL == 4 && (std::is_same_v<T, float> || std::is_same_v<T, double>)) {
     constexpr bool stream = NT && std::is_same_v<T, float>;

@@ -33,6 +33,15 @@ struct PlaneScratch {
   std::vector<int64_t> cols;
 };
 
+// The pixels a task reads and writes: K channels of one item that share their radius, pixel
+// (i, j) channel c at base[i * sy + j * sx + c * sc]. Contiguous: K = 1, sx = 1. Channels-last
+// with a radius shared by the channels: K channels adjacent in memory (sc = 1, sx = C), so that a
+// row of the strip, all K channels, is one run and the task's buffers hold K lanes per column.
+struct PlaneIo {
+  int64_t K = 1, sy = 0, sx = 1, sc = 0;
+  bool packed() const { return sx == K && (K == 1 || sc == 1); }  // a row of the strip is one run
+};
+
 // P[0] = 0, P[u + 1] = P[u] + v[u] for u < n: log-step doubling inside each vector (four lanes,
 // or two at the baseline, whose registers hold two), the running total carried from vector to
 // vector.
@@ -73,27 +82,68 @@ TS_INLINE void prefix_row(const double* v, double* P, int64_t n) {
   }
 }
 
-// acc[u] += add[u] - sub[u] over the extended columns u < npx of a task's strip (a null row is
-// zeros): interior columns [ua, ub) are row[ox + u], the others row[cols[u]] (0 where cols[u] < 0).
+// The same for lanes [c0, c0 + V) of cells of K lanes (cell u at v[u * K]): V running sums in
+// registers, independent chains.
+template <int V>
+TS_INLINE void prefix_lanes(const double* v, double* P, int64_t n, int64_t K, int64_t c0) {
+  double run[V];
+  for (int c = 0; c < V; ++c) run[c] = P[c0 + c] = 0.0;
+  for (int64_t u = 0; u < n; ++u)
+    for (int c = 0; c < V; ++c) {
+      run[c] += v[u * K + c0 + c];
+      P[(u + 1) * K + c0 + c] = run[c];
+    }
+}
+
+// Cells of K lanes: P[u + 1] = P[u] + v[u] lane by lane (K = 1: prefix_row).
+template <Simd L>
+TS_INLINE void prefix_cells(const double* v, double* P, int64_t n, int64_t K) {
+  if (K == 1) return prefix_row<L>(v, P, n);
+  for (int64_t c0 = 0; c0 < K; c0 += 4) {
+    switch (std::min<int64_t>(4, K - c0)) {
+      case 1: prefix_lanes<1>(v, P, n, K, c0); break;
+      case 2: prefix_lanes<2>(v, P, n, K, c0); break;
+      case 3: prefix_lanes<3>(v, P, n, K, c0); break;
+      default: prefix_lanes<4>(v, P, n, K, c0); break;
+    }
+  }
+}
+
+// acc[u] += add[u] - sub[u] over the extended columns u < npx of a task's strip, K lanes a cell
+// (a null row is zeros): interior columns [ua, ub) are pixels ox + u of the row, the others
+// pixels cols[u] (0 where cols[u] < 0).
 template <typename T>
 TS_INLINE void update_cols(double* __restrict acc, const T* add, const T* sub, int64_t ox, int64_t ua, int64_t ub,
-                           int64_t npx, const int64_t* cols) {
-  if (add && sub) {
-    const T* a = add + ox;
-    const T* s = sub + ox;
-    for (int64_t u = ua; u < ub; ++u) acc[u] += static_cast<double>(a[u]) - static_cast<double>(s[u]);
-  } else if (add) {
-    const T* a = add + ox;
-    for (int64_t u = ua; u < ub; ++u) acc[u] += static_cast<double>(a[u]);
-  } else if (sub) {
-    const T* s = sub + ox;
-    for (int64_t u = ua; u < ub; ++u) acc[u] -= static_cast<double>(s[u]);
+                           int64_t npx, const int64_t* cols, const PlaneIo& io) {
+  const int64_t K = io.K, sx = io.sx, sc = io.sc;
+  if (io.packed()) {
+    // the interior of the strip is one run of the row: a flat loop
+    const int64_t qa = ua * K, qb = ub * K;
+    if (add && sub) {
+      const T* a = add + ox * K;
+      const T* s = sub + ox * K;
+      for (int64_t q = qa; q < qb; ++q) acc[q] += static_cast<double>(a[q]) - static_cast<double>(s[q]);
+    } else if (add) {
+      const T* a = add + ox * K;
+      for (int64_t q = qa; q < qb; ++q) acc[q] += static_cast<double>(a[q]);
+    } else if (sub) {
+      const T* s = sub + ox * K;
+      for (int64_t q = qa; q < qb; ++q) acc[q] -= static_cast<double>(s[q]);
+    }
+  } else {
+    for (int64_t u = ua; u < ub; ++u)
+      for (int64_t c = 0; c < K; ++c) {
+        const int64_t m = (ox + u) * sx + c * sc;
+        acc[u * K + c] += (add ? static_cast<double>(add[m]) : 0.0) - (sub ? static_cast<double>(sub[m]) : 0.0);
+      }
   }
   for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}}) {
     for (int64_t u = lo; u < hi; ++u) {
-      const int64_t m = cols[u];
-      if (m < 0) continue;
-      acc[u] += (add ? static_cast<double>(add[m]) : 0.0) - (sub ? static_cast<double>(sub[m]) : 0.0);
+      if (cols[u] < 0) continue;
+      for (int64_t c = 0; c < K; ++c) {
+        const int64_t m = cols[u] * sx + c * sc;
+        acc[u * K + c] += (add ? static_cast<double>(add[m]) : 0.0) - (sub ? static_cast<double>(sub[m]) : 0.0);
+      }
     }
   }
 }
@@ -101,29 +151,37 @@ TS_INLINE void update_cols(double* __restrict acc, const T* add, const T* sub, i
 // dst[u] = src[u] + w * row[u] over the extended columns (as update_cols; a null row: dst = src).
 template <typename T>
 TS_INLINE void add_scaled(double* __restrict dst, const double* src, const T* row, double w, int64_t ox, int64_t ua,
-                          int64_t ub, int64_t npx, const int64_t* cols) {
+                          int64_t ub, int64_t npx, const int64_t* cols, const PlaneIo& io) {
+  const int64_t K = io.K, sx = io.sx, sc = io.sc;
   if (!row) {
-    if (dst != src) std::copy(src, src + npx, dst);
+    if (dst != src) std::copy(src, src + npx * K, dst);
     return;
   }
-  const T* r = row + ox;
-  for (int64_t u = ua; u < ub; ++u) dst[u] = src[u] + w * static_cast<double>(r[u]);
+  if (io.packed()) {
+    const T* r = row + ox * K;
+    for (int64_t q = ua * K; q < ub * K; ++q) dst[q] = src[q] + w * static_cast<double>(r[q]);
+  } else {
+    for (int64_t u = ua; u < ub; ++u)
+      for (int64_t c = 0; c < K; ++c)
+        dst[u * K + c] = src[u * K + c] + w * static_cast<double>(row[(ox + u) * sx + c * sc]);
+  }
   for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}}) {
     for (int64_t u = lo; u < hi; ++u) {
       const int64_t m = cols[u];
-      dst[u] = src[u] + (m < 0 ? 0.0 : w * static_cast<double>(row[m]));
+      for (int64_t c = 0; c < K; ++c)
+        dst[u * K + c] = src[u * K + c] + (m < 0 ? 0.0 : w * static_cast<double>(row[m * sx + c * sc]));
     }
   }
 }
 
-// One task: plane p, columns [j0, j1), rows [i0, i1). Returns false when a row sum is not finite.
+// One task: channels c0 .. c0 + io.K - 1 of item n (one radius), columns [j0, j1), rows [i0, i1).
+// Returns false when a row sum is not finite.
 template <Simd L, typename T>
-TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T* x, T* out, int64_t p, int64_t j0,
-                          int64_t j1, int64_t i0, int64_t i1, PlaneScratch& s) {
-  const int64_t H = f.H, W = f.W;
-  const int64_t n = p / f.C, c = p % f.C;
-  const T* plane = x + p * H * W;
-  const double rx = f.rx(n, c, 0, 0), ry = f.ry(n, c, 0, 0);
+TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T* x, T* out, int64_t n, int64_t c0,
+                          const PlaneIo& io, int64_t j0, int64_t j1, int64_t i0, int64_t i1, PlaneScratch& s) {
+  const int64_t H = f.H, W = f.W, K = io.K;
+  const T* plane = x + f.at(n, c0, 0, 0);
+  const double rx = f.rx(n, c0, 0, 0), ry = f.ry(n, c0, 0, 0);
   const double dx = pixel_half(rx), dy = pixel_half(ry);  // r < 0.5: the pixel itself
   const bool norm = f.border == Border::Normalize;
   // local frame: extended column ox + u, extended row oy + r (origins keep all edges positive)
@@ -133,7 +191,7 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   const int64_t ua = std::min(std::max<int64_t>(-ox, 0), npx), ub = std::max(std::min(W - ox, npx), ua);
   auto row_ptr = [&](int64_t r) TS_INLINE_LAMBDA -> const T* {
     const int64_t y = border_index(oy + r, H, f.border);
-    return y < 0 ? nullptr : plane + y * W;
+    return y < 0 ? nullptr : plane + y * io.sy;
   };
   // columns: the four prefix cells of column 0 (column jj reads them shifted by jj), 1 / Lx
   const double x0 = static_cast<double>(Rx) + 0.5 - dx, x1 = static_cast<double>(Rx) + 0.5 + dx;
@@ -154,43 +212,62 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   const double w_lo = same ? y1 - y0 : 1.0 - f0, w_hi = same ? 0.0 : f1;  // weights of rows b0, b1
   const bool part_lo = same || f0 > 0.0, part_hi = w_hi != 0.0;
   const int64_t lo = same ? b1 : (part_lo ? b0 + 1 : b0), hi = same ? b1 - 1 : b1 - 1;  // may be empty
-  s.colsum.assign(static_cast<size_t>(npx), 0.0);
-  s.vrow.resize(static_cast<size_t>(npx));
-  s.prefix.resize(static_cast<size_t>(npx + 1));
+  s.colsum.assign(static_cast<size_t>(npx * K), 0.0);
+  s.vrow.resize(static_cast<size_t>(npx * K));
+  s.prefix.resize(static_cast<size_t>((npx + 1) * K));
   double* cs = s.colsum.data();
   double* vr = s.vrow.data();
   double* P = s.prefix.data();
   const int64_t* cols = s.cols.data();
-  for (int64_t r = lo; r <= hi; ++r) update_cols<T>(cs, row_ptr(r), nullptr, ox, ua, ub, npx, cols);
+  for (int64_t r = lo; r <= hi; ++r) update_cols<T>(cs, row_ptr(r), nullptr, ox, ua, ub, npx, cols, io);
   const bool taps2 = wx[1] == 0.0 && wx[3] == 0.0;
   double bad = 0.0;
   for (int64_t i = i0; i < i1; ++i) {
     const int64_t k = i - i0;
-    if (k > 0) update_cols<T>(cs, row_ptr(hi + k), row_ptr(lo + k - 1), ox, ua, ub, npx, cols);
+    if (k > 0) update_cols<T>(cs, row_ptr(hi + k), row_ptr(lo + k - 1), ox, ua, ub, npx, cols, io);
     // the vertical box sums of the extended columns
     const double* v = cs;
     if (part_lo) {
-      add_scaled<T>(vr, v, row_ptr(b0 + k), w_lo, ox, ua, ub, npx, cols);
+      add_scaled<T>(vr, v, row_ptr(b0 + k), w_lo, ox, ua, ub, npx, cols, io);
       v = vr;
     }
     if (part_hi) {
-      add_scaled<T>(vr, v, row_ptr(b1 + k), w_hi, ox, ua, ub, npx, cols);
+      add_scaled<T>(vr, v, row_ptr(b1 + k), w_hi, ox, ua, ub, npx, cols, io);
       v = vr;
     }
-    prefix_row<L>(v, P, npx);
-    bad += P[npx] - P[npx];  // NaN when a sum is not finite
+    prefix_cells<L>(v, P, npx, K);
+    for (int64_t c = 0; c < K; ++c) bad += P[npx * K + c] - P[npx * K + c];  // NaN when a sum is not finite
     const double ya = y0 + static_cast<double>(k), yb = y1 + static_cast<double>(k);
     const double ly = norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : yb - ya;
     const double iy = 1.0 / ly;
-    T* o = out + p * H * W + i * W + j0;
-    const double* Pa = P + a1;
-    const double* Pb = P + a0;
-    if (taps2) {
-      for (int64_t jj = 0; jj < S; ++jj) o[jj] = static_cast<T>((wx[0] * Pa[jj] + wx[2] * Pb[jj]) * (il[jj] * iy));
+    T* o = out + f.at(n, c0, i, j0);
+    const double* Pa = P + a1 * K;
+    const double* Pb = P + a0 * K;
+    if (K == 1 && io.sx == 1) {
+      if (taps2) {
+        for (int64_t jj = 0; jj < S; ++jj) o[jj] = static_cast<T>((wx[0] * Pa[jj] + wx[2] * Pb[jj]) * (il[jj] * iy));
+      } else {
+        for (int64_t jj = 0; jj < S; ++jj)
+          o[jj] = static_cast<T>(((wx[0] * Pa[jj] + wx[1] * Pa[jj + 1]) + (wx[2] * Pb[jj] + wx[3] * Pb[jj + 1])) *
+                                 (il[jj] * iy));
+      }
+    } else if (taps2) {
+      for (int64_t jj = 0; jj < S; ++jj) {
+        const double sc = il[jj] * iy;
+        for (int64_t c = 0; c < K; ++c) {
+          const int64_t q = jj * K + c;
+          o[jj * io.sx + c * io.sc] = static_cast<T>((wx[0] * Pa[q] + wx[2] * Pb[q]) * sc);
+        }
+      }
     } else {
-      for (int64_t jj = 0; jj < S; ++jj)
-        o[jj] = static_cast<T>(((wx[0] * Pa[jj] + wx[1] * Pa[jj + 1]) + (wx[2] * Pb[jj] + wx[3] * Pb[jj + 1])) *
-                               (il[jj] * iy));
+      for (int64_t jj = 0; jj < S; ++jj) {
+        const double sc = il[jj] * iy;
+        for (int64_t c = 0; c < K; ++c) {
+          const int64_t q = jj * K + c;
+          o[jj * io.sx + c * io.sc] = static_cast<T>(
+              ((wx[0] * Pa[q] + wx[1] * Pa[q + K]) + (wx[2] * Pb[q] + wx[3] * Pb[q + K])) * sc);
+        }
+      }
     }
   }
   return bad == 0.0;
@@ -204,6 +281,8 @@ struct PlaneTask {
   }
 };
 
+constexpr int64_t kMaxGroup = 16;  // channels a channels-last task runs together
+
 }  // namespace
 
 bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
@@ -211,8 +290,20 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   const int64_t Ry = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.ry.max)));
   // bands long enough that the first rows of a band (2 Ry + 1 rows summed) cost little
   const int64_t B = std::max<int64_t>(256, 16 * Ry);
-  const int64_t strips = (f.W + kPlaneStrip - 1) / kPlaneStrip, bands = (f.H + B - 1) / B;
-  const int64_t per_plane = strips * bands, tasks = f.N * f.C * per_plane;
+  // Channels-last with one radius for all channels: groups of up to kMaxGroup adjacent channels
+  // per task, their strip rows read as one run; otherwise one plane per task (channels-last:
+  // its pixels C apart).
+  PlaneIo io;
+  io.sy = f.sh;
+  io.sx = f.sw;
+  io.sc = f.sc;
+  const bool group = f.sw != 1 && f.sc == 1 && f.rx.s1 == 0 && f.ry.s1 == 0;
+  io.K = group ? std::min(f.C, kMaxGroup) : 1;
+  const int64_t groups = (f.C + io.K - 1) / io.K;
+  // strips of about 512 cells of K lanes (at least 128 columns): the buffers stay in L2
+  const int64_t strip = io.K == 1 ? kPlaneStrip : std::max<int64_t>(128, kPlaneStrip / std::min<int64_t>(io.K, 4));
+  const int64_t strips = (f.W + strip - 1) / strip, bands = (f.H + B - 1) / B;
+  const int64_t per_group = strips * bands, tasks = f.N * groups * per_group;
   const Simd level = kernel_level();
   std::atomic<bool> finite{true};
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "box_filter_plane", [&] {
@@ -221,10 +312,13 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
     at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
       PlaneScratch s;
       for (int64_t t = t0; t < t1 && finite; ++t) {
-        const int64_t p = t / per_plane, st = (t / bands) % strips, bd = t % bands;
-        const int64_t j0 = st * kPlaneStrip, j1 = std::min(f.W, j0 + kPlaneStrip);
+        const int64_t g = t / per_group, st = (t / bands) % strips, bd = t % bands;
+        const int64_t n = g / groups, c0 = (g % groups) * io.K;
+        PlaneIo tio = io;
+        tio.K = std::min(io.K, f.C - c0);
+        const int64_t j0 = st * strip, j1 = std::min(f.W, j0 + strip);
         const int64_t i0 = bd * B, i1 = std::min(f.H, i0 + B);
-        if (!dispatch<PlaneTask<scalar_t>>(level, f, Rx, Ry, xp, op, p, j0, j1, i0, i1, s)) finite = false;
+        if (!dispatch<PlaneTask<scalar_t>>(level, f, Rx, Ry, xp, op, n, c0, tio, j0, j1, i0, i1, s)) finite = false;
       }
     });
   });

@@ -23,6 +23,7 @@
 #include <sys/mman.h>
 #endif
 
+#include "ops/box_checks.h"
 #include "ops/cpu/sat_kernel.h"
 #include "ops/cpu/scan.h"
 #include "ops/cpu/vec.h"
@@ -121,6 +122,62 @@ void sat_auto(const in_t* x, int64_t sP, int64_t sH, out_t* out, int64_t P, int6
     if (stream) stream_fence();
   };
   scan_planes<acc_t>(P, H, W, colsum, rows);
+}
+
+// One table row of V lanes [c0, c0 + V) of channels-last cells (C lanes a cell): for each cell j,
+// run += x[j]; acc[j] += run; out[j] = acc[j], lane by lane, the V running sums in registers.
+template <int V, typename in_t, typename acc_t, typename out_t>
+TS_INLINE void scan_lanes(const in_t* x, acc_t* acc, out_t* out, int64_t W, int64_t C, int64_t c0) {
+  acc_t run[V];
+  for (int c = 0; c < V; ++c) run[c] = acc_t(0);
+  for (int64_t j = 0; j < W; ++j)
+    for (int c = 0; c < V; ++c) {
+      const int64_t q = j * C + c0 + c;
+      run[c] = wrap_add(run[c], static_cast<acc_t>(x[q]));
+      acc[q] = wrap_add(acc[q], run[c]);
+      out[q] = static_cast<out_t>(acc[q]);
+    }
+}
+
+// sat of channels-last planes, read and written as they are: item n's rows are runs of W cells
+// of C channels (x + n sN + k sH), its table (H + 1) x (W + 1) cells of C channels. The column
+// sums of a row of cells are one vector loop over W C values (as sat_auto's, blocked the same
+// way); the scan along the row runs lane by lane, up to four lanes at a time.
+template <typename in_t, typename out_t>
+void sat_auto_cl(const in_t* x, int64_t sN, int64_t sH, out_t* out, int64_t N, int64_t H, int64_t W, int64_t C) {
+  using acc_t = acc_type<out_t>;
+  const int64_t WC = W * C, row_out = (W + 1) * C, plane = (H + 1) * row_out;
+  auto colsum = [&](int64_t n, int64_t k0, int64_t k1, acc_t* dst) {
+    for (int64_t k = k0; k < k1; ++k) {
+      const in_t* row = x + n * sN + k * sH;
+      constexpr bool kVec =
+          (std::is_same_v<acc_t, double> && (std::is_same_v<in_t, float> || std::is_same_v<in_t, double>)) ||
+          (std::is_same_v<acc_t, int64_t> && std::is_same_v<in_t, uint8_t>);
+      if constexpr (kVec) {
+        accumulate(dst, row, WC);
+      } else {
+        for (int64_t q = 0; q < WC; ++q) dst[q] = wrap_add(dst[q], static_cast<acc_t>(row[q]));
+      }
+    }
+  };
+  auto rows = [&](int64_t n, int64_t k0, int64_t k1, acc_t* acc) {
+    out_t* o = out + n * plane;
+    if (k0 == 0) std::fill_n(o, row_out, out_t(0));
+    for (int64_t k = k0; k < k1; ++k) {
+      out_t* orow = o + (k + 1) * row_out;
+      std::fill_n(orow, C, out_t(0));
+      const in_t* xr = x + n * sN + k * sH;
+      for (int64_t c0 = 0; c0 < C; c0 += 4) {
+        switch (std::min<int64_t>(4, C - c0)) {
+          case 1: scan_lanes<1>(xr, acc, orow + C, W, C, c0); break;
+          case 2: scan_lanes<2>(xr, acc, orow + C, W, C, c0); break;
+          case 3: scan_lanes<3>(xr, acc, orow + C, W, C, c0); break;
+          default: scan_lanes<4>(xr, acc, orow + C, W, C, c0); break;
+        }
+      }
+    }
+  };
+  scan_planes<acc_t>(N, H, WC, colsum, rows);
 }
 
 template <typename in_t, typename acc_t>
@@ -302,11 +359,42 @@ std::vector<int64_t> leading(const at::Tensor& t) {
   return std::vector<int64_t>(t.sizes().begin(), t.sizes().end() - 2);
 }
 
+// sat of a channels-last (N, C, H, W) input into a channels-last table (N, C, H + 1, W + 1).
+at::Tensor sat_channels_last(const at::Tensor& x, at::ScalarType out_dtype, SatAlgorithm algo) {
+  const int64_t N = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  checked_numel({N, C, H + 1, W + 1}, "sat(): output table");
+  if (algo == SatAlgorithm::Doubling)  // the reference formulation: planes, then the layout
+    return sat_planes(x.reshape({N * C, H, W}), out_dtype, algo)
+        .view({N, C, H + 1, W + 1})
+        .contiguous(at::MemoryFormat::ChannelsLast);
+  at::Tensor out = at::empty({N, C, H + 1, W + 1}, x.options().dtype(out_dtype).memory_format(at::MemoryFormat::ChannelsLast));
+  advise_huge_pages(out);
+  if (out.numel() == 0) return out;
+  if (H == 0 || W == 0) return out.zero_();
+  AT_DISPATCH_ALL_TYPES_AND3(at::kHalf, at::kBFloat16, at::kBool, x.scalar_type(), "sat_cpu_channels_last", [&] {
+    using in_t = scalar_t;
+    const in_t* xp = x.const_data_ptr<in_t>();
+    auto run = [&](auto* o) {
+      using out_t = std::remove_pointer_t<decltype(o)>;
+      sat_auto_cl<in_t, out_t>(xp, x.stride(0), x.stride(2), o, N, H, W, C);
+    };
+    switch (out_dtype) {
+      case at::kFloat: run(out.mutable_data_ptr<float>()); break;
+      case at::kDouble: run(out.mutable_data_ptr<double>()); break;
+      case at::kLong: run(out.mutable_data_ptr<int64_t>()); break;
+      default: TORCH_INTERNAL_ASSERT(false, "sat(): unexpected output dtype ", out_dtype);
+    }
+  });
+  return out;
+}
+
 at::Tensor sat_cpu(const at::Tensor& input, c10::optional<at::ScalarType> dtype,
                    c10::string_view algorithm) {
   check_sat_input(input);
   const at::ScalarType out_dtype = sat_result_dtype(input.scalar_type(), dtype);
   const SatAlgorithm algo = parse_algorithm(algorithm);
+  // PyTorch ops keep the memory format: a channels-last input gives a channels-last table
+  if (is_channels_last(input)) return sat_channels_last(input, out_dtype, algo);
   const int64_t H = input.size(-2), W = input.size(-1);
   std::vector<int64_t> lead = leading(input);
   const int64_t P = checked_numel(lead, "sat(): input batch");
@@ -345,7 +433,8 @@ at::Tensor sat_backward_cpu(const at::Tensor& grad) {
   at::Tensor out = sat_backward_planes(grad.reshape({P, H + 1, W + 1}));
   lead.push_back(H);
   lead.push_back(W);
-  return out.view(lead);
+  // a channels-last grad gives a channels-last gradient (planes, then the layout)
+  return out.view(lead).contiguous(result_format(grad));
 }
 
 }  // namespace

@@ -221,7 +221,8 @@ at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_
     const std::vector<int64_t> osz = check_offset_shape(input, *offset);
     off4 = to4d(offset->to(f.work).expand(osz));
   }
-  at::Tensor out = at::empty(input.sizes(), input.options().memory_format(at::MemoryFormat::Contiguous));
+  // a channels-last image gives a channels-last result, as on the CPU
+  at::Tensor out = at::empty(input.sizes(), input.options().memory_format(result_format(input)));
   if (out.numel() == 0) return out;
   if (!f64 && !offset.has_value() && !table_dtype.has_value()) {
     const at::Tensor x = f.x.to(f.work);
@@ -321,7 +322,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_generic(
     }
     // the adjoint of the table: grad_input[i, j] = sum of G over rows > i and columns > j
     const at::Tensor sub = G.narrow(2, 1, f.H).narrow(3, 1, f.W);
-    g_input = sub.flip({-2, -1}).cumsum(-1).cumsum(-2).flip({-2, -1}).to(grad_in.scalar_type()).view(grad_in.sizes());
+    g_input = sub.flip({-2, -1})
+                  .cumsum(-1)
+                  .cumsum(-2)
+                  .flip({-2, -1})
+                  .to(grad_in.scalar_type())
+                  .view(grad_in.sizes())
+                  .contiguous(result_format(grad_in));
   }
   if (mask[1] || mask[2]) {
     if (empty) {
@@ -345,14 +352,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_with_derivs_generic(
   const at::Tensor& rx = iso ? radius_y : *radius_x;
   const Filter f = prepare(input, radius_y, rx, fn);
   const at::ScalarType ddt = input.scalar_type() == at::kDouble ? at::kDouble : at::kFloat;
-  const auto opts = input.options().memory_format(at::MemoryFormat::Contiguous);
+  const at::MemoryFormat fmt = result_format(input);
+  const auto opts = input.options().memory_format(fmt);
   if (input.numel() == 0)
     return {at::empty(input.sizes(), opts), at::empty(input.sizes(), opts.dtype(ddt)),
-            at::empty(iso ? at::IntArrayRef{0} : input.sizes(), opts.dtype(ddt))};
+            iso ? at::empty({0}, input.options().dtype(ddt)) : at::empty(input.sizes(), opts.dtype(ddt))};
   at::Tensor out = box_filter_generic(input, radius_y, rx, border_name, c10::nullopt, c10::nullopt);
   const auto [dy, dx] = radius_derivs(f, border, at::ones_like(f.x));
-  if (iso) return {out, (dy + dx).to(ddt).view(input.sizes()), at::empty({0}, opts.dtype(ddt))};
-  return {out, dy.to(ddt).view(input.sizes()), dx.to(ddt).view(input.sizes())};
+  if (iso) return {out, (dy + dx).to(ddt).view(input.sizes()).contiguous(fmt), at::empty({0}, input.options().dtype(ddt))};
+  return {out, dy.to(ddt).view(input.sizes()).contiguous(fmt), dx.to(ddt).view(input.sizes()).contiguous(fmt)};
 }
 
 }  // namespace

@@ -5,6 +5,7 @@
 #include <ATen/native/Resize.h>
 #include <torch/library.h>
 
+#include "ops/box_checks.h"
 #include "ops/common.h"
 
 namespace torchsat {
@@ -34,7 +35,8 @@ at::Tensor sat_generic(const at::Tensor& input, c10::optional<at::ScalarType> dt
   } else {
     x = x.cumsum(-1).cumsum(-2);
   }
-  return at::constant_pad_nd(x, {1, 0, 1, 0}, 0);
+  // a channels-last input gives a channels-last table, as on the CPU
+  return at::constant_pad_nd(x, {1, 0, 1, 0}, 0).contiguous(result_format(input));
 }
 
 void sat_out_generic(const at::Tensor& input, c10::optional<at::ScalarType> dtype, c10::string_view algorithm,
@@ -49,7 +51,7 @@ void sat_out_generic(const at::Tensor& input, c10::optional<at::ScalarType> dtyp
 at::Tensor sat_backward_generic(const at::Tensor& grad) {
   check_sat_grad(grad);
   const at::Tensor g = grad.narrow(-2, 1, grad.size(-2) - 1).narrow(-1, 1, grad.size(-1) - 1);
-  return g.flip({-2, -1}).cumsum(-1).cumsum(-2).flip({-2, -1});
+  return g.flip({-2, -1}).cumsum(-1).cumsum(-2).flip({-2, -1}).contiguous(result_format(grad));
 }
 
 TORCH_LIBRARY_IMPL(torchsat, CompositeImplicitAutograd, m) {
