@@ -116,9 +116,14 @@ def test_box_filter_channels_last_non_finite_and_options() -> None:
 def test_box_filter_channels_last_empty() -> None:
     for shape in ((0, 3, 4, 5), (2, 3, 0, 5), (2, 3, 4, 0)):
         x = _cl(torch.rand(shape))
-        out = torchsat.box_filter(x, 1.5)
-        assert out.shape == x.shape and out.stride() == x.stride()
-        assert torchsat.sat(x).shape == (*shape[:2], shape[2] + 1, shape[3] + 1)
+        # an empty tensor is contiguous (is_contiguous() is true): its results are too
+        for radius in (1.5, torch.rand(shape[0], 1, *shape[2:], dtype=torch.float64)):
+            out = torchsat.box_filter(x, radius)
+            assert out.shape == x.shape and out.is_contiguous()
+        table = torchsat.sat(x)
+        assert table.shape == (*shape[:2], shape[2] + 1, shape[3] + 1)
+        assert table.is_contiguous(memory_format=CL if _strictly_cl(x) else torch.contiguous_format)
+        assert not table.any()
 
 
 @pytest.mark.parametrize("border", ["normalize", "zeros", "reflect", "circular"])
