@@ -95,7 +95,8 @@ TS_INLINE void prefix_lanes(const double* v, double* P, int64_t n, int64_t K, in
     }
 }
 
-// Cells of K lanes: P[u + 1] = P[u] + v[u] lane by lane (K = 1: prefix_row).
+// Cells of K lanes: P[u + 1] = P[u] + v[u] lane by lane (K = 1: prefix_row; the lanes as chains
+// in registers where the cells are not vectorised, see prefix_cells4).
 template <Simd L>
 TS_INLINE void prefix_cells(const double* v, double* P, int64_t n, int64_t K) {
   if (K == 1) return prefix_row<L>(v, P, n);
@@ -105,6 +106,70 @@ TS_INLINE void prefix_cells(const double* v, double* P, int64_t n, int64_t K) {
       case 2: prefix_lanes<2>(v, P, n, K, c0); break;
       case 3: prefix_lanes<3>(v, P, n, K, c0); break;
       default: prefix_lanes<4>(v, P, n, K, c0); break;
+    }
+  }
+}
+
+// The same with NV vectors of four lanes per cell: cell u of v (K lanes, read four at a time, so
+// v needs 3 values of slack at its end) into cell u of P padded to 4 NV lanes. Two chains, over
+// the two halves of the row, run interleaved; the second half then adds the first half's total.
+template <int NV>
+TS_INLINE void prefix_cells4(const double* v, double* P, int64_t n, int64_t K) {
+  constexpr int64_t Kp = 4 * NV;
+  const v4d z = {};
+  v4d a0[NV], a1[NV];
+  for (int q = 0; q < NV; ++q) {
+    a0[q] = a1[q] = z;
+    storeu<4>(P + 4 * q, z);
+  }
+  const int64_t h = n / 2;
+  for (int64_t u = 0; u < h; ++u)
+    for (int q = 0; q < NV; ++q) {
+      a0[q] += loadu<4>(v + u * K + 4 * q);
+      a1[q] += loadu<4>(v + (h + u) * K + 4 * q);
+      storeu<4>(P + (u + 1) * Kp + 4 * q, a0[q]);
+      storeu<4>(P + (h + u + 1) * Kp + 4 * q, a1[q]);
+    }
+  if (n % 2)
+    for (int q = 0; q < NV; ++q) {
+      a1[q] += loadu<4>(v + (n - 1) * K + 4 * q);
+      storeu<4>(P + n * Kp + 4 * q, a1[q]);
+    }
+  for (int64_t u = h + 1; u <= n; ++u)
+    for (int q = 0; q < NV; ++q) storeu<4>(P + u * Kp + 4 * q, loadu<4>(P + u * Kp + 4 * q) + a0[q]);
+}
+
+// Four lanes of an output cell (float and double as one vector store).
+template <typename T>
+TS_INLINE void store4(T* o, v4d r) {
+  if constexpr (std::is_same_v<T, double>) {
+    storeu<4>(o, r);
+  } else if constexpr (std::is_same_v<T, float>) {
+    storeu<4>(o, __builtin_convertvector(r, v4f));
+  } else {
+    for (int l = 0; l < 4; ++l) o[l] = static_cast<T>(r[l]);
+  }
+}
+
+// One output row of a channels-last task from the prefix sums P (cells of Kp lanes): pixel jj's
+// lanes [4 q, 4 q + 4) at o + jj sx + 4 q. A vector may reach past the K channels into the next
+// pixel's, which that pixel then overwrites; the strip's last pixel is written lane by lane.
+template <int NV, bool Taps2, typename T>
+TS_INLINE void emit_cells4(T* o, const double* Pa, const double* Pb, const double* wx, const double* il, double iy,
+                           int64_t S, int64_t K, int64_t sx) {
+  constexpr int64_t Kp = 4 * NV;
+  for (int64_t jj = 0; jj < S; ++jj) {
+    const double sc = il[jj] * iy;
+    for (int q = 0; q < NV; ++q) {
+      const int64_t p = jj * Kp + 4 * q;
+      v4d r = wx[0] * loadu<4>(Pa + p) + wx[2] * loadu<4>(Pb + p);
+      if constexpr (!Taps2) r += wx[1] * loadu<4>(Pa + p + Kp) + wx[3] * loadu<4>(Pb + p + Kp);
+      r *= sc;
+      if (jj + 1 < S || 4 * q + 4 <= K) {
+        store4<T>(o + jj * sx + 4 * q, r);
+      } else {
+        for (int64_t l = 0; l < K - 4 * q; ++l) o[jj * sx + 4 * q + l] = static_cast<T>(r[l]);
+      }
     }
   }
 }
@@ -212,9 +277,16 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   const double w_lo = same ? y1 - y0 : 1.0 - f0, w_hi = same ? 0.0 : f1;  // weights of rows b0, b1
   const bool part_lo = same || f0 > 0.0, part_hi = w_hi != 0.0;
   const int64_t lo = same ? b1 : (part_lo ? b0 + 1 : b0), hi = same ? b1 - 1 : b1 - 1;  // may be empty
-  s.colsum.assign(static_cast<size_t>(npx * K), 0.0);
-  s.vrow.resize(static_cast<size_t>(npx * K));
-  s.prefix.resize(static_cast<size_t>((npx + 1) * K));
+  // Channels-last cells in vectors of four lanes (NV of them a cell, the prefix sums padded to Kp
+  // lanes) where a vector reaching past a pixel's K channels stays inside the task's own pixels:
+  // the K channels are all of the pixel's, or a multiple of four. Not at the baseline, whose
+  // two-double registers would take four-lane cells through the stack (its chains measure faster).
+  const bool cells4 = L != Simd::Scalar && K > 1 && K <= 16 && (io.packed() || K % 4 == 0);
+  const int NV = cells4 ? static_cast<int>((K + 3) / 4) : 0;
+  const int64_t Kp = NV ? 4 * NV : K;
+  s.colsum.assign(static_cast<size_t>(npx * K + 4), 0.0);
+  s.vrow.assign(static_cast<size_t>(npx * K + 4), 0.0);
+  s.prefix.resize(static_cast<size_t>((npx + 1) * Kp));
   double* cs = s.colsum.data();
   double* vr = s.vrow.data();
   double* P = s.prefix.data();
@@ -235,15 +307,35 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
       add_scaled<T>(vr, v, row_ptr(b1 + k), w_hi, ox, ua, ub, npx, cols, io);
       v = vr;
     }
-    prefix_cells<L>(v, P, npx, K);
-    for (int64_t c = 0; c < K; ++c) bad += P[npx * K + c] - P[npx * K + c];  // NaN when a sum is not finite
+    switch (NV) {
+      case 1: prefix_cells4<1>(v, P, npx, K); break;
+      case 2: prefix_cells4<2>(v, P, npx, K); break;
+      case 3: prefix_cells4<3>(v, P, npx, K); break;
+      case 4: prefix_cells4<4>(v, P, npx, K); break;
+      default: prefix_cells<L>(v, P, npx, K); break;
+    }
+    for (int64_t c = 0; c < K; ++c) bad += P[npx * Kp + c] - P[npx * Kp + c];  // NaN when a sum is not finite
     const double ya = y0 + static_cast<double>(k), yb = y1 + static_cast<double>(k);
     const double ly = norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : yb - ya;
     const double iy = 1.0 / ly;
     T* o = out + f.at(n, c0, i, j0);
-    const double* Pa = P + a1 * K;
-    const double* Pb = P + a0 * K;
-    if (K == 1 && io.sx == 1) {
+    const double* Pa = P + a1 * Kp;
+    const double* Pb = P + a0 * Kp;
+    if (NV) {
+      auto emit = [&](auto nv) TS_INLINE_LAMBDA {
+        constexpr int V = decltype(nv)::value;
+        if (taps2)
+          emit_cells4<V, true, T>(o, Pa, Pb, wx, il, iy, S, K, io.sx);
+        else
+          emit_cells4<V, false, T>(o, Pa, Pb, wx, il, iy, S, K, io.sx);
+      };
+      switch (NV) {
+        case 1: emit(std::integral_constant<int, 1>{}); break;
+        case 2: emit(std::integral_constant<int, 2>{}); break;
+        case 3: emit(std::integral_constant<int, 3>{}); break;
+        default: emit(std::integral_constant<int, 4>{}); break;
+      }
+    } else if (K == 1 && io.sx == 1) {
       if (taps2) {
         for (int64_t jj = 0; jj < S; ++jj) o[jj] = static_cast<T>((wx[0] * Pa[jj] + wx[2] * Pb[jj]) * (il[jj] * iy));
       } else {
