@@ -378,7 +378,8 @@ def test_channels_last_in_out_and_gradients(gen: torch.Generator) -> None:
     for radius in (1.7, r, (r, 0.9)):
         out = torchsat.box_filter(x, radius)
         assert out.is_contiguous(memory_format=torch.channels_last) and not out.is_contiguous()
-        torch.testing.assert_close(out, torchsat.box_filter(x.contiguous(), radius), rtol=0, atol=0)
+        # the channels-last kernels sum in another order: float64 rounding apart
+        torch.testing.assert_close(out, torchsat.box_filter(x.contiguous(), radius), rtol=1e-12, atol=1e-12)
     leaf = x.detach().requires_grad_()
     w = torch.randn(x.shape, generator=gen, dtype=x.dtype)
     for radius in (1.7, r.clone().requires_grad_()):
