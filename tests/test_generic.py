@@ -21,6 +21,7 @@ from test_glossy_op import inputs as glossy_inputs
 from test_glossy_op import op_args as glossy_args
 
 import torchsat
+from torchsat import _func
 from torchsat import envmap as E
 from torchsat.ops import generic_name
 
@@ -246,7 +247,9 @@ def test_box_filter_strides_and_channels_last() -> None:
         for border in BORDERS:
             ref = ops.box_filter(xx, r, r, border)
             out = ops._box_filter_generic(xx, r, r, border)
-            assert out.is_contiguous()
+            # both keep a channels-last image's layout; other strides give contiguous results
+            assert out.stride() == ref.stride()
+            assert out.is_contiguous(memory_format=_func.memory_format(xx))
             assert_match(out, ref, 150.0)
 
 

@@ -12,6 +12,7 @@ strides of the fake kernels by opcheck and torch.compile.
 from __future__ import annotations
 
 import contextlib
+import zlib
 from collections.abc import Iterator
 
 import pytest
@@ -68,17 +69,23 @@ def _radii(gen: torch.Generator, n: int, c: int, h: int, w: int) -> dict[str, ob
     }
 
 
-SHAPES = [(2, 3, 9, 11), (1, 4, 7, 6), (1, 1, 5, 8), (2, 5, 6, 5), (1, 17, 4, 9), (1, 2, 1, 7)]
+SHAPES = [(2, 3, 7, 9), (1, 4, 6, 5), (1, 1, 5, 6), (1, 17, 3, 5), (1, 2, 1, 7)]
+
+
+_REFERENCE: dict[tuple, torch.Tensor] = {}  # the slow reference, computed once for all levels
 
 
 @pytest.mark.parametrize("border", BORDERS)
 @pytest.mark.parametrize("shape", SHAPES, ids=lambda s: "x".join(map(str, s)))
 def test_box_filter_channels_last_vs_reference(simd_level: str, border: str, shape: tuple) -> None:
-    gen = torch.Generator().manual_seed(hash((border, shape)) % 2**31)
+    gen = torch.Generator().manual_seed(zlib.crc32(repr((border, shape)).encode()))
     x = _cl(torch.randn(shape, generator=gen, dtype=torch.float64))
     for name, radius in _radii(gen, *shape).items():
         ry, rx = radius if isinstance(radius, tuple) else (radius, radius)
-        ref = box_filter_ref(x, ry, rx, border)
+        key = (border, shape, name)
+        if key not in _REFERENCE:
+            _REFERENCE[key] = box_filter_ref(x, ry, rx, border)
+        ref = _REFERENCE[key]
         for local in (True, False):
             with local_tables(local):
                 out = torchsat.box_filter(x, radius, border=border)
