@@ -145,8 +145,14 @@ def test_strides(algorithm: str, dtype: torch.dtype, gen: torch.Generator) -> No
             assert_sat_matches(out, x)
         except AssertionError as e:
             raise AssertionError(f"layout {name}: {e}") from e
-        # Same as the contiguous copy, bit for bit.
-        assert torch.equal(out, torchsat.sat(x.contiguous(), algorithm=algorithm)), name
+        ref = torchsat.sat(x.contiguous(), algorithm=algorithm)
+        if name == "channels_last" and algorithm == "auto" and x.dtype.is_floating_point:
+            # a channels-last table scans each row lane by lane: float64 rounding apart, and its layout kept
+            assert out.is_contiguous(memory_format=torch.channels_last)
+            torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12 * float(ref.abs().amax()), msg=name)
+        else:
+            # Same as the contiguous copy, bit for bit.
+            assert torch.equal(out, ref), name
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
