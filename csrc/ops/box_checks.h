@@ -183,15 +183,17 @@ inline int64_t glossy_table_channels(int64_t C) {
   return (C + 1 + group - 1) / group * group;
 }
 
+// tent: the table of _glossy_tent_lookup (S + 2 nodes per axis instead of S + 1).
 inline void check_glossy_backward(const at::Tensor& grad, const at::Tensor& table, int64_t N, int64_t C, int64_t P,
-                                  int64_t S) {
-  TORCH_CHECK(grad.dim() == 3 && grad.size(0) == N && grad.size(1) == C && grad.size(2) == P,
-              "_glossy_lookup_backward(): expected grad of shape (N, C, P) = (", N, ", ", C, ", ", P,
-              "), but got shape ", grad.sizes());
-  const std::vector<int64_t> tshape{N, 2, S + 1, S + 1, glossy_table_channels(C)};
-  TORCH_CHECK(table.sizes() == at::IntArrayRef(tshape) && table.scalar_type() == at::kDouble,
-              "_glossy_lookup_backward(): expected table of shape ", at::IntArrayRef(tshape),
-              " and dtype torch.float64 (the second output of _glossy_lookup), but got ", table.sizes(), " ",
+                                  int64_t S, bool tent = false) {
+  const char* fn = tent ? "_glossy_tent_lookup_backward" : "_glossy_lookup_backward";
+  TORCH_CHECK(grad.dim() == 3 && grad.size(0) == N && grad.size(1) == C && grad.size(2) == P, fn,
+              "(): expected grad of shape (N, C, P) = (", N, ", ", C, ", ", P, "), but got shape ", grad.sizes());
+  const int64_t M = tent ? S + 2 : S + 1;
+  const std::vector<int64_t> tshape{N, 2, M, M, glossy_table_channels(C)};
+  TORCH_CHECK(table.sizes() == at::IntArrayRef(tshape) && table.scalar_type() == at::kDouble, fn,
+              "(): expected table of shape ", at::IntArrayRef(tshape), " and dtype torch.float64 (the second output of ",
+              tent ? "_glossy_tent_lookup" : "_glossy_lookup", "), but got ", table.sizes(), " ",
               dtype_name(table.scalar_type()));
 }
 

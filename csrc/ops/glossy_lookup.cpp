@@ -20,4 +20,15 @@ TORCH_LIBRARY_FRAGMENT(torchsat, m) {
       "_glossy_lookup_backward(Tensor grad, Tensor faces, Tensor table, Tensor solid_angle, Tensor directions, "
       "Tensor exponent, float extent, float seam_band, float min_box_texels, float max_half_angle, "
       "float min_den, float[] widths, float[] weights, Tensor? view, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
+  // The same lookups with separable tents instead of boxes (the widths scale the tents' cones;
+  // cpu/glossy_tent.h): the table is the second-order one, (N, 2, S+2, S+2, CP). CPU only (the
+  // other devices run envmap.lookup._glossy_lookup_composite, tensor ops).
+  m.def(
+      "_glossy_tent_lookup(Tensor faces, Tensor solid_angle, Tensor directions, Tensor exponent, float extent, "
+      "float seam_band, float min_box_texels, float max_half_angle, float min_den, float[] widths, "
+      "float[] weights, Tensor? view=None) -> (Tensor, Tensor)");
+  m.def(
+      "_glossy_tent_lookup_backward(Tensor grad, Tensor faces, Tensor table, Tensor solid_angle, Tensor directions, "
+      "Tensor exponent, float extent, float seam_band, float min_box_texels, float max_half_angle, "
+      "float min_den, float[] widths, float[] weights, Tensor? view, bool[3] output_mask) -> (Tensor, Tensor, Tensor)");
 }

@@ -61,7 +61,16 @@ the sum of the weights.
 
 from __future__ import annotations
 
-from torchsat.envmap._common import BOX_MIXTURES, DEFAULT_MARGIN, MAX_HALF_ANGLE, MIN_BOX_TEXELS
+from torchsat.envmap._common import (
+    BOX_MIXTURES,
+    DEFAULT_KERNEL,
+    DEFAULT_MARGIN,
+    KERNEL_FITS,
+    KERNELS,
+    LOBES,
+    MAX_HALF_ANGLE,
+    MIN_BOX_TEXELS,
+)
 from torchsat.envmap.baselines import (
     PREFILTER_EXPONENTS,
     PrefilteredGlossy,
@@ -89,6 +98,10 @@ __all__ = [
     "MAX_HALF_ANGLE",
     "MIN_BOX_TEXELS",
     "BOX_MIXTURES",
+    "KERNELS",
+    "LOBES",
+    "DEFAULT_KERNEL",
+    "KERNEL_FITS",
     "direction_to_paraboloid",
     "paraboloid_to_direction",
     "face_texel_solid_angle",

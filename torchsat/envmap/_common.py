@@ -33,6 +33,52 @@ BOX_MIXTURES: dict[int, tuple[tuple[float, ...], tuple[float, ...]]] = {
 """Concentric-box mixtures for ``glossy_lookup(boxes=K)``: half-width factors ``s_k`` and weights ``c_k``."""
 
 
+KERNELS: tuple[str, ...] = ("tent", "box")
+"""Kernels of :func:`~torchsat.envmap.glossy_lookup`: separable tents (second-order tables) or boxes."""
+
+
+LOBES: tuple[str, ...] = ("phong", "ggx", "beckmann")
+"""Lobes of :func:`~torchsat.envmap.glossy_lookup`: Phong (exponent ``n``), GGX and Beckmann (roughness ``α``)."""
+
+
+DEFAULT_KERNEL: str = "tent"
+"""The kernel :func:`~torchsat.envmap.glossy_lookup` uses by default (``docs/design/glossy.md``)."""
+
+
+DEFAULT_TERMS: dict[str, int] = {"tent": 1, "box": 1}
+"""Concentric kernels per lookup when ``boxes`` is not given, per kernel."""
+
+
+# Concentric kernels fitted by least squares against the exact lobe as it lands on a face (the
+# weighted L2 distance ∫ (k - l)² / (l + 0.01 max l) dω of the normalised densities, over
+# exponents 10, 30, 100, 1000 or roughnesses 0.05, 0.1, 0.2, 0.4 and lookups at z = 1 and 0.5;
+# scripts/fit_glossy_kernels.py): (lobe, kernel, K) -> (cone half-angle factors, weights). The
+# cone's base half-angle is sqrt(3 / (n + 2)), with n = 1 / (2 α²) - 1 / 2 for a roughness.
+KERNEL_FITS: dict[tuple[str, str, int], tuple[tuple[float, ...], tuple[float, ...]]] = {
+    ("phong", "tent", 1): ((1.3702,), (1.0,)),
+    ("phong", "tent", 2): ((1.1696, 1.6979), (0.5916, 0.4084)),
+    ("phong", "tent", 3): ((1.0922, 1.4291, 1.8603), (0.3832, 0.4079, 0.2089)),
+    ("ggx", "tent", 1): ((1.443,), (1.0,)),
+    ("ggx", "tent", 2): ((1.0443, 2.2719), (0.5147, 0.4853)),
+    ("ggx", "tent", 3): ((0.8689, 1.5156, 2.8687), (0.2951, 0.416, 0.2888)),
+    ("ggx", "box", 1): ((0.9331,), (1.0,)),
+    ("ggx", "box", 2): ((0.6875, 1.3336), (0.5137, 0.4863)),
+    ("ggx", "box", 3): ((0.5712, 1.0168, 1.8644), (0.3298, 0.39, 0.2802)),
+    ("beckmann", "tent", 1): ((1.3582,), (1.0,)),
+    ("beckmann", "tent", 2): ((1.1368, 1.6189), (0.5054, 0.4946)),
+    ("beckmann", "tent", 3): ((1.0991, 1.49, 1.9428), (0.4218, 0.4431, 0.1351)),
+    ("beckmann", "box", 1): ((0.8865,), (1.0,)),
+    ("beckmann", "box", 2): ((0.7156, 1.118), (0.5203, 0.4797)),
+    ("beckmann", "box", 3): ((0.6523, 1.0362, 1.3679), (0.4062, 0.4017, 0.192)),
+    ("phong", "box", 1): BOX_MIXTURES[1],
+    ("phong", "box", 2): BOX_MIXTURES[2],
+    ("phong", "box", 3): BOX_MIXTURES[3],
+}
+"""Fitted concentric kernels: ``(lobe, kernel, K) -> (half-angle factors s_k, weights c_k)``.
+
+Phong boxes keep :data:`BOX_MIXTURES` (one box is the paper's lookup)."""
+
+
 _MIN_DEN: float = 0.05  # smallest |z_f| + cos(a) used for a box (only off-band lookups get less)
 
 
@@ -140,7 +186,7 @@ def _checked_lookup_args(
     directions: Tensor,
     exponent: Tensor | float,
     margin: float,
-    boxes: int,
+    boxes: int | None,
     name: str,
     finite_checked: bool = False,
 ) -> Tensor:
@@ -150,8 +196,8 @@ def _checked_lookup_args(
     _check_directions(name, directions, min_ndim=2)
     _check_same_device("faces", faces, name, directions)
     _split_batch(faces.shape[0], directions)
-    if boxes not in BOX_MIXTURES:
-        raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
+    if boxes is not None and boxes not in BOX_MIXTURES:
+        raise ValueError(f"boxes must be None or one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
     if not finite_checked:
         _check_finite_directions(name, directions)
     return _exponent_tensor(exponent, directions.shape[:-1], directions)
@@ -163,3 +209,40 @@ def _split_batch(faces_n: int, directions: Tensor) -> None:
             f"directions must have shape (N, ..., 3) with N = {faces_n} (the batch of the environment), "
             f"got {tuple(directions.shape)}"
         )
+
+
+def _check_kernel(kernel: str, lobe: str) -> None:
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {list(KERNELS)}, got {kernel!r}")
+    if lobe not in LOBES:
+        raise ValueError(f"lobe must be one of {list(LOBES)}, got {lobe!r}")
+
+
+def _kernel_terms(kernel: str, lobe: str, boxes: int | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The fitted half-angle factors and weights of ``boxes`` concentric kernels (checked arguments)."""
+    return KERNEL_FITS[(lobe, kernel, DEFAULT_TERMS[kernel] if boxes is None else int(boxes))]
+
+
+def _roughness_exponent(exponent, roughness, lobe: str, like: Tensor):
+    """The exponent the lookup uses: ``exponent`` (Phong) or ``1 / (2 α²) - 1 / 2`` of a roughness α."""
+    if lobe == "phong":
+        if roughness is not None:
+            raise ValueError("roughness is for lobe='ggx' or 'beckmann'; a Phong lobe takes exponent")
+        if exponent is None:
+            raise ValueError("exponent must be given for lobe='phong'")
+        return exponent
+    if exponent is not None:
+        raise ValueError(f"lobe={lobe!r} takes roughness=, not exponent (got exponent={reprlib.repr(exponent)})")
+    if roughness is None:
+        raise ValueError(f"roughness must be given for lobe={lobe!r}")
+    if isinstance(roughness, (str, bytes)) or (isinstance(roughness, Tensor) and roughness.is_complex()):
+        raise TypeError(f"roughness must be a real number or tensor, got {type(roughness).__name__}")
+    a = roughness if isinstance(roughness, Tensor) else torch.as_tensor(roughness, dtype=like.dtype, device=like.device)
+    if not a.is_floating_point():
+        a = a.to(like.dtype)
+    if _checking_values(a):
+        plain = _func.plain(a)
+        bad = ~(plain > 0) | ~torch.isfinite(plain)
+        if bool(bad.any()):
+            raise ValueError(f"roughness must be finite and > 0 everywhere, got {plain[bad].flatten()[0].item()}")
+    return (0.5 / (a * a) - 0.5).clamp(min=0.0)

@@ -15,9 +15,11 @@ from torchsat.envmap._common import (
     _check_equirect,
     _check_faces,
     _check_finite_directions,
+    _check_kernel,
     _check_margin,
     _check_same_device,
     _exponent_tensor,
+    _roughness_exponent,
     _split_batch,
 )
 from torchsat.envmap.lookup import _lobe_boxes
@@ -129,20 +131,40 @@ def mipmap_glossy_lookup(
     return out.reshape(n_batch, c, *batch_shape[1:]).to(faces.dtype)
 
 
+def _lobe_weight(cos: Tensor, param: Tensor, lobe: str) -> Tensor:
+    """Lobe value at ``cos = ω·R`` (``param``: the exponent, or the roughness α), up to a constant factor."""
+    pos = cos > 0
+    c = cos.clamp(min=1e-300)
+    if lobe == "phong":
+        return torch.where(pos, torch.exp(param * torch.log(c)), 0.0)
+    # split sum, n = v = r: h · R = cos(θ / 2) = sqrt((1 + ω·R) / 2), weight D(h) (n · l)
+    ch2 = (0.5 * (1 + cos)).clamp(min=1e-300)
+    a2 = param * param
+    if lobe == "ggx":
+        d = a2 / (ch2 * (a2 - 1) + 1) ** 2
+    else:
+        d = torch.exp((ch2 - 1) / (ch2 * a2)) / (a2 * ch2 * ch2)
+    return torch.where(pos, d * c, 0.0)
+
+
 def brute_force_glossy(
     equirect: Tensor,
     directions: Tensor,
-    exponent: Tensor | float,
+    exponent: Tensor | float | None = None,
     *,
     supersample: int = 1,
     chunk_elements: int = 1 << 22,
+    lobe: str = "phong",
+    roughness: Tensor | float | None = None,
 ) -> Tensor:
-    r"""Reference glossy lookup: the Phong lobe integrated over every equirectangular texel.
+    r"""Reference glossy lookup: the lobe integrated over every equirectangular texel.
 
-    .. math:: \frac{\sum_j L_j\, \max(0, \omega_j \cdot R)^n\, d\omega_j}
-                   {\sum_j \max(0, \omega_j \cdot R)^n\, d\omega_j}
+    .. math:: \frac{\sum_j L_j\, w(\omega_j)\, d\omega_j}{\sum_j w(\omega_j)\, d\omega_j}
 
-    in float64, with ``ω_j`` the texel centres and ``dω_j`` the exact texel solid angles
+    with the Phong lobe ``w = max(0, ω·R)^n``, or for ``lobe="ggx"`` / ``"beckmann"`` the split-sum
+    lobe ``w = D(h · R) max(0, ω·R)``, ``h = (ω + R) / |ω + R|`` (``n = v = r``), where
+    ``D_GGX(c) = α² / (π (c² (α² - 1) + 1)²)`` and ``D_Beckmann(c) = exp((c² - 1) / (c² α²)) /
+    (π α² c⁴)``; in float64, with ``ω_j`` the texel centres and ``dω_j`` the exact texel solid angles
     (:func:`equirect_solid_angle`); with ``supersample = k`` each texel is split into ``k × k``
     sub-texels carrying its radiance (for sharp lobes). The lookups are processed in chunks of
     about ``chunk_elements`` lobe weights, so memory stays bounded; the cost is
@@ -151,9 +173,12 @@ def brute_force_glossy(
     Args:
         equirect: equirectangular environment.
         directions: lookup directions.
-        exponent: Phong exponents, broadcastable to ``directions.shape[:-1]``.
+        exponent: Phong exponents, broadcastable to ``directions.shape[:-1]`` (``lobe="phong"``).
         supersample: sub-texels per texel and axis.
         chunk_elements: lobe weights held at once (memory ≈ 8 bytes × 3 × this).
+        lobe: ``"phong"``, ``"ggx"`` or ``"beckmann"``.
+        roughness: microfacet roughness ``α > 0``, broadcastable to ``directions.shape[:-1]``
+            (``lobe="ggx"`` or ``"beckmann"``).
 
     Returns:
         Filtered radiance, dtype of ``equirect``.
@@ -169,6 +194,8 @@ def brute_force_glossy(
         tensor([[[0.5000, 0.5000],
                  [0.5000, 0.5000],
                  [0.5000, 0.5000]]])
+        >>> brute_force_glossy(env, torch.randn(1, 2, 3), lobe="ggx", roughness=0.3)[0, 0]
+        tensor([0.5000, 0.5000])
 
     Note:
         O(directions × texels × supersample²) float64 work, in chunks of ``chunk_elements``
@@ -176,6 +203,7 @@ def brute_force_glossy(
         512² frame over the 1024×512 map, timed on 256 pixels and scaled, on 2 cores of an AMD
         EPYC).
     """
+    _check_kernel("box", lobe)
     _check_equirect(equirect)
     _check_directions("directions", directions, min_ndim=2)
     _check_same_device("equirect", equirect, "directions", directions)
@@ -186,7 +214,12 @@ def brute_force_glossy(
     n_batch, c, height, width = equirect.shape
     k = int(supersample)
     batch_shape = directions.shape[:-1]
-    n = _exponent_tensor(exponent, batch_shape, directions).to(torch.float64).reshape(n_batch, -1)
+    if lobe == "phong":
+        _roughness_exponent(exponent, roughness, lobe, directions)  # which argument goes with the lobe
+        n = _exponent_tensor(exponent, batch_shape, directions).to(torch.float64).reshape(n_batch, -1)
+    else:
+        _roughness_exponent(exponent, roughness, lobe, directions)
+        n = _exponent_tensor(roughness, batch_shape, directions).to(torch.float64).reshape(n_batch, -1)
     d = F.normalize(directions.to(torch.float64), dim=-1).reshape(n_batch, -1, 3)
     omega = equirect_directions(height * k, width * k, dtype=torch.float64, device=equirect.device)
     domega = equirect_solid_angle(height * k, width * k, device=equirect.device)
@@ -205,8 +238,7 @@ def brute_force_glossy(
             den = 0
             for sub in range(k * k):
                 cos = dc @ omega[sub].T  # (K, HW)
-                w = torch.where(cos > 0, torch.exp(nc * torch.log(cos.clamp(min=1e-300))), 0.0)
-                w = w * domega[sub]
+                w = _lobe_weight(cos, nc, lobe) * domega[sub]
                 num = num + w @ rad
                 den = den + w.sum(1, keepdim=True)
             out[b, :, start : start + chunk] = (num / den).T

@@ -1,4 +1,4 @@
-"""Glossy lookups: a Phong lobe as boxes on the faces, read from summed-area tables."""
+"""Glossy lookups: a lobe as tents or boxes on the faces, read from summed-area tables."""
 
 from __future__ import annotations
 
@@ -10,13 +10,16 @@ import torchsat
 from torchsat.envmap._common import (
     _MIN_DEN,
     _MIN_EXPONENT,
-    BOX_MIXTURES,
+    DEFAULT_KERNEL,
     DEFAULT_MARGIN,
     MAX_HALF_ANGLE,
     MIN_BOX_TEXELS,
     _as_exponent,
+    _check_kernel,
     _check_margin,
     _checked_lookup_args,
+    _kernel_terms,
+    _roughness_exponent,
 )
 from torchsat.envmap.mapping import _texel_solid_angle_cached
 
@@ -128,30 +131,41 @@ def _build_table(faces: Tensor, extent: float) -> Tensor:
 def glossy_lookup(
     faces: Tensor,
     directions: Tensor,
-    exponent: Tensor | float,
+    exponent: Tensor | float | None = None,
     *,
     margin: float = DEFAULT_MARGIN,
-    boxes: int = 1,
+    boxes: int | None = None,
+    kernel: str = DEFAULT_KERNEL,
+    lobe: str = "phong",
+    roughness: Tensor | float | None = None,
 ) -> Tensor:
-    r"""Glossy (Phong-lobe filtered) radiance from a dual-paraboloid environment via SATs.
+    r"""Glossy (lobe-filtered) radiance from a dual-paraboloid environment via summed-area tables.
 
-    Builds the float64 SATs of ``L · dω`` and ``dω`` of both faces (on every call: the environment
-    may change every frame) and returns, for each direction ``R`` with exponent ``n``,
+    Builds float64 tables of ``L · dω`` and ``dω`` of both faces on every call (the environment
+    may change every frame) and returns, for each direction ``R``, the ``dω``-weighted mean of
+    the environment under a kernel that stands for the lobe around ``R``:
 
-    .. math:: \frac{\mathrm{box}(\mathrm{SAT}(L\,d\omega))}{\mathrm{box}(\mathrm{SAT}(d\omega))}
+    .. math:: \sum_k c_k \frac{K_k(L\,d\omega)}{K_k(d\omega)}
 
-    over the box of the module docstring (equal-variance half-angle ``sqrt(3 / (n + 2))``, the
-    bounding square of the cone's image on the face of ``R``, clipped to the face). Within the
-    seam band ``|z| < seam_band(margin)`` the lookup is done in both faces and blended (see
-    :func:`seam_band`), so the result is continuous across the seam. Differentiable with respect
-    to ``faces``, ``directions`` and ``exponent``.
+    with ``K_k`` concentric kernels centred on the images of cones of half-angles
+    ``s_k a`` around ``R`` (on a paraboloid face a cone's image is a disc whose centre is not the
+    image of ``R``; ``a = sqrt(3 / (n + 2))``, the module docstring's rule):
 
-    ``boxes > 1`` replaces the single box (the paper's lookup) by a mixture of concentric boxes,
-    ``sum_k c_k box(s_k a)``, whose half-widths ``s_k`` and weights ``c_k`` (:data:`BOX_MIXTURES`)
-    were fitted to a Gaussian of the same variance (least squares; the L1 distance of the kernel
-    to that Gaussian falls from 0.58 for one box to 0.39 for two and 0.31 for three). It costs
-    ``boxes`` lookups per direction and is closer to brute force on the shipped maps
-    (``benchmarks/glossy_accuracy.py --boxes 1 2 3``).
+    - ``kernel="tent"`` (default): separable tents (a tent along ``s`` times a tent along ``t``)
+      of half-width the disc's radius, read from second-order tables (9 taps), smooth where the
+      lobe fades; with ``(s_k, c_k)`` fitted by least squares to the exact lobe on the face
+      (:data:`KERNEL_FITS`).
+    - ``kernel="box"``: the disc's bounding square; ``boxes=1`` with the Phong lobe is the paper's
+      single box, ``boxes=2, 3`` the :data:`BOX_MIXTURES` (fitted to a Gaussian of equal variance).
+
+    Lobes: ``"phong"``, ``max(0, ω·R)^n`` (``exponent``); ``"ggx"`` and ``"beckmann"``, the
+    microfacet distribution ``D`` of roughness ``α`` (``roughness``) under the split-sum
+    assumption ``n = v = r``: the lobe around ``R`` is ``D(h · R) max(0, ω·R)`` with
+    ``h = (ω + R) / |ω + R|`` (the prefiltered radiance of Karis 2013). For those the cone's base
+    half-angle uses ``n = 1 / (2 α²) - 1 / 2`` and its own fitted kernels. Within the seam band
+    ``|z| < seam_band(margin)`` the lookup is done in both faces and blended (:func:`seam_band`),
+    so the result is continuous across the seam. Differentiable with respect to ``faces``,
+    ``directions`` and ``exponent`` / ``roughness``; the result is continuous in all of them.
 
     It can be compiled with ``torch.compile(fullgraph=True)``; while compiling, the checks of the
     values (finite directions, exponents ``>= 0``) are skipped.
@@ -159,9 +173,14 @@ def glossy_lookup(
     Args:
         faces: dual-paraboloid environment (module conventions).
         directions: lookup (reflection) directions, need not be unit length.
-        exponent: Phong exponents ``n >= 0``, broadcastable to ``directions.shape[:-1]``.
+        exponent: Phong exponents ``n >= 0``, broadcastable to ``directions.shape[:-1]``
+            (``lobe="phong"`` only).
         margin: the margin the faces were made with.
-        boxes: boxes per lookup, 1 (default), 2 or 3.
+        boxes: concentric kernels per lookup, 1, 2 or 3 (default: 1).
+        kernel: ``"tent"`` or ``"box"``.
+        lobe: ``"phong"``, ``"ggx"`` or ``"beckmann"``.
+        roughness: microfacet roughness ``α > 0`` (``lobe="ggx"`` or ``"beckmann"``),
+            broadcastable to ``directions.shape[:-1]``.
 
     Returns:
         Filtered radiance, dtype of ``faces``.
@@ -169,8 +188,12 @@ def glossy_lookup(
     Shape:
         - faces: :math:`(N, 2, C, S, S)`
         - directions: :math:`(N, *, 3)`
-        - exponent: broadcastable to :math:`(N, *)`
+        - exponent, roughness: broadcastable to :math:`(N, *)`
         - output: :math:`(N, C, *)`
+
+    Note:
+        Cost per lookup: 36 table cells per tent, 16 per box, per concentric kernel (twice
+        within the seam band); the tables cost ``O(S²)`` per frame.
 
     Example:
         >>> faces = torch.full((1, 2, 3, 16, 16), 2.5)
@@ -178,22 +201,29 @@ def glossy_lookup(
         >>> out = glossy_lookup(faces, d, torch.tensor([[1.0, 10.0, 100.0, 1e3, 1e4]]))
         >>> out.shape, torch.allclose(out, torch.full_like(out, 2.5))
         (torch.Size([1, 3, 5]), True)
-        >>> torch.allclose(glossy_lookup(faces, d, 50.0, boxes=3), torch.full((1, 3, 5), 2.5))
+        >>> torch.allclose(glossy_lookup(faces, d, 50.0, kernel="box", boxes=3), torch.full((1, 3, 5), 2.5))
+        True
+        >>> torch.allclose(glossy_lookup(faces, d, lobe="ggx", roughness=0.2), torch.full((1, 3, 5), 2.5))
         True
 
     Note:
-        The SAT rebuild and all the lookups run in one operator (``torch.ops.torchsat._glossy_lookup``,
-        with a registered backward ``_glossy_lookup_backward``; its double backward is not
-        supported): O(1) per direction and box whatever the exponent, plus the rebuild of
-        ``2 (C + 1)`` float64 tables of ``(S + 1)²`` cells. On the CPU it is one fused pass per
-        direction, no intermediate tensors, deterministic gradients for a given thread count; on
-        CUDA, MPS and XPU the same arithmetic runs as ATen ops in chunks of directions
-        (``docs/devices.md``). Measured frame times: :func:`render_glossy`.
+        The table rebuild and all the lookups run in one operator
+        (``torch.ops.torchsat._glossy_tent_lookup`` for tents, ``_glossy_lookup`` for boxes, each
+        with a registered backward; double backward is not supported): O(1) per direction and
+        kernel whatever the exponent, plus the rebuild of the face tables (second-order ones for
+        tents). On the CPU it is one fused pass per direction, deterministic for a given thread
+        count; on CUDA, MPS and XPU boxes run as ATen ops in chunks of directions
+        (``docs/devices.md``) and tents as tensor ops (``_glossy_lookup_composite``). Measured
+        frame times: :func:`render_glossy`.
     """
+    _check_kernel(kernel, lobe)
+    exponent = _roughness_exponent(exponent, roughness, lobe, directions if isinstance(directions, Tensor) else faces)
     n = _checked_lookup_args(faces, directions, exponent, margin, boxes, "directions")
     # torch.compile cannot trace the data-dependent gather of the seam band: look up every
     # direction in both faces there (the same values, about twice the box lookups)
-    return _glossy_lookup(faces, directions, n, margin, boxes, both_faces=torch.compiler.is_compiling())
+    return _glossy_lookup(
+        faces, directions, n, margin, boxes, both_faces=torch.compiler.is_compiling(), kernel=kernel, lobe=lobe
+    )
 
 
 def _glossy_lookup(
@@ -201,9 +231,11 @@ def _glossy_lookup(
     directions: Tensor,
     n: Tensor,
     margin: float,
-    boxes: int,
+    boxes: int | None,
     both_faces: bool,
     view: Tensor | None = None,
+    kernel: str = "box",
+    lobe: str = "phong",
 ) -> Tensor:
     """:func:`glossy_lookup` on checked inputs (``n`` broadcast to ``directions.shape[:-1]``).
 
@@ -211,14 +243,22 @@ def _glossy_lookup(
     every device (:func:`_glossy_lookup_composite`, the same arithmetic as tensor ops, is the tests'
     reference; ``both_faces`` only matters there). With a ``view`` (``(N, 1, 3)`` or ``(N, P, 3)``,
     no gradient), ``directions`` are normals and the lookups are along ``reflect(view, directions)``,
-    computed inside the operator.
+    computed inside the operator. Tents off the CPU run :func:`_glossy_lookup_composite`.
     """
+    if kernel == "tent" and faces.device.type != "cpu":
+        if view is not None:
+            from torchsat.envmap.shading import reflect
+
+            flat = reflect(view, directions.reshape(directions.shape[0], -1, 3))
+            directions = flat.reshape(directions.shape)
+        return _glossy_lookup_composite(faces, directions, n, margin, boxes, True, kernel=kernel, lobe=lobe)
     extent = 1.0 + float(margin)
     n_batch, _, c, size, _ = faces.shape
     batch_shape = directions.shape[:-1]
     dtype = directions.dtype if directions.dtype in (torch.float32, torch.float64) else torch.float32
-    widths, weights = BOX_MIXTURES[boxes]
-    out, _table = torch.ops.torchsat._glossy_lookup(
+    widths, weights = _kernel_terms(kernel, lobe, boxes)
+    op = torch.ops.torchsat._glossy_tent_lookup if kernel == "tent" else torch.ops.torchsat._glossy_lookup
+    out, _table = op(
         faces if faces.dtype in (torch.float32, torch.float64) else faces.float(),
         _solid_angle(size, extent).to(faces.device),
         directions.reshape(n_batch, -1, 3).to(dtype),
@@ -235,15 +275,86 @@ def _glossy_lookup(
     return out.reshape(n_batch, c, *batch_shape[1:]).to(faces.dtype)
 
 
+def _tent_table(faces: Tensor, extent: float) -> Tensor:
+    """Second-order tables of [dω, L·dω] per face: (N, 2, C+1, S+2, S+2), float64 (cpu/glossy_tent.h)."""
+    n_batch, _, c, size, _ = faces.shape
+    w = _solid_angle(size, extent).to(faces.device)
+    x = torch.cat([w.expand(n_batch, 2, 1, size, size), faces.to(torch.float64) * w], dim=2)
+    f1 = F.pad(x.cumsum(-1).cumsum(-2), (1, 0, 1, 0))  # nodes 0..S
+    f1 = torch.cat([f1, f1[..., -1:]], -1)  # node S + 1 = node S (zero data off the face)
+    f1 = torch.cat([f1, f1[..., -1:, :]], -2)
+    cell = 0.25 * ((f1[..., 1:, 1:] + f1[..., :-1, 1:]) + (f1[..., 1:, :-1] + f1[..., :-1, :-1]))
+    return F.pad(cell.cumsum(-1).cumsum(-2), (1, 0, 1, 0))
+
+
+def _tent_axis(p: Tensor, size: int) -> tuple[Tensor, Tensor]:
+    # F2 is 0 below node 0 and linear beyond node S (extrapolated from nodes S, S + 1)
+    p = p.clamp(min=0.0)
+    i = torch.where(p < size, p.floor(), torch.full_like(p, float(size)))
+    return i.long(), p - i
+
+
+def _tent_composite(faces: Tensor, directions: Tensor, n: Tensor, margin: float, widths, weights) -> Tensor:
+    """The tent lookups of :func:`glossy_lookup` as tensor ops, every direction in both faces."""
+    extent = 1.0 + float(margin)
+    n_batch, _, c, size, _ = faces.shape
+    batch_shape = directions.shape[:-1]
+    tab = _tent_table(faces, extent)
+    m = size + 2
+    flat = tab.permute(0, 2, 1, 3, 4).reshape(n_batch, c + 1, 2 * m * m)
+    d = F.normalize(directions.to(torch.float64), dim=-1, eps=1e-30).reshape(n_batch, -1, 3)
+    x, y, z = d.unbind(-1)
+    az = z.abs()
+    own = (z < 0).long()
+    w_own = _front_weight(az, seam_band(margin))
+    k = size / (2 * extent)
+    texel = 1.0 / k
+    a = _half_angle(n.reshape(n_batch, -1).to(torch.float64))
+    res = 0
+    for zf, face, w_face in ((az, own, w_own), (-az, 1 - own, 1 - w_own)):
+        for s_k, c_k in zip(widths, weights):
+            ak = a * s_k if s_k == 1.0 else (a * s_k).clamp(max=MAX_HALF_ANGLE)
+            inv = 1.0 / (zf + torch.cos(ak)).clamp(min=_MIN_DEN)
+            hs = torch.sin(ak) * inv
+            h = (hs * hs - 0.5 * texel * texel).clamp(min=(2 * MIN_BOX_TEXELS * texel) ** 2).sqrt() * k
+            cx, cy = x * inv * k + 0.5 * size, 0.5 * size - y * inv * k
+            valid = (cx - h < size) & (cx + h > 0) & (cy - h < size) & (cy + h > 0) & (w_face > 0)
+            val = 0
+            for da, ca in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+                ix, fx = _tent_axis(cx + da * h, size)
+                for db, cb in ((-1, 1.0), (0, -2.0), (1, 1.0)):
+                    iy, fy = _tent_axis(cy + db * h, size)
+                    for ox, gx in ((0, 1 - fx), (1, fx)):
+                        for oy, gy in ((0, 1 - fy), (1, fy)):
+                            idx = (face * m + iy + oy) * m + ix + ox
+                            cell = flat.gather(2, idx.unsqueeze(1).expand(-1, c + 1, -1))
+                            val = val + (ca * cb) * (gx * gy).unsqueeze(1) * cell
+            ok = valid & (val[:, 0] > 0)
+            ratio = val[:, 1:] / torch.where(ok, val[:, 0], 1.0).unsqueeze(1)
+            res = res + torch.where(ok.unsqueeze(1), ratio * (c_k * w_face).unsqueeze(1), 0.0)
+    return res.reshape(n_batch, c, *batch_shape[1:]).to(faces.dtype)
+
+
 def _glossy_lookup_composite(
-    faces: Tensor, directions: Tensor, n: Tensor, margin: float, boxes: int, both_faces: bool
+    faces: Tensor,
+    directions: Tensor,
+    n: Tensor,
+    margin: float,
+    boxes: int | None,
+    both_faces: bool,
+    kernel: str = "box",
+    lobe: str = "phong",
 ) -> Tensor:
     """:func:`glossy_lookup` as tensor ops, on checked inputs (``n`` broadcast to ``directions.shape[:-1]``).
 
-    The lookups in the other face, needed within the seam band only, are done for the directions
+    Tents always look every direction up in both faces (weight 0 outside the seam band). For
+    boxes, the lookups in the other face, needed within the seam band only, are done for the directions
     in the band (gathered, eager) or, with ``both_faces``, for all directions with weight 0
     outside the band (no data-dependent shapes, for ``torch.compile(fullgraph=True)``).
     """
+    widths, weights = _kernel_terms(kernel, lobe, boxes)
+    if kernel == "tent":
+        return _tent_composite(faces, directions, n, margin, widths, weights)
     extent = 1.0 + float(margin)
     n_batch, _, c, size, _ = faces.shape
     batch_shape = directions.shape[:-1]
@@ -294,7 +405,6 @@ def _glossy_lookup_composite(
     if other:
         band_xy, band_z, band_face = pick(xy), -pick(az), 1 - pick(own_face)
     grids, halves = [], []
-    widths, weights = BOX_MIXTURES[boxes]
     for width in widths:
         ak = a if width == 1.0 else (a * width).clamp(max=MAX_HALF_ANGLE)
         ca, sa = torch.cos(ak), torch.sin(ak)

@@ -10,14 +10,17 @@ from torch import Tensor
 
 from torchsat import _func
 from torchsat.envmap._common import (
+    DEFAULT_KERNEL,
     DEFAULT_MARGIN,
     _check_directions,
     _check_finite_directions,
+    _check_kernel,
     _check_same_device,
     _checked_lookup_args,
     _checking_values,
+    _roughness_exponent,
 )
-from torchsat.envmap.lookup import _glossy_lookup, glossy_lookup
+from torchsat.envmap.lookup import _glossy_lookup
 
 
 def roughness_to_exponent(roughness: Tensor | float, model: str = "beckmann", *, cutoff: float = 0.9) -> Tensor:
@@ -113,15 +116,19 @@ def render_glossy(
     faces: Tensor,
     normals: Tensor,
     view_dirs: Tensor,
-    exponent: Tensor | float,
+    exponent: Tensor | float | None = None,
     *,
     margin: float = DEFAULT_MARGIN,
-    boxes: int = 1,
+    boxes: int | None = None,
+    kernel: str = DEFAULT_KERNEL,
+    lobe: str = "phong",
+    roughness: Tensor | float | None = None,
 ) -> Tensor:
     r"""Render glossy reflections of the environment on surfaces given per pixel by their normals.
 
     ``glossy_lookup(faces, reflect(view_dirs, normals), exponent)``: one SAT rebuild of both faces
-    and one box lookup per pixel. The reflection is computed inside the lookup operator (the same
+    and one lookup per pixel (a tent by default; see :func:`glossy_lookup` for ``kernel``,
+    ``boxes``, ``lobe`` and ``roughness``). The reflection is computed inside the lookup operator (the same
     arithmetic as :func:`reflect`, and its adjoint for the normals), unless ``view_dirs`` requires
     a gradient: then :func:`reflect` runs as tensor ops first.
     Differentiable with respect to ``faces``, ``normals`` (e.g. a normal map), ``exponent`` (per
@@ -131,9 +138,12 @@ def render_glossy(
         faces: dual-paraboloid environment.
         normals: surface normal per pixel.
         view_dirs: eye-to-surface directions, broadcastable to ``normals``.
-        exponent: Phong exponents, broadcastable to ``(N, H, W)``.
+        exponent: Phong exponents, broadcastable to ``(N, H, W)`` (``lobe="phong"``).
         margin: the margin the faces were made with.
-        boxes: boxes per lookup (see :func:`glossy_lookup`).
+        boxes: concentric kernels per lookup (see :func:`glossy_lookup`).
+        kernel: ``"tent"`` or ``"box"``.
+        lobe: ``"phong"``, ``"ggx"`` or ``"beckmann"``.
+        roughness: microfacet roughness ``α > 0``, broadcastable to ``(N, H, W)`` (GGX, Beckmann).
 
     Returns:
         Reflected radiance image, dtype of ``faces``.
@@ -169,8 +179,13 @@ def render_glossy(
         raise ValueError(f"view_dirs must broadcast to normals {tuple(normals.shape)}, got {tuple(view_dirs.shape)}")
     _check_finite_directions("normals", normals)
     _check_finite_directions("view_dirs", view_dirs)
+    _check_kernel(kernel, lobe)
+    exponent = _roughness_exponent(exponent, roughness, lobe, normals)
     if (view_dirs.requires_grad and torch.is_grad_enabled()) or _func.transformed():
-        return glossy_lookup(faces, reflect(view_dirs, normals), exponent, margin=margin, boxes=boxes)
+        r = reflect(view_dirs, normals)
+        n = _checked_lookup_args(faces, r, exponent, margin, boxes, "normals", finite_checked=True)
+        both = torch.compiler.is_compiling()
+        return _glossy_lookup(faces, r, n, margin, boxes, both_faces=both, kernel=kernel, lobe=lobe)
     # the reflection is computed inside the lookup operator (same arithmetic as reflect)
     n = _checked_lookup_args(faces, normals, exponent, margin, boxes, "normals", finite_checked=True)
     # one view for the whole image when view_dirs does not vary over (H, W) (shapes, not strides:
@@ -179,4 +194,4 @@ def render_glossy(
     one_view = vd.shape[1] == 1 and vd.shape[2] == 1
     v = torch.broadcast_to(vd if one_view else view_dirs, (normals.shape[0], 1, 1, 3) if one_view else normals.shape)
     v = v.reshape(v.shape[0], -1, 3)
-    return _glossy_lookup(faces, normals, n, margin, boxes, both_faces=False, view=v)
+    return _glossy_lookup(faces, normals, n, margin, boxes, both_faces=False, view=v, kernel=kernel, lobe=lobe)

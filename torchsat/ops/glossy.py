@@ -1,6 +1,12 @@
-"""Fake kernels and autograd of ``_glossy_lookup`` and ``_glossy_lookup_backward``."""
+"""Fake kernels and autograd of ``_glossy_lookup`` and ``_glossy_lookup_backward``.
+
+``_glossy_tent_lookup`` and its backward (separable tents read from a second-order table instead
+of boxes; same arguments, a table with one more node per axis) get the same registrations.
+"""
 
 from __future__ import annotations
+
+import functools
 
 import torch
 from torch import Tensor
@@ -53,10 +59,11 @@ def _check_glossy_args(faces, solid_angle, directions, exponent, widths, weights
         )
 
 
-def _glossy_table_shape(faces: Tensor) -> tuple[int, ...]:
+def _glossy_table_shape(faces: Tensor, tent: bool = False) -> tuple[int, ...]:
     n, _, c, s, _ = faces.shape
     group = 4 if c + 1 <= 4 else 8
-    return (n, 2, s + 1, s + 1, -(-(c + 1) // group) * group)
+    m = s + 2 if tent else s + 1
+    return (n, 2, m, m, -(-(c + 1) // group) * group)
 
 
 def _check_glossy_view(view, directions: Tensor, fn: str) -> None:
@@ -79,20 +86,21 @@ def _check_glossy_view(view, directions: Tensor, fn: str) -> None:
 
 # scalars: extent, seam_band, min_box_texels, max_half_angle, min_den, widths, weights
 @torch.library.register_fake("torchsat::_glossy_lookup")
-def _glossy_lookup_fake(faces, solid_angle, directions, exponent, *scalars, view=None):
+def _glossy_lookup_fake(faces, solid_angle, directions, exponent, *scalars, view=None, _tent=False):
     if len(scalars) == 8:  # view given positionally
         *scalars, view = scalars
-    _check_glossy_args(faces, solid_angle, directions, exponent, scalars[5], scalars[6], "_glossy_lookup")
-    _check_glossy_view(view, directions, "_glossy_lookup")
+    fn = "_glossy_tent_lookup" if _tent else "_glossy_lookup"
+    _check_glossy_args(faces, solid_angle, directions, exponent, scalars[5], scalars[6], fn)
+    _check_glossy_view(view, directions, fn)
     n, p = directions.shape[:2]
     out = faces.new_empty((n, faces.shape[2], p))
-    return out, faces.new_empty(_glossy_table_shape(faces), dtype=torch.float64)
+    return out, faces.new_empty(_glossy_table_shape(faces, _tent), dtype=torch.float64)
 
 
 @torch.library.register_fake("torchsat::_glossy_lookup_backward")
-def _glossy_lookup_backward_fake(grad, faces, table, solid_angle, directions, exponent, *rest):
+def _glossy_lookup_backward_fake(grad, faces, table, solid_angle, directions, exponent, *rest, _tent=False):
     *scalars, view, output_mask = rest
-    fn = "_glossy_lookup_backward"
+    fn = "_glossy_tent_lookup_backward" if _tent else "_glossy_lookup_backward"
     _check_glossy_args(faces, solid_angle, directions, exponent, scalars[5], scalars[6], fn)
     _check_glossy_view(view, directions, fn)
     return (
@@ -111,8 +119,11 @@ def _glossy_setup_context(ctx, inputs, output) -> None:
     ctx.set_materialize_grads(False)
 
 
-def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | None, *, ops: _OpSet | None = None):
+def _glossy_backward_formula(
+    ctx, grad: Tensor | None, _grad_table: Tensor | None, *, ops: _OpSet | None = None, _tent: bool = False
+):
     ops = ops or _NATIVE
+    backward = _lib._glossy_tent_lookup_backward if _tent else ops.glossy_lookup_backward
     faces, table, solid_angle, directions, exponent, view = ctx.saved_tensors
     needs = ctx.needs_input_grad
     if len(needs) > 11 and needs[11]:
@@ -123,14 +134,14 @@ def _glossy_backward_formula(ctx, grad: Tensor | None, _grad_table: Tensor | Non
     mask = [needs[0], needs[2], needs[3]]
     if grad is None or not any(mask):
         return (None,) * len(needs)
-    g_faces, g_dir, g_exp = ops.glossy_lookup_backward(
+    g_faces, g_dir, g_exp = backward(
         grad, faces, table, solid_angle, directions, exponent, *ctx.scalars, view, mask
     )
     grads = (g_faces if mask[0] else None, None, g_dir if mask[1] else None, g_exp if mask[2] else None)
     return grads + (None,) * (len(needs) - 4)
 
 
-def _glossy_jvp(ctx, inputs, output, t_faces, _t_solid, t_dir, t_exp, *rest):
+def _glossy_jvp(ctx, inputs, output, t_faces, _t_solid, t_dir, t_exp, *rest, _tent=False):
     # linear in the faces (a ratio of box sums whose denominator depends on the box only); the
     # direction and exponent tangents use the backward operator's derivatives, one channel at a time
     faces, solid_angle, directions, exponent, *scalars = inputs
@@ -141,10 +152,12 @@ def _glossy_jvp(ctx, inputs, output, t_faces, _t_solid, t_dir, t_exp, *rest):
             "look up the reflected directions instead"
         )
     out = output[0]
+    fwd = _lib._glossy_tent_lookup if _tent else _lib._glossy_lookup
+    bwd = _lib._glossy_tent_lookup_backward if _tent else _lib._glossy_lookup_backward
     tangent = (
         None
         if t_faces is None
-        else _lib._glossy_lookup(t_faces.to(faces.dtype), solid_angle, directions, exponent, *scalars, view)[0]
+        else fwd(t_faces.to(faces.dtype), solid_angle, directions, exponent, *scalars, view)[0]
     )
     if t_dir is not None or t_exp is not None:
         n, _, c, s, _ = faces.shape
@@ -152,9 +165,9 @@ def _glossy_jvp(ctx, inputs, output, t_faces, _t_solid, t_dir, t_exp, *rest):
         per_channel = faces.movedim(2, 1).reshape(n * c, 2, 1, s, s)
         rep = lambda x: None if x is None else x.unsqueeze(1).expand(n, c, *x.shape[1:]).reshape(n * c, *x.shape[1:])  # noqa: E731
         args = (solid_angle, rep(directions), rep(exponent), *scalars)
-        _, table = _lib._glossy_lookup(per_channel, *args, rep(view))
+        _, table = fwd(per_channel, *args, rep(view))
         mask = [False, t_dir is not None, t_exp is not None]
-        _, d_dir, d_exp = _lib._glossy_lookup_backward(
+        _, d_dir, d_exp = bwd(
             out.new_ones((n * c, 1, p)), per_channel, table, *args, rep(view), mask
         )
         if mask[1]:
@@ -164,8 +177,9 @@ def _glossy_jvp(ctx, inputs, output, t_faces, _t_solid, t_dir, t_exp, *rest):
     return tangent, None
 
 
-def _glossy_vmap(info, in_dims, faces, solid_angle, directions, exponent, *rest):
+def _glossy_vmap(info, in_dims, faces, solid_angle, directions, exponent, *rest, _tent=False):
     *scalars, view = rest
+    fwd = _lib._glossy_tent_lookup if _tent else _lib._glossy_lookup
     if in_dims[1] is not None:
         raise NotImplementedError("_glossy_lookup: vmap over solid_angle is not supported (it is one (S, S) table)")
     b = info.batch_size
@@ -177,13 +191,13 @@ def _glossy_vmap(info, in_dims, faces, solid_angle, directions, exponent, *rest)
         exps = batch_first(exponent, e_dim, b).movedim(0, 1).reshape(n, b * p)
         if view is not None and (v_dim is not None or view.shape[1] != 1):
             view = batch_first(view, v_dim, b).expand(b, n, p, 3).movedim(0, 1).reshape(n, b * p, 3)
-        out, table = _lib._glossy_lookup(faces, solid_angle, dirs, exps, *scalars, view)
+        out, table = fwd(faces, solid_angle, dirs, exps, *scalars, view)
         return (out.reshape(n, out.shape[1], b, p), table), (2, None)
     faces = faces.movedim(f_dim, 0)
     n = faces.shape[1]
     fold = lambda x, d: batch_first(x, d, b).reshape(b * n, *logical_shape(x, d)[1:])  # noqa: E731
     view = None if view is None else fold(view, v_dim)
-    out, table = _lib._glossy_lookup(
+    out, table = fwd(
         fold(faces, 0), solid_angle, fold(directions, d_dim), fold(exponent, e_dim), *scalars, view
     )
     (out, _), (table, _) = batched_out(out, b), batched_out(table, b)
@@ -217,7 +231,7 @@ def _glossy_bwd_jvp(ctx, inputs, output, *tangents):
     )
 
 
-def _glossy_bwd_vmap(info, in_dims, grad, faces, table, solid_angle, directions, exponent, *rest):
+def _glossy_bwd_vmap(info, in_dims, grad, faces, table, solid_angle, directions, exponent, *rest, _tent=False):
     # every gradient comes back per sample: fold the batch into N, expanding what is not batched
     *scalars, view, mask = rest
     if in_dims[3] is not None:
@@ -230,7 +244,8 @@ def _glossy_bwd_vmap(info, in_dims, grad, faces, table, solid_angle, directions,
         None if x is None else batch_first(x, d, b).reshape(b * n, *logical_shape(x, d)[1:])
         for x, d in zip(per_sample, dims)
     )
-    outs = _lib._glossy_lookup_backward(grad, faces, table, solid_angle, directions, exponent, *scalars, view, mask)
+    bwd = _lib._glossy_tent_lookup_backward if _tent else _lib._glossy_lookup_backward
+    outs = bwd(grad, faces, table, solid_angle, directions, exponent, *scalars, view, mask)
     outs, out_dims = zip(*(batched_out(o, b) for o in outs))
     return tuple(outs), tuple(out_dims)
 
@@ -242,3 +257,28 @@ _func.register_autograd(
     jvp=_glossy_bwd_jvp,
     vmap=_glossy_bwd_vmap,
 )
+
+
+def _register_tent() -> None:
+    tent = functools.partial
+    torch.library.register_fake("torchsat::_glossy_tent_lookup")(tent(_glossy_lookup_fake, _tent=True))
+    torch.library.register_fake("torchsat::_glossy_tent_lookup_backward")(
+        tent(_glossy_lookup_backward_fake, _tent=True)
+    )
+    _func.register_autograd(
+        "torchsat::_glossy_tent_lookup",
+        tent(_glossy_backward_formula, _tent=True),
+        setup_context=_glossy_setup_context,
+        jvp=tent(_glossy_jvp, _tent=True),
+        vmap=tent(_glossy_vmap, _tent=True),
+    )
+    _func.register_autograd(
+        "torchsat::_glossy_tent_lookup_backward",
+        _glossy_bwd_backward,
+        setup_context=_glossy_bwd_setup_context,
+        jvp=_glossy_bwd_jvp,
+        vmap=tent(_glossy_bwd_vmap, _tent=True),
+    )
+
+
+_register_tent()

@@ -24,6 +24,7 @@
 #include "ops/common.h"
 #include "ops/cpu/box_common.h"
 #include "ops/cpu/simd.h"
+#include "ops/cpu/glossy_tent.h"
 
 // The lookups are compiled for every SIMD level (simd.h);
 // FMA contraction is allowed in this file.
@@ -62,8 +63,10 @@ TS_INLINE void sin_cos(double a, double& s, double& c) {
 struct Geometry {
   int64_t S;           // face size
   double ext, k;       // face half-extent; texels per face unit (S / (2 ext))
-  double texel2_4;     // (texel / 2)^2, texel = 2 ext / S
-  double hmin2;        // (min_box_texels * texel)^2
+  double texel2_4;     // box: (texel / 2)^2, texel = 2 ext / S; tent: texel^2 / 2 (the same variance)
+  double hmin2;        // box: (min_box_texels * texel)^2; tent: (2 min_box_texels * texel)^2
+  bool tent;           // the kernel: concentric boxes (false) or separable tents (true)
+  int64_t M;           // table nodes per axis: S + 1 (box), S + 2 (tent)
   double beta;         // seam band half-width in z (0: hard switch)
   double min_exp, max_half, min_den;
   int K;
@@ -131,7 +134,7 @@ struct Args {
 Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at::Tensor& directions,
                 const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
                 double max_half_angle, double min_den, at::ArrayRef<double> widths, at::ArrayRef<double> weights,
-                const c10::optional<at::Tensor>& view, const char* fn) {
+                const c10::optional<at::Tensor>& view, const char* fn, bool tent = false) {
   check_glossy_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
                     min_den, widths, weights, view, fn);
   const int64_t S = faces.size(3);
@@ -156,8 +159,11 @@ Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at
   g.ext = extent;
   g.k = static_cast<double>(S) / (2.0 * extent);
   const double texel = 2.0 * extent / static_cast<double>(S);
-  g.texel2_4 = 0.25 * texel * texel;
-  g.hmin2 = (min_box_texels * texel) * (min_box_texels * texel);
+  g.tent = tent;
+  g.M = tent ? S + 2 : S + 1;
+  g.texel2_4 = (tent ? 0.5 : 0.25) * texel * texel;
+  const double hmin = (tent ? 2.0 : 1.0) * min_box_texels * texel;
+  g.hmin2 = hmin * hmin;
   g.beta = seam_band;
   g.max_half = max_half_angle;
   g.min_exp = 3.0 / (max_half_angle * max_half_angle) - 2.0;
@@ -216,6 +222,9 @@ struct ForwardBlock {
   double wx[kMaxBoxes][4][kBlock], wy[kMaxBoxes][4][kBlock];
   int32_t ix0[kMaxBoxes][kBlock], ix1[kMaxBoxes][kBlock], iy0[kMaxBoxes][kBlock], iy1[kMaxBoxes][kBlock];
   int32_t face[kMaxBoxes][kBlock];
+  // tents: per box and direction, the 6 cells of each axis, their weights and d(weights)/d(centre)
+  int32_t tix[kMaxBoxes][kBlock][6], tiy[kMaxBoxes][kBlock][6];
+  double twx[kMaxBoxes][kBlock][6], twy[kMaxBoxes][kBlock][6], tdx[kMaxBoxes][kBlock][6], tdy[kMaxBoxes][kBlock][6];
 };
 
 // Lookup direction i: dp[i] itself or, with a view (vp, element stride vs: 0 or 3), the
@@ -347,6 +356,111 @@ TS_INLINE void block_boxes(const Geometry& g, int cnt, ForwardBlock& b) {
   }
 }
 
+// The tents of a block (block_boxes for the tent kernel): per tent j = which * K + k, its weight
+// (as block_boxes), face and the 6 cells, weights and d(weights)/d(centre) of each axis
+// (tent_axis). Centre X, Y and half-width H in texels; a tent whose support misses the face is
+// not needed (its box is "invalid").
+TS_INLINE void block_tents(const Geometry& g, int cnt, ForwardBlock& b) {
+  const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
+  const double nan = std::numeric_limits<double>::quiet_NaN();
+  const int32_t S = static_cast<int32_t>(g.S);
+  double X[kBlock], Y[kBlock], H[kBlock];
+  for (int k = 0; k < g.K; ++k) {
+    double ca[kBlock], sa[kBlock];
+    block_half_angle(g, k, b, cnt, sa, ca);
+    for (int which = 0; which < 2; ++which) {
+      const int j = which * g.K + k;
+      const double sign = which == 0 ? 1.0 : -1.0, base = which == 0 ? 0.0 : 1.0;
+      const double wk = sign * g.wt[k], wk0 = base * g.wt[k], bad = which == 0 ? nan : 0.0;
+      for (int i = 0; i < cnt; ++i) {
+        const double zf = sign * b.az[i];
+        const double den = zf + ca[i];
+        const double inv = 1.0 / (den < g.min_den ? g.min_den : den);
+        const double cs = b.x[i] * inv, ct = b.y[i] * inv, hs = sa[i] * inv;
+        double h2 = hs * hs - g.texel2_4;
+        h2 = h2 < g.hmin2 ? g.hmin2 : h2;
+        const double h = std::sqrt(h2) * g.k, x = cs * g.k + half, y = half - ct * g.k;
+        const bool valid = x - h < Sd && x + h > 0.0 && y - h < Sd && y + h > 0.0;
+        b.wgt[j][i] = valid ? wk0 + wk * b.w_own[i] : bad;
+        X[i] = valid ? x : 1.0;
+        Y[i] = valid ? y : 1.0;
+        H[i] = valid ? h : 0.5;
+        b.face[j][i] = static_cast<int32_t>(base + sign * b.own[i]);
+      }
+      for (int i = 0; i < cnt; ++i) {
+        tent_axis(X[i], H[i], S, b.tix[j][i], b.twx[j][i], b.tdx[j][i]);
+        tent_axis(Y[i], H[i], S, b.tiy[j][i], b.twy[j][i], b.tdy[j][i]);
+      }
+    }
+  }
+}
+
+// The 6 cells of a tent along one axis: offsets (table units) and weights.
+struct TentCells {
+  int64_t i[6];
+  double w[6], d[6];
+};
+
+TS_INLINE void tent_cells(const ForwardBlock& b, int j, int i, int64_t ldc, int64_t cp, TentCells& ax, TentCells& ay) {
+  for (int e = 0; e < 6; ++e) {
+    ax.i[e] = b.tix[j][i][e] * cp;
+    ax.w[e] = b.twx[j][i][e];
+    ax.d[e] = b.tdx[j][i][e];
+    ay.i[e] = b.tiy[j][i][e] * ldc;
+    ay.w[e] = b.twy[j][i][e];
+    ay.d[e] = b.tdy[j][i][e];
+  }
+}
+
+// The tent integral (times H^2) of NV * 4 channels and, with grads, its derivatives with respect
+// to the centre X, Y and the half-width H (d[0..2], texel units).
+template <int NV>
+TS_INLINE void tent_read_v(const double* tab, const TentCells& ax, const TentCells& ay, v4d* __restrict v,
+                           v4d (*__restrict d)[NV], bool grads) {
+  constexpr double sg[6] = {-1.0, -1.0, 0.0, 0.0, 1.0, 1.0};  // d(tap)/dH
+  for (int q = 0; q < NV; ++q) {
+    v4d acc = {}, aX = {}, aHx = {}, aY = {}, aHy = {};
+    for (int b = 0; b < 6; ++b) {
+      const double* row = tab + ay.i[b] + 4 * q;
+      v4d r = {}, rX = {}, rH = {};
+      for (int a = 0; a < 6; ++a) {
+        const v4d p = load4(row + ax.i[a]);
+        r += ax.w[a] * p;
+        if (grads) {
+          rX += ax.d[a] * p;
+          rH += (sg[a] * ax.d[a]) * p;
+        }
+      }
+      acc += ay.w[b] * r;
+      if (grads) {
+        aX += ay.w[b] * rX;
+        aHx += ay.w[b] * rH;
+        aY += ay.d[b] * r;
+        aHy += (sg[b] * ay.d[b]) * r;
+      }
+    }
+    v[q] = acc;
+    if (grads) {
+      d[0][q] = aX;
+      d[1][q] = aY;
+      d[2][q] = aHx + aHy;
+    }
+  }
+}
+
+// The adjoint of tent_read_v: add q times its derivative with respect to the table.
+template <int NV>
+TS_INLINE void tent_scatter_v(double* tab, const TentCells& ax, const TentCells& ay, const v4d* __restrict qv) {
+  for (int b = 0; b < 6; ++b) {
+    double* row = tab + ay.i[b];
+    for (int a = 0; a < 6; ++a) {
+      const double w = ay.w[b] * ax.w[a];
+      double* p = row + ax.i[a];
+      for (int k = 0; k < NV; ++k) store4(p + 4 * k, load4(p + 4 * k) + w * qv[k]);
+    }
+  }
+}
+
 // Box integral of NV * 4 channels at the cells with offsets (ox, oy) and weights (wx, wy); the
 // four rows are summed independently (short dependency chains).
 template <int NV>
@@ -368,7 +482,7 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
                              int64_t q1) {
   constexpr int NV = G / 4;
   const Geometry& g = a.g;
-  const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  const int64_t C = a.C, P = a.P, cp = a.cp, ldc = g.M * cp, face_size = g.M * ldc;
   const D* vp = a.view.defined() ? a.view.const_data_ptr<D>() : nullptr;
   const int64_t vs = a.Pv == 1 ? 0 : 3;
   const int nbox = 2 * g.K;
@@ -382,7 +496,8 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
     const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - q, P - s0}));
     const D* vb = vp ? vp + 3 * n * a.Pv + vs * s0 : nullptr;
     block_prepare(g, dp + 3 * q, vb, vs, np + q, cnt, b);
-    block_boxes(g, cnt, b);
+    if (g.tent) block_tents(g, cnt, b);
+    else block_boxes(g, cnt, b);
     for (int i = 0; i < cnt; ++i) {
       v4d acc[NV] = {};
       if (!one_group) std::fill(res.begin(), res.end(), 0.0);
@@ -390,6 +505,27 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
         const double w = b.wgt[j][i];
         if (w == 0.0) continue;
         const double* T = tab + (n * 2 + b.face[j][i]) * face_size;
+        if (g.tent) {
+          TentCells ax, ay;
+          tent_cells(b, j, i, ldc, cp, ax, ay);
+          if (one_group) {
+            v4d val[NV];
+            tent_read_v<NV>(T, ax, ay, val, nullptr, false);
+            if (!(val[0][0] > 0.0) && w == w) continue;
+            const double f = w / val[0][0];
+            for (int k = 0; k < NV; ++k) acc[k] += f * val[k];
+          } else {
+            for (int64_t c0 = 0; c0 < cp; c0 += G) {
+              v4d val[NV];
+              tent_read_v<NV>(T + c0, ax, ay, val, nullptr, false);
+              for (int k = 0; k < NV; ++k) store4(v.data() + c0 + 4 * k, val[k]);
+            }
+            if (!(v[0] > 0.0) && w == w) continue;
+            const double f = w / v[0];
+            for (int64_t c = 1; c <= C; ++c) res[c] += f * v[c];
+          }
+          continue;
+        }
         const int64_t x1 = b.ix1[j][i], x0 = b.ix0[j][i], y1 = b.iy1[j][i], y0 = b.iy0[j][i];
         const int64_t ox[4] = {x1 * cp, (x1 + 1) * cp, x0 * cp, (x0 + 1) * cp};
         const int64_t oy[4] = {y1 * ldc, (y1 + 1) * ldc, y0 * ldc, (y0 + 1) * ldc};
@@ -438,6 +574,7 @@ void lookups_forward(const Args& a, const double* tab, const D* dp, const D* np,
   });
 }
 
+template <bool kTent>
 std::tuple<at::Tensor, at::Tensor> glossy_lookup_cpu(const at::Tensor& faces, const at::Tensor& solid_angle,
                                                      const at::Tensor& directions, const at::Tensor& exponent,
                                                      double extent, double seam_band, double min_box_texels,
@@ -445,15 +582,19 @@ std::tuple<at::Tensor, at::Tensor> glossy_lookup_cpu(const at::Tensor& faces, co
                                                      at::ArrayRef<double> widths, at::ArrayRef<double> weights,
                                                      const c10::optional<at::Tensor>& view) {
   Args a = check_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
-                      min_den, widths, weights, view, "_glossy_lookup");
-  const int64_t S = a.g.S;
-  at::Tensor table = at::empty({a.N, 2, S + 1, S + 1, a.cp}, faces.options().dtype(at::kDouble));
+                      min_den, widths, weights, view, kTent ? "_glossy_tent_lookup" : "_glossy_lookup", kTent);
+  const int64_t M = a.g.M;
+  at::Tensor table = at::empty({a.N, 2, M, M, a.cp}, faces.options().dtype(at::kDouble));
   at::Tensor out = at::empty({a.N, a.C, a.P}, faces.options());
   if (table.numel() == 0) return {out, table};
   double* tp = table.mutable_data_ptr<double>();
   AT_DISPATCH_FLOATING_TYPES(faces.scalar_type(), "glossy_lookup_cpu", [&] {
     using face_t = scalar_t;
-    build_tables<face_t>(a, a.faces.const_data_ptr<face_t>(), a.solid_angle.const_data_ptr<double>(), tp);
+    if (kTent)
+      build_tent_tables<face_t>(a.N, a.C, a.g.S, a.cp, a.faces.const_data_ptr<face_t>(),
+                                a.solid_angle.const_data_ptr<double>(), tp);
+    else
+      build_tables<face_t>(a, a.faces.const_data_ptr<face_t>(), a.solid_angle.const_data_ptr<double>(), tp);
     if (out.numel() == 0) return;
     AT_DISPATCH_FLOATING_TYPES(directions.scalar_type(), "glossy_lookup_cpu_dir", [&] {
       const scalar_t* dp = a.directions.const_data_ptr<scalar_t>();
@@ -471,7 +612,7 @@ std::tuple<at::Tensor, at::Tensor> glossy_lookup_cpu(const at::Tensor& faces, co
 // scatter of the table gradient and dL/d(edges) of every box and dL/d(w_own); (C) the adjoint of
 // the geometry (block_adjoint), vectorised across directions like (A).
 struct BackwardBlock {
-  double ge[kMaxBoxes][4][kBlock];  // dL/d(x0, x1, y0, y1) of each box
+  double ge[kMaxBoxes][4][kBlock];  // dL/d(x0, x1, y0, y1) of each box; of a tent, dL/d(X, Y, H)
   double gw[kBlock];                // dL/d(w_own)
 };
 
@@ -497,7 +638,31 @@ TS_INLINE void block_adjoint_t(const Geometry& g, const D* __restrict dp, const 
     const double cap = wid == 1.0 ? std::numeric_limits<double>::infinity() : g.max_half;
     double ca[kBlock], sa[kBlock], gak[kBlock] = {};
     block_half_angle(g, k, b, cnt, sa, ca);
-    for (int which = 0; which < 2; ++which) {
+    for (int which = 0; which < 2 && g.tent; ++which) {
+      const int j = which * g.K + k;
+      const double sign = which == 0 ? 1.0 : -1.0;
+      for (int i = 0; i < cnt; ++i) {
+        const double zf = sign * b.az[i];
+        const double den = zf + ca[i];
+        const bool den_free = den >= g.min_den;
+        const double inv = 1.0 / (den_free ? den : g.min_den);
+        const double cs = b.x[i] * inv, ct = b.y[i] * inv, hs = sa[i] * inv;
+        const double h2 = hs * hs - g.texel2_4;
+        const bool h_free = h2 >= g.hmin2;
+        const double h = std::sqrt(h_free ? h2 : g.hmin2);
+        const double X = cs * g.k + half, Y = half - ct * g.k, H = h * g.k;
+        const bool valid = X - H < Sd && X + H > 0.0 && Y - H < Sd && Y + H > 0.0;
+        const double gcs = bb.ge[j][0][i] * g.k, gct = -bb.ge[j][1][i] * g.k, gh = bb.ge[j][2][i] * g.k;
+        const double ghs = h_free ? gh * hs / h : 0.0;
+        const double ginv = gcs * b.x[i] + gct * b.y[i] + ghs * sa[i];
+        const double gden = den_free ? -ginv * inv * inv : 0.0;
+        gx[i] += valid ? gcs * inv : 0.0;
+        gy[i] += valid ? gct * inv : 0.0;
+        gaz[i] += valid ? sign * gden : 0.0;
+        gak[i] += valid ? ghs * inv * ca[i] - gden * sa[i] : 0.0;
+      }
+    }
+    for (int which = 0; which < 2 && !g.tent; ++which) {
       const int j = which * g.K + k;
       const double sign = which == 0 ? 1.0 : -1.0;
       for (int i = 0; i < cnt; ++i) {
@@ -576,7 +741,7 @@ template <int G, typename D>
 TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                                const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
   const Geometry& g = a.g;
-  const int64_t C = a.C, P = a.P, cp = a.cp, S = g.S, ldc = (S + 1) * cp, face_size = (S + 1) * ldc;
+  const int64_t C = a.C, P = a.P, cp = a.cp, ldc = g.M * cp, face_size = g.M * ldc;
   const int64_t total = a.N * P, chunks = static_cast<int64_t>(gtabs.size());
   const bool geo = gdp != nullptr;  // directions and exponents together (their grads share the work)
   const D* vp = a.view.defined() ? a.view.const_data_ptr<D>() : nullptr;
@@ -596,7 +761,8 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
       const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - qb, P - s0}));
       const D* vb = vp ? vp + 3 * n * a.Pv + vs * s0 : nullptr;
       block_prepare(g, dp + 3 * qb, vb, vs, np + qb, cnt, b);
-      block_boxes(g, cnt, b);
+      if (g.tent) block_tents(g, cnt, b);
+      else block_boxes(g, cnt, b);
       for (int i = 0; i < cnt; ++i) {
         bool any = false;
         for (int64_t c = 0; c < C; ++c) {
@@ -614,6 +780,41 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
           }
           const int which = j / g.K, k = j % g.K;
           const int64_t fo = (n * 2 + b.face[j][i]) * face_size;
+          constexpr int NV = G / 4;
+          if (g.tent) {
+            TentCells tx, ty;
+            tent_cells(b, j, i, ldc, cp, tx, ty);
+            for (int64_t c0 = 0; c0 < cp; c0 += G) {
+              v4d val[NV], dd[3][NV];
+              tent_read_v<NV>(tab + fo + c0, tx, ty, val, dd, geo);
+              for (int kk = 0; kk < NV; ++kk) {
+                store4(v.data() + c0 + 4 * kk, val[kk]);
+                if (geo)
+                  for (int e = 0; e < 3; ++e) store4(dv.data() + e * cp + c0 + 4 * kk, dd[e][kk]);
+              }
+            }
+            const double Iw = v[0];
+            if (!(Iw > 0.0)) continue;
+            const double f = w / Iw;
+            double dot = 0.0;
+            for (int64_t c = 1; c <= C; ++c) dot += gc[c] * v[c];
+            dW[which] += g.wt[k] * dot / Iw;
+            q[0] = -f * dot / Iw;
+            for (int64_t c = 1; c <= C; ++c) q[c] = f * gc[c];
+            if (Gt)
+              for (int64_t c0 = 0; c0 < cp; c0 += G) {
+                v4d qv[NV];
+                for (int kk = 0; kk < NV; ++kk) qv[kk] = load4(q.data() + c0 + 4 * kk);
+                tent_scatter_v<NV>(Gt + fo + c0, tx, ty, qv);
+              }
+            if (geo)
+              for (int e = 0; e < 3; ++e) {
+                double se = 0.0;
+                for (int64_t c = 0; c <= C; ++c) se += q[c] * dv[e * cp + c];
+                bb.ge[j][e][i] = se;
+              }
+            continue;
+          }
           AxisCells ax, ay;
           ax.i[0] = b.ix1[j][i];
           ax.i[1] = b.ix1[j][i] + 1;
@@ -628,7 +829,6 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
             ay.w[e] = b.wy[j][e][i];
           }
           if (cp == G) {  // one group: everything in registers
-            constexpr int NV = G / 4;
             v4d val[NV], dd[4][NV], gv[NV], qv[NV];
             for (int kk = 0; kk < NV; ++kk) gv[kk] = load4(gc.data() + 4 * kk);
             box_read_grad_v<NV>(tab + fo, ldc, cp, ax, ay, val, dd, geo);
@@ -651,7 +851,6 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
             }
             continue;
           }
-          constexpr int NV = G / 4;
           for (int64_t c0 = 0; c0 < cp; c0 += G) {
             v4d val[NV], dd[4][NV];
             box_read_grad_v<NV>(tab + fo + c0, ldc, cp, ax, ay, val, dd, geo);
@@ -735,16 +934,18 @@ void reverse_tables(const Args& a, const double* G, const double* sa, F* gf) {
   });
 }
 
+template <bool kTent>
 std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
     const at::Tensor& grad_in, const at::Tensor& faces, const at::Tensor& table, const at::Tensor& solid_angle,
     const at::Tensor& directions, const at::Tensor& exponent, double extent, double seam_band, double min_box_texels,
     double max_half_angle, double min_den, at::ArrayRef<double> widths, at::ArrayRef<double> weights,
     const c10::optional<at::Tensor>& view, std::array<bool, 3> mask) {
   Args a = check_args(faces, solid_angle, directions, exponent, extent, seam_band, min_box_texels, max_half_angle,
-                      min_den, widths, weights, view, "_glossy_lookup_backward");
-  const int64_t S = a.g.S;
-  check_glossy_backward(grad_in, table, a.N, a.C, a.P, S);
-  const std::vector<int64_t> tshape{a.N, 2, S + 1, S + 1, a.cp};
+                      min_den, widths, weights, view,
+                      kTent ? "_glossy_tent_lookup_backward" : "_glossy_lookup_backward", kTent);
+  const int64_t M = a.g.M;
+  check_glossy_backward(grad_in, table, a.N, a.C, a.P, a.g.S, kTent);
+  const std::vector<int64_t> tshape{a.N, 2, M, M, a.cp};
   const at::Tensor grad = grad_in.to(at::kDouble).contiguous();
   const at::Tensor tab = table.contiguous();
   at::Tensor g_faces = mask[0] ? at::empty(faces.sizes(), faces.options()) : at::empty({0}, faces.options());
@@ -790,7 +991,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
       });
     }
     AT_DISPATCH_FLOATING_TYPES(faces.scalar_type(), "glossy_lookup_backward_faces", [&] {
-      reverse_tables<scalar_t>(a, G, sap, g_faces.mutable_data_ptr<scalar_t>());
+      if (kTent) reverse_tent_tables<scalar_t>(a.N, a.C, a.g.S, a.cp, G, sap, g_faces.mutable_data_ptr<scalar_t>());
+      else reverse_tables<scalar_t>(a, G, sap, g_faces.mutable_data_ptr<scalar_t>());
     });
   }
   return {g_faces, mask[1] ? g_dir : at::empty({0}, directions.options()),
@@ -800,8 +1002,10 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torchsat, CPU, m) {
-  m.impl("_glossy_lookup", &glossy_lookup_cpu);
-  m.impl("_glossy_lookup_backward", &glossy_lookup_backward_cpu);
+  m.impl("_glossy_lookup", &glossy_lookup_cpu<false>);
+  m.impl("_glossy_lookup_backward", &glossy_lookup_backward_cpu<false>);
+  m.impl("_glossy_tent_lookup", &glossy_lookup_cpu<true>);
+  m.impl("_glossy_tent_lookup_backward", &glossy_lookup_backward_cpu<true>);
 }
 
 }  // namespace cpu
