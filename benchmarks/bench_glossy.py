@@ -8,8 +8,9 @@ Every frame rebuilds the SATs (the environment is dynamic).
 torchsat, measured once per SIMD level asked for with ``--simd`` (forced with
 ``torchsat._C.set_simd``):
 
-- :func:`torchsat.envmap.render_glossy` (SAT rebuild + reflection + box lookups in one fused CPU
-  operator, one box or the 3-box mixture); forward, and forward + backward with gradients for
+- :func:`torchsat.envmap.render_glossy` (table rebuild + reflection + lookups in one fused CPU
+  operator: the default kernel, rows "torchsat forward", the paper's single box and the 3-box
+  mixture); forward, and forward + backward with gradients for
   the faces, the normals and the exponents; also ``glossy_lookup`` of directions reflected in
   Python (``envmap.reflect``), as a user looking up their own directions would;
 - the SAT rebuild alone (the fused CPU operator with no lookups) and the generic ``box_sample``
@@ -87,6 +88,7 @@ QUICK = {"size": 64, "face_size": 32, "repeats": 3, "warmup": 1, "brute_pixels":
 DEFAULTS = {"size": 512, "face_size": 256, "repeats": 20, "warmup": 3, "brute_pixels": 256}
 FWD, FWD_BWD = "torchsat forward", "torchsat forward+backward"
 FWD3, FWD_BWD3 = "torchsat forward, 3 boxes", "torchsat forward+backward, 3 boxes"
+FWD1, FWD_BWD1 = "torchsat forward, 1 box (paper)", "torchsat forward+backward, 1 box (paper)"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -148,9 +150,9 @@ class Bench:
         """Return ``frame_fn(faces, normals, exponent)`` that reflects in Python, then calls ``lookup``."""
         return lambda f, nrm, n: lookup(f, E.reflect(self.view, nrm), n)
 
-    def render(self, boxes: int = 1) -> Callable[..., torch.Tensor]:
+    def render(self, boxes: int | None = None, kernel: str = E.DEFAULT_KERNEL) -> Callable[..., torch.Tensor]:
         """Return ``frame_fn(faces, normals, exponent)`` calling the fused ``render_glossy``."""
-        return lambda f, nrm, n: E.render_glossy(f, nrm, self.view, n, boxes=boxes)
+        return lambda f, nrm, n: E.render_glossy(f, nrm, self.view, n, boxes=boxes, kernel=kernel)
 
     def fwd(self, frame_fn: Callable[..., torch.Tensor]) -> Callable[[], torch.Tensor]:
         """Return a zero-argument forward call of ``frame_fn`` on the frame."""
@@ -219,8 +221,11 @@ class Bench:
         self.record(res, FWD, self.fwd(self.render()))
         run, zero = self.fwd_bwd(self.render())
         self.record(res, FWD_BWD, run, setup=zero)
-        self.record(res, FWD3, self.fwd(self.render(3)))
-        run, zero = self.fwd_bwd(self.render(3))
+        self.record(res, FWD1, self.fwd(self.render(1, "box")))
+        run, zero = self.fwd_bwd(self.render(1, "box"))
+        self.record(res, FWD_BWD1, run, setup=zero)
+        self.record(res, FWD3, self.fwd(self.render(3, "box")))
+        run, zero = self.fwd_bwd(self.render(3, "box"))
         self.record(res, FWD_BWD3, run, setup=zero)
         self.record(res, "  torchsat, reflect in Python: forward", self.fwd(self.via_reflect(E.glossy_lookup)))
         run, zero = self.fwd_bwd(self.via_reflect(E.glossy_lookup))

@@ -3,16 +3,19 @@
 Five spheres go from mirror-like to very rough (Beckmann roughness 0.005 to 0.4), and a sixth has
 a spatially varying roughness (bands in longitude). The environment (an equirectangular EXR/HDR
 file; by default the CC0 map shipped in ``torchsat/data``) is warped once to a dual-paraboloid
-map; every frame then rebuilds the SATs of both faces and does one box lookup per sphere pixel,
-as in Hensley et al. (2005). The background is the environment itself.
+map; every frame then rebuilds the tables of both faces and does one lookup per sphere pixel
+(``--kernel tent``, the default: fitted separable tents; ``--kernel box``: one box, as in Hensley
+et al. 2005). The background is the environment itself.
 
 Writes ``glossy_spheres.exr`` (linear) and ``glossy_spheres.png`` (tone mapped) to ``--out`` and
 prints the frame rate of "SAT rebuild + lookups". ``--mipmap`` also renders the same scene with
-the mip-map baseline for comparison.
+the mip-map baseline for comparison; ``--compare PATH`` writes a crop of the two roughest spheres
+rendered with the paper's single box (left) and the chosen kernel (right), side by side.
 
 Example:
     python examples/glossy_reflections.py                      # out/glossy_spheres.png
     python examples/glossy_reflections.py --env my_map.hdr --width 1024 --height 683
+    python examples/glossy_reflections.py --compare out/glossy_box_vs_tent.png
 """
 
 from __future__ import annotations
@@ -44,7 +47,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--exposure", type=float, default=0.0, help="exposure in stops for the PNG (default 0)")
     p.add_argument("--frames", type=int, default=10, help="timed frames for the frame rate (default 10)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    p.add_argument("--boxes", type=int, default=1, choices=(1, 2, 3), help="boxes per lookup (default 1)")
+    p.add_argument("--kernel", default=envmap.DEFAULT_KERNEL, choices=envmap.KERNELS, help="lookup kernel")
+    p.add_argument("--boxes", type=int, default=None, choices=(1, 2, 3), help="concentric kernels per lookup")
+    p.add_argument("--compare", type=Path, default=None, help="write a box | kernel crop of the rough spheres here")
     p.add_argument("--mipmap", action="store_true", help="also render with the mip-map baseline")
     p.add_argument("--out", type=Path, default=Path("out"), help="output folder (default out/)")
     p.add_argument(
@@ -90,7 +95,13 @@ def scene(width: int, height: int) -> dict[str, torch.Tensor]:
 
 
 def render(
-    faces: torch.Tensor, env: torch.Tensor, sc: dict[str, torch.Tensor], margin: float, lookup=None, boxes: int = 1
+    faces: torch.Tensor,
+    env: torch.Tensor,
+    sc: dict[str, torch.Tensor],
+    margin: float,
+    lookup=None,
+    boxes: int | None = None,
+    kernel: str = envmap.DEFAULT_KERNEL,
 ) -> torch.Tensor:
     """Render (C, H, W): glossy lookups on sphere pixels, the environment elsewhere."""
     hit = sc["hit"]
@@ -101,7 +112,13 @@ def render(
     if lookup is None:
         # render_glossy wants an image of normals; pixels on spheres are one long row of it
         spec = envmap.render_glossy(
-            faces, normals.unsqueeze(1), rays.unsqueeze(1), exponent.unsqueeze(1), margin=margin, boxes=boxes
+            faces,
+            normals.unsqueeze(1),
+            rays.unsqueeze(1),
+            exponent.unsqueeze(1),
+            margin=margin,
+            boxes=boxes,
+            kernel=kernel,
         )
         spec = spec[:, :, 0]
     else:
@@ -129,7 +146,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         f"{args.width}x{args.height} image, {n_pix} sphere pixels, {torch.get_num_threads()} threads"
     )
 
-    image = render(faces, env, sc, args.margin, boxes=args.boxes)
+    kw = {"boxes": args.boxes, "kernel": args.kernel}
+    image = render(faces, env, sc, args.margin, **kw)
     # the glossy part of a frame: SAT rebuild of both faces + one lookup per sphere pixel
     hit = sc["hit"]
     normals, rays = sc["normals"][hit][None, None], sc["rays"][hit][None, None]
@@ -137,9 +155,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     times, frame_times = [], []
     for _ in tqdm(range(args.frames + 1), desc="frames", leave=False, disable=args.frames < 5):
         t0 = time.perf_counter()
-        envmap.render_glossy(faces, normals, rays, exponent, margin=args.margin, boxes=args.boxes)
+        envmap.render_glossy(faces, normals, rays, exponent, margin=args.margin, **kw)
         t1 = time.perf_counter()
-        render(faces, env, sc, args.margin, boxes=args.boxes)
+        render(faces, env, sc, args.margin, **kw)
         times.append(t1 - t0)
         frame_times.append(time.perf_counter() - t1)
     # the first of each is a warm-up
@@ -158,6 +176,15 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     result = {"frame_ms": 1e3 * frame_s, "fps": 1 / frame_s, "sphere_pixels": float(n_pix)}
     if args.docs is not None:
         print(f"wrote {write_image(args.docs, image, exposure=args.exposure)}")
+    if args.compare is not None:
+        # the bottom row's two rough spheres (roughness 0.18 and 0.4), box on the left
+        box = render(faces, env, sc, args.margin, kernel="box", boxes=1)
+        h, w = image.shape[-2:]
+        rows, cols = slice(int(0.52 * h), int(0.97 * h)), slice(int(0.16 * w), int(0.66 * w))
+        gap = torch.ones(image.shape[0], rows.stop - rows.start, 4)
+        pair = torch.cat([box[:, rows, cols], gap, image[:, rows, cols]], -1)
+        args.compare.parent.mkdir(parents=True, exist_ok=True)
+        print(f"wrote {write_image(args.compare, pair, exposure=args.exposure)}")
     if args.mipmap:
         mip = render(faces, env, sc, args.margin, lookup=envmap.mipmap_glossy_lookup)
         print(f"wrote {write_image(args.out / 'glossy_spheres_mipmap.png', mip, exposure=args.exposure)}")

@@ -234,6 +234,78 @@ def test_glossy_shipped_map_against_brute_force(courtyard: tuple[torch.Tensor, t
         assert three < sat_err, (n, three, sat_err)  # the 3-box mixture is closer to the Phong lobe
 
 
+def lobe_mean_cos(lobe: str, alpha: float) -> float:
+    """E[cos θ] under the split-sum lobe D(cos(θ / 2)) cos θ, by 1-D quadrature over θ (sin θ dθ)."""
+
+    def weight(t: float) -> float:
+        ch2, a2 = math.cos(t / 2) ** 2, alpha * alpha
+        d = a2 / (ch2 * (a2 - 1) + 1) ** 2 if lobe == "ggx" else math.exp((ch2 - 1) / (ch2 * a2)) / ch2**2
+        return d * math.cos(t) * math.sin(t)
+
+    pts = [min(k * alpha, math.pi / 2) for k in (0.5, 1, 2, 4, 8)]
+    num = integrate.quad(lambda t: weight(t) * math.cos(t), 0, math.pi / 2, points=pts, limit=200)[0]
+    return num / integrate.quad(weight, 0, math.pi / 2, points=pts, limit=200)[0]
+
+
+@pytest.mark.parametrize("lobe", ["ggx", "beckmann"])
+def test_brute_force_microfacet_lobes_against_quadrature(lobe: str) -> None:
+    # L = 2 + ω·e: a lobe symmetric about R averages ω to R E[cos θ]
+    env = (2 + E.equirect_directions(128, dtype=F64) @ E1)[None, None]
+    d = rand_dirs(50, 15)
+    for alpha in (0.1, 0.2, 0.4):
+        exact = 2 + (d[0] @ E1) * lobe_mean_cos(lobe, alpha)
+        out = E.brute_force_glossy(env, d, lobe=lobe, roughness=alpha)[0, 0]
+        assert (out - exact).abs().max() < 2e-3, (alpha, float((out - exact).abs().max()))
+    const = torch.full((1, 3, 8, 16), 0.7, dtype=F64)
+    torch.testing.assert_close(E.brute_force_glossy(const, d, lobe=lobe, roughness=0.3), torch.full((1, 3, 50), 0.7))
+
+
+@pytest.mark.parametrize("lobe", ["phong", "ggx", "beckmann"])
+def test_tents_closer_to_brute_force_than_boxes(courtyard: tuple[torch.Tensor, torch.Tensor], lobe: str) -> None:
+    env, faces = courtyard
+    d = rand_dirs(48, 16)
+    values = (10.0, 100.0, 1000.0) if lobe == "phong" else (0.05, 0.1, 0.2, 0.4)
+    for v in values:
+        kw = {"exponent": v} if lobe == "phong" else {"lobe": lobe, "roughness": v}
+        ref = E.brute_force_glossy(env, d, **kw)
+        tent = rel_err(E.glossy_lookup(faces, d, kernel="tent", boxes=3, **kw), ref).median()
+        box = rel_err(E.glossy_lookup(faces, d, kernel="box", boxes=1, **kw), ref).median()
+        assert tent < box, (v, float(tent), float(box))
+
+
+def test_lobe_arguments_are_checked() -> None:
+    faces, d = torch.rand(1, 2, 3, 8, 8), torch.randn(1, 4, 3)
+    with pytest.raises(ValueError, match="lobe must be one of"):
+        E.glossy_lookup(faces, d, 10.0, lobe="blinn")
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        E.glossy_lookup(faces, d, 10.0, kernel="gauss")
+    with pytest.raises(ValueError, match="roughness must be given"):
+        E.glossy_lookup(faces, d, lobe="ggx")
+    with pytest.raises(ValueError, match="takes roughness=, not exponent"):
+        E.glossy_lookup(faces, d, 10.0, lobe="ggx")
+    with pytest.raises(ValueError, match="roughness is for lobe="):
+        E.glossy_lookup(faces, d, 10.0, roughness=0.2)
+    with pytest.raises(ValueError, match="exponent must be given"):
+        E.glossy_lookup(faces, d)
+    with pytest.raises(ValueError, match="roughness must be finite and > 0"):
+        E.glossy_lookup(faces, d, lobe="beckmann", roughness=torch.tensor([0.1, 0.0, 0.2, 0.3]))
+    with pytest.raises(ValueError, match="lobe must be one of"):
+        E.brute_force_glossy(torch.rand(1, 3, 8, 16), d, 10.0, lobe="ward")
+
+
+def test_roughness_gradcheck_and_continuity() -> None:
+    faces = torch.rand(1, 2, 2, 8, 8, dtype=F64, generator=gen(40))
+    d = rand_dirs(6, 41) * torch.tensor([1.0, 1.0, 3.0], dtype=F64)
+    d = F.normalize(d, dim=-1)
+    for lobe in ("ggx", "beckmann"):
+        alpha = torch.tensor([[0.05, 0.1, 0.15, 0.2, 0.3, 0.45]], dtype=F64, requires_grad=True)
+        fn = functools.partial(E.glossy_lookup, faces, d, lobe=lobe)
+        assert torch.autograd.gradcheck(lambda a, fn=fn: fn(roughness=a), (alpha,))
+        a = torch.linspace(0.05, 0.5, 200, dtype=F64).reshape(1, 200, 1)
+        out = E.glossy_lookup(faces, d.unsqueeze(1).expand(1, 200, 6, 3), lobe=lobe, roughness=a)
+        assert float((out[:, :, 1:] - out[:, :, :-1]).abs().max()) < 0.05 * float(out.abs().max())
+
+
 def test_glossy_continuous_across_seam(courtyard: tuple[torch.Tensor, torch.Tensor]) -> None:
     _, faces = courtyard
     phi = torch.rand(50, dtype=F64, generator=gen(9)) * 2 * math.pi

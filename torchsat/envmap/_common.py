@@ -197,7 +197,7 @@ def _checked_lookup_args(
     _check_same_device("faces", faces, name, directions)
     _split_batch(faces.shape[0], directions)
     if boxes is not None and boxes not in BOX_MIXTURES:
-        raise ValueError(f"boxes must be None or one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
+        raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
     if not finite_checked:
         _check_finite_directions(name, directions)
     return _exponent_tensor(exponent, directions.shape[:-1], directions)

@@ -316,7 +316,7 @@ def _tent_composite(faces: Tensor, directions: Tensor, n: Tensor, margin: float,
             ak = a * s_k if s_k == 1.0 else (a * s_k).clamp(max=MAX_HALF_ANGLE)
             inv = 1.0 / (zf + torch.cos(ak)).clamp(min=_MIN_DEN)
             hs = torch.sin(ak) * inv
-            h = (hs * hs - 0.5 * texel * texel).clamp(min=(2 * MIN_BOX_TEXELS * texel) ** 2).sqrt() * k
+            h = (hs * hs - 0.5 * texel * texel).clamp(min=(4 * MIN_BOX_TEXELS * texel) ** 2).sqrt() * k
             cx, cy = x * inv * k + 0.5 * size, 0.5 * size - y * inv * k
             valid = (cx - h < size) & (cx + h > 0) & (cy - h < size) & (cy + h > 0) & (w_face > 0)
             val = 0

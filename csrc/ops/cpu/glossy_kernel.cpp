@@ -64,7 +64,7 @@ struct Geometry {
   int64_t S;           // face size
   double ext, k;       // face half-extent; texels per face unit (S / (2 ext))
   double texel2_4;     // box: (texel / 2)^2, texel = 2 ext / S; tent: texel^2 / 2 (the same variance)
-  double hmin2;        // box: (min_box_texels * texel)^2; tent: (2 min_box_texels * texel)^2
+  double hmin2;        // box: (min_box_texels * texel)^2; tent: (4 min_box_texels * texel)^2
   bool tent;           // the kernel: concentric boxes (false) or separable tents (true)
   int64_t M;           // table nodes per axis: S + 1 (box), S + 2 (tent)
   double beta;         // seam band half-width in z (0: hard switch)
@@ -162,7 +162,7 @@ Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at
   g.tent = tent;
   g.M = tent ? S + 2 : S + 1;
   g.texel2_4 = (tent ? 0.5 : 0.25) * texel * texel;
-  const double hmin = (tent ? 2.0 : 1.0) * min_box_texels * texel;
+  const double hmin = (tent ? 4.0 : 1.0) * min_box_texels * texel;
   g.hmin2 = hmin * hmin;
   g.beta = seam_band;
   g.max_half = max_half_angle;
