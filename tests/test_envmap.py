@@ -171,10 +171,13 @@ def test_constant_environment_gives_the_constant(dtype: torch.dtype) -> None:
     d = torch.cat([rand_dirs(60, 4, batch=2), torch.tensor([[[1.0, 0.0, 1e-12]] * 60] * 2, dtype=F64)], 1)
     d = d.to(dtype)
     n = torch.tensor(EXPONENTS, dtype=dtype).repeat(2, 14)[:, :120]
-    for lookup in (E.glossy_lookup, functools.partial(E.glossy_lookup, boxes=3), E.mipmap_glossy_lookup):
+    lookups = [functools.partial(E.glossy_lookup, kernel=k, boxes=b) for k in E.KERNELS for b in (1, 3)]
+    for lookup in (*lookups, E.mipmap_glossy_lookup):
         out = lookup(faces, d, n)
         assert out.shape == (2, 3, 120) and out.dtype == dtype
-        tol = 1e-12 if dtype == F64 else 1e-6
+        # tents read second differences of second-order tables: measured <= 4.2e-11 here (float64)
+        tent = getattr(lookup, "keywords", {}).get("kernel") == "tent"
+        tol = (1e-9 if tent else 1e-12) if dtype == F64 else 1e-6
         torch.testing.assert_close(out, torch.full_like(out, 1.7), rtol=tol, atol=0)
 
 
@@ -257,7 +260,8 @@ def test_brute_force_microfacet_lobes_against_quadrature(lobe: str) -> None:
         out = E.brute_force_glossy(env, d, lobe=lobe, roughness=alpha)[0, 0]
         assert (out - exact).abs().max() < 2e-3, (alpha, float((out - exact).abs().max()))
     const = torch.full((1, 3, 8, 16), 0.7, dtype=F64)
-    torch.testing.assert_close(E.brute_force_glossy(const, d, lobe=lobe, roughness=0.3), torch.full((1, 3, 50), 0.7))
+    out = E.brute_force_glossy(const, d, lobe=lobe, roughness=0.3)
+    torch.testing.assert_close(out, torch.full((1, 3, 50), 0.7, dtype=F64))
 
 
 @pytest.mark.parametrize("lobe", ["phong", "ggx", "beckmann"])
@@ -493,7 +497,8 @@ def test_compile_path_equals_eager_path(margin: float, boxes: int) -> None:
     for g1, g0 in zip(grads1, grads0, strict=True):
         assert torch.isfinite(g1).all()
         torch.testing.assert_close(g1, g0, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(E.glossy_lookup(faces, d, n, margin=margin, boxes=boxes), out0, rtol=0, atol=0)
+    eager = E.glossy_lookup(faces, d, n, margin=margin, boxes=boxes, kernel="box")
+    torch.testing.assert_close(eager, out0, rtol=0, atol=0)
 
 
 def test_glossy_renderer_traces_fullgraph() -> None:

@@ -45,8 +45,15 @@ DEFAULT_KERNEL: str = "tent"
 """The kernel :func:`~torchsat.envmap.glossy_lookup` uses by default (``docs/design/glossy.md``)."""
 
 
-DEFAULT_TERMS: dict[str, int] = {"tent": 1, "box": 1}
-"""Concentric kernels per lookup when ``boxes`` is not given, per kernel."""
+DEFAULT_TERMS: dict[tuple[str, str], int] = {
+    ("phong", "tent"): 1,
+    ("beckmann", "tent"): 1,
+    ("ggx", "tent"): 3,
+    ("phong", "box"): 1,
+    ("beckmann", "box"): 1,
+    ("ggx", "box"): 1,
+}
+"""Concentric kernels per lookup when ``boxes`` is not given, per (lobe, kernel): GGX's long tails need three tents."""
 
 
 # Concentric kernels fitted by least squares against the exact lobe as it lands on a face (the
@@ -220,7 +227,7 @@ def _check_kernel(kernel: str, lobe: str) -> None:
 
 def _kernel_terms(kernel: str, lobe: str, boxes: int | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """The fitted half-angle factors and weights of ``boxes`` concentric kernels (checked arguments)."""
-    return KERNEL_FITS[(lobe, kernel, DEFAULT_TERMS[kernel] if boxes is None else int(boxes))]
+    return KERNEL_FITS[(lobe, kernel, DEFAULT_TERMS[(lobe, kernel)] if boxes is None else int(boxes))]
 
 
 def _roughness_exponent(exponent, roughness, lobe: str, like: Tensor):

@@ -176,7 +176,7 @@ def glossy_lookup(
         exponent: Phong exponents ``n >= 0``, broadcastable to ``directions.shape[:-1]``
             (``lobe="phong"`` only).
         margin: the margin the faces were made with.
-        boxes: concentric kernels per lookup, 1, 2 or 3 (default: 1).
+        boxes: concentric kernels per lookup, 1, 2 or 3 (default: 3 tents for GGX, else 1).
         kernel: ``"tent"`` or ``"box"``.
         lobe: ``"phong"``, ``"ggx"`` or ``"beckmann"``.
         roughness: microfacet roughness ``α > 0`` (``lobe="ggx"`` or ``"beckmann"``),
