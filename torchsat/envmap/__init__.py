@@ -51,6 +51,11 @@ the face. The lookup returns the solid-angle-weighted mean over the box::
 so a constant environment gives that constant to rounding. The tables are float64 whatever the
 dtype of the faces (HDR maps reach 3.6e4, and a table sums up to ``S²`` such values).
 
+By default (``kernel="tent"``) the square box is replaced by fitted separable tents read from
+second-order tables, centred like the box on the cone's image, for the Phong lobe and for the
+GGX and Beckmann lobes of a roughness (``lobe=``, ``roughness=``); ``kernel="box"`` is the
+paper's lookup (see :func:`glossy_lookup` and ``docs/design/glossy.md``).
+
 :func:`mipmap_glossy_lookup` is the approach a user would otherwise take (prefiltered mip-maps,
 as in nvdiffrec's split-sum): an average-pooling pyramid of each face sampled trilinearly at the
 same box centre, at the level whose texel equals the box width. :func:`brute_force_glossy` is the
