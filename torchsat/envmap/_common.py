@@ -244,9 +244,17 @@ def _roughness_exponent(exponent, roughness, lobe: str, like: Tensor):
         raise ValueError(f"roughness must be given for lobe={lobe!r}")
     if isinstance(roughness, (str, bytes)) or (isinstance(roughness, Tensor) and roughness.is_complex()):
         raise TypeError(f"roughness must be a real number or tensor, got {type(roughness).__name__}")
-    a = roughness if isinstance(roughness, Tensor) else torch.as_tensor(roughness, dtype=like.dtype, device=like.device)
+    floating = isinstance(like, Tensor) and like.is_floating_point()
+    dtype = like.dtype if floating else torch.get_default_dtype()
+    if isinstance(roughness, Tensor):
+        a = roughness
+    else:
+        try:
+            a = torch.as_tensor(roughness, dtype=dtype, device=like.device if floating else None)
+        except (TypeError, ValueError, RuntimeError):
+            raise TypeError(f"roughness must be a real number or tensor, got {reprlib.repr(roughness)}") from None
     if not a.is_floating_point():
-        a = a.to(like.dtype)
+        a = a.to(dtype)
     if _checking_values(a):
         plain = _func.plain(a)
         bad = ~(plain > 0) | ~torch.isfinite(plain)

@@ -217,7 +217,7 @@ def glossy_lookup(
         frame times: :func:`render_glossy`.
     """
     _check_kernel(kernel, lobe)
-    exponent = _roughness_exponent(exponent, roughness, lobe, directions if isinstance(directions, Tensor) else faces)
+    exponent = _roughness_exponent(exponent, roughness, lobe, directions)
     n = _checked_lookup_args(faces, directions, exponent, margin, boxes, "directions")
     # torch.compile cannot trace the data-dependent gather of the seam band: look up every
     # direction in both faces there (the same values, about twice the box lookups)
