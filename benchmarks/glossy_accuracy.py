@@ -59,6 +59,13 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--roughness", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.4])
     p.add_argument("--methods", nargs="+", default=["box1", "box3", "tent1", "tent2", "tent3"])
     p.add_argument("--baselines", action="store_true", help="also the mip-map and prefiltered baselines (Phong)")
+    p.add_argument(
+        "--rule-k",
+        type=float,
+        nargs="*",
+        default=None,
+        help="also sweep the one-box rule a = sqrt(k / (n + 2)) over these k (Phong; the default rule is k = 3)",
+    )
     p.add_argument("--supersample", type=int, default=1, help="brute-force sub-texels per texel and axis")
     p.add_argument("--fps-size", type=int, default=512, help="frame size of the fps table (0: skip)")
     p.add_argument("--threads", type=int, default=2)
@@ -139,7 +146,7 @@ def main() -> None:
         "args": vars(args) | {"json": str(args.json)},
         "maps": {},
     }
-    rows, base_rows, seam_rows, cost_rows = [], [], [], []
+    rows, base_rows, seam_rows, cost_rows, rule_rows = [], [], [], [], []
     med: dict = {}  # (lobe, method) -> medians over maps and sharpnesses
     first_env = None
     for name in args.maps or default_maps():
@@ -177,6 +184,12 @@ def main() -> None:
                     pref = errors(E.prefiltered_glossy_lookup(pre, dirs, v), ref)
                     res |= {"mipmap": mip, "prefiltered": pref}
                     base_rows.append([name, f"{v:g}", mip["median"], mip["p95"], pref["median"], pref["p95"]])
+                for k in args.rule_k or [] if lobe == "phong" else []:
+                    # a = sqrt(k / (n + 2)) is the default rule with the exponent n' = 3 (n + 2) / k - 2
+                    est = E.glossy_lookup(faces, dirs, 3 * (v + 2) / k - 2, margin=args.margin, kernel="box")
+                    e = errors(est, ref)
+                    res.setdefault("rule_k", {})[str(k)] = e
+                    rule_rows.append([name, f"{v:g}", f"{k:g}", e["median"], e["mean"], e["relL2"]])
                 entry["by_lobe"].setdefault(lobe, {})[str(v)] = res
                 if args.rim_lookups and lobe == "phong":
                     phi = torch.rand(args.rim_lookups, dtype=torch.float64, generator=gen) * 2 * math.pi
@@ -213,6 +226,8 @@ def main() -> None:
             seam_rows,
             title=f"Seam (z = ±1e-9, {args.rim_lookups} rim directions, default kernel): jump across it",
         )
+    if rule_rows:
+        print_table(["map", "n", "k", "median", "mean", "relL2"], rule_rows, title="One-box rule a = sqrt(k / (n + 2))")
     if args.fps_size and first_env is not None:
         fps = fps_rows(args, first_env)
         results["fps"] = {r[0]: {"forward_fps": r[1], "forward_backward_fps": r[2]} for r in fps}
