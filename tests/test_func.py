@@ -8,6 +8,7 @@ operator calls (one for the batch).
 
 from __future__ import annotations
 
+import functools
 import subprocess
 import sys
 from collections.abc import Callable
@@ -128,7 +129,7 @@ CASES = [
             torch.randn(1, 5, 3, generator=g, dtype=torch.float64),
             _u(g, 1, 5, lo=5, hi=60),
         ),
-        _lib._glossy_lookup.default,
+        _lib._glossy_tent_lookup.default,
     ),
     Case(
         "render_glossy",
@@ -138,7 +139,7 @@ CASES = [
             torch.randn(1, 2, 3, 3, generator=g, dtype=torch.float64),
             _u(g, 1, 2, 3, lo=5, hi=60),
         ),
-        _lib._glossy_lookup.default,
+        _lib._glossy_tent_lookup.default,
     ),
     Case(
         "render_glossy_view",
@@ -147,6 +148,26 @@ CASES = [
             _u(g, 1, 2, 2, 8, 8),
             torch.randn(1, 2, 3, 3, generator=g, dtype=torch.float64),
             torch.randn(1, 1, 1, 3, generator=g, dtype=torch.float64) * 0.2 + VIEW,
+        ),
+        _lib._glossy_tent_lookup.default,
+    ),
+    Case(
+        "glossy_lookup_box",
+        functools.partial(envmap.glossy_lookup, kernel="box"),
+        lambda g: (
+            _u(g, 1, 2, 2, 8, 8),
+            torch.randn(1, 5, 3, generator=g, dtype=torch.float64),
+            _u(g, 1, 5, lo=5, hi=60),
+        ),
+        _lib._glossy_lookup.default,
+    ),
+    Case(
+        "render_glossy_box",
+        lambda f, n, e: envmap.render_glossy(f, n, VIEW, e, kernel="box"),
+        lambda g: (
+            _u(g, 1, 2, 2, 8, 8),
+            torch.randn(1, 2, 3, 3, generator=g, dtype=torch.float64),
+            _u(g, 1, 2, 3, lo=5, hi=60),
         ),
         _lib._glossy_lookup.default,
     ),
