@@ -631,13 +631,19 @@ def test_glossy_lookup_levels_agree(
     def run() -> tuple:
         leaves = [t.detach().requires_grad_() for t in (faces, d, expo)]
         with torch.no_grad():
-            plain = E.glossy_lookup(faces, d, expo, margin=margin, boxes=boxes)
-        out = E.glossy_lookup(*leaves, margin=margin, boxes=boxes)
+            plain = E.glossy_lookup(faces, d, expo, margin=margin, boxes=boxes, kernel="box")
+        out = E.glossy_lookup(*leaves, margin=margin, boxes=boxes, kernel="box")
         results = [plain, out, *torch.autograd.grad(out, leaves, up)]
         if render:  # normals and a view direction: the reflection computed inside the fused op
             normals = d.detach().reshape(n, 1, p, 3).requires_grad_()
             img = E.render_glossy(
-                faces, normals, view.reshape(n, 1, 1, 3), expo.reshape(n, 1, p), margin=margin, boxes=boxes
+                faces,
+                normals,
+                view.reshape(n, 1, 1, 3),
+                expo.reshape(n, 1, p),
+                margin=margin,
+                boxes=boxes,
+                kernel="box",
             )
             results += [img, *torch.autograd.grad(img, normals, up.reshape(n, c, 1, p))]
         return tuple(results)
@@ -747,7 +753,7 @@ def test_glossy_direction_grad_large_faces_plain_tolerance(level: str) -> None:
 
     def run() -> tuple:
         leaves = [t.detach().requires_grad_() for t in (faces, d, expo)]
-        out = E.glossy_lookup(*leaves, margin=0.0, boxes=1)
+        out = E.glossy_lookup(*leaves, margin=0.0, boxes=1, kernel="box")
         return torch.autograd.grad(out, leaves[1], up)
 
     ref, got = at_scalar_and(level, run)
@@ -813,7 +819,7 @@ def test_glossy_lookup_level_vs_reference(simd_level: str, boxes: int) -> None:
     faces, d, expo = glossy_inputs(1, 3, 16, 300, g, torch.float64, 0.3)
     leaves = [t.clone().requires_grad_() for t in (faces, d, expo)]
     assert _C.build_config()["simd"] == simd_level  # forced by the fixture (tests/conftest.py)
-    out = E.glossy_lookup(*leaves, boxes=boxes)
+    out = E.glossy_lookup(*leaves, boxes=boxes, kernel="box")
     grads = torch.autograd.grad(out.sum(), leaves)
     with simd("scalar"):
         ref = E.lookup._glossy_lookup_composite(*leaves, 0.25, boxes, both_faces=False)
