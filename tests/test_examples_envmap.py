@@ -43,9 +43,10 @@ def test_glossy_reflections_example(tmp_path: Path) -> None:
     np.testing.assert_array_equal(read(tmp_path / "docs" / "g.png"), png)
     assert (tmp_path / "out" / "glossy_spheres_mipmap.png").is_file()
     # the mirror-like sphere (top left) is sharper than the roughest (top right): more local contrast
+    # (1.8x with the default tents, whose half-width is at least a texel of these 32² faces; 2x+ with boxes)
     gray = exr.mean(-1)
     sharp, rough = gray[8:26, 10:26], gray[8:26, 70:86]
-    assert np.abs(np.diff(sharp, axis=1)).mean() > 2 * np.abs(np.diff(rough, axis=1)).mean()
+    assert np.abs(np.diff(sharp, axis=1)).mean() > 1.5 * np.abs(np.diff(rough, axis=1)).mean()
 
 
 def test_glossy_reflections_help() -> None:
