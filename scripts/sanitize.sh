@@ -29,10 +29,9 @@ ROOT=$(cd "$(dirname "$0")/.." && pwd)
 PY=${PYTHON:-$ROOT/.venv/bin/python}
 WORK=${TORCHSAT_SANITIZE_DIR:-${TMPDIR:-/tmp}/torchsat-sanitize-$(id -u)}
 DEFAULT_TESTS=(
-  tests/test_sat.py tests/test_box_sample.py tests/test_box_filter.py tests/test_ops.py
-  tests/test_functional.py tests/test_errors.py tests/test_nonfinite.py tests/test_threads.py
-  tests/test_large.py tests/test_glossy_op.py
-  tests/test_simd.py
+  tests/test_sat.py tests/test_box_sample.py tests/test_box_sample_channels.py tests/test_box_filter.py
+  tests/test_memory_format.py tests/test_errors.py tests/test_nonfinite.py tests/test_threads.py
+  tests/test_large.py tests/test_glossy_op.py tests/test_simd.py
 )
 
 if [ ! -x "$PY" ]; then
