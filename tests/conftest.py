@@ -24,6 +24,12 @@ os.environ.setdefault(
     "TORCHINDUCTOR_CACHE_DIR", os.path.join(os.path.dirname(os.path.dirname(__file__)), "build", "inductor-cache")
 )
 
+# Under pytest-xdist (pyproject.toml runs one worker per core, at most 4) the workers share the
+# cores: each gets its share of torch's threads, so that they do not oversubscribe them. Tests
+# that need several threads set them themselves (test_threads.py, assert_deterministic).
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    torch.set_num_threads(max(1, torch.get_num_threads() // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+
 settings.register_profile(
     "ci",
     derandomize=True,
