@@ -4,7 +4,7 @@
 // the same error, word for word, for the same mistake.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 #include <ATen/ExpandUtils.h>
 
 #include <array>

@@ -1,7 +1,7 @@
 // Shared argument checks and dtype rules for torchsat's operators.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 #include <c10/util/Optional.h>
 
 #include <string>

@@ -3,7 +3,7 @@
 // error, word for word, for the same mistake; and the shapes of a call (the two grid forms).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 #include <ATen/ExpandUtils.h>
 
 #include <vector>

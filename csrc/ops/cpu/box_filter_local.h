@@ -15,7 +15,7 @@
 // turns into image-gradient rows as soon as no box can reach them any more.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include "ops/common.h"
 

@@ -47,8 +47,8 @@ struct Edge {
 
 struct BwdOut {
   void* gin = nullptr;                // T (N, C, H, W) or null
-  void* gry = nullptr;                // RG (N, C, H, W) or null
-  void* grx = nullptr;                // RG (N, C, H, W) or null
+  double* gry = nullptr;              // (N, C, H, W) or null
+  double* grx = nullptr;              // (N, C, H, W) or null
   double* frame = nullptr;            // (N * C, H, slots) for the edge columns
   bool rsum = false;                  // gry, grx are (N, 1, H, W): summed over the lanes
 };
@@ -81,7 +81,7 @@ struct BwdScratch {
 };
 
 // Returns false when the task's table total is not finite (radius gradients only).
-template <Simd L, int CL, typename T, typename RG>
+template <Simd L, int CL, typename T>
 TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, const T* g, const BwdOut& o,
                              int64_t n, int64_t c0, int cl, int64_t j0, int64_t j1, Scratch& s, BwdScratch& bs) {
   const int64_t H = f.H, W = f.W, C = f.C, Rx = pl.Rx, Ry = pl.Ry;
@@ -171,8 +171,8 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   Block& b = s.blk;
   GradBlock gb;
   double gbuf[kBlk * 4] = {}, dxbuf[kBlk * 4];
-  RG* gyo = static_cast<RG*>(o.gry);
-  RG* gxo = static_cast<RG*>(o.grx);
+  double* gyo = o.gry;
+  double* gxo = o.grx;
   for (int64_t i = H - 1; i >= 0; --i) {
     if (want_r)
       for (; built > i - Ry; --built)
@@ -202,18 +202,18 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
       if (o.rsum) {
         // one plane per item: the sum of the lanes (the unused lanes are 0)
         const int64_t off = (n * H + i) * W + jb + k0;
-        if (gyo) store_lane_sums<L, CL, RG>(gyv + k0 * CL, k1 - k0, gyo + off);
-        if (gxo) store_lane_sums<L, CL, RG>(gbuf + k0 * CL, k1 - k0, gxo + off);
+        if (gyo) store_lane_sums<L, CL, double>(gyv + k0 * CL, k1 - k0, gyo + off);
+        if (gxo) store_lane_sums<L, CL, double>(gbuf + k0 * CL, k1 - k0, gxo + off);
         continue;
       }
-      RG *oy[4], *ox[4];
+      double *oy[4], *ox[4];
       for (int c = 0; c < cl; ++c) {
         const int64_t off = ((n * C + c0 + c) * H + i) * W + jb + k0;
         oy[c] = gyo ? gyo + off : nullptr;
         ox[c] = gxo ? gxo + off : nullptr;
       }
-      if (gyo) store_lanes<L, CL, RG>(gyv + k0 * CL, k1 - k0, cl, oy);
-      if (gxo) store_lanes<L, CL, RG>(gbuf + k0 * CL, k1 - k0, cl, ox);
+      if (gyo) store_lanes<L, CL, double>(gyv + k0 * CL, k1 - k0, cl, oy);
+      if (gxo) store_lanes<L, CL, double>(gbuf + k0 * CL, k1 - k0, cl, ox);
     }
     if (want_gin) finalize(i + Ry + 1);
   }
@@ -228,11 +228,11 @@ TS_INLINE bool backward_task(const LocalFilter& f, const Plan& pl, const T* x, c
   return !want_r || total_finite(fr, ring, built, cl);  // the top row, built last
 }
 
-template <int CL, typename T, typename RG>
+template <int CL, typename T>
 struct BackwardTask {
   template <Simd L, typename... A>
   TS_INLINE static bool run(A&&... a) {
-    return backward_task<L, CL, T, RG>(std::forward<A>(a)...);
+    return backward_task<L, CL, T>(std::forward<A>(a)...);
   }
 };
 
@@ -249,16 +249,22 @@ bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::
   at::Tensor frame;
   if (gin && ec.on) frame = at::zeros({f.N * f.C, f.H, ec.slots()}, g.options().dtype(at::kDouble));
   const bool want_r = gry || grx;
+  // float32 radius gradients are computed in float64 buffers and copied (one rounding, as a
+  // direct store would be): one kernel body per image dtype instead of two, for the compile time
+  at::Tensor* const gry_out = gry;
+  at::Tensor* const grx_out = grx;
+  at::Tensor gry64, grx64;
+  if (gry && gry->scalar_type() == at::kFloat) gry = &(gry64 = gry->to(at::kDouble));
+  if (grx && grx->scalar_type() == at::kFloat) grx = &(grx64 = grx->to(at::kDouble));
   // the table totals reveal non-finite inputs (the caller then takes the path that handles them)
   std::atomic<bool> finite{true};
   AT_DISPATCH_FLOATING_TYPES(g.scalar_type(), "box_filter_local_backward", [&] {
     using T = scalar_t;
-    auto run = [&](auto rg_tag) {
-      using RG = decltype(rg_tag);
+    {
       BwdOut o;
       o.gin = gin ? gin->mutable_data_ptr<T>() : nullptr;
-      o.gry = gry ? gry->mutable_data_ptr<RG>() : nullptr;
-      o.grx = grx ? grx->mutable_data_ptr<RG>() : nullptr;
+      o.gry = gry ? gry->mutable_data_ptr<double>() : nullptr;
+      o.grx = grx ? grx->mutable_data_ptr<double>() : nullptr;
       o.frame = frame.defined() ? frame.mutable_data_ptr<double>() : nullptr;
       o.rsum = rsum;
       const T* xp = want_r ? x.const_data_ptr<T>() : nullptr;
@@ -274,21 +280,15 @@ bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::
           const int64_t j0 = st * pl.S, j1 = std::min(f.W, j0 + pl.S);
           bool ok;
           if (cl == 1)
-            ok = dispatch<BackwardTask<1, T, RG>>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+            ok = dispatch<BackwardTask<1, T>>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
           else if (cl == 2)
-            ok = dispatch<BackwardTask<2, T, RG>>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+            ok = dispatch<BackwardTask<2, T>>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
           else
-            ok = dispatch<BackwardTask<4, T, RG>>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
+            ok = dispatch<BackwardTask<4, T>>(level, f, pl, xp, gp, o, n, c0, cl, j0, j1, s, bs);
           if (!ok) finite = false;
         }
       });
-    };
-    if (!gry && !grx)
-      run(double{});
-    else if ((gry ? gry->scalar_type() : grx->scalar_type()) == at::kFloat)
-      run(float{});
-    else
-      run(double{});
+    }
     if (!frame.defined()) return;
     // the edge columns: the sum of their virtual columns' slots, in slot order
     std::vector<std::vector<int64_t>> from(static_cast<size_t>(f.W));
@@ -310,6 +310,8 @@ bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::
       }
     });
   });
+  if (gry64.defined()) gry_out->copy_(gry64);
+  if (grx64.defined()) grx_out->copy_(grx64);
   return finite;
 }
 

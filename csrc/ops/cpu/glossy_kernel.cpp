@@ -142,13 +142,15 @@ Args check_args(const at::Tensor& faces, const at::Tensor& solid_angle, const at
   a.Pv = 0;
   if (view.has_value() && view->defined()) {
     const at::Tensor& v = *view;
-    a.view = v.contiguous();
+    a.view = v.to(at::kDouble).contiguous();  // float64, as the directions below
     a.Pv = v.size(1);
   }
   a.faces = faces.contiguous();
   a.solid_angle = solid_angle.contiguous();
-  a.directions = directions.contiguous();
-  a.exponent = exponent.contiguous();
+  // float64 directions and exponents (exact for float32; the gradients are rounded once on the
+  // way out): the lookup bodies are compiled for one direction dtype, not two
+  a.directions = directions.to(at::kDouble).contiguous();
+  a.exponent = exponent.to(at::kDouble).contiguous();
   a.N = faces.size(0);
   a.C = faces.size(2);
   a.P = directions.size(1);
@@ -596,13 +598,11 @@ std::tuple<at::Tensor, at::Tensor> glossy_lookup_cpu(const at::Tensor& faces, co
     else
       build_tables<face_t>(a, a.faces.const_data_ptr<face_t>(), a.solid_angle.const_data_ptr<double>(), tp);
     if (out.numel() == 0) return;
-    AT_DISPATCH_FLOATING_TYPES(directions.scalar_type(), "glossy_lookup_cpu_dir", [&] {
-      const scalar_t* dp = a.directions.const_data_ptr<scalar_t>();
-      const scalar_t* np = a.exponent.const_data_ptr<scalar_t>();
-      face_t* op = out.mutable_data_ptr<face_t>();
-      if (a.group == 4) lookups_forward<4>(a, tp, dp, np, op);
-      else lookups_forward<8>(a, tp, dp, np, op);
-    });
+    const double* dp = a.directions.const_data_ptr<double>();
+    const double* np = a.exponent.const_data_ptr<double>();
+    face_t* op = out.mutable_data_ptr<face_t>();
+    if (a.group == 4) lookups_forward<4>(a, tp, dp, np, op);
+    else lookups_forward<8>(a, tp, dp, np, op);
   });
   return {out, table};
 }
@@ -951,10 +951,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
   at::Tensor g_faces = mask[0] ? at::empty(faces.sizes(), faces.options()) : at::empty({0}, faces.options());
   // the direction and exponent gradients come out of one adjoint pass: both are computed if either is asked for
   const bool geo = mask[1] || mask[2];
-  at::Tensor g_dir = geo ? at::empty(directions.sizes(), directions.options()) : at::empty({0}, directions.options());
-  at::Tensor g_exp = geo ? at::empty(exponent.sizes(), exponent.options()) : at::empty({0}, exponent.options());
+  const auto f64 = directions.options().dtype(at::kDouble);
+  at::Tensor g_dir = geo ? at::empty(directions.sizes(), f64) : at::empty({0}, f64);
+  at::Tensor g_exp = geo ? at::empty(exponent.sizes(), f64) : at::empty({0}, f64);
   const int64_t total = a.N * a.P;
-  if (!(mask[0] || mask[1] || mask[2])) return {g_faces, g_dir, g_exp};
+  if (!(mask[0] || mask[1] || mask[2]))
+    return {g_faces, at::empty({0}, directions.options()), at::empty({0}, exponent.options())};
   // The table gradient is a scatter: chunk t of the lookups adds into buffer t and the buffers
   // are summed in chunk order. The chunks depend only on the thread count (and the sizes), so the
   // result is deterministic for a given thread count.
@@ -970,14 +972,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
   const double* tp = tab.const_data_ptr<double>();
   const double* sap = a.solid_angle.const_data_ptr<double>();
   if (total > 0) {
-    AT_DISPATCH_FLOATING_TYPES(directions.scalar_type(), "glossy_lookup_backward_cpu", [&] {
-      const scalar_t* dp = a.directions.const_data_ptr<scalar_t>();
-      const scalar_t* np = a.exponent.const_data_ptr<scalar_t>();
-      scalar_t* gdp = geo ? g_dir.mutable_data_ptr<scalar_t>() : nullptr;
-      scalar_t* gnp = geo ? g_exp.mutable_data_ptr<scalar_t>() : nullptr;
-      if (a.group == 4) lookups_backward<4>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
-      else lookups_backward<8>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
-    });
+    const double* dp = a.directions.const_data_ptr<double>();
+    const double* np = a.exponent.const_data_ptr<double>();
+    double* gdp = geo ? g_dir.mutable_data_ptr<double>() : nullptr;
+    double* gnp = geo ? g_exp.mutable_data_ptr<double>() : nullptr;
+    if (a.group == 4) lookups_backward<4>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
+    else lookups_backward<8>(a, tp, grad.const_data_ptr<double>(), dp, np, gtabs, gdp, gnp);
   }
   if (mask[0] && g_faces.numel() > 0) {
     double* G = gtabs[0];
@@ -995,8 +995,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> glossy_lookup_backward_cpu(
       else reverse_tables<scalar_t>(a, G, sap, g_faces.mutable_data_ptr<scalar_t>());
     });
   }
-  return {g_faces, mask[1] ? g_dir : at::empty({0}, directions.options()),
-          mask[2] ? g_exp : at::empty({0}, exponent.options())};
+  return {g_faces, mask[1] ? g_dir.to(directions.scalar_type()) : at::empty({0}, directions.options()),
+          mask[2] ? g_exp.to(exponent.scalar_type()) : at::empty({0}, exponent.options())};
 }
 
 }  // namespace

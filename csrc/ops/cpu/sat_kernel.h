@@ -1,7 +1,7 @@
 // CPU summed-area-table building blocks shared by the sat and box-filter kernels.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include "ops/common.h"
 
