@@ -4,8 +4,12 @@ Environment variables:
     TORCHSAT_DEBUG=1      build with -O0 -g.
     TORCHSAT_PROFILE=1    keep the debug info (-g) of an -O3 build, for perf annotate with source
                           lines (by default -g0: a fifth less compile time, a smaller module).
-    TORCHSAT_SANITIZE=1   build with AddressSanitizer and UndefinedBehaviorSanitizer
-                          (see scripts/sanitize.sh).
+    TORCHSAT_SANITIZE=1   build with AddressSanitizer and UndefinedBehaviorSanitizer at -O0 -g1
+                          (line tables: reports name file and line, and compile faster than -g),
+                          with only the SIMD levels this machine can run (a sanitizer run cannot
+                          test the others); see scripts/sanitize.sh.
+    TORCHSAT_SIMD_LEVELS=scalar|avx2|avx512f   compile the SIMD levels up to this one only
+                          (default: all of them, or for TORCHSAT_SANITIZE=1 this machine's best).
 """
 
 import glob
@@ -27,12 +31,40 @@ def _openmp_backend() -> bool:
     return "OpenMP" in torch.__config__.parallel_info()
 
 
+_LEVELS = ("scalar", "avx2", "avx512f")
+
+
+def _machine_simd() -> str:
+    """The best SIMD level of the CPU building (what a test run on this machine can force)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return "avx512f"
+    if "avx512f" in flags:
+        return "avx512f"
+    return "avx2" if "avx2" in flags and "fma" in flags else "scalar"
+
+
+def _simd_levels(sanitize: bool) -> int:
+    """How many SIMD levels to compile (1: scalar only ... 3: up to avx512f)."""
+    name = os.environ.get("TORCHSAT_SIMD_LEVELS") or (_machine_simd() if sanitize else "avx512f")
+    if name not in _LEVELS:
+        sys.exit(f"setup.py: TORCHSAT_SIMD_LEVELS must be one of {', '.join(_LEVELS)}, but got '{name}'")
+    return _LEVELS.index(name) + 1
+
+
 def _extension() -> CppExtension:
     sources = sorted(glob.glob(os.path.join("csrc", "**", "*.cpp"), recursive=True))
     debug = os.environ.get("TORCHSAT_DEBUG", "0") == "1"
     sanitize = os.environ.get("TORCHSAT_SANITIZE", "0") == "1"
     profile = os.environ.get("TORCHSAT_PROFILE", "0") == "1"
-    cxx = ["-O0", "-g"] if debug or sanitize else ["-O3"] + ([] if profile else ["-g0"])
+    if sanitize:
+        cxx = ["-O0", "-g1"]
+    elif debug:
+        cxx = ["-O0", "-g"]
+    else:
+        cxx = ["-O3"] + ([] if profile else ["-g0"])
     cxx += ["-std=c++17", "-fvisibility=hidden", "-Wall", "-Wno-unknown-pragmas"]
     # no errno from sqrt and no FP traps: lets loops with sqrt and selects vectorise (values are unchanged)
     cxx += ["-fno-math-errno", "-fno-trapping-math"]
@@ -49,6 +81,7 @@ def _extension() -> CppExtension:
         ("TORCHSAT_VERSION", f'"{VERSION}"'),
         ("TORCHSAT_OPENMP", "1" if openmp else "0"),
         ("TORCHSAT_SANITIZE", "1" if sanitize else "0"),
+        ("TORCHSAT_SIMD_LEVELS", str(_simd_levels(sanitize))),
     ]
     return CppExtension(
         name="torchsat._C",

@@ -1,6 +1,9 @@
 // The torchsat::_C Python module (version and build configuration) and the operator library.
 // Each csrc/ops/*.cpp adds its schemas with TORCH_LIBRARY_FRAGMENT.
-#include <torch/extension.h>
+// pybind11 as torch ships it, not <torch/extension.h>: that header pulls in the whole C++
+// frontend (torch/all.h) and tripled this file's compile time for a dict and three functions.
+#include <pybind11/pybind11.h>
+#include <torch/headeronly/version.h>
 #include <torch/library.h>
 
 #include <string>
@@ -21,6 +24,7 @@ pybind11::dict build_config() {
   d["simd"] = torchsat::cpu::simd_name(torchsat::cpu::simd_level());
   d["simd_supported"] = torchsat::cpu::simd_name(torchsat::cpu::simd_supported());
   d["simd_cpu"] = torchsat::cpu::simd_name(torchsat::cpu::simd_cpu());
+  d["simd_compiled"] = torchsat::cpu::simd_name(torchsat::cpu::simd_compiled());
   d["compiler"] = __VERSION__;
   return d;
 }

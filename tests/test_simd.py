@@ -87,9 +87,12 @@ SIMD_SUPPORTED = SIMD_LEVELS[: SIMD_LEVELS.index(_BEST) + 1]
 
 def _unavailable(level: str) -> str:
     """Why ``level`` cannot run here."""
-    cpu = _C.build_config()["simd_cpu"]
+    cfg = _C.build_config()
+    cpu, compiled = cfg["simd_cpu"], cfg["simd_compiled"]
     if SIMD_LEVELS.index(level) > SIMD_LEVELS.index(cpu):
         return f"CPU lacks {level} (supports up to {cpu})"
+    if SIMD_LEVELS.index(level) > SIMD_LEVELS.index(compiled):
+        return f"{level} is not compiled in (TORCHSAT_SIMD_LEVELS={compiled})"
     return f"{level} is off: TORCHSAT_SIMD caps the levels at {_BEST}"
 
 

@@ -51,8 +51,9 @@ def build_config() -> dict:
 
     Returns:
         A dict with ``version``, ``torch_version``, ``openmp`` (whether ``at::parallel_for`` runs
-        in parallel), ``simd`` (the SIMD path chosen at run time), ``simd_supported``,
-        ``sanitize`` and ``compiler``.
+        in parallel), ``simd`` (the SIMD path chosen at run time), ``simd_supported`` (the best
+        level it may choose), ``simd_cpu`` (the CPU's best), ``simd_compiled`` (the best level
+        compiled in), ``sanitize`` and ``compiler``.
 
     Example:
         >>> import torchsat

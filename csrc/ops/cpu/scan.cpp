@@ -30,10 +30,11 @@ Simd detect() {
   return Simd::Scalar;
 }
 
-// TORCHSAT_SIMD=scalar|avx2|avx512f caps the level below what the CPU has, as if the CPU had
-// no more (set_simd() then refuses the levels above it); a level the CPU lacks is ignored.
+// TORCHSAT_SIMD=scalar|avx2|avx512f caps the level below what the CPU has (and the build
+// compiled), as if the CPU had no more (set_simd() then refuses the levels above it); a level
+// the CPU lacks is ignored.
 Simd capped_level() {
-  Simd level = detect();
+  Simd level = std::min(detect(), simd_compiled());
   if (const char* env = std::getenv("TORCHSAT_SIMD")) {
     const std::string s(env);
     Simd want = level;
@@ -273,7 +274,7 @@ Simd simd_level() { return static_cast<Simd>(level_ref().load(std::memory_order_
 
 Simd set_simd(Simd level) {
   TORCH_CHECK(static_cast<int>(level) <= static_cast<int>(simd_supported()),
-              "set_simd(): this CPU supports at most '", simd_name(simd_supported()),
+              "set_simd(): this CPU and build support at most '", simd_name(simd_supported()),
               "', but got '", simd_name(level), "'");
   return static_cast<Simd>(level_ref().exchange(static_cast<int>(level)));
 }

@@ -32,6 +32,12 @@
 #define TS_INLINE inline __attribute__((always_inline))
 #define TS_INLINE_LAMBDA __attribute__((always_inline))
 
+// How many levels are compiled in (setup.py's TORCHSAT_SIMD_LEVELS): 1 scalar, 2 up to avx2,
+// 3 up to avx512f. A sanitizer build compiles only those its machine can run.
+#ifndef TORCHSAT_SIMD_LEVELS
+#define TORCHSAT_SIMD_LEVELS 3
+#endif
+
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
 #define TORCHSAT_X86_LEVELS 1
 #define TS_TARGET_AVX2 __attribute__((target("avx2,fma")))
@@ -54,7 +60,11 @@ enum class Simd : int { Scalar = 0, Avx2 = 1, Avx512 = 2 };
 
 // The best level this CPU has.
 Simd simd_cpu();
-// The best level torchsat may use: simd_cpu(), or less where TORCHSAT_SIMD caps it.
+// The best level compiled in (TORCHSAT_SIMD_LEVELS).
+constexpr Simd simd_compiled() {
+  return static_cast<Simd>(TORCHSAT_X86_LEVELS ? (TORCHSAT_SIMD_LEVELS < 3 ? TORCHSAT_SIMD_LEVELS - 1 : 2) : 0);
+}
+// The best level torchsat may use: simd_cpu() capped by simd_compiled() and by TORCHSAT_SIMD.
 Simd simd_supported();
 // The level in use (simd_supported() unless changed with set_simd()).
 Simd simd_level();
@@ -88,8 +98,10 @@ decltype(auto) run_scalar(A&&... a) {
 template <typename K, typename... A>
 decltype(auto) dispatch(Simd level, A&&... a) {
 #if TORCHSAT_X86_LEVELS
-  if (level == Simd::Avx512) return run_avx512<K>(std::forward<A>(a)...);
-  if (level == Simd::Avx2) return run_avx2<K>(std::forward<A>(a)...);
+  if constexpr (simd_compiled() >= Simd::Avx512)
+    if (level == Simd::Avx512) return run_avx512<K>(std::forward<A>(a)...);
+  if constexpr (simd_compiled() >= Simd::Avx2)
+    if (level == Simd::Avx2) return run_avx2<K>(std::forward<A>(a)...);
 #endif
   (void)level;
   return run_scalar<K>(std::forward<A>(a)...);
