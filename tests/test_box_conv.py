@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-import torchsat.nn
+import torchsat._box_conv
 from torchsat.nn import BoxConv2d, box_conv2d
 
 
@@ -80,7 +80,7 @@ def test_gradcheck(gen: torch.Generator) -> None:
 def test_chunks_and_gradients_vs_reference(chunk: int, monkeypatch: pytest.MonkeyPatch, gen: torch.Generator) -> None:
     # every chunking of the input channels: values, the image gradient against autograd through the
     # explicit kernels, and the edge gradients against central differences of them
-    monkeypatch.setattr(torchsat.nn, "_BOX_CONV_CHUNK", chunk)
+    monkeypatch.setattr(torchsat._box_conv, "_BOX_CONV_CHUNK", chunk)
     x = torch.rand(2, 3, 6, 7, generator=gen, dtype=torch.float64, requires_grad=True)
     params = [p.requires_grad_() for p in random_boxes(3, 2, 6, 7, gen)]
     for normalized in (True, False):
