@@ -212,6 +212,23 @@ def batch_padded(x: Tensor | None, bdim: int | None, ndim: int, expand: int | No
     return x.expand(expand, *x.shape[1:]) if bdim is None and expand is not None else x
 
 
+def batch_broadcast(size: int, in_dims, first: Tensor, *rest: Tensor | None) -> tuple[Tensor | None, ...]:
+    """Fold the vmapped dimension into the leading dimension of ``first`` and of what broadcasts to it.
+
+    ``first`` comes back as ``(B, *per_sample)`` (:func:`batch_first`), each of ``rest`` as
+    ``(B or 1, 1, ..., *its shape)`` with as many dimensions (:func:`batch_padded`): the
+    arguments that broadcast to one sample of ``first`` broadcast to the batch. ``in_dims``
+    holds the vmapped dimension of ``first`` and then of each of ``rest``.
+    """
+    x = batch_first(first, in_dims[0], size)
+    return x, *(batch_padded(a, d, x.dim() - 1) for a, d in zip(rest, in_dims[1:]))
+
+
+def fold(x: Tensor) -> Tensor:
+    """A ``(B, N, ...)`` tensor as ``(B * N, ...)``: the vmapped batch folded into the operator's batch."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
 def batched_out(x: Tensor, batch: int) -> tuple[Tensor, int | None]:
     """A folded ``(B * N, ...)`` output as ``(B, N, ...)`` with out_dim 0; an empty placeholder as unbatched."""
     if x.dim() == 1 and x.numel() == 0:
@@ -222,6 +239,24 @@ def batched_out(x: Tensor, batch: int) -> tuple[Tensor, int | None]:
 def logical_shape(x: Tensor, bdim: int | None) -> tuple[int, ...]:
     """The per-sample shape of ``x`` (its shape without the vmapped dimension)."""
     return tuple(x.shape) if bdim is None else tuple(x.shape[:bdim]) + tuple(x.shape[bdim + 1 :])
+
+
+def save(ctx, *tensors: Tensor | None, **attrs) -> None:
+    """The usual ``setup_context``: ``attrs`` on ``ctx``, ``tensors`` saved, no materialised zero gradients."""
+    for name, value in attrs.items():
+        setattr(ctx, name, value)
+    ctx.save_for_backward(*tensors)
+    ctx.set_materialize_grads(False)
+
+
+def masked(values, mask) -> tuple:
+    """``values`` with None where ``mask`` is False (the gradients nobody asked for)."""
+    return tuple(v if m else None for v, m in zip(values, mask))
+
+
+def zeros_for_none(tangents, outputs) -> tuple[Tensor, ...]:
+    """The tangents of ``outputs``, zeros where a tangent is None (an op's tuple of results needs all)."""
+    return tuple(t if t is not None else torch.zeros_like(o) for t, o in zip(tangents, outputs))
 
 
 def add(a: Tensor | None, b: Tensor | None) -> Tensor | None:

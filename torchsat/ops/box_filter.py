@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from torchsat import _func
-from torchsat._func import add, batch_first, batch_padded, logical_shape
+from torchsat._func import add, batch_broadcast, batch_first, batch_padded, logical_shape, masked, save, zeros_for_none
 from torchsat.ops._common import _NATIVE, _check_border, _expandable, _lib, _nonempty, _OpSet
 
 
@@ -108,12 +108,11 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
 
 def _box_filter_setup_context(ctx, inputs, output) -> None:
     input, radius_y, radius_x, border, _table_dtype, _offset = inputs
-    ctx.border = border
-    ctx.channels_last = _func.is_channels_last(input)  # the image gradient keeps the image's layout
     needs_r = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
-    # The image gradient needs only the radii; the input is kept only for radius gradients.
-    ctx.save_for_backward(input if needs_r else None, radius_y, radius_x)
-    ctx.set_materialize_grads(False)
+    # The image gradient needs only the radii (and keeps the image's layout); the input is kept
+    # only for radius gradients.
+    channels_last = _func.is_channels_last(input)
+    save(ctx, input if needs_r else None, radius_y, radius_x, border=border, channels_last=channels_last)
 
 
 def _box_filter_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None = None):
@@ -126,14 +125,7 @@ def _box_filter_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None
     # the output gradient, made the image's
     grad = _func.to_channels_last(grad, ctx.channels_last and mask[0])
     g_in, g_ry, g_rx = ops.box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
-    return (
-        g_in if mask[0] else None,
-        g_ry if mask[1] else None,
-        g_rx if mask[2] else None,
-        None,
-        None,
-        None,
-    )
+    return (*masked((g_in, g_ry, g_rx), mask), None, None, None)
 
 
 def _radius_tangent(derivs: tuple[Tensor, Tensor], t_ry: Tensor | None, t_rx: Tensor | None) -> Tensor | None:
@@ -156,20 +148,13 @@ def _box_filter_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
     return tangent.to(output.dtype)
 
 
-def _filter_batch(info, in_dims, input, *per_pixel):
-    """Fold the vmapped dimension into the leading dimensions of an image and its broadcastable arguments."""
-    x = batch_first(input, in_dims[0], info.batch_size)
-    nd = x.dim() - 1
-    return x, *(batch_padded(a, d, nd) for a, d in zip(per_pixel, in_dims[1:]))
-
-
 def _same_radius(radius_y: Tensor, radius_x: Tensor, in_dims) -> bool:
     """Whether the two radii are one tensor (the operators check and convert it once)."""
     return radius_y is radius_x and in_dims[0] == in_dims[1]
 
 
 def _box_filter_vmap(info, in_dims, input, radius_y, radius_x, border, table_dtype, offset):
-    x, ry, rx, off = _filter_batch(info, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset)
+    x, ry, rx, off = batch_broadcast(info.batch_size, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset)
     if _same_radius(radius_y, radius_x, in_dims[1:3]):
         rx = ry
     return _lib.box_filter(x, ry, rx, border, table_dtype, off), 0
@@ -187,14 +172,21 @@ _func.register_autograd(
 def _box_filter_with_derivs_setup_context(ctx, inputs, output) -> None:
     input, radius_y, radius_x, border = inputs
     _out, deriv_y, deriv_x = output
-    ctx.border = border
-    ctx.iso = radius_x is None
-    ctx.channels_last = _func.is_channels_last(input)
+    iso = radius_x is None
     ctx.mark_non_differentiable(deriv_y, deriv_x)
     # The radius gradients are grad * deriv, with no second pass over a table. The input is only
     # passed on so that a double backward through them reaches the backward op's clear error.
-    ctx.save_for_backward(input, radius_y, radius_x, deriv_y, None if ctx.iso else deriv_x)
-    ctx.set_materialize_grads(False)
+    save(
+        ctx,
+        input,
+        radius_y,
+        radius_x,
+        deriv_y,
+        None if iso else deriv_x,
+        border=border,
+        iso=iso,
+        channels_last=_func.is_channels_last(input),
+    )
 
 
 def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx, *, ops: _OpSet | None = None):
@@ -209,7 +201,7 @@ def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx, *, 
     g_in, g_ry, g_rx = ops.box_filter_backward(
         grad, input, radius_y, radius_x, ctx.border, mask, deriv_y=deriv_y, deriv_x=deriv_x
     )
-    return (g_in if mask[0] else None, g_ry if mask[1] else None, g_rx if mask[2] else None, None)
+    return (*masked((g_in, g_ry, g_rx), mask), None)
 
 
 def _box_filter_with_derivs_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
@@ -226,7 +218,7 @@ def _box_filter_with_derivs_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
 
 
 def _box_filter_with_derivs_vmap(info, in_dims, input, radius_y, radius_x, border):
-    x, ry, rx = _filter_batch(info, in_dims[:3], input, radius_y, radius_x)
+    x, ry, rx = batch_broadcast(info.batch_size, in_dims[:3], input, radius_y, radius_x)
     out, deriv_y, deriv_x = _lib._box_filter_with_derivs(x, ry, rx, border)
     return (out, deriv_y, deriv_x), (0, 0, None if rx is None else 0)
 
@@ -242,9 +234,7 @@ _func.register_autograd(
 
 def _box_filter_bwd_setup_context(ctx, inputs, output) -> None:
     grad, input, radius_y, radius_x, border, mask, *_derivs = inputs
-    ctx.border = border
-    ctx.save_for_backward(grad, radius_y, radius_x)
-    ctx.set_materialize_grads(False)
+    save(ctx, grad, radius_y, radius_x, border=border)
 
 
 def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx, *, ops: _OpSet | None = None):
@@ -286,7 +276,7 @@ def _box_filter_bwd_jvp(ctx, inputs, output, t_grad, t_input, t_ry, t_rx, _tb, _
     if t_input is not None and (mask[1] or mask[2]):
         parts = _lib._box_filter_backward(grad, t_input, radius_y, radius_x, border, [False, *mask[1:]])
         tangents = [add(t, p) if m else t for t, p, m in zip(tangents, parts, [False, *mask[1:]])]
-    return tuple(t if t is not None else torch.zeros_like(o) for t, o in zip(tangents, output))
+    return zeros_for_none(tangents, output)
 
 
 def _box_filter_bwd_vmap(info, in_dims, grad, input, radius_y, radius_x, border, mask, deriv_y, deriv_x):

@@ -6,7 +6,17 @@ import torch
 from torch import Tensor
 
 from torchsat import _func
-from torchsat._func import add, batch_first, batch_padded, batched_out, logical_shape
+from torchsat._func import (
+    add,
+    batch_broadcast,
+    batch_first,
+    batched_out,
+    fold,
+    logical_shape,
+    masked,
+    save,
+    zeros_for_none,
+)
 from torchsat.ops._common import _NATIVE, _check_border, _expandable, _lib, _nonempty, _OpSet
 
 
@@ -93,10 +103,7 @@ def _box_sample_backward_fake(grad, table, grid, half_size, border, output_mask)
 
 def _box_sample_setup_context(ctx, inputs, output) -> None:
     table, grid, half_size, border = inputs
-    ctx.border = border
-    ctx.half_shape = half_size.shape
-    ctx.save_for_backward(table, grid, half_size)
-    ctx.set_materialize_grads(False)
+    save(ctx, table, grid, half_size, border=border, half_shape=half_size.shape)
 
 
 def _box_sample_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None = None):
@@ -106,12 +113,7 @@ def _box_sample_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None
     if grad is None or not any(mask):
         return None, None, None, None
     g_table, g_grid, g_half = ops.box_sample_backward(grad, table, grid, half_size, ctx.border, mask)
-    return (
-        g_table if mask[0] else None,
-        g_grid if mask[1] else None,
-        g_half.sum_to_size(ctx.half_shape) if mask[2] else None,
-        None,
-    )
+    return (*masked((g_table, g_grid, g_half.sum_to_size(ctx.half_shape) if mask[2] else None), mask), None)
 
 
 def _per_channel_sample_derivs(table: Tensor, grid: Tensor, half_size: Tensor, border: str, mask):
@@ -159,10 +161,8 @@ def _box_sample_jvp(ctx, inputs, output, t_table, t_grid, t_half, _t_border=None
 
 def _sample_inputs(grid: Tensor, g_dim: int | None, half_size: Tensor, h_dim: int | None, b: int, n: int):
     """A vmapped grid and half size as ``(B, N, [K,] Ho, Wo, 2)`` (views: shared ones expanded)."""
-    rank = grid.dim() - (g_dim is not None)  # 4, or 5 for per-channel grids
-    grid = batch_first(grid, g_dim, b)
+    grid, half = batch_broadcast(b, (g_dim, h_dim), grid, half_size)
     spatial = grid.shape[2:]
-    half = batch_padded(half_size, h_dim, rank)
     return grid.expand(b, n, *spatial), half.expand(b, n, *spatial)
 
 
@@ -179,7 +179,6 @@ def _box_sample_vmap(info, in_dims, table, grid, half_size, border):
         out = _lib.box_sample(table, fold_rows(grid), fold_rows(half), border)
         return out.reshape(n, out.shape[1], b, ho, wo), 2
     table = table.movedim(t_dim, 0)
-    fold = lambda x: x.reshape(b * n, *x.shape[2:])  # noqa: E731
     out = _lib.box_sample(fold(table), fold(grid), fold(half), border)
     return batched_out(out, b)
 
@@ -195,11 +194,7 @@ _func.register_autograd(
 
 def _box_sample_bwd_setup_context(ctx, inputs, output) -> None:
     grad, table, grid, half_size, border, mask = inputs
-    ctx.border = border
-    ctx.mask = mask
-    ctx.half_shape = half_size.shape
-    ctx.save_for_backward(grad, table, grid, half_size)
-    ctx.set_materialize_grads(False)
+    save(ctx, grad, table, grid, half_size, border=border, mask=mask, half_shape=half_size.shape)
 
 
 def _box_sample_bwd_backward(ctx, gg_table, gg_grid, gg_half, *, ops: _OpSet | None = None):
@@ -241,7 +236,7 @@ def _box_sample_bwd_jvp(ctx, inputs, output, t_grad, t_table, t_grid, t_half, *_
             continue
         parts = _lib._box_sample_backward(g, tab, grid, half_size, border, [mask[0] and tab is table, *mask[1:]])
         tangents = [add(t, p) if m else t for t, p, m in zip(tangents, parts, [mask[0] and tab is table, *mask[1:]])]
-    return tuple(t if t is not None else torch.zeros_like(o) for t, o in zip(tangents, output))
+    return zeros_for_none(tangents, output)
 
 
 def _box_sample_bwd_vmap(info, in_dims, grad, table, grid, half_size, border, mask):
@@ -255,7 +250,6 @@ def _box_sample_bwd_vmap(info, in_dims, grad, table, grid, half_size, border, ma
     grid_shared = grid_shape[0] == 1
     half_shared = len(half_shape) < len(grid_shape) or half_shape[0] == 1
     grid, half = _sample_inputs(grid, g_dim, half_size, h_dim, b, n)
-    fold = lambda x: x.reshape(b * n, *x.shape[2:])  # noqa: E731
     outs = _lib._box_sample_backward(fold(grad), fold(table), fold(grid), fold(half), border, mask)
     outs, dims = zip(*(batched_out(o, b) for o in outs))
     outs = list(outs)
