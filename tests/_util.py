@@ -7,8 +7,10 @@ import resource
 from collections.abc import Iterator
 
 import torch
+from torch.autograd import gradgradcheck
 from torch.utils._python_dispatch import TorchDispatchMode
 
+import torchsat
 from torchsat import _C
 
 #: (rtol, atol) for comparing an op's output with the float64 reference, per input dtype.
@@ -54,6 +56,60 @@ def assert_deterministic(run) -> None:
         assert torch.equal(u, v)
     torch.set_num_threads(1)
     assert torch.equal(a[0], run()[0])
+
+
+def assert_box_sample_deterministic(
+    table: torch.Tensor, grid: torch.Tensor, half: torch.Tensor, grad: torch.Tensor, border: str
+) -> None:
+    """``box_sample`` and its three gradients (``table``, ``grid``, ``half`` require grad, ``grad``
+    is the output gradient) pass :func:`assert_deterministic`."""
+
+    def run() -> tuple[torch.Tensor, ...]:
+        out = torchsat.box_sample(table, grid, half, border=border)
+        return (out, *torch.autograd.grad((out * grad).sum(), (table, grid, half)))
+
+    assert_deterministic(run)
+
+
+def assert_box_sample_table_twice_differentiable(
+    x: torch.Tensor, grid: torch.Tensor, half: torch.Tensor, border: str
+) -> None:
+    """gradgradcheck of ``box_sample`` in the table of the float64 image ``x``, and in ``x`` through ``sat``."""
+    table = torchsat.sat(x.detach()).requires_grad_()
+    assert gradgradcheck(lambda t: torchsat.box_sample(t, grid, half, border=border), (table,))
+    x = x.detach().requires_grad_()
+    assert gradgradcheck(lambda a: torchsat.box_sample(torchsat.sat(a), grid, half, border=border), (x,))
+
+
+def assert_box_sample_compiles(x: torch.Tensor, grid: torch.Tensor, half: torch.Tensor, border: str) -> None:
+    """``box_sample`` of ``sat`` under ``torch.compile(fullgraph=True)`` gives eager's values and gradients.
+
+    ``x``, ``grid`` and ``half`` require grad; the compiled function wraps each in a pointwise op.
+    """
+    torch._dynamo.reset()
+
+    def f(x: torch.Tensor, grid: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+        return torchsat.box_sample(torchsat.sat(x * 2.0), grid.clamp(-1.2, 1.2), half * 1.5, border=border)
+
+    out, ref = torch.compile(f, fullgraph=True)(x, grid, half), f(x, grid, half)
+    torch.testing.assert_close(out, ref)
+    for a, b in zip(torch.autograd.grad(out.sum(), (x, grid, half)), torch.autograd.grad(ref.sum(), (x, grid, half))):
+        torch.testing.assert_close(a, b)
+
+
+def opcheck_box_sample_backward(
+    grad: torch.Tensor, table: torch.Tensor, grid: torch.Tensor, half: torch.Tensor, border: str
+) -> None:
+    """``opcheck`` of ``_box_sample_backward`` for the output masks a backward asks for, one input or several."""
+    op = torch.ops.torchsat._box_sample_backward.default
+    for mask in ([True, False, False], [False, True, True], [False, False, True]):
+        torch.library.opcheck(op, (grad, table.detach(), grid.detach(), half.detach(), border, mask))
+
+
+def opcheck_samples(op: torch._ops.OpOverload, samples) -> None:
+    """``torch.library.opcheck`` of ``op`` on each ``(args, kwargs)`` of ``samples``."""
+    for args, kwargs in samples:
+        torch.library.opcheck(op, args, kwargs)
 
 
 def capture_calls(target: torch._ops.OpOverload, fn) -> list:

@@ -6,9 +6,16 @@ import pytest
 import scipy.ndimage as ndi
 import torch
 import torch.nn.functional as F
-from _util import assert_deterministic, capture_calls
+from _util import (
+    assert_box_sample_compiles,
+    assert_box_sample_deterministic,
+    assert_box_sample_table_twice_differentiable,
+    capture_calls,
+    opcheck_box_sample_backward,
+    opcheck_samples,
+)
 from reference import BORDERS, box_sample_ref
-from torch.autograd import gradcheck, gradgradcheck
+from torch.autograd import gradcheck
 
 import torchsat
 
@@ -286,11 +293,9 @@ def test_gradcheck_through_sat(gen: torch.Generator) -> None:
 
 @pytest.mark.parametrize("border", BORDERS)
 def test_gradgradcheck_table(border: str, gen: torch.Generator) -> None:
-    table = torchsat.sat(torch.rand(1, 2, 3, 4, generator=gen, dtype=torch.float64)).requires_grad_()
+    x = torch.rand(1, 2, 3, 4, generator=gen, dtype=torch.float64)
     grid, half = random_boxes(1, 2, 2, 3, 4, gen)
-    assert gradgradcheck(lambda t: torchsat.box_sample(t, grid, half, border=border), (table,))
-    x = torch.rand(1, 1, 3, 4, generator=gen, dtype=torch.float64, requires_grad=True)
-    assert gradgradcheck(lambda a: torchsat.box_sample(torchsat.sat(a), grid, half, border=border), (x,))
+    assert_box_sample_table_twice_differentiable(x, grid, half, border)
 
 
 @pytest.mark.usefixtures("restore_threads")
@@ -300,12 +305,7 @@ def test_determinism(gen: torch.Generator) -> None:
     grid = (torch.rand(2, 120, 90, 2, generator=gen) * 2.2 - 1.1).requires_grad_()
     half = (torch.rand(2, 120, 90, 2, generator=gen) * 0.5).requires_grad_()
     g = torch.rand(2, 3, 120, 90, generator=gen)
-
-    def run() -> tuple[torch.Tensor, ...]:
-        out = torchsat.box_sample(table, grid, half, border="reflect")
-        return (out, *torch.autograd.grad((out * g).sum(), (table, grid, half)))
-
-    assert_deterministic(run)
+    assert_box_sample_deterministic(table, grid, half, g, "reflect")
 
 
 # ----------------------------------------------------------------------------- op registration
@@ -327,8 +327,7 @@ def test_opcheck_box_sample(gen: torch.Generator) -> None:
         ((t, grid, half[:1, :1, :1].clone()), {"border": "replicate"}),
         ((t.float(), grid.float(), half.float().requires_grad_()), {}),
     ]
-    for args, kwargs in samples:
-        torch.library.opcheck(op, args, kwargs)
+    opcheck_samples(op, samples)
 
 
 def test_opcheck_box_sample_backward(gen: torch.Generator) -> None:
@@ -346,8 +345,7 @@ def test_opcheck_box_sample_backward(gen: torch.Generator) -> None:
         assert calls, "box_sample's backward did not call torchsat::_box_sample_backward"
         for args, kwargs in calls:
             torch.library.opcheck(op, args, kwargs)
-    for mask in ([True, False, False], [False, True, True], [False, False, True]):
-        torch.library.opcheck(op, (g, table.detach(), grid.detach(), half.detach(), "wrap", mask))
+    opcheck_box_sample_backward(g, table, grid, half, "wrap")
 
 
 def test_opcheck_box_sample_backward_table_path_requires_grad(gen: torch.Generator) -> None:
@@ -369,19 +367,10 @@ def test_double_backward_through_grid_is_a_clear_error(gen: torch.Generator) -> 
 
 
 def test_compile(gen: torch.Generator) -> None:
-    torch._dynamo.reset()
-
-    def f(x: torch.Tensor, grid: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
-        return torchsat.box_sample(torchsat.sat(x * 2.0), grid.clamp(-1.2, 1.2), half * 1.5, border="wrap")
-
-    cf = torch.compile(f, fullgraph=True)
     x = torch.rand(2, 3, 8, 9, generator=gen, requires_grad=True)
     grid = (torch.rand(2, 4, 5, 2, generator=gen) * 2 - 1).requires_grad_()
     half = (torch.rand(2, 4, 5, 2, generator=gen) * 0.3 + 0.05).requires_grad_()
-    out, ref = cf(x, grid, half), f(x, grid, half)
-    torch.testing.assert_close(out, ref)
-    for a, b in zip(torch.autograd.grad(out.sum(), (x, grid, half)), torch.autograd.grad(ref.sum(), (x, grid, half))):
-        torch.testing.assert_close(a, b)
+    assert_box_sample_compiles(x, grid, half, "wrap")
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -5,9 +5,16 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _util import assert_deterministic, capture_calls
+from _util import (
+    assert_box_sample_compiles,
+    assert_box_sample_deterministic,
+    assert_box_sample_table_twice_differentiable,
+    capture_calls,
+    opcheck_box_sample_backward,
+    opcheck_samples,
+)
 from reference import BORDERS, box_sample_ref
-from torch.autograd import gradcheck, gradgradcheck
+from torch.autograd import gradcheck
 
 import torchsat
 
@@ -182,11 +189,9 @@ def test_gradcheck_shared_grid_shared_form(gen: torch.Generator) -> None:
 
 @pytest.mark.parametrize("border", BORDERS)
 def test_gradgradcheck_table(border: str, gen: torch.Generator) -> None:
-    table = torchsat.sat(image(1, 2, 3, 4, gen)).requires_grad_()
+    x = image(1, 2, 3, 4, gen)
     grid, half = boxes((1, 4, 2, 2), gen)
-    assert gradgradcheck(lambda t: torchsat.box_sample(t, grid, half, border=border), (table,))
-    x = image(1, 2, 3, 4, gen).requires_grad_()
-    assert gradgradcheck(lambda a: torchsat.box_sample(torchsat.sat(a), grid, half, border=border), (x,))
+    assert_box_sample_table_twice_differentiable(x, grid, half, border)
 
 
 @pytest.mark.usefixtures("restore_threads")
@@ -196,12 +201,7 @@ def test_determinism(gen: torch.Generator) -> None:
     grid.requires_grad_()
     half = half[:, :, :1, :1].clone().requires_grad_()
     g = torch.rand(3, 6, 30, 20, generator=gen)
-
-    def run() -> tuple[torch.Tensor, ...]:
-        out = torchsat.box_sample(table, grid, half, border="symmetric")
-        return (out, *torch.autograd.grad((out * g).sum(), (table, grid, half)))
-
-    assert_deterministic(run)
+    assert_box_sample_deterministic(table, grid, half, g, "symmetric")
 
 
 # ----------------------------------------------------------------------------- registration
@@ -217,8 +217,7 @@ def test_opcheck(gen: torch.Generator) -> None:
         ((t.clone().requires_grad_(), grid.clone().requires_grad_(), half.clone().requires_grad_()), {}),
         ((t.float(), grid.float(), half.float().requires_grad_()), {"border": "circular"}),
     ]
-    for args, kwargs in samples:
-        torch.library.opcheck(ops.box_sample.default, args, kwargs)
+    opcheck_samples(ops.box_sample.default, samples)
 
 
 def test_opcheck_backward(gen: torch.Generator) -> None:
@@ -233,26 +232,16 @@ def test_opcheck_backward(gen: torch.Generator) -> None:
     assert calls
     for args, kwargs in calls:
         torch.library.opcheck(op, args, kwargs)
-    for mask in ([True, False, False], [False, True, True], [False, False, True]):
-        torch.library.opcheck(op, (g, table.detach(), grid.detach(), half.detach(), "zeros", mask))
+    opcheck_box_sample_backward(g, table, grid, half, "zeros")
     gr = g.clone().requires_grad_()  # the table path is twice differentiable
     torch.library.opcheck(op, (gr, table.detach(), grid.detach(), half.detach(), "zeros", [True, False, False]))
 
 
 def test_compile(gen: torch.Generator) -> None:
-    torch._dynamo.reset()
-
-    def f(x: torch.Tensor, grid: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
-        return torchsat.box_sample(torchsat.sat(x * 2.0), grid.clamp(-1.2, 1.2), half * 1.5, border="symmetric")
-
-    cf = torch.compile(f, fullgraph=True)
     x = torch.rand(2, 3, 8, 9, generator=gen, requires_grad=True)
     grid = (torch.rand(1, 6, 4, 5, 2, generator=gen) * 2 - 1).requires_grad_()
     half = (torch.rand(1, 6, 1, 1, 2, generator=gen) * 0.3 + 0.05).requires_grad_()
-    out, ref = cf(x, grid, half), f(x, grid, half)
-    torch.testing.assert_close(out, ref)
-    for a, b in zip(torch.autograd.grad(out.sum(), (x, grid, half)), torch.autograd.grad(ref.sum(), (x, grid, half))):
-        torch.testing.assert_close(a, b)
+    assert_box_sample_compiles(x, grid, half, "symmetric")
 
 
 @pytest.mark.parametrize("border", ["zeros", "reflect", "replicate"])
