@@ -12,6 +12,7 @@ from _common import (
     print_table,
     run_caption,
 )
+from _tables import median_of, ratio, ratios, target
 
 TORCHSAT_METHODS = ["torchsat", "torchsat, image table"]
 PEERS = ["cumsum+gather", "cv2", "kornia", "avg_pool2d", "scipy"]
@@ -20,14 +21,7 @@ CASES = ["r=7", "r=31", "per-pixel r∈[0,31]"]
 
 
 def _med(rows: list[dict[str, Any]], case: str, method: str, mode: str) -> float | None:
-    for r in rows:
-        if (r["case"], r["method"], r["mode"]) == (case, method, mode) and r["timing"] is not None:
-            return r["timing"].median
-    return None
-
-
-def _ratio(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None or b == 0 else a / b
+    return median_of(rows, case=case, method=method, mode=mode)
 
 
 def _rows(data: dict[str, Any], level: str | None) -> list[dict[str, Any]]:
@@ -47,14 +41,18 @@ def _time_rows(rows: list[dict[str, Any]], methods: list[str], *, level_rows: bo
             note = "; ".join(r["note"] for r in mine if r.get("note"))
             if f is None and fb is None and not note:
                 continue
-            ratios = [_ratio(fb, f), _ratio(f, _med(rows, case, "cv2", "forward"))]
+            times = {
+                "fwd": f,
+                "fwd+bwd": fb,
+                "cv2 fwd": _med(rows, case, "cv2", "forward"),
+                "cumsum+gather fwd": _med(rows, case, "cumsum+gather", "forward"),
+                "cumsum+gather fwd+bwd": _med(rows, case, "cumsum+gather", "forward+backward"),
+            }
+            pairs = [("fwd+bwd", "fwd"), ("fwd", "cv2 fwd")]
             if level_rows:
-                ratios += [
-                    _ratio(_med(rows, case, "cumsum+gather", "forward"), f),
-                    _ratio(_med(rows, case, "cumsum+gather", "forward+backward"), fb),
-                ]
+                pairs += [("cumsum+gather fwd", "fwd"), ("cumsum+gather fwd+bwd", "fwd+bwd")]
             table.append(
-                [case, method, format_time(f), format_time(fb), *ratios]
+                [case, method, format_time(f), format_time(fb), *ratios(times, pairs)]
                 + ["/".join(str(n) for n in reps) + (f" {note}" if note else "")]
             )
     return table
@@ -62,36 +60,32 @@ def _time_rows(rows: list[dict[str, Any]], methods: list[str], *, level_rows: bo
 
 def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The issue's targets from one level's rows (peers included)."""
-    targets = []
+    targets: list[dict[str, Any]] = []
 
-    def target(name: str, value: float | None, limit: float, upper: bool) -> None:
-        if limit != limit:  # NaN limit: an informative row, not a target
-            met: bool | str | None = "info"
-        else:
-            met = None if value is None else (value <= limit if upper else value >= limit)
-        targets.append({"target": name, "measured": value, "limit": limit, "met": met})
+    def add(name: str, value: float | None, limit: float, upper: bool) -> None:
+        targets.append(target(name, value, limit, upper))
 
     for k in ("r=7", "r=31"):
-        target(
+        add(
             f"{k} fixed: torchsat fwd / cv2 fwd ≤ 1",
-            _ratio(_med(rows, k, "torchsat", "forward"), _med(rows, k, "cv2", "forward")),
+            ratio(_med(rows, k, "torchsat", "forward"), _med(rows, k, "cv2", "forward")),
             1.0,
             True,
         )
     pp = "per-pixel r∈[0,31]"
     ts_f, ts_fb = _med(rows, pp, "torchsat", "forward"), _med(rows, pp, "torchsat", "forward+backward")
     for k in ("r=7", "r=31"):
-        target(f"per-pixel fwd / cv2 fwd ({k}) ≤ 2", _ratio(ts_f, _med(rows, k, "cv2", "forward")), 2.0, True)
-    target(
+        add(f"per-pixel fwd / cv2 fwd ({k}) ≤ 2", ratio(ts_f, _med(rows, k, "cv2", "forward")), 2.0, True)
+    add(
         "cumsum+gather fwd / per-pixel fwd ≥ 25",
-        _ratio(_med(rows, pp, "cumsum+gather", "forward"), ts_f),
+        ratio(_med(rows, pp, "cumsum+gather", "forward"), ts_f),
         25.0,
         False,
     )
-    target("per-pixel fwd+bwd / fwd ≤ 3", _ratio(ts_fb, ts_f), 3.0, True)
-    target(
+    add("per-pixel fwd+bwd / fwd ≤ 3", ratio(ts_fb, ts_f), 3.0, True)
+    add(
         "(info) cumsum+gather fwd+bwd / torchsat per-pixel fwd+bwd",
-        _ratio(_med(rows, pp, "cumsum+gather", "forward+backward"), ts_fb),
+        ratio(_med(rows, pp, "cumsum+gather", "forward+backward"), ts_fb),
         float("nan"),
         False,
     )
@@ -194,7 +188,7 @@ def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
                     crows.append(
                         [case, method, mode]
                         + [format_time(med[lvl]) for lvl in levels]
-                        + [_ratio(med[lowest], med[lvl]) for lvl in levels[1:]]
+                        + [ratio(med[lowest], med[lvl]) for lvl in levels[1:]]
                     )
         print_table(
             ["case", "method", "mode"] + levels + [f"{lowest} / {lvl}" for lvl in levels[1:]],
@@ -224,10 +218,10 @@ def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
                     f"{m['size']}²×3",
                     round(mib, 2),
                     round(fwd, 1),
-                    _ratio(fwd, mib),
-                    _ratio(kept, mib),
+                    ratio(fwd, mib),
+                    ratio(kept, mib),
                     None if fb is None else round(fb, 1),
-                    _ratio(fb, mib),
+                    ratio(fb, mib),
                     m["method_used"],
                 ]
             )

@@ -1,14 +1,14 @@
-"""Report formatting for the benchmarks: times with units, markdown tables, progress bars."""
+"""Report formatting for the benchmarks: times with units, ratios and targets, markdown tables, progress bars."""
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["format_time", "markdown_table", "print_table", "progress"]
+__all__ = ["format_time", "markdown_table", "median_of", "print_table", "progress", "ratio", "ratios", "target"]
 
 
 def format_time(seconds: float | None) -> str:
@@ -32,6 +32,82 @@ def format_time(seconds: float | None) -> str:
             v, unit = seconds / scale, name
             break
     return f"{v:.3g} {unit}" if v < 100 else f"{v:.0f} {unit}"
+
+
+def median_of(rows: Iterable[Mapping[str, Any]], stat: str = "median", **fields: Any) -> float | None:
+    """The ``stat`` of the ``timing`` of the first timed row whose ``fields`` match (None if there is none).
+
+    Args:
+        rows: timing rows, dicts with a ``timing`` (:class:`_timing.Timing` or None) and key fields.
+        stat: the :class:`_timing.Timing` attribute to read (``"median"``, ``"min"``).
+        **fields: the key fields a row must have (``case=``, ``method=``, ...).
+
+    Returns:
+        The statistic in seconds, or None when no matching row was timed.
+
+    Example:
+        >>> class T:
+        ...     median, min = 2e-3, 1e-3
+        >>> rows = [{"case": "a", "method": "cv2", "timing": None}, {"case": "a", "method": "ts", "timing": T()}]
+        >>> median_of(rows, case="a", method="ts"), median_of(rows, "min", case="a", method="ts")
+        (0.002, 0.001)
+        >>> median_of(rows, case="a", method="cv2") is None
+        True
+    """
+    for r in rows:
+        if r["timing"] is not None and all(r[k] == v for k, v in fields.items()):
+            return getattr(r["timing"], stat)
+    return None
+
+
+def ratio(a: float | None, b: float | None) -> float | None:
+    """``a / b``, or None where either is missing or ``b`` is 0.
+
+    Example:
+        >>> ratio(3.0, 2.0), ratio(None, 2.0), ratio(1.0, 0.0)
+        (1.5, None, None)
+    """
+    return None if a is None or b is None or b == 0 else a / b
+
+
+def ratios(times: Mapping[Any, float | None], pairs: Iterable[tuple[Any, Any]]) -> list[float | None]:
+    """The cells of a ratio row: :func:`ratio` of ``times[a]`` and ``times[b]`` for each ``(a, b)``.
+
+    Args:
+        times: time (or None) per method.
+        pairs: ``(numerator, denominator)`` methods, one per cell; a method ``times`` lacks is missing.
+
+    Returns:
+        One ratio (or None) per pair.
+
+    Example:
+        >>> ratios({"auto": 2.0, "copy": 1.0, "cv2": None}, [("auto", "copy"), ("cv2", "auto"), ("copy", "x")])
+        [2.0, None, None]
+    """
+    return [ratio(times.get(a), times.get(b)) for a, b in pairs]
+
+
+def target(name: str, value: float | None, limit: float, upper: bool) -> dict[str, Any]:
+    """One target of a report: ``value`` against ``limit``, an upper bound (``upper``) or a lower one.
+
+    Args:
+        name: what is compared, with the bound (``"auto/cv2 ≤ 1"``).
+        value: the measured ratio, or None when it was not measured.
+        limit: the bound; NaN for an informative row that is no target.
+        upper: whether ``value`` must be at most ``limit`` (else at least).
+
+    Returns:
+        ``{"target", "measured", "limit", "met"}``, ``met`` True, False, None (not measured) or ``"info"``.
+
+    Example:
+        >>> target("a/b ≤ 1", 0.8, 1.0, True)["met"], target("a/b ≥ 5", 4.0, 5.0, False)["met"]
+        (True, False)
+    """
+    if limit != limit:  # NaN limit: an informative row, not a target
+        met: bool | str | None = "info"
+    else:
+        met = None if value is None else (value <= limit if upper else value >= limit)
+    return {"target": name, "measured": value, "limit": limit, "met": met}
 
 
 def markdown_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:

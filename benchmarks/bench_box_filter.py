@@ -77,12 +77,8 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
-import re
-import resource
-import subprocess
 import sys
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -100,6 +96,7 @@ from _common import (
     time_fn,
     write_json,
 )
+from _peak_memory import peak_extra_kib, run_children
 
 try:
     import cv2
@@ -397,13 +394,6 @@ def time_case(
 # Peak memory, one subprocess per case.
 
 
-def _status_kib(field: str) -> int:
-    m = re.search(rf"^{field}:\s+(\d+) kB", Path("/proc/self/status").read_text(), re.M)
-    if m is None:
-        raise RuntimeError(f"/proc/self/status has no {field}")
-    return int(m.group(1))
-
-
 def memory_child(spec: dict[str, Any]) -> dict[str, Any]:
     """Measure one case's peak resident memory (run inside a fresh subprocess).
 
@@ -413,8 +403,8 @@ def memory_child(spec: dict[str, Any]) -> dict[str, Any]:
 
     Returns:
         ``{"input_bytes", "rss_before_kib", "fwd_extra_kib", "fwd_retained_kib", "fwdbwd_extra_kib",
-        "method_used"}``: peaks above the RSS before the call, and the RSS still held after the
-        forward (output + tensors saved for backward).
+        "method_used"}`` (:func:`_peak_memory.peak_extra_kib`): peaks above the RSS before the call,
+        and the RSS still held after the forward (output + tensors saved for backward).
     """
     torch.set_num_threads(spec["threads"])
     if cv2 is not None:
@@ -438,34 +428,8 @@ def memory_child(spec: dict[str, Any]) -> dict[str, Any]:
     f = forward_fns(case, x, r)[method]
     x.requires_grad_(grad)
     r.requires_grad_(grad and case.startswith("per-pixel"))
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        how = "VmHWM after clear_refs"
-
-        def peak_kib() -> int:
-            return _status_kib("VmHWM")
-    except OSError:
-        how = "ru_maxrss"
-
-        def peak_kib() -> int:
-            return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-
-    before = _status_kib("VmRSS")
-    out = f(x, r)
-    fwd = peak_kib() - before
-    retained = _status_kib("VmRSS") - before  # the output plus what autograd saved
-    fwdbwd = None
-    if grad:
-        out.backward(gout)
-        fwdbwd = peak_kib() - before
-    return {
-        "input_bytes": x.numel() * x.element_size(),
-        "rss_before_kib": before,
-        "fwd_extra_kib": fwd,
-        "fwd_retained_kib": retained,
-        "fwdbwd_extra_kib": fwdbwd,
-        "method_used": how,
-    }
+    result = peak_extra_kib(lambda: f(x, r), (lambda out: out.backward(gout)) if grad else None)
+    return {"input_bytes": x.numel() * x.element_size(), **result}
 
 
 def measure_memory(specs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -477,17 +441,7 @@ def measure_memory(specs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     Returns:
         The specs, each updated with the child's result (or ``error``).
     """
-    out = []
-    for spec in progress(specs, desc="memory"):
-        cmd = [sys.executable, __file__, "--memory-child", json.dumps(spec)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, check=False)
-        row = dict(spec)
-        if proc.returncode == 0:
-            row.update(json.loads(proc.stdout.strip().splitlines()[-1]))
-        else:
-            row["error"] = (proc.stderr.strip().splitlines() or ["?"])[-1]
-        out.append(row)
-    return out
+    return run_children(__file__, specs)
 
 
 def memory_specs(quick: bool, size: int, threads: int, level: str | None = None) -> list[dict[str, Any]]:

@@ -37,7 +37,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import format_time, machine_info, machine_summary, num_threads, time_fn, write_json  # noqa: E402
-from bench_box_filter import _status_kib, box_filter_cumsum_gather  # noqa: E402
+from _peak_memory import status_kib  # noqa: E402
+from bench_box_filter import box_filter_cumsum_gather  # noqa: E402
 
 import torchsat  # noqa: E402
 from torchsat import envmap as E  # noqa: E402
@@ -128,9 +129,9 @@ def memory_child(spec: dict[str, Any]) -> dict[str, Any]:
     f(xs, rs)  # warm-up: lazy initialisation is not the op's memory
     x, r, _ = filter_inputs(spec["size"])
     Path("/proc/self/clear_refs").write_text("5")
-    before = _status_kib("VmRSS")
+    before = status_kib("VmRSS")
     out = f(x, r)
-    peak = _status_kib("VmHWM") - before
+    peak = status_kib("VmHWM") - before
     del out
     return {"input_bytes": x.numel() * x.element_size(), "peak_extra_kib": peak}
 

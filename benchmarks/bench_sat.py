@@ -73,6 +73,7 @@ from _common import (
     time_fn,
     write_json,
 )
+from _tables import median_of, ratio, ratios, target
 
 try:
     import cv2
@@ -302,63 +303,54 @@ def _rows(data: dict[str, Any], level: str | None) -> list[dict[str, Any]]:
 
 
 def _stat(results: list[dict[str, Any]], case: str, dtype: str, threads: int, method: str, stat: str) -> float | None:
-    for r in results:
-        if (r["case"], r["dtype"], r["threads"], r["method"]) == (case, dtype, threads, method):
-            t = r["timing"]
-            return None if t is None else getattr(t, stat)
-    return None
+    return median_of(results, stat, case=case, dtype=dtype, threads=threads, method=method)
 
 
 def _median(results: list[dict[str, Any]], case: str, dtype: str, threads: int, method: str) -> float | None:
     return _stat(results, case, dtype, threads, method, "median")
 
 
-def _ratio(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None or b == 0 else a / b
-
-
 def _targets(res: list[dict[str, Any]], keys: list[tuple[str, str, int]]) -> list[dict[str, Any]]:
     """The issue's targets (2 threads) from one level's rows (peers included)."""
-    targets = []
+    targets: list[dict[str, Any]] = []
 
-    def target(name: str, value: float | None, limit: float, upper: bool) -> None:
-        met = None if value is None else (value <= limit if upper else value >= limit)
-        targets.append({"target": name, "measured": value, "limit": limit, "upper_bound": upper, "met": met})
+    def add(name: str, value: float | None, limit: float, upper: bool) -> None:
+        targets.append({**target(name, value, limit, upper), "upper_bound": upper})
 
     t = 2
     for case in ("4096²", "8×3×512²"):
         if not any(k[0] == case and k[2] == t for k in keys):
             continue
         m = {name: _median(res, case, "float32", t, name) for name in METHODS}
-        target(f"{case} float32 auto out=/copy out ≤ 1.3", _ratio(m["auto out="], m["copy out"]), 1.3, True)
+        add(f"{case} float32 auto out=/copy out ≤ 1.3", ratio(m["auto out="], m["copy out"]), 1.3, True)
         if case == "4096²":
-            target("4096² float32 auto/cv2 ≤ 1", _ratio(m["auto"], m["cv2"]), 1.0, True)
+            add("4096² float32 auto/cv2 ≤ 1", ratio(m["auto"], m["cv2"]), 1.0, True)
     for case, dtype, threads in keys:
         if dtype == "uint8" and threads == t and case in ("1024²", "4096²", "8×3×512²"):
-            target(
+            add(
                 f"{case} uint8 auto/cv2 ≤ 1",
-                _ratio(_median(res, case, dtype, t, "auto"), _median(res, case, dtype, t, "cv2")),
+                ratio(_median(res, case, dtype, t, "auto"), _median(res, case, dtype, t, "cv2")),
                 1.0,
                 True,
             )
     return targets
 
 
-RATIO_HEADERS = [
-    "case",
-    "dtype",
-    "threads",
-    "auto/copy in",
-    "auto/copy out",
-    "auto/clone out",
-    "out=/copy out",
-    "cv2/auto",
-    "cumsum/auto",
-    "kornia/auto",
-    "doubling/copy in",
-    "doubling/auto",
-    "cv2/copy in",
+RATIOS = [
+    ("auto/copy in", ("auto", "copy in")),
+    ("auto/copy out", ("auto", "copy out")),
+    ("auto/clone out", ("auto", "clone out")),
+    ("out=/copy out", ("auto out=", "copy out")),
+    ("cv2/auto", ("cv2", "auto")),
+    ("cumsum/auto", ("cumsum", "auto")),
+    ("kornia/auto", ("kornia", "auto")),
+    ("doubling/copy in", ("doubling", "copy in")),
+    ("doubling/auto", ("doubling", "auto")),
+    ("cv2/copy in", ("cv2", "copy in")),
 ]
+"""The ratio columns of the report: header, (numerator, denominator) methods."""
+
+RATIO_HEADERS = ["case", "dtype", "threads"] + [header for header, _ in RATIOS]
 
 
 def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
@@ -436,23 +428,7 @@ def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
         rrows = []
         for case, dtype, threads in keys:
             m = {name: _median(res, case, dtype, threads, name) for name in METHODS}
-            rrows.append(
-                [
-                    case,
-                    dtype,
-                    threads,
-                    _ratio(m["auto"], m["copy in"]),
-                    _ratio(m["auto"], m["copy out"]),
-                    _ratio(m["auto"], m["clone out"]),
-                    _ratio(m["auto out="], m["copy out"]),
-                    _ratio(m["cv2"], m["auto"]),
-                    _ratio(m["cumsum"], m["auto"]),
-                    _ratio(m["kornia"], m["auto"]),
-                    _ratio(m["doubling"], m["copy in"]),
-                    _ratio(m["doubling"], m["auto"]),
-                    _ratio(m["cv2"], m["copy in"]),
-                ]
-            )
+            rrows.append([case, dtype, threads, *ratios(m, [pair for _, pair in RATIOS])])
         print_table(
             RATIO_HEADERS,
             rrows,
@@ -482,8 +458,8 @@ def report(data: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
             srows.append(
                 [case, dtype, threads]
                 + [format_time(med[lvl]) for lvl in levels]
-                + [_ratio(med[lowest], med[lvl]) for lvl in levels[1:]]
-                + [_ratio(med[lvl], _median(peers, case, dtype, threads, "copy in")) for lvl in levels]
+                + [ratio(med[lowest], med[lvl]) for lvl in levels[1:]]
+                + [ratio(med[lvl], _median(peers, case, dtype, threads, "copy in")) for lvl in levels]
             )
         print_table(
             ["case", "dtype", "threads"]
