@@ -138,7 +138,7 @@ def test_shift_errors() -> None:
         torchsat.box_filter(x, 1.0, shift=float("nan"))
     with pytest.raises(RuntimeError, match=r"box_filter\(\): expected radius_y to be finite and >= 0"):
         torchsat.box_filter(x, -1.0, shift=0.5)
-    with pytest.raises(ValueError, match=r"expected shift as a number, a tensor or a pair"):
+    with pytest.raises(RuntimeError, match=r"box_filter\(\): expected shift as a number, a tensor or a pair"):
         torchsat.box_filter(x, 1.0, shift=(1.0, 2.0, 3.0))
 
 

@@ -107,7 +107,7 @@ def test_equirect_conventions() -> None:
     torch.testing.assert_close(mid[0, 2], unit(1, math.sqrt(2), -1))  # right of the centre: +x, -z
     w = E.equirect_solid_angle(8)
     assert abs(float(w.sum()) - 4 * math.pi) < 1e-13
-    with pytest.raises(ValueError, match="height and width"):
+    with pytest.raises(RuntimeError, match=r"equirect_directions\(\): expected height to be a positive integer"):
         E.equirect_directions(0)
 
 
@@ -279,21 +279,21 @@ def test_tents_closer_to_brute_force_than_boxes(courtyard: tuple[torch.Tensor, t
 
 def test_lobe_arguments_are_checked() -> None:
     faces, d = torch.rand(1, 2, 3, 8, 8), torch.randn(1, 4, 3)
-    with pytest.raises(ValueError, match="lobe must be one of"):
+    with pytest.raises(RuntimeError, match=r"glossy_lookup\(\): expected lobe to be one of 'phong', 'ggx', 'beckmann'"):
         E.glossy_lookup(faces, d, 10.0, lobe="blinn")
-    with pytest.raises(ValueError, match="kernel must be one of"):
+    with pytest.raises(RuntimeError, match="expected kernel to be one of 'tent', 'box', but got 'gauss'"):
         E.glossy_lookup(faces, d, 10.0, kernel="gauss")
-    with pytest.raises(ValueError, match="roughness must be given"):
+    with pytest.raises(RuntimeError, match=r"expected roughness for lobe='ggx', but got none"):
         E.glossy_lookup(faces, d, lobe="ggx")
-    with pytest.raises(ValueError, match="takes roughness=, not exponent"):
+    with pytest.raises(RuntimeError, match=r"expected roughness for lobe='ggx', but got exponent=10.0"):
         E.glossy_lookup(faces, d, 10.0, lobe="ggx")
-    with pytest.raises(ValueError, match="roughness is for lobe="):
+    with pytest.raises(RuntimeError, match=r"expected exponent for lobe='phong', but got roughness"):
         E.glossy_lookup(faces, d, 10.0, roughness=0.2)
-    with pytest.raises(ValueError, match="exponent must be given"):
+    with pytest.raises(RuntimeError, match=r"expected exponent for lobe='phong', but got none"):
         E.glossy_lookup(faces, d)
-    with pytest.raises(ValueError, match="roughness must be finite and > 0"):
+    with pytest.raises(RuntimeError, match="expected roughness to be finite and > 0 everywhere, but got 0.0"):
         E.glossy_lookup(faces, d, lobe="beckmann", roughness=torch.tensor([0.1, 0.0, 0.2, 0.3]))
-    with pytest.raises(ValueError, match="lobe must be one of"):
+    with pytest.raises(RuntimeError, match=r"brute_force_glossy\(\): expected lobe to be one of"):
         E.brute_force_glossy(torch.rand(1, 3, 8, 16), d, 10.0, lobe="ward")
 
 
@@ -352,11 +352,11 @@ def test_roughness_to_exponent() -> None:
     torch.testing.assert_close(ggx, E.roughness_to_exponent(a * scale))
     assert (E.roughness_to_exponent(a[:3], "ggx", cutoff=0.5) > ggx[:3]).all()  # a smaller cutoff: narrower
     assert (ggx.diff() <= 0).all()
-    with pytest.raises(ValueError, match="roughness must be > 0"):
+    with pytest.raises(RuntimeError, match=r"roughness_to_exponent\(\): expected roughness to be > 0 everywhere"):
         E.roughness_to_exponent(torch.tensor([0.1, 0.0]))
-    with pytest.raises(ValueError, match="model must be"):
+    with pytest.raises(RuntimeError, match="expected model to be one of 'beckmann', 'ggx', but got 'phong'"):
         E.roughness_to_exponent(0.1, "phong")
-    with pytest.raises(ValueError, match="cutoff must be in"):
+    with pytest.raises(RuntimeError, match=r"expected cutoff to be a number in \(0, 1\), but got 1.0"):
         E.roughness_to_exponent(0.1, "ggx", cutoff=1.0)
 
 
@@ -389,11 +389,11 @@ def test_render_glossy_and_module_twins() -> None:
     assert repr(warp) == "EquirectToParaboloid(size=8, margin=0.5, supersample=1)"
     env = torch.rand(1, 3, 8, 16, dtype=F64, generator=gen(20))
     torch.testing.assert_close(warp(env), E.equirect_to_paraboloid(env, 8, margin=0.5, supersample=1))
-    with pytest.raises(ValueError, match="roughness_model must be"):
+    with pytest.raises(RuntimeError, match=r"GlossyRenderer\(\): expected roughness_model to be one of None, 'beck"):
         E.GlossyRenderer(roughness_model="phong")
     three = E.GlossyRenderer(boxes=3)
     torch.testing.assert_close(three(faces, normals, view, n), E.render_glossy(faces, normals, view, n, boxes=3))
-    with pytest.raises(ValueError, match=r"boxes must be one of \[1, 2, 3\], got 4"):
+    with pytest.raises(RuntimeError, match=r"GlossyRenderer\(\): expected boxes to be one of 1, 2, 3, but got 4"):
         E.GlossyRenderer(boxes=4)
 
 
@@ -471,9 +471,9 @@ def test_prefiltered_gradcheck_and_errors() -> None:
     torch.autograd.gradcheck(
         lambda f, e: E.prefiltered_glossy_lookup(E.prefilter_glossy(f, (4.0, 64.0)), d, e), (faces, n)
     )
-    with pytest.raises(ValueError, match="exponents"):
+    with pytest.raises(RuntimeError, match=r"prefilter_glossy\(\): expected exponents to be finite, >= 0 and incr"):
         E.prefilter_glossy(faces.detach(), (64.0, 4.0))
-    with pytest.raises(TypeError, match="prefiltered"):
+    with pytest.raises(TypeError, match=r"prefiltered_glossy_lookup\(\): expected prefiltered to be what"):
         E.prefiltered_glossy_lookup(faces, d, 10.0)
 
 
@@ -521,54 +521,54 @@ def test_glossy_renderer_traces_fullgraph() -> None:
 def test_lobe_half_angle_validates_like_glossy_lookup() -> None:
     torch.testing.assert_close(E.lobe_half_angle(298), torch.tensor(0.1))
     assert E.lobe_half_angle(torch.tensor(1.0, dtype=F64)).dtype == F64
-    with pytest.raises(ValueError, match=r"exponent must be >= 0 and not NaN everywhere, got -1.0"):
+    with pytest.raises(RuntimeError, match=r"lobe_half_angle\(\): expected exponent to be >= 0 .* but got -1.0"):
         E.lobe_half_angle(-1.0)
-    with pytest.raises(ValueError, match=r"exponent must be >= 0 and not NaN everywhere, got nan"):
+    with pytest.raises(RuntimeError, match=r"expected exponent to be >= 0 and not NaN everywhere, but got nan"):
         E.lobe_half_angle(torch.tensor([1.0, math.nan]))
-    with pytest.raises(TypeError, match=r"exponent must be a number or a tensor, got str '1'"):
+    with pytest.raises(TypeError, match=r"expected exponent to be a number or a tensor, but got str '1'"):
         E.lobe_half_angle("1")
 
 
 def test_input_validation() -> None:
     faces = torch.rand(1, 2, 3, 8, 8)
     d = torch.randn(1, 4, 3)
-    with pytest.raises(ValueError, match=r"faces must have shape \(N, 2, C, S, S\), got \(1, 3, 3, 8, 8\)"):
+    with pytest.raises(RuntimeError, match=r"expected faces of shape \(N, 2, C, S, S\), but got \[1, 3, 3, 8, 8\]"):
         E.glossy_lookup(torch.rand(1, 3, 3, 8, 8), d, 10.0)
-    with pytest.raises(TypeError, match="faces must be a floating-point tensor"):
+    with pytest.raises(RuntimeError, match="expected faces to be a floating tensor, but got torch.int64"):
         E.glossy_lookup(torch.ones(1, 2, 3, 8, 8, dtype=torch.int64), d, 10.0)
-    with pytest.raises(ValueError, match=r"directions must have shape \(N, \.\.\., 3\)"):
+    with pytest.raises(RuntimeError, match=r"expected directions of shape \(N, \.\.\., 3\), but got \[1, 4, 2\]"):
         E.glossy_lookup(faces, torch.randn(1, 4, 2), 10.0)
-    with pytest.raises(ValueError, match="with N = 1"):
+    with pytest.raises(RuntimeError, match="with N = 1"):
         E.glossy_lookup(faces, torch.randn(2, 4, 3), 10.0)
-    with pytest.raises(ValueError, match="exponent must be broadcastable"):
+    with pytest.raises(RuntimeError, match="expected exponent broadcastable to the direction shape"):
         E.glossy_lookup(faces, d, torch.ones(5))
-    with pytest.raises(ValueError, match="exponent must be >= 0 and not NaN"):
+    with pytest.raises(RuntimeError, match="expected exponent to be >= 0 and not NaN"):
         E.glossy_lookup(faces, d, torch.tensor([[1.0, -1.0, 2.0, 3.0]]))
-    with pytest.raises(ValueError, match="exponent must be >= 0 and not NaN"):
+    with pytest.raises(RuntimeError, match="expected exponent to be >= 0 and not NaN"):
         E.glossy_lookup(faces, d, math.nan)
-    with pytest.raises(ValueError, match=r"boxes must be one of \[1, 2, 3\], got 0"):
+    with pytest.raises(RuntimeError, match=r"expected boxes to be None or one of 1, 2, 3, but got 0"):
         E.glossy_lookup(faces, d, 10.0, boxes=0)
-    with pytest.raises(ValueError, match="margin must be a finite number >= 0"):
+    with pytest.raises(RuntimeError, match="expected margin to be a finite number >= 0"):
         E.glossy_lookup(faces, d, 10.0, margin=-0.1)
-    with pytest.raises(ValueError, match="power-of-two face size"):
+    with pytest.raises(RuntimeError, match=r"expected faces of a power-of-two size S, but got S = 6"):
         E.mipmap_glossy_lookup(torch.rand(1, 2, 3, 6, 6), d, 10.0)
-    with pytest.raises(ValueError, match=r"equirect must have shape \(N, C, H, 2H\)"):
+    with pytest.raises(RuntimeError, match=r"expected equirect of shape \(N, C, H, 2H\)"):
         E.equirect_to_paraboloid(torch.rand(1, 3, 8, 8), 4)
-    with pytest.raises(ValueError, match="supersample must be a positive integer"):
+    with pytest.raises(RuntimeError, match="expected supersample to be a positive integer"):
         E.equirect_to_paraboloid(torch.rand(1, 3, 8, 16), 4, supersample=0)
-    with pytest.raises(ValueError, match="face must be 0"):
+    with pytest.raises(RuntimeError, match=r"expected face to be 0 .* everywhere, but got 2"):
         E.paraboloid_to_direction(torch.zeros(2, 2), torch.tensor([0, 2]))
-    with pytest.raises(ValueError, match="normals must have shape"):
+    with pytest.raises(RuntimeError, match=r"render_glossy\(\): expected normals of shape \(N, H, W, 3\)"):
         E.render_glossy(faces, torch.randn(4, 3), torch.randn(3), 10.0)
-    with pytest.raises(ValueError, match=r"faces and directions must be on the same device, got faces on cpu"):
+    with pytest.raises(RuntimeError, match=r"expected directions on the device of faces \(cpu\), but got meta"):
         E.glossy_lookup(faces, d.to("meta"), 10.0)
-    with pytest.raises(ValueError, match=r"directions must be finite \(no NaN or Inf\), got NaN or Inf in 1 of"):
+    with pytest.raises(RuntimeError, match=r"expected directions to be finite, but it contains NaN or Inf \(in 1 of"):
         E.glossy_lookup(faces, torch.tensor([[[0.0, math.nan, 1.0]]]), 10.0)
-    with pytest.raises(TypeError, match=r"exponent must be a number or a tensor, got str"):
+    with pytest.raises(TypeError, match=r"expected exponent to be a number or a tensor, but got str"):
         E.glossy_lookup(faces, d, "10")
-    with pytest.raises(ValueError, match=r"view and normal must have broadcastable shapes, got view \(5, 3\)"):
+    with pytest.raises(RuntimeError, match=r"expected view and normal of broadcastable shapes, but got \[5, 3\]"):
         E.reflect(torch.randn(5, 3), torch.randn(4, 3))
-    with pytest.raises(ValueError, match=r"view_dirs must broadcast to normals \(1, 4, 4, 3\), got \(2, 3\)"):
+    with pytest.raises(RuntimeError, match=r"view_dirs broadcastable .* \[1, 4, 4, 3\], but got shape \[2, 3\]"):
         E.render_glossy(faces, torch.randn(1, 4, 4, 3), torch.randn(2, 3), 10.0)
 
 

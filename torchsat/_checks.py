@@ -86,6 +86,43 @@ def count(value: object, name: str, fn: str, *, what: str = "an int") -> int:
     return value
 
 
+def choice(value: object, choices, name: str, fn: str) -> None:
+    """One of ``choices`` (strings, numbers or None), as ``value in choices`` says."""
+    if value not in tuple(choices):
+        listed = ", ".join(repr(c) for c in choices)
+        fail(fn, f"expected {name} to be one of {listed}, but got {value!r}")
+
+
+def tensor(x: object, name: str, fn: str) -> Tensor:
+    """A ``torch.Tensor`` (``TypeError`` otherwise), returned as is."""
+    if not isinstance(x, Tensor):
+        fail_type(fn, f"expected {name} to be a torch.Tensor, but got {type(x).__name__}")
+    return x
+
+
+def floating(x: object, name: str, fn: str) -> Tensor:
+    """A floating tensor of any shape, returned as is."""
+    tensor(x, name, fn)
+    if not x.dtype.is_floating_point:
+        fail(fn, f"expected {name} to be a floating tensor, but got {x.dtype}")
+    return x
+
+
+def whole(value: object, name: str, fn: str) -> int:
+    """A whole number ``>= 1`` (an int, or a float of integral value), returned as an int."""
+    try:
+        v = int(value)  # type: ignore[call-overload]
+    except (ValueError, OverflowError):  # NaN, Inf
+        v = None
+    except TypeError:
+        fail_type(fn, f"expected {name} to be a positive integer, but got {type(value).__name__}")
+    if isinstance(value, (str, bytes)):
+        fail_type(fn, f"expected {name} to be a positive integer, but got {type(value).__name__}")
+    if v is None or v != value or v < 1:
+        fail(fn, f"expected {name} to be a positive integer, but got {value!r}")
+    return v
+
+
 def finite(x: Tensor, name: str, fn: str) -> None:
     """No NaN or Inf in ``x`` (read without recording autograd)."""
     if not bool(torch.isfinite(x.detach()).all()):

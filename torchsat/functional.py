@@ -12,7 +12,8 @@ import warnings
 import torch
 from torch import Tensor
 
-from torchsat import _func
+from torchsat import _checks, _func
+from torchsat.ops._common import _check_image_dims
 
 _lib = torch.ops.torchsat
 
@@ -219,9 +220,10 @@ def _radius_pair(value, name: str, input: Tensor) -> tuple[Tensor, Tensor]:
     if isinstance(value, (tuple, list)):
         y, x = f"{name[0]}y", f"{name[0]}x"  # (ry, rx), (sy, sx)
         if len(value) != 2:
-            raise ValueError(
-                f"box_filter(): expected {name} as a number, a tensor or a pair ({y}, {x}), but got a "
-                f"sequence of length {len(value)}"
+            _checks.fail(
+                "box_filter",
+                f"expected {name} as a number, a tensor or a pair ({y}, {x}), but got a sequence of length "
+                f"{len(value)}",
             )
         return (
             _as_tensor(value[0], f"{name}[0] ({y})", "box_filter", input, torch.float64),
@@ -248,11 +250,7 @@ def _checked_filter_input(input: Tensor, dtype: torch.dtype | None) -> tuple[Ten
 
 def _shifted_box_filter(input: Tensor, ry: Tensor, rx: Tensor, sy: Tensor, sx: Tensor, border: str) -> Tensor:
     """Boxes centred at ``(i + 0.5 + sy, j + 0.5 + sx)``, read by box_sample_image (grid units)."""
-    if input.dim() < 2:
-        raise RuntimeError(
-            f"box_filter(): expected input with at least 2 dimensions (..., H, W), but got {input.dim()} "
-            f"dimension(s) with shape {list(input.shape)}"
-        )
+    _check_image_dims(input, "box_filter")
     for t, name, nonneg in ((ry, "radius_y", True), (rx, "radius_x", True), (sy, "shift", False), (sx, "shift", False)):
         want = "finite and >= 0" if nonneg else "finite"
         if not t.dtype.is_floating_point:
@@ -289,8 +287,8 @@ def _box_filter_centred(
         off = None
     elif isinstance(offset, str):
         if offset != "mean":
-            raise ValueError(
-                f"box_filter(): value_offset must be None, a number, 'mean' or a tensor, but got '{offset}'"
+            _checks.fail(
+                "box_filter", f"expected value_offset to be None, a number, 'mean' or a tensor, but got '{offset}'"
             )
         # Any finite constant is exact; the plane mean keeps the sums smallest. Non-finite values
         # count as 0 here (they are handled separately by the kernel).
@@ -419,12 +417,7 @@ def box_sample_image(input: Tensor, grid: Tensor, half_size: Tensor | float, *, 
         ``torch.compile``, costs three more tables and lookups (NaN, +Inf and -Inf indicators).
     """
     half_size = _as_tensor(half_size, "half_size", "box_sample_image", grid, grid.dtype)
-    if input.dim() != 4:
-        raise RuntimeError(
-            f"box_sample_image(): expected input of shape (N, C, H, W), but got shape {list(input.shape)}"
-        )
-    if not input.dtype.is_floating_point:
-        raise RuntimeError(f"box_sample_image(): expected a floating input, but got {input.dtype}")
+    _checks.image(input, "input", "box_sample_image")
     compiling = torch.compiler.is_compiling()
     # (under torch.func, the check reads all vmapped samples at once)
     if not compiling and bool(torch.isfinite(_func.plain(input)).all()):

@@ -8,7 +8,7 @@ import reprlib
 import torch
 from torch import Tensor
 
-from torchsat import _func
+from torchsat import _checks, _func
 
 DEFAULT_MARGIN: float = 0.25
 """Default band beyond the unit disc stored on each face, in face units (faces cover ``[-1.25, 1.25]²``)."""
@@ -89,39 +89,45 @@ Phong boxes keep :data:`BOX_MIXTURES` (one box is the paper's lookup)."""
 _MIN_DEN: float = 0.05  # smallest |z_f| + cos(a) used for a box (only off-band lookups get less)
 
 
-def _check_floating(name: str, x: Tensor) -> None:
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+def _check_floating(name: str, x: Tensor, fn: str) -> None:
+    _checks.floating(x, name, fn)
 
 
-def _check_directions(name: str, d: Tensor, min_ndim: int = 1) -> None:
-    _check_floating(name, d)
+def _shape(x: Tensor) -> list[int]:
+    return list(x.shape)
+
+
+def _check_directions(name: str, d: Tensor, fn: str, min_ndim: int = 1) -> None:
+    _checks.floating(d, name, fn)
     if d.ndim < min_ndim or d.shape[-1] != 3:
         want = "(..., 3)" if min_ndim <= 1 else "(N, ..., 3)"
-        raise ValueError(f"{name} must have shape {want}, got {tuple(d.shape)}")
+        _checks.fail(fn, f"expected {name} of shape {want}, but got {_shape(d)}")
 
 
-def _check_faces(faces: Tensor) -> None:
-    _check_floating("faces", faces)
+def _check_faces(faces: Tensor, fn: str) -> None:
+    _checks.floating(faces, "faces", fn)
     if faces.ndim != 5 or faces.shape[1] != 2 or faces.shape[-1] != faces.shape[-2]:
-        raise ValueError(f"faces must have shape (N, 2, C, S, S), got {tuple(faces.shape)}")
+        _checks.fail(fn, f"expected faces of shape (N, 2, C, S, S), but got {_shape(faces)}")
     if faces.shape[-1] < 1 or faces.shape[2] < 1:
-        raise ValueError(f"faces must have C >= 1 and S >= 1, got {tuple(faces.shape)}")
+        _checks.fail(fn, f"expected faces of shape (N, 2, C, S, S) with C >= 1 and S >= 1, but got {_shape(faces)}")
 
 
-def _check_margin(margin: float) -> float:
-    margin = float(margin)
-    if not math.isfinite(margin) or margin < 0:
-        raise ValueError(f"margin must be a finite number >= 0, got {margin}")
-    return 1.0 + margin
+def _check_margin(margin: float, fn: str) -> float:
+    if isinstance(margin, (str, bytes)):
+        _checks.fail_type(fn, f"expected margin to be a finite number >= 0, but got {type(margin).__name__}")
+    try:
+        value = float(margin)
+    except (TypeError, ValueError):
+        _checks.fail_type(fn, f"expected margin to be a finite number >= 0, but got {type(margin).__name__}")
+    if not math.isfinite(value) or value < 0:
+        _checks.fail(fn, f"expected margin to be a finite number >= 0, but got {value}")
+    return 1.0 + value
 
 
-def _check_equirect(equirect: Tensor) -> None:
-    _check_floating("equirect", equirect)
+def _check_equirect(equirect: Tensor, fn: str) -> None:
+    _checks.floating(equirect, "equirect", fn)
     if equirect.ndim != 4 or equirect.shape[-1] != 2 * equirect.shape[-2] or equirect.shape[-2] < 1:
-        raise ValueError(f"equirect must have shape (N, C, H, 2H), got {tuple(equirect.shape)}")
+        _checks.fail(fn, f"expected equirect of shape (N, C, H, 2H) with H >= 1, but got {_shape(equirect)}")
 
 
 def _checking_values(x: Tensor) -> bool:
@@ -129,63 +135,70 @@ def _checking_values(x: Tensor) -> bool:
     return not torch.compiler.is_compiling() and x.device.type != "meta"
 
 
-def _check_same_device(name_a: str, a: Tensor, name_b: str, b: Tensor) -> None:
+def _check_same_device(name_a: str, a: Tensor, name_b: str, b: Tensor, fn: str) -> None:
     if a.device != b.device:
-        raise ValueError(
-            f"{name_a} and {name_b} must be on the same device, got {name_a} on {a.device} and {name_b} on {b.device}"
-        )
+        _checks.fail(fn, f"expected {name_b} on the device of {name_a} ({a.device}), but got {b.device}")
 
 
-def _check_finite_directions(name: str, d: Tensor) -> None:
+def _check_finite_directions(name: str, d: Tensor, fn: str) -> None:
     # zero-length directions are accepted (they look up a direction on the seam); NaN/Inf are not
     # one sum first: it is finite unless an entry is NaN/Inf (or the sum overflows: then look closer)
     # (under torch.func, the plain tensor: all vmapped samples at once)
     d = _func.plain(d)
     if _checking_values(d) and not bool(torch.isfinite(d.sum())) and not bool(torch.isfinite(d).all()):
         bad = int((~torch.isfinite(d)).any(-1).sum())
-        raise ValueError(
-            f"{name} must be finite (no NaN or Inf), got NaN or Inf in {bad} of the {d[..., 0].numel()} "
-            f"directions of shape {tuple(d.shape)}"
+        _checks.fail(
+            fn,
+            f"expected {name} to be finite, but it contains NaN or Inf (in {bad} of the {d[..., 0].numel()} "
+            f"directions of shape {_shape(d)})",
         )
 
 
-def _as_exponent(exponent: Tensor | float, dtype: torch.dtype | None = None, device=None) -> Tensor:
+def _as_exponent(exponent: Tensor | float, fn: str, dtype: torch.dtype | None = None, device=None) -> Tensor:
     """``exponent`` as a floating tensor (of ``dtype`` and on ``device`` when given), checked ``>= 0``."""
     if isinstance(exponent, Tensor):
         if exponent.is_complex():
-            raise TypeError(f"exponent must be a real tensor, got dtype {exponent.dtype}")
+            _checks.fail(fn, f"expected exponent to be a real tensor, but got {exponent.dtype}")
         n = exponent
     else:
         if isinstance(exponent, (str, bytes)):
-            raise TypeError(f"exponent must be a number or a tensor, got {type(exponent).__name__} {exponent!r}")
+            _checks.fail_type(
+                fn, f"expected exponent to be a number or a tensor, but got {type(exponent).__name__} {exponent!r}"
+            )
         try:
             n = torch.as_tensor(exponent, dtype=dtype, device=device)
         except (TypeError, ValueError, RuntimeError):
-            raise TypeError(
-                f"exponent must be a number or a tensor, got {type(exponent).__name__} {reprlib.repr(exponent)}"
-            ) from None
+            _checks.fail_type(
+                fn,
+                f"expected exponent to be a number or a tensor, but got {type(exponent).__name__} "
+                f"{reprlib.repr(exponent)}",
+            )
         if n.is_complex():
-            raise TypeError(f"exponent must be a real number, got {exponent!r}")
+            _checks.fail_type(fn, f"expected exponent to be a real number, but got {exponent!r}")
     if dtype is None:
         dtype = n.dtype if n.is_floating_point() else torch.get_default_dtype()
     n = n.to(device=device if device is not None else n.device, dtype=dtype)
     if _checking_values(n):
         bad = ~(_func.plain(n) >= 0)
         if bool(bad.any()):
-            raise ValueError(
-                f"exponent must be >= 0 and not NaN everywhere, got {_func.plain(n)[bad].flatten()[0].item()}"
-            )
+            first = _func.plain(n)[bad].flatten()[0].item()
+            _checks.fail(fn, f"expected exponent to be >= 0 and not NaN everywhere, but got {first}")
     return n
 
 
-def _exponent_tensor(exponent: Tensor | float, batch_shape: torch.Size, like: Tensor) -> Tensor:
-    n = _as_exponent(exponent, like.dtype, like.device)
+def _exponent_tensor(exponent: Tensor | float, batch_shape: torch.Size, like: Tensor, fn: str) -> Tensor:
+    n = _as_exponent(exponent, fn, like.dtype, like.device)
     try:
         return torch.broadcast_to(n, batch_shape)
     except RuntimeError:
-        raise ValueError(
-            f"exponent must be broadcastable to the direction shape {tuple(batch_shape)}, got {tuple(n.shape)}"
-        ) from None
+        _checks.fail(
+            fn, f"expected exponent broadcastable to the direction shape {list(batch_shape)}, but got shape {_shape(n)}"
+        )
+
+
+def _check_boxes(boxes: int | None, fn: str) -> None:
+    if boxes is not None and boxes not in BOX_MIXTURES:
+        _checks.fail(fn, f"expected boxes to be None or one of {', '.join(map(str, BOX_MIXTURES))}, but got {boxes!r}")
 
 
 def _checked_lookup_args(
@@ -195,34 +208,33 @@ def _checked_lookup_args(
     margin: float,
     boxes: int | None,
     name: str,
+    fn: str,
     finite_checked: bool = False,
 ) -> Tensor:
     """The checks of :func:`glossy_lookup`'s arguments; returns the exponents broadcast to the lookups."""
-    _check_faces(faces)
-    _check_margin(margin)
-    _check_directions(name, directions, min_ndim=2)
-    _check_same_device("faces", faces, name, directions)
-    _split_batch(faces.shape[0], directions)
-    if boxes is not None and boxes not in BOX_MIXTURES:
-        raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
+    _check_faces(faces, fn)
+    _check_margin(margin, fn)
+    _check_directions(name, directions, fn, min_ndim=2)
+    _check_same_device("faces", faces, name, directions, fn)
+    _split_batch(faces.shape[0], directions, fn, name)
+    _check_boxes(boxes, fn)
     if not finite_checked:
-        _check_finite_directions(name, directions)
-    return _exponent_tensor(exponent, directions.shape[:-1], directions)
+        _check_finite_directions(name, directions, fn)
+    return _exponent_tensor(exponent, directions.shape[:-1], directions, fn)
 
 
-def _split_batch(faces_n: int, directions: Tensor) -> None:
+def _split_batch(faces_n: int, directions: Tensor, fn: str, name: str = "directions") -> None:
     if directions.ndim < 2 or directions.shape[0] != faces_n:
-        raise ValueError(
-            f"directions must have shape (N, ..., 3) with N = {faces_n} (the batch of the environment), "
-            f"got {tuple(directions.shape)}"
+        _checks.fail(
+            fn,
+            f"expected {name} of shape (N, ..., 3) with N = {faces_n} (the batch of the environment), "
+            f"but got {_shape(directions)}",
         )
 
 
-def _check_kernel(kernel: str, lobe: str) -> None:
-    if kernel not in KERNELS:
-        raise ValueError(f"kernel must be one of {list(KERNELS)}, got {kernel!r}")
-    if lobe not in LOBES:
-        raise ValueError(f"lobe must be one of {list(LOBES)}, got {lobe!r}")
+def _check_kernel(kernel: str, lobe: str, fn: str) -> None:
+    _checks.choice(kernel, KERNELS, "kernel", fn)
+    _checks.choice(lobe, LOBES, "lobe", fn)
 
 
 def _kernel_terms(kernel: str, lobe: str, boxes: int | None) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -230,34 +242,57 @@ def _kernel_terms(kernel: str, lobe: str, boxes: int | None) -> tuple[tuple[floa
     return KERNEL_FITS[(lobe, kernel, DEFAULT_TERMS[(lobe, kernel)] if boxes is None else int(boxes))]
 
 
-def _roughness_exponent(exponent, roughness, lobe: str, like: Tensor):
+def _roughness_exponent(exponent, roughness, lobe: str, like: Tensor, fn: str):
     """The exponent the lookup uses: ``exponent`` (Phong) or ``1 / (2 α²) - 1 / 2`` of a roughness α."""
     if lobe == "phong":
         if roughness is not None:
-            raise ValueError("roughness is for lobe='ggx' or 'beckmann'; a Phong lobe takes exponent")
+            _checks.fail(fn, "expected exponent for lobe='phong', but got roughness (for lobe='ggx' or 'beckmann')")
         if exponent is None:
-            raise ValueError("exponent must be given for lobe='phong'")
+            _checks.fail(fn, "expected exponent for lobe='phong', but got none")
         return exponent
     if exponent is not None:
-        raise ValueError(f"lobe={lobe!r} takes roughness=, not exponent (got exponent={reprlib.repr(exponent)})")
+        _checks.fail(
+            fn, f"expected roughness for lobe={lobe!r}, but got exponent={reprlib.repr(exponent)} (it is for 'phong')"
+        )
     if roughness is None:
-        raise ValueError(f"roughness must be given for lobe={lobe!r}")
-    if isinstance(roughness, (str, bytes)) or (isinstance(roughness, Tensor) and roughness.is_complex()):
-        raise TypeError(f"roughness must be a real number or tensor, got {type(roughness).__name__}")
+        _checks.fail(fn, f"expected roughness for lobe={lobe!r}, but got none")
+    a = _roughness_tensor(roughness, like, fn)
+    return (0.5 / (a * a) - 0.5).clamp(min=0.0)
+
+
+def _roughness_tensor(roughness, like: Tensor | None, fn: str, *, finite: bool = True) -> Tensor:
+    """``roughness`` as a floating tensor (of ``like``'s dtype and device for a number), checked ``> 0``.
+
+    With ``finite``, also checked finite (an infinite roughness is a lobe wider than the sphere).
+    """
+    name = "roughness"
+    if isinstance(roughness, (str, bytes)):
+        _checks.fail_type(
+            fn, f"expected {name} to be a real number or tensor, but got {type(roughness).__name__} {roughness!r}"
+        )
+    if isinstance(roughness, Tensor) and roughness.is_complex():
+        _checks.fail(fn, f"expected {name} to be a real tensor, but got {roughness.dtype}")
     floating = isinstance(like, Tensor) and like.is_floating_point()
     dtype = like.dtype if floating else torch.get_default_dtype()
     if isinstance(roughness, Tensor):
         a = roughness
     else:
         try:
-            a = torch.as_tensor(roughness, dtype=dtype, device=like.device if floating else None)
+            if like is None:  # a number or an array as it is (an array keeps its dtype)
+                a = torch.as_tensor(roughness)
+            else:
+                a = torch.as_tensor(roughness, dtype=dtype, device=like.device if floating else None)
         except (TypeError, ValueError, RuntimeError):
-            raise TypeError(f"roughness must be a real number or tensor, got {reprlib.repr(roughness)}") from None
+            _checks.fail_type(
+                fn, f"expected {name} to be a real number or tensor, but got {type(roughness).__name__} "
+                f"{reprlib.repr(roughness)}"
+            )
     if not a.is_floating_point():
         a = a.to(dtype)
     if _checking_values(a):
         plain = _func.plain(a)
-        bad = ~(plain > 0) | ~torch.isfinite(plain)
+        bad = ~(plain > 0) | ~torch.isfinite(plain) if finite else ~(plain > 0)
         if bool(bad.any()):
-            raise ValueError(f"roughness must be finite and > 0 everywhere, got {plain[bad].flatten()[0].item()}")
-    return (0.5 / (a * a) - 0.5).clamp(min=0.0)
+            want = "finite and > 0" if finite else "> 0"
+            _checks.fail(fn, f"expected {name} to be {want} everywhere, but got {plain[bad].flatten()[0].item()}")
+    return a

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torchsat import _checks
 from torchsat.envmap._common import (
     DEFAULT_MARGIN,
     _check_directions,
@@ -77,17 +78,18 @@ def mipmap_glossy_lookup(
         (two levels, four texels each) through tensor ops: 97 ms for bench_glossy.py's 512² frame on
         2 cores of an AMD EPYC, 8x torchsat's avx2 lookup (docs/benchmarks.md).
     """
-    _check_faces(faces)
-    extent = _check_margin(margin)
-    _check_directions("directions", directions, min_ndim=2)
-    _check_same_device("faces", faces, "directions", directions)
-    _split_batch(faces.shape[0], directions)
+    fn = "mipmap_glossy_lookup"
+    _check_faces(faces, fn)
+    extent = _check_margin(margin, fn)
+    _check_directions("directions", directions, fn, min_ndim=2)
+    _check_same_device("faces", faces, "directions", directions, fn)
+    _split_batch(faces.shape[0], directions, fn)
     n_batch, _, c, size, _ = faces.shape
     if size & (size - 1):
-        raise ValueError(f"mipmap_glossy_lookup needs a power-of-two face size, got {size}")
-    _check_finite_directions("directions", directions)
+        _checks.fail(fn, f"expected faces of a power-of-two size S, but got S = {size}")
+    _check_finite_directions("directions", directions, fn)
     batch_shape = directions.shape[:-1]
-    n = _exponent_tensor(exponent, batch_shape, directions)
+    n = _exponent_tensor(exponent, batch_shape, directions, fn)
     face, cs, ct, hs, ht = _lobe_boxes(directions, n, extent)
     face, cs, ct, hs, ht = (v.reshape(n_batch, -1) for v in (face, cs, ct, hs, ht))
     levels = _mip_pyramid(faces.reshape(n_batch * 2, c, size, size))
@@ -203,23 +205,19 @@ def brute_force_glossy(
         512² frame over the 1024×512 map, timed on 256 pixels and scaled, on 2 cores of an AMD
         EPYC).
     """
-    _check_kernel("box", lobe)
-    _check_equirect(equirect)
-    _check_directions("directions", directions, min_ndim=2)
-    _check_same_device("equirect", equirect, "directions", directions)
-    _split_batch(equirect.shape[0], directions)
-    if int(supersample) != supersample or supersample < 1:
-        raise ValueError(f"supersample must be a positive integer, got {supersample}")
-    _check_finite_directions("directions", directions)
+    fn = "brute_force_glossy"
+    _check_kernel("box", lobe, fn)
+    _check_equirect(equirect, fn)
+    _check_directions("directions", directions, fn, min_ndim=2)
+    _check_same_device("equirect", equirect, "directions", directions, fn)
+    _split_batch(equirect.shape[0], directions, fn)
+    k = _checks.whole(supersample, "supersample", fn)
+    _check_finite_directions("directions", directions, fn)
     n_batch, c, height, width = equirect.shape
-    k = int(supersample)
     batch_shape = directions.shape[:-1]
-    if lobe == "phong":
-        _roughness_exponent(exponent, roughness, lobe, directions)  # which argument goes with the lobe
-        n = _exponent_tensor(exponent, batch_shape, directions).to(torch.float64).reshape(n_batch, -1)
-    else:
-        _roughness_exponent(exponent, roughness, lobe, directions)
-        n = _exponent_tensor(roughness, batch_shape, directions).to(torch.float64).reshape(n_batch, -1)
+    _roughness_exponent(exponent, roughness, lobe, directions, fn)  # which argument goes with the lobe
+    param = exponent if lobe == "phong" else roughness
+    n = _exponent_tensor(param, batch_shape, directions, fn).to(torch.float64).reshape(n_batch, -1)
     d = F.normalize(directions.to(torch.float64), dim=-1).reshape(n_batch, -1, 3)
     omega = equirect_directions(height * k, width * k, dtype=torch.float64, device=equirect.device)
     domega = equirect_solid_angle(height * k, width * k, device=equirect.device)
@@ -321,13 +319,13 @@ def prefilter_glossy(
         renderers prefilter offline or once per capture; the levels are fixed, so exponents
         between them are interpolated and exponents beyond the last are clamped to it.
     """
-    _check_faces(faces)
-    extent = _check_margin(margin)
+    fn = "prefilter_glossy"
+    _check_faces(faces, fn)
+    extent = _check_margin(margin, fn)
     ns = tuple(float(n) for n in exponents)
     if not ns or any(not math.isfinite(n) or n < 0 for n in ns) or any(b <= a for a, b in zip(ns, ns[1:])):
-        raise ValueError(f"exponents must be finite, >= 0 and increasing, got {exponents}")
-    if int(max_size) != max_size or max_size < 1:
-        raise ValueError(f"max_size must be a positive integer, got {max_size}")
+        _checks.fail(fn, f"expected exponents to be finite, >= 0 and increasing, but got {exponents}")
+    _checks.whole(max_size, "max_size", fn)
     n_batch, _, c, size, _ = faces.shape
     dev = faces.device
     # float32 faces are filtered in float32 (cos^n to ~n × 6e-8 relative), float64 ones in float64
@@ -434,17 +432,20 @@ def prefiltered_glossy_lookup(
         One bilinear sample of every level per direction (six levels by default) through tensor ops;
         the cost is in prefilter_glossy, once per environment.
     """
+    fn = "prefiltered_glossy_lookup"
     if not isinstance(prefiltered, PrefilteredGlossy):
-        raise TypeError(f"prefiltered must be what prefilter_glossy returned, got {type(prefiltered).__name__}")
+        _checks.fail_type(
+            fn, f"expected prefiltered to be what prefilter_glossy returned, but got {type(prefiltered).__name__}"
+        )
     first = prefiltered.levels[0]
-    extent = _check_margin(prefiltered.margin)
-    _check_directions("directions", directions, min_ndim=2)
-    _check_same_device("prefiltered.levels", first, "directions", directions)
-    _split_batch(first.shape[0], directions)
-    _check_finite_directions("directions", directions)
+    extent = _check_margin(prefiltered.margin, fn)
+    _check_directions("directions", directions, fn, min_ndim=2)
+    _check_same_device("prefiltered.levels", first, "directions", directions, fn)
+    _split_batch(first.shape[0], directions, fn)
+    _check_finite_directions("directions", directions, fn)
     n_batch, c = first.shape[0], first.shape[2]
     batch_shape = directions.shape[:-1]
-    n = _exponent_tensor(exponent, batch_shape, directions).reshape(n_batch, -1)
+    n = _exponent_tensor(exponent, batch_shape, directions, fn).reshape(n_batch, -1)
     uv, face = direction_to_paraboloid(F.normalize(directions, dim=-1).reshape(n_batch, -1, 3))
     pos = torch.log(torch.tensor(prefiltered.exponents, dtype=n.dtype, device=n.device) + 2)
     t = torch.log(n + 2).clamp(min=float(pos[0]), max=float(pos[-1]))

@@ -38,14 +38,14 @@ def lobe_half_angle(exponent: Tensor | float) -> Tensor:
         Half-angles in radians, same shape (the float dtype of ``exponent`` or the default dtype).
 
     Raises:
-        TypeError: if ``exponent`` is not a real number or tensor.
-        ValueError: if an exponent is negative or NaN.
+        TypeError: if ``exponent`` is not a number or a tensor (a string, say).
+        RuntimeError: if an exponent is negative or NaN, or ``exponent`` is a complex tensor.
 
     Example:
         >>> lobe_half_angle(torch.tensor([1.0, 298.0, 0.0]))
         tensor([1.0000, 0.1000, 1.2000])
     """
-    return _half_angle(_as_exponent(exponent))
+    return _half_angle(_as_exponent(exponent, "lobe_half_angle"))
 
 
 def _half_angle(n: Tensor) -> Tensor:
@@ -99,7 +99,7 @@ def seam_band(margin: float = DEFAULT_MARGIN) -> float:
         >>> round(seam_band(0.25), 4)
         0.2195
     """
-    m = _check_margin(margin)
+    m = _check_margin(margin, "seam_band")
     return (m * m - 1) / (m * m + 1)
 
 
@@ -216,9 +216,10 @@ def glossy_lookup(
         (``docs/devices.md``) and tents as tensor ops (``_glossy_lookup_composite``). Measured
         frame times: :func:`render_glossy`.
     """
-    _check_kernel(kernel, lobe)
-    exponent = _roughness_exponent(exponent, roughness, lobe, directions)
-    n = _checked_lookup_args(faces, directions, exponent, margin, boxes, "directions")
+    fn = "glossy_lookup"
+    _check_kernel(kernel, lobe, fn)
+    exponent = _roughness_exponent(exponent, roughness, lobe, directions, fn)
+    n = _checked_lookup_args(faces, directions, exponent, margin, boxes, "directions", fn)
     # torch.compile cannot trace the data-dependent gather of the seam band: look up every
     # direction in both faces there (the same values, about twice the box lookups)
     return _glossy_lookup(

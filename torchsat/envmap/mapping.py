@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torchsat import _checks
 from torchsat.envmap._common import (
     DEFAULT_MARGIN,
     _check_directions,
@@ -50,7 +51,7 @@ def direction_to_paraboloid(directions: Tensor) -> tuple[Tensor, Tensor]:
     Note:
         Elementwise: a normalisation and a division per direction.
     """
-    _check_directions("directions", directions)
+    _check_directions("directions", directions, "direction_to_paraboloid")
     d = F.normalize(directions, dim=-1, eps=1e-30)
     x, y, z = d.unbind(-1)
     face = (z < 0).long()
@@ -83,12 +84,15 @@ def paraboloid_to_direction(uv: Tensor, face: Tensor | int) -> Tensor:
     Note:
         Elementwise: a few tensor ops per coordinate pair.
     """
-    _check_floating("uv", uv)
+    fn = "paraboloid_to_direction"
+    _check_floating("uv", uv, fn)
     if uv.ndim < 1 or uv.shape[-1] != 2:
-        raise ValueError(f"uv must have shape (..., 2), got {tuple(uv.shape)}")
+        _checks.fail(fn, f"expected uv of shape (..., 2), but got {list(uv.shape)}")
     face = torch.as_tensor(face, device=uv.device)
-    if bool(((face != 0) & (face != 1)).any()):
-        raise ValueError("face must be 0 (front, z >= 0) or 1 (back, z < 0)")
+    bad = (face != 0) & (face != 1)
+    if bool(bad.any()):
+        first = face[bad].flatten()[0].item()
+        _checks.fail(fn, f"expected face to be 0 (front, z >= 0) or 1 (back, z < 0) everywhere, but got {first}")
     s, t = uv.unbind(-1)
     r2 = s * s + t * t
     sign = 1 - 2 * face.to(uv.dtype)
@@ -142,10 +146,10 @@ def face_texel_solid_angle(
         Closed form, four corner terms per texel, computed once per size and margin (cached) and
         then copied to dtype and device.
     """
-    if int(size) != size or size < 1:
-        raise ValueError(f"size must be a positive integer, got {size}")
-    extent = _check_margin(margin)
-    return _texel_solid_angle_cached(int(size), extent).to(dtype=dtype, device=device)
+    fn = "face_texel_solid_angle"
+    size = _checks.whole(size, "size", fn)
+    extent = _check_margin(margin, fn)
+    return _texel_solid_angle_cached(size, extent).to(dtype=dtype, device=device)
 
 
 def _face_texel_centres(size: int, extent: float, dtype: torch.dtype, device, supersample: int = 1) -> Tensor:
@@ -186,9 +190,8 @@ def equirect_directions(
     Note:
         Closed form, one direction per texel.
     """
-    width = 2 * height if width is None else width
-    if int(height) != height or height < 1 or int(width) != width or width < 1:
-        raise ValueError(f"height and width must be positive integers, got {height} and {width}")
+    height = _checks.whole(height, "height", "equirect_directions")
+    width = 2 * height if width is None else _checks.whole(width, "width", "equirect_directions")
     theta = (torch.arange(height, dtype=torch.float64, device=device) + 0.5) * (math.pi / height)
     phi = (torch.arange(width, dtype=torch.float64, device=device) + 0.5) * (2 * math.pi / width) - math.pi
     st, ct = theta.sin().view(-1, 1), theta.cos().view(-1, 1)
@@ -225,9 +228,8 @@ def equirect_solid_angle(
     Note:
         Closed form, one value per row, expanded (a view) across the columns before the dtype cast.
     """
-    width = 2 * height if width is None else width
-    if int(height) != height or height < 1 or int(width) != width or width < 1:
-        raise ValueError(f"height and width must be positive integers, got {height} and {width}")
+    height = _checks.whole(height, "height", "equirect_solid_angle")
+    width = 2 * height if width is None else _checks.whole(width, "width", "equirect_solid_angle")
     edges = torch.arange(height + 1, dtype=torch.float64, device=device) * (math.pi / height)
     band = (edges[:-1].cos() - edges[1:].cos()) * (2 * math.pi / width)
     return band.view(-1, 1).expand(height, width).to(dtype)
@@ -288,10 +290,11 @@ def sample_equirect(equirect: Tensor, directions: Tensor) -> Tensor:
     Note:
         One bilinear sample (four texel reads) per direction, through kornia's remap.
     """
-    _check_equirect(equirect)
-    _check_directions("directions", directions, min_ndim=2)
-    _check_same_device("equirect", equirect, "directions", directions)
-    _split_batch(equirect.shape[0], directions)
+    fn = "sample_equirect"
+    _check_equirect(equirect, fn)
+    _check_directions("directions", directions, fn, min_ndim=2)
+    _check_same_device("equirect", equirect, "directions", directions, fn)
+    _split_batch(equirect.shape[0], directions, fn)
     n_batch, c = equirect.shape[:2]
     d = F.normalize(directions, dim=-1, eps=1e-30).reshape(n_batch, 1, -1, 3)
     grid = _direction_to_equirect_grid(d, equirect.shape[-1]).to(equirect.dtype)
@@ -330,13 +333,10 @@ def equirect_to_paraboloid(
         2 S² supersample² bilinear samples of the equirectangular map (kornia's remap) and, for
         supersample > 1, an average pooling per face; tensor ops, no table.
     """
-    _check_equirect(equirect)
-    extent = _check_margin(margin)
-    if int(size) != size or size < 1:
-        raise ValueError(f"size must be a positive integer, got {size}")
-    if int(supersample) != supersample or supersample < 1:
-        raise ValueError(f"supersample must be a positive integer, got {supersample}")
-    size, k = int(size), int(supersample)
+    fn = "equirect_to_paraboloid"
+    _check_equirect(equirect, fn)
+    extent = _check_margin(margin, fn)
+    size, k = _checks.whole(size, "size", fn), _checks.whole(supersample, "supersample", fn)
     n_batch, c, _, width = equirect.shape
     dtype, device = equirect.dtype, equirect.device
     uv = _face_texel_centres(size, extent, torch.float64, device, supersample=k)  # (Sk, Sk, 2)
@@ -381,10 +381,10 @@ def paraboloid_to_equirect(faces: Tensor, height: int, *, margin: float = DEFAUL
         One bilinear sample of each face per output texel (both faces are sampled, the hemisphere
         picks one).
     """
-    _check_faces(faces)
-    extent = _check_margin(margin)
-    if int(height) != height or height < 1:
-        raise ValueError(f"height must be a positive integer, got {height}")
+    fn = "paraboloid_to_equirect"
+    _check_faces(faces, fn)
+    extent = _check_margin(margin, fn)
+    _checks.whole(height, "height", fn)
     n_batch, _, c, size, _ = faces.shape
     d = equirect_directions(int(height), dtype=torch.float64, device=faces.device)
     uv, face = direction_to_paraboloid(d)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch  # noqa: F401  (the doctests use it)
 from torch import Tensor, nn
 
+from torchsat import _checks
 from torchsat.envmap._common import BOX_MIXTURES, DEFAULT_MARGIN, _check_margin
 from torchsat.envmap.mapping import equirect_to_paraboloid
 from torchsat.envmap.shading import render_glossy, roughness_to_exponent
@@ -84,11 +85,10 @@ class GlossyRenderer(nn.Module):
         boxes: int = 1,
     ) -> None:
         super().__init__()
-        if roughness_model not in (None, "beckmann", "ggx"):
-            raise ValueError(f"roughness_model must be None, 'beckmann' or 'ggx', got {roughness_model!r}")
-        if boxes not in BOX_MIXTURES:
-            raise ValueError(f"boxes must be one of {sorted(BOX_MIXTURES)}, got {boxes!r}")
-        _check_margin(margin)
+        fn = "GlossyRenderer"
+        _checks.choice(roughness_model, (None, "beckmann", "ggx"), "roughness_model", fn)
+        _checks.choice(boxes, tuple(BOX_MIXTURES), "boxes", fn)
+        _check_margin(margin, fn)
         self.margin, self.roughness_model, self.cutoff = float(margin), roughness_model, float(cutoff)
         self.boxes = int(boxes)
 

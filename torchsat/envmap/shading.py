@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from torchsat import _func
+from torchsat import _checks, _func
 from torchsat.envmap._common import (
     DEFAULT_KERNEL,
     DEFAULT_MARGIN,
@@ -17,8 +17,8 @@ from torchsat.envmap._common import (
     _check_kernel,
     _check_same_device,
     _checked_lookup_args,
-    _checking_values,
     _roughness_exponent,
+    _roughness_tensor,
 )
 from torchsat.envmap.lookup import _glossy_lookup
 
@@ -51,25 +51,24 @@ def roughness_to_exponent(roughness: Tensor | float, model: str = "beckmann", *,
     Note:
         Elementwise.
     """
-    if isinstance(roughness, (str, bytes)) or (isinstance(roughness, Tensor) and roughness.is_complex()):
-        kind = f"dtype {roughness.dtype}" if isinstance(roughness, Tensor) else type(roughness).__name__
-        got = kind if isinstance(roughness, Tensor) else f"{kind} {roughness!r}"
-        raise TypeError(f"roughness must be a real number or tensor, got {got}")
-    a = torch.as_tensor(roughness)
-    if not a.is_floating_point():
-        a = a.to(torch.get_default_dtype())
-    if _checking_values(a):
-        bad = ~(a > 0)
-        if bool(bad.any()):
-            raise ValueError(f"roughness must be > 0 everywhere, got {a[bad].flatten()[0].item()}")
+    fn = "roughness_to_exponent"
+    a = _roughness_tensor(roughness, None, fn, finite=False)
     if model == "ggx":
-        q = float(cutoff)
-        if not 0 < q < 1:
-            raise ValueError(f"cutoff must be in (0, 1), got {cutoff}")
+        q = _check_cutoff(cutoff, fn)
         a = a * math.sqrt((-math.log1p(-q) - q) / q)
-    elif model != "beckmann":
-        raise ValueError(f"model must be 'beckmann' or 'ggx', got {model!r}")
+    else:
+        _checks.choice(model, ("beckmann", "ggx"), "model", fn)
     return (0.5 / (a * a) - 0.5).clamp(min=0.0)
+
+
+def _check_cutoff(cutoff: float, fn: str) -> float:
+    try:
+        q = float(cutoff)
+    except (TypeError, ValueError):
+        _checks.fail_type(fn, f"expected cutoff to be a number in (0, 1), but got {type(cutoff).__name__}")
+    if not 0 < q < 1:
+        _checks.fail(fn, f"expected cutoff to be a number in (0, 1), but got {cutoff}")
+    return q
 
 
 def reflect(view: Tensor, normal: Tensor) -> Tensor:
@@ -96,16 +95,16 @@ def reflect(view: Tensor, normal: Tensor) -> Tensor:
     Note:
         Elementwise: a dot product and a multiply-add per direction.
     """
-    _check_directions("view", view)
-    _check_directions("normal", normal)
-    _check_same_device("view", view, "normal", normal)
+    fn = "reflect"
+    _check_directions("view", view, fn)
+    _check_directions("normal", normal, fn)
+    _check_same_device("view", view, "normal", normal, fn)
     try:
         torch.broadcast_shapes(view.shape, normal.shape)
     except RuntimeError:
-        raise ValueError(
-            f"view and normal must have broadcastable shapes, got view {tuple(view.shape)} "
-            f"and normal {tuple(normal.shape)}"
-        ) from None
+        _checks.fail(
+            fn, f"expected view and normal of broadcastable shapes, but got {list(view.shape)} and {list(normal.shape)}"
+        )
     v = F.normalize(view, dim=-1, eps=1e-30)
     # v - 2 (v . n) n / |n|^2: the same as with a normalised n, in fewer passes over the pixels
     n2 = (normal * normal).sum(-1, keepdim=True).clamp(min=1e-60)
@@ -166,28 +165,33 @@ def render_glossy(
         and 24.8 ms at scalar, forward+backward 39.9 ms and 102 ms, on 2 cores of an AMD EPYC (2
         threads, docs/benchmarks.md).
     """
-    _check_directions("normals", normals)
+    fn = "render_glossy"
+    _check_directions("normals", normals, fn)
     if normals.ndim != 4:
-        raise ValueError(f"normals must have shape (N, H, W, 3), got {tuple(normals.shape)}")
-    _check_directions("view_dirs", view_dirs)
-    _check_same_device("normals", normals, "view_dirs", view_dirs)
+        _checks.fail(fn, f"expected normals of shape (N, H, W, 3), but got {list(normals.shape)}")
+    _check_directions("view_dirs", view_dirs, fn)
+    _check_same_device("normals", normals, "view_dirs", view_dirs, fn)
     try:
         shape = torch.broadcast_shapes(view_dirs.shape, normals.shape)
     except RuntimeError:
         shape = None
     if shape != normals.shape:
-        raise ValueError(f"view_dirs must broadcast to normals {tuple(normals.shape)}, got {tuple(view_dirs.shape)}")
-    _check_finite_directions("normals", normals)
-    _check_finite_directions("view_dirs", view_dirs)
-    _check_kernel(kernel, lobe)
-    exponent = _roughness_exponent(exponent, roughness, lobe, normals)
+        _checks.fail(
+            fn,
+            f"expected view_dirs broadcastable to the shape of normals {list(normals.shape)}, but got shape "
+            f"{list(view_dirs.shape)}",
+        )
+    _check_finite_directions("normals", normals, fn)
+    _check_finite_directions("view_dirs", view_dirs, fn)
+    _check_kernel(kernel, lobe, fn)
+    exponent = _roughness_exponent(exponent, roughness, lobe, normals, fn)
     if (view_dirs.requires_grad and torch.is_grad_enabled()) or _func.transformed():
         r = reflect(view_dirs, normals)
-        n = _checked_lookup_args(faces, r, exponent, margin, boxes, "normals", finite_checked=True)
+        n = _checked_lookup_args(faces, r, exponent, margin, boxes, "normals", fn, finite_checked=True)
         both = torch.compiler.is_compiling()
         return _glossy_lookup(faces, r, n, margin, boxes, both_faces=both, kernel=kernel, lobe=lobe)
     # the reflection is computed inside the lookup operator (same arithmetic as reflect)
-    n = _checked_lookup_args(faces, normals, exponent, margin, boxes, "normals", finite_checked=True)
+    n = _checked_lookup_args(faces, normals, exponent, margin, boxes, "normals", fn, finite_checked=True)
     # one view for the whole image when view_dirs does not vary over (H, W) (shapes, not strides:
     # a vmapped tensor has none)
     vd = view_dirs.reshape((1,) * (4 - view_dirs.dim()) + tuple(view_dirs.shape))

@@ -94,12 +94,18 @@ def _check_algorithm(algorithm: str) -> None:
     _checks.algorithm(algorithm, "sat")
 
 
-def _check_sat_input(input: Tensor) -> None:
+def _check_image_dims(input: Tensor, fn: str) -> None:
+    """At least the two image dimensions ``(..., H, W)`` (the C++ operators' rule and wording)."""
     if input.dim() < 2:
-        raise RuntimeError(
-            "sat(): expected input with at least 2 dimensions (..., H, W), but got "
-            f"{input.dim()} dimension(s) with shape {list(input.shape)}"
+        _checks.fail(
+            fn,
+            f"expected input with at least 2 dimensions (..., H, W), but got {input.dim()} dimension(s) with shape "
+            f"{list(input.shape)}",
         )
+
+
+def _check_sat_input(input: Tensor) -> None:
+    _check_image_dims(input, "sat")
 
 
 def _check_sat_grad(grad: Tensor) -> None:

@@ -7,15 +7,11 @@ from torch import Tensor
 
 from torchsat import _func
 from torchsat._func import add, batch_broadcast, batch_first, batch_padded, logical_shape, masked, save, zeros_for_none
-from torchsat.ops._common import _NATIVE, _check_border, _expandable, _lib, _nonempty, _OpSet
+from torchsat.ops._common import _NATIVE, _check_border, _check_image_dims, _expandable, _lib, _nonempty, _OpSet
 
 
 def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: str) -> None:
-    if input.dim() < 2:
-        raise RuntimeError(
-            f"{fn}(): expected input with at least 2 dimensions (..., H, W), but got {input.dim()} "
-            f"dimension(s) with shape {list(input.shape)}"
-        )
+    _check_image_dims(input, fn)
     if not input.dtype.is_floating_point:
         raise RuntimeError(
             f"{fn}(): expected input of a floating dtype (float16, bfloat16, float32, float64), but got {input.dtype}"
