@@ -108,6 +108,12 @@ def floating(x: object, name: str, fn: str) -> Tensor:
     return x
 
 
+def same_device(x: Tensor, name: str, like: Tensor, like_name: str, fn: str) -> None:
+    """``x`` on the device of ``like`` (the operators' wording)."""
+    if x.device != like.device:
+        fail(fn, f"expected {name} on the device of {like_name} ({like.device}), but got {x.device}")
+
+
 def whole(value: object, name: str, fn: str) -> int:
     """A whole number ``>= 1`` (an int, or a float of integral value), returned as an int."""
     try:

@@ -253,8 +253,7 @@ def _shifted_box_filter(input: Tensor, ry: Tensor, rx: Tensor, sy: Tensor, sx: T
     _check_image_dims(input, "box_filter")
     for t, name, nonneg in ((ry, "radius_y", True), (rx, "radius_x", True), (sy, "shift", False), (sx, "shift", False)):
         want = "finite and >= 0" if nonneg else "finite"
-        if not t.dtype.is_floating_point:
-            raise RuntimeError(f"box_filter(): expected {name} to be a floating tensor, but got {t.dtype}")
+        _checks.floating(t, name, "box_filter")
         if not bool(torch.isfinite(t.detach()).all()):
             raise RuntimeError(f"box_filter(): expected {name} to be {want}, but it contains NaN or Inf")
         if nonneg and t.numel() and float(t.detach().min()) < 0:

@@ -136,8 +136,7 @@ def _checking_values(x: Tensor) -> bool:
 
 
 def _check_same_device(name_a: str, a: Tensor, name_b: str, b: Tensor, fn: str) -> None:
-    if a.device != b.device:
-        _checks.fail(fn, f"expected {name_b} on the device of {name_a} ({a.device}), but got {b.device}")
+    _checks.same_device(b, name_b, a, name_a, fn)
 
 
 def _check_finite_directions(name: str, d: Tensor, fn: str) -> None:

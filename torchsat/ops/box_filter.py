@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torchsat import _func
+from torchsat import _checks, _func
 from torchsat._func import add, batch_broadcast, batch_first, batch_padded, logical_shape, masked, save, zeros_for_none
 from torchsat.ops._common import _NATIVE, _check_border, _check_image_dims, _expandable, _lib, _nonempty, _OpSet
 
@@ -17,15 +17,13 @@ def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: st
             f"{fn}(): expected input of a floating dtype (float16, bfloat16, float32, float64), but got {input.dtype}"
         )
     for r, name in ((radius_y, "radius_y"), (radius_x, "radius_x")):
-        if r.device != input.device:
-            raise RuntimeError(f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}")
+        _checks.same_device(r, name, input, "input", fn)
         if not _expandable(r.shape, input.shape):
             raise RuntimeError(
                 f"{fn}(): expected {name} broadcastable to the input shape {list(input.shape)}, but got shape "
                 f"{list(r.shape)}"
             )
-        if not r.dtype.is_floating_point:
-            raise RuntimeError(f"{fn}(): expected {name} to be a floating tensor, but got {r.dtype}")
+        _checks.floating(r, name, fn)
 
 
 @torch.library.register_fake("torchsat::box_filter")
@@ -33,10 +31,7 @@ def _box_filter_fake(input, radius_y, radius_x, border="normalize", table_dtype=
     _check_border(border, "box_filter")
     _check_filter_args(input, radius_y, radius_x, "box_filter")
     if offset is not None:
-        if offset.device != input.device:
-            raise RuntimeError(
-                f"box_filter(): expected offset on the device of input ({input.device}), but got {offset.device}"
-            )
+        _checks.same_device(offset, "offset", input, "input", "box_filter")
         osz = [*input.shape[:-2], 1, 1]
         if not _expandable(offset.shape, osz):
             raise RuntimeError(

@@ -11,7 +11,7 @@ import functools
 import torch
 from torch import Tensor
 
-from torchsat import _func
+from torchsat import _checks, _func
 from torchsat._func import add, batch_first, batched_out, logical_shape
 from torchsat.ops._common import _NATIVE, _lib, _OpSet
 
@@ -78,10 +78,7 @@ def _check_glossy_view(view, directions: Tensor, fn: str) -> None:
         raise RuntimeError(
             f"{fn}(): expected view of dtype {directions.dtype} (the dtype of directions), but got {view.dtype}"
         )
-    if view.device != directions.device:
-        raise RuntimeError(
-            f"{fn}(): expected view on the device of directions ({directions.device}), but got {view.device}"
-        )
+    _checks.same_device(view, "view", directions, "directions", fn)
 
 
 # scalars: extent, seam_band, min_box_texels, max_half_angle, min_den, widths, weights
