@@ -5,31 +5,25 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from torchsat import _func
-from torchsat._func import add, batch_first, batch_padded, logical_shape
-from torchsat.ops._common import _NATIVE, _check_border, _expandable, _lib, _nonempty, _OpSet
+from torchsat import _checks, _func
+from torchsat._func import add, batch_broadcast, batch_first, batch_padded, logical_shape, masked, save, zeros_for_none
+from torchsat.ops._common import _NATIVE, _check_border, _check_image_dims, _expandable, _lib, _nonempty, _OpSet
 
 
 def _check_filter_args(input: Tensor, radius_y: Tensor, radius_x: Tensor, fn: str) -> None:
-    if input.dim() < 2:
-        raise RuntimeError(
-            f"{fn}(): expected input with at least 2 dimensions (..., H, W), but got {input.dim()} "
-            f"dimension(s) with shape {list(input.shape)}"
-        )
+    _check_image_dims(input, fn)
     if not input.dtype.is_floating_point:
         raise RuntimeError(
             f"{fn}(): expected input of a floating dtype (float16, bfloat16, float32, float64), but got {input.dtype}"
         )
     for r, name in ((radius_y, "radius_y"), (radius_x, "radius_x")):
-        if r.device != input.device:
-            raise RuntimeError(f"{fn}(): expected {name} on the device of input ({input.device}), but got {r.device}")
+        _checks.same_device(r, name, input, "input", fn)
         if not _expandable(r.shape, input.shape):
             raise RuntimeError(
                 f"{fn}(): expected {name} broadcastable to the input shape {list(input.shape)}, but got shape "
                 f"{list(r.shape)}"
             )
-        if not r.dtype.is_floating_point:
-            raise RuntimeError(f"{fn}(): expected {name} to be a floating tensor, but got {r.dtype}")
+        _checks.floating(r, name, fn)
 
 
 @torch.library.register_fake("torchsat::box_filter")
@@ -37,10 +31,7 @@ def _box_filter_fake(input, radius_y, radius_x, border="normalize", table_dtype=
     _check_border(border, "box_filter")
     _check_filter_args(input, radius_y, radius_x, "box_filter")
     if offset is not None:
-        if offset.device != input.device:
-            raise RuntimeError(
-                f"box_filter(): expected offset on the device of input ({input.device}), but got {offset.device}"
-            )
+        _checks.same_device(offset, "offset", input, "input", "box_filter")
         osz = [*input.shape[:-2], 1, 1]
         if not _expandable(offset.shape, osz):
             raise RuntimeError(
@@ -108,12 +99,11 @@ def _box_filter_backward_fake(grad, input, radius_y, radius_x, border, output_ma
 
 def _box_filter_setup_context(ctx, inputs, output) -> None:
     input, radius_y, radius_x, border, _table_dtype, _offset = inputs
-    ctx.border = border
-    ctx.channels_last = _func.is_channels_last(input)  # the image gradient keeps the image's layout
     needs_r = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
-    # The image gradient needs only the radii; the input is kept only for radius gradients.
-    ctx.save_for_backward(input if needs_r else None, radius_y, radius_x)
-    ctx.set_materialize_grads(False)
+    # The image gradient needs only the radii (and keeps the image's layout); the input is kept
+    # only for radius gradients.
+    channels_last = _func.is_channels_last(input)
+    save(ctx, input if needs_r else None, radius_y, radius_x, border=border, channels_last=channels_last)
 
 
 def _box_filter_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None = None):
@@ -126,14 +116,7 @@ def _box_filter_backward_formula(ctx, grad: Tensor | None, *, ops: _OpSet | None
     # the output gradient, made the image's
     grad = _func.to_channels_last(grad, ctx.channels_last and mask[0])
     g_in, g_ry, g_rx = ops.box_filter_backward(grad, input, radius_y, radius_x, ctx.border, mask)
-    return (
-        g_in if mask[0] else None,
-        g_ry if mask[1] else None,
-        g_rx if mask[2] else None,
-        None,
-        None,
-        None,
-    )
+    return (*masked((g_in, g_ry, g_rx), mask), None, None, None)
 
 
 def _radius_tangent(derivs: tuple[Tensor, Tensor], t_ry: Tensor | None, t_rx: Tensor | None) -> Tensor | None:
@@ -156,20 +139,13 @@ def _box_filter_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
     return tangent.to(output.dtype)
 
 
-def _filter_batch(info, in_dims, input, *per_pixel):
-    """Fold the vmapped dimension into the leading dimensions of an image and its broadcastable arguments."""
-    x = batch_first(input, in_dims[0], info.batch_size)
-    nd = x.dim() - 1
-    return x, *(batch_padded(a, d, nd) for a, d in zip(per_pixel, in_dims[1:]))
-
-
 def _same_radius(radius_y: Tensor, radius_x: Tensor, in_dims) -> bool:
     """Whether the two radii are one tensor (the operators check and convert it once)."""
     return radius_y is radius_x and in_dims[0] == in_dims[1]
 
 
 def _box_filter_vmap(info, in_dims, input, radius_y, radius_x, border, table_dtype, offset):
-    x, ry, rx, off = _filter_batch(info, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset)
+    x, ry, rx, off = batch_broadcast(info.batch_size, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset)
     if _same_radius(radius_y, radius_x, in_dims[1:3]):
         rx = ry
     return _lib.box_filter(x, ry, rx, border, table_dtype, off), 0
@@ -187,14 +163,21 @@ _func.register_autograd(
 def _box_filter_with_derivs_setup_context(ctx, inputs, output) -> None:
     input, radius_y, radius_x, border = inputs
     _out, deriv_y, deriv_x = output
-    ctx.border = border
-    ctx.iso = radius_x is None
-    ctx.channels_last = _func.is_channels_last(input)
+    iso = radius_x is None
     ctx.mark_non_differentiable(deriv_y, deriv_x)
     # The radius gradients are grad * deriv, with no second pass over a table. The input is only
     # passed on so that a double backward through them reaches the backward op's clear error.
-    ctx.save_for_backward(input, radius_y, radius_x, deriv_y, None if ctx.iso else deriv_x)
-    ctx.set_materialize_grads(False)
+    save(
+        ctx,
+        input,
+        radius_y,
+        radius_x,
+        deriv_y,
+        None if iso else deriv_x,
+        border=border,
+        iso=iso,
+        channels_last=_func.is_channels_last(input),
+    )
 
 
 def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx, *, ops: _OpSet | None = None):
@@ -209,7 +192,7 @@ def _box_filter_with_derivs_backward(ctx, grad: Tensor | None, _g_dy, _g_dx, *, 
     g_in, g_ry, g_rx = ops.box_filter_backward(
         grad, input, radius_y, radius_x, ctx.border, mask, deriv_y=deriv_y, deriv_x=deriv_x
     )
-    return (g_in if mask[0] else None, g_ry if mask[1] else None, g_rx if mask[2] else None, None)
+    return (*masked((g_in, g_ry, g_rx), mask), None)
 
 
 def _box_filter_with_derivs_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
@@ -226,7 +209,7 @@ def _box_filter_with_derivs_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
 
 
 def _box_filter_with_derivs_vmap(info, in_dims, input, radius_y, radius_x, border):
-    x, ry, rx = _filter_batch(info, in_dims[:3], input, radius_y, radius_x)
+    x, ry, rx = batch_broadcast(info.batch_size, in_dims[:3], input, radius_y, radius_x)
     out, deriv_y, deriv_x = _lib._box_filter_with_derivs(x, ry, rx, border)
     return (out, deriv_y, deriv_x), (0, 0, None if rx is None else 0)
 
@@ -242,9 +225,7 @@ _func.register_autograd(
 
 def _box_filter_bwd_setup_context(ctx, inputs, output) -> None:
     grad, input, radius_y, radius_x, border, mask, *_derivs = inputs
-    ctx.border = border
-    ctx.save_for_backward(grad, radius_y, radius_x)
-    ctx.set_materialize_grads(False)
+    save(ctx, grad, radius_y, radius_x, border=border)
 
 
 def _box_filter_bwd_backward(ctx, gg_input, gg_ry, gg_rx, *, ops: _OpSet | None = None):
@@ -286,7 +267,7 @@ def _box_filter_bwd_jvp(ctx, inputs, output, t_grad, t_input, t_ry, t_rx, _tb, _
     if t_input is not None and (mask[1] or mask[2]):
         parts = _lib._box_filter_backward(grad, t_input, radius_y, radius_x, border, [False, *mask[1:]])
         tangents = [add(t, p) if m else t for t, p, m in zip(tangents, parts, [False, *mask[1:]])]
-    return tuple(t if t is not None else torch.zeros_like(o) for t, o in zip(tangents, output))
+    return zeros_for_none(tangents, output)
 
 
 def _box_filter_bwd_vmap(info, in_dims, grad, input, radius_y, radius_x, border, mask, deriv_y, deriv_x):
