@@ -310,6 +310,38 @@ def test_box_filter_chunks() -> None:
                  1100 * 300.0)  # fmt: skip
 
 
+@pytest.mark.parametrize("border", ["zeros", "normalize"])
+def test_box_filter_bilinear_chunks_and_threads(border: str) -> None:
+    # per-pixel radii under zero/normalize borders read each corner as the table's bilinear
+    # interpolation, in chunks of 2^16 values of every plane spread over the threads: many chunks,
+    # a batch, per-channel and shared maps, r = 0 and tiny radii, boxes wider than the image, float32
+    # tables; every thread count gives the same bits
+    g = gen(17)
+    x = torch.rand(2, 3, 150, 301, dtype=F64, generator=g) * 2 - 0.5
+    shared = torch.rand(2, 1, 150, 301, dtype=F64, generator=g) * 9
+    full = torch.rand(2, 3, 150, 301, dtype=F64, generator=g) * 9
+    full[0, 1, :5] = 0.0
+    full[1, 2, 7:9] = 1e-20
+    full[1, 0, 100:] = 400.0
+    scale = 150 * 301 * 1.5
+    before = torch.get_num_threads()
+    try:
+        for ry, rx in ((shared, shared), (full, shared), (shared, torch.tensor(700.0, dtype=F64))):
+            ref = ops.box_filter(x, ry, rx, border)
+            outs = []
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                outs.append(ops._box_filter_generic(x, ry, rx, border))
+            assert_match(outs[0], ref, scale)
+            assert torch.equal(outs[0], outs[1])
+        x32, r32 = x.float(), shared.float()
+        for tdt in (None, torch.float32):
+            ref = ops.box_filter(x32, r32, r32, border, tdt)
+            assert_match(ops._box_filter_generic(x32, r32, r32, border, tdt), ref, scale)
+    finally:
+        torch.set_num_threads(before)
+
+
 # ------------------------------------------------------------------------------ glossy
 @pytest.mark.parametrize("boxes", [1, 2, 3])
 @pytest.mark.parametrize("margin", [0.25, 0.0])

@@ -62,9 +62,13 @@ Filter prepare(const at::Tensor& input, const at::Tensor& radius_y, const at::Te
 
 // Padded table (N, C, H+1, W+1) of x: a cumsum in the work dtype, rounded once to dtype.
 at::Tensor table_of(const at::Tensor& x, at::ScalarType work, at::ScalarType dtype) {
-  at::Tensor t = at::zeros({x.size(0), x.size(1), x.size(2) + 1, x.size(3) + 1}, x.options().dtype(work));
-  t.narrow(2, 1, x.size(2)).narrow(3, 1, x.size(3)).copy_(x);
-  t.cumsum_(-1).cumsum_(-2);
+  at::Tensor t = at::empty({x.size(0), x.size(1), x.size(2) + 1, x.size(3) + 1}, x.options().dtype(work));
+  t.select(2, 0).zero_();
+  t.narrow(2, 1, x.size(2)).select(3, 0).zero_();
+  // the row sums written straight into the padded table, then the column sums in place
+  at::Tensor inner = t.narrow(2, 1, x.size(2)).narrow(3, 1, x.size(3));
+  at::cumsum_out(inner, x, -1, work);
+  inner.cumsum_(-2);
   return t.to(dtype);
 }
 
@@ -89,13 +93,80 @@ Tables build_tables(const Filter& f, at::ScalarType tdt, const at::Tensor& off4)
   return t;
 }
 
+// Under the zero and normalize borders each box edge is a position clamped to [0, n], and a
+// corner of the box reads the table's bilinear interpolation there: exact, because the integral of
+// a piecewise-constant image is bilinear inside each cell. Along an axis the two edges are a cell
+// (int64) and a fraction in [0, 1] each: (N, Cr, M) tensors.
+struct Edges {
+  at::Tensor i0, i1, f0, f1;
+};
+
+// The edges of boxes of half size r about the pixel centres c = j + 0.5 (fl = j) along an axis of n
+// pixels; fills a.L and a.Lin. A box inside one cell (r < 0.5, r == 0 included, and radii below
+// the centre's rounding) is that cell, as in make_axis: its corners are integers, so it reads the
+// pixel's four table entries with weights 1 and a radius of 1e-20 gives the pixel value.
+Edges bilinear_edges(const at::Tensor& c, const at::Tensor& fl, const at::Tensor& r, int64_t n, Border b, Axis& a) {
+  const double nd = static_cast<double>(n);
+  at::Tensor x0 = c - r, x1 = c + r;
+  const at::Tensor deg = at::floor(x0) == at::floor(x1);
+  x0 = at::where(deg, fl, x0);
+  x1 = at::where(deg, fl + 1.0, x1);
+  if (b == Border::Zero) a.L = x1 - x0;
+  x0.clamp_(0.0, nd);
+  x1.clamp_(0.0, nd);
+  a.Lin = x1 - x0;
+  if (b != Border::Zero) a.L = a.Lin;
+  Edges e;
+  const at::Tensor i0 = at::floor(x0).clamp_max_(nd - 1.0), i1 = at::floor(x1).clamp_max_(nd - 1.0);
+  e.f0 = x0.sub_(i0);
+  e.f1 = x1.sub_(i1);
+  e.i0 = i0.to(at::kLong);
+  e.i1 = i1.to(at::kLong);
+  return e;
+}
+
 // The boxes of a row chunk [i0, i0 + h) of every plane (or of the planes' shared radii).
 struct Chunk {
   Axis ax, ay;
   at::Tensor A, inv, live;  // area, 1 / area (0 where there is no box), box present and finite
   bool separable = false;   // per-plane radii: ax (N, C, 1, W), ay (N, C, h, 1)
+  bool bilinear = false;    // zero/normalize borders, per-pixel radii: the edges in bx, by (ax, ay hold L, Lin)
+  Edges bx, by;
   int64_t i0 = 0, h = 0;
 };
+
+// The box integrals of a bilinear chunk from tab (N, K, H+1, W+1): (N, K, M) in the work dtype.
+// Each corner is 4 index_select reads of the flat table (the table and its views shifted by 1, ld
+// and ld + 1, so one index of every plane serves the 4 cells; a shift never leaves a plane, as the
+// cells are at most H - 1, W - 1) and 3 lerps: 16 reads and 12 lerps a box, each one op over every
+// plane of the chunk. A 1D index_select is the fastest read ATen has on the CPU (2 ns an element,
+// against 5-40 for take or advanced indexing, 50 for gather over the channels).
+at::Tensor bilinear_integral(const Chunk& ch, const at::Tensor& tab, at::ScalarType wt) {
+  const int64_t N = tab.size(0), K = tab.size(1), ld = tab.size(3), L = tab.size(2) * ld;
+  const int64_t M = ch.bx.i0.size(2);
+  const at::Tensor flat = tab.reshape({-1});
+  const int64_t span = flat.numel() - ld - 1;
+  const at::Tensor t00 = flat.narrow(0, 0, span), t01 = flat.narrow(0, 1, span), t10 = flat.narrow(0, ld, span),
+                   t11 = flat.narrow(0, ld + 1, span);
+  // the planes' offsets in the flat table
+  const at::Tensor base = (at::arange(N * K, ch.bx.i0.options()) * L).view({N, K, 1});
+  const at::Tensor ry1 = ch.by.i1 * ld + base, ry0 = ch.by.i0 * ld + base;
+  // corners (y1, x1), (y1, x0), (y0, x1), (y0, x0), signs + - - +
+  const at::Tensor* ix[4] = {&ch.bx.i1, &ch.bx.i0, &ch.bx.i1, &ch.bx.i0};
+  const at::Tensor* ry[4] = {&ry1, &ry1, &ry0, &ry0};
+  const at::Tensor* fx[4] = {&ch.bx.f1, &ch.bx.f0, &ch.bx.f1, &ch.bx.f0};
+  const at::Tensor* fy[4] = {&ch.by.f1, &ch.by.f1, &ch.by.f0, &ch.by.f0};
+  at::Tensor v[4];
+  for (int q = 0; q < 4; ++q) {
+    const at::Tensor idx = (*ry[q] + *ix[q]).view({-1});
+    auto read = [&](const at::Tensor& t) { return t.index_select(0, idx).view({N, K, M}).to(wt); };
+    at::Tensor a = read(t00), d = read(t10);
+    a.lerp_(read(t01), *fx[q]);
+    d.lerp_(read(t11), *fx[q]);
+    v[q] = a.lerp_(d, *fy[q]);
+  }
+  return v[0].sub_(v[1]).sub_(v[2].sub_(v[3]));
+}
 
 // Per-plane radii: the axis terms of all columns / all rows (computed once per call).
 struct PlaneAxes {
@@ -130,10 +201,37 @@ int64_t rows_per_chunk(const Filter& f) {
   return std::max<int64_t>(1, std::min<int64_t>(f.H, kChunkBoxes / std::max<int64_t>(per_row, 1)));
 }
 
-Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h, Border border, bool grads) {
+// Whether a forward chunk takes the bilinear form: zero/normalize borders, per-pixel radii, few planes
+// (one index_select per plane and read) and long chunks.
+bool use_bilinear(const Filter& f, Border border) {
+  return (border == Border::Zero || border == Border::Normalize) && !f.per_plane;
+}
+
+
+
+Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h, Border border, bool grads,
+                 bool bilinear = false) {
   Chunk ch;
   ch.i0 = i0;
   ch.h = h;
+  if (bilinear) {
+    // (N, Cr, h, W) geometry from the centres' broadcast views, flattened to (N, Cr, h * W)
+    const auto opts = f.x.options().dtype(f.work);
+    const int64_t Cr = f.shared ? 1 : f.C;
+    auto rows = [&](const at::Tensor& r) { return r.narrow(1, 0, Cr).narrow(2, i0, h).to(f.work).contiguous(); };
+    const at::Tensor fx = at::arange(f.W, opts).view({1, 1, 1, f.W}), fy = at::arange(i0, i0 + h, opts).view({1, 1, h, 1});
+    ch.bilinear = true;
+    ch.bx = bilinear_edges(fx + 0.5, fx, rows(f.rx), f.W, border, ch.ax);
+    ch.by = bilinear_edges(fy + 0.5, fy, rows(f.ry), f.H, border, ch.ay);
+    const std::vector<int64_t> flat = {f.N, Cr, h * f.W};
+    for (at::Tensor* t : {&ch.bx.i0, &ch.bx.i1, &ch.bx.f0, &ch.bx.f1, &ch.by.i0, &ch.by.i1, &ch.by.f0, &ch.by.f1,
+                          &ch.ax.L, &ch.ax.Lin, &ch.ay.L, &ch.ay.Lin})
+      *t = t->reshape(flat);
+    ch.A = ch.ax.L * ch.ay.L;
+    ch.live = ch.A > 0.0;
+    ch.inv = at::where(ch.live, 1.0 / ch.A, 0.0);
+    return ch;
+  }
   if (planes != nullptr) {
     ch.separable = true;
     ch.ax = planes->ax;
@@ -160,34 +258,52 @@ Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h
 // otherwise.
 at::Tensor integral(const Chunk& ch, const at::Tensor& tab) {
   const int64_t N = tab.size(0), K = tab.size(1), ld = tab.size(3), W = ld - 1;
+  if (ch.bilinear) return bilinear_integral(ch, tab, ch.inv.scalar_type());
   if (!ch.separable) return contract(tab.reshape({N, K, -1}), ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w);
-  // y-terms combine table rows, then x-terms gather columns
+  // y-terms combine table rows, then x-terms read columns: 1D index_selects over every plane (the
+  // planes' offsets added to the indices), 10-50x faster than gathers on the CPU
+  const at::ScalarType wt = ch.ay.w[0].scalar_type();
+  const int64_t h = ch.h, rows_per_plane = tab.size(2);
+  const auto lopts = ch.ay.idx[0].options();
+  const at::Tensor rows2 = tab.reshape({N * K * rows_per_plane, ld});
+  const at::Tensor pbase = (at::arange(N * K, lopts) * rows_per_plane).view({N, K, 1, 1});
   at::Tensor R;
   for (size_t b = 0; b < ch.ay.idx.size(); ++b) {
-    const at::Tensor rows = tab.gather(2, ch.ay.idx[b].expand({N, K, ch.h, ld})).to(ch.ay.w[b].scalar_type());
-    R = b == 0 ? rows.mul(ch.ay.w[b]) : R.addcmul_(rows, ch.ay.w[b]);
+    const at::Tensor idx = (ch.ay.idx[b] + pbase).view({-1});  // (N, K, h, 1)
+    const at::Tensor rows = rows2.index_select(0, idx).view({N, K, h, ld}).to(wt);
+    R = b == 0 ? rows.mul_(ch.ay.w[b]) : R.addcmul_(rows, ch.ay.w[b]);
   }
+  const at::Tensor flat = R.view({-1});
+  const at::Tensor rbase = (at::arange(N * K * h, lopts) * ld).view({N, K, h, 1});
   at::Tensor B;
   for (size_t a = 0; a < ch.ax.idx.size(); ++a) {
-    const at::Tensor cols = R.gather(3, ch.ax.idx[a].expand({N, K, ch.h, W}));
-    B = a == 0 ? cols.mul(ch.ax.w[a]) : B.addcmul_(cols, ch.ax.w[a]);
+    const at::Tensor cols = flat.index_select(0, (ch.ax.idx[a] + rbase).view({-1})).view({N, K, h, W});
+    B = a == 0 ? cols.mul_(ch.ax.w[a]) : B.addcmul_(cols, ch.ax.w[a]);
   }
   return B;
 }
 
 // The adjoint of integral: add s (the chunk's shape) times d(integral)/d(tab) into G (N, C, H+1, W+1).
 void scatter_chunk(const Chunk& ch, at::Tensor& G, const at::Tensor& s) {
-  const int64_t N = G.size(0), C = G.size(1), ld = G.size(3), W = ld - 1;
+  const int64_t N = G.size(0), C = G.size(1), ld = G.size(3);
   if (!ch.separable) {
     at::Tensor G3 = G.view({N, C, -1});
     scatter(G3, ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w, s);
     return;
   }
-  at::Tensor Radj = at::zeros({N, C, ch.h, ld}, G.options());
+  // the adjoint of integral's index_selects: index_add_ of columns into the rows' adjoint, then of
+  // those rows into G
+  const int64_t h = ch.h, rows_per_plane = G.size(2);
+  const auto lopts = ch.ax.idx[0].options();
+  at::Tensor Radj = at::zeros({N, C, h, ld}, G.options());
+  at::Tensor flat = Radj.view({-1});
+  const at::Tensor rbase = (at::arange(N * C * h, lopts) * ld).view({N, C, h, 1});
   for (size_t a = 0; a < ch.ax.idx.size(); ++a)
-    Radj.scatter_add_(3, ch.ax.idx[a].expand({N, C, ch.h, W}), s * ch.ax.w[a]);
+    flat.index_add_(0, (ch.ax.idx[a] + rbase).view({-1}), (s * ch.ax.w[a]).reshape({-1}));
+  at::Tensor G2 = G.view({N * C * rows_per_plane, ld});
+  const at::Tensor pbase = (at::arange(N * C, lopts) * rows_per_plane).view({N, C, 1, 1});
   for (size_t b = 0; b < ch.ay.idx.size(); ++b)
-    G.scatter_add_(2, ch.ay.idx[b].expand({N, C, ch.h, ld}), Radj * ch.ay.w[b]);
+    G2.index_add_(0, (ch.ay.idx[b] + pbase).view({-1}), (Radj * ch.ay.w[b]).view({N * C * h, ld}));
 }
 
 // Where a chunk's box overlaps non-finite pixels: NaN, +Inf or -Inf (else undefined: finite).
@@ -233,21 +349,25 @@ at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_
   at::Tensor out4 = to4d(out);
   PlaneAxes planes;
   if (f.per_plane) planes = plane_axes(f, border, false);
-  const int64_t step = f.per_plane ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
-                                   : rows_per_chunk(f);
-  for (int64_t i0 = 0; i0 < f.H; i0 += step) {
-    const int64_t h = std::min(step, f.H - i0);
-    const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false);
-    at::Tensor v = integral(ch, t.value) * ch.inv;
-    if (offset.has_value()) {
-      // the paper's signed storage: under the zero border only the part inside the image had o removed
-      const at::Tensor o = ch.separable ? off4 : off4.reshape({f.N, f.C, 1});
-      v = border == Border::Zero ? v + o * (ch.ax.Lin * ch.ay.Lin) * ch.inv : v + o;
-      v = at::where(ch.A > 0.0, v, 0.0);  // no box: 0 (without an offset B / A is already 0 there)
+  const bool bilinear = use_bilinear(f, border);
+  const int64_t step = f.per_plane || bilinear
+                           ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
+                           : rows_per_chunk(f);
+  for_chunks(input.device(), (f.H + step - 1) / step, [&](int64_t c0, int64_t c1) {
+    for (int64_t q = c0; q < c1; ++q) {
+      const int64_t i0 = q * step, h = std::min(step, f.H - i0);
+      const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false, bilinear);
+      at::Tensor v = integral(ch, t.value).mul_(ch.inv);
+      if (offset.has_value()) {
+        // the paper's signed storage: under the zero border only the part inside the image had o removed
+        const at::Tensor o = ch.separable ? off4 : off4.reshape({f.N, f.C, 1});
+        v = border == Border::Zero ? v + o * (ch.ax.Lin * ch.ay.Lin) * ch.inv : v + o;
+        v = at::where(ch.A > 0.0, v, 0.0);  // no box: 0 (without an offset B / A is already 0 there)
+      }
+      if (t.nonfinite) apply_counts(ch, t, v);
+      out4.narrow(2, i0, h).copy_(as_rows(ch, v, f.N, f.C, f.W));
     }
-    if (t.nonfinite) apply_counts(ch, t, v);
-    out4.narrow(2, i0, h).copy_(as_rows(ch, v, f.N, f.C, f.W));
-  }
+  });
   return out;
 }
 
@@ -262,21 +382,23 @@ std::pair<at::Tensor, at::Tensor> radius_derivs(const Filter& f, Border border, 
   const at::Tensor tab = t.value.reshape({f.N, f.C, -1});
   const int64_t ld = f.W + 1, step = rows_per_chunk(fe);
   const at::Tensor zero = at::zeros({}, gy.options());
-  for (int64_t i0 = 0; i0 < f.H; i0 += step) {
-    const int64_t h = std::min(step, f.H - i0);
-    const Chunk ch = make_chunk(fe, nullptr, i0, h, border, true);
-    const at::Tensor g = g4.narrow(2, i0, h).reshape({f.N, f.C, h * f.W}).to(f.work);
-    const at::Tensor V = contract(tab, ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w) * ch.inv;
-    const BoxGrads bg = box_grads(tab, ld, ch.ax, ch.ay, V, ch.inv);
-    at::Tensor keep = ch.live & (g != 0.0);
-    if (t.nonfinite) {
-      at::Tensor probe = at::zeros_like(V);
-      apply_counts(ch, t, probe);
-      keep = keep & at::isfinite(probe);
+  for_chunks(f.x.device(), (f.H + step - 1) / step, [&](int64_t c0, int64_t c1) {
+    for (int64_t q = c0; q < c1; ++q) {
+      const int64_t i0 = q * step, h = std::min(step, f.H - i0);
+      const Chunk ch = make_chunk(fe, nullptr, i0, h, border, true);
+      const at::Tensor g = g4.narrow(2, i0, h).reshape({f.N, f.C, h * f.W}).to(f.work);
+      const at::Tensor V = contract(tab, ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w) * ch.inv;
+      const BoxGrads bg = box_grads(tab, ld, ch.ax, ch.ay, V, ch.inv);
+      at::Tensor keep = ch.live & (g != 0.0);
+      if (t.nonfinite) {
+        at::Tensor probe = at::zeros_like(V);
+        apply_counts(ch, t, probe);
+        keep = keep & at::isfinite(probe);
+      }
+      gy.narrow(2, i0, h).copy_(at::where(keep, g * bg.dr_y, zero).view({f.N, f.C, h, f.W}));
+      gx.narrow(2, i0, h).copy_(at::where(keep, g * bg.dr_x, zero).view({f.N, f.C, h, f.W}));
     }
-    gy.narrow(2, i0, h).copy_(at::where(keep, g * bg.dr_y, zero).view({f.N, f.C, h, f.W}));
-    gx.narrow(2, i0, h).copy_(at::where(keep, g * bg.dr_x, zero).view({f.N, f.C, h, f.W}));
-  }
+  });
   return {gy, gx};
 }
 

@@ -34,7 +34,7 @@ Sample prepare(const at::Tensor& table, const at::Tensor& grid, const at::Tensor
   s.known.positive = check_nonnegative(half_size, fn, "half_size");
   s.Q = sh.Ho * sh.Wo;
   s.work = work_dtype(table.device());
-  s.table = table.reshape({sh.N, sh.C, -1});
+  s.table = table.reshape({sh.N, sh.C, -1}).contiguous();  // contract reads the flat table
   s.grid = grid.to(s.work).reshape({sh.Ng, sh.Kg, s.Q, 2}).expand({sh.N, sh.Kg, s.Q, 2});
   at::Tensor h = half_size.to(s.work).expand(sh.full());
   if (!sh.per_channel) h = h.unsqueeze(1);
@@ -71,16 +71,18 @@ at::Tensor box_sample_generic(const at::Tensor& table, const at::Tensor& grid, c
   if (out.numel() == 0) return out.view({sh.N, sh.K, sh.Ho, sh.Wo});
   const int64_t ld = sh.W + 1, step = chunk_positions(sh);
   const at::Tensor nan = at::full({}, std::numeric_limits<double>::quiet_NaN(), out.options().dtype(s.work));
-  for (int64_t q0 = 0; q0 < s.Q; q0 += step) {
-    const int64_t m = std::min(step, s.Q - q0);
-    Axis ax, ay;
-    axes(s, q0, m, border, false, ax, ay);
-    const at::Tensor A = ax.L * ay.L;
-    const at::Tensor B = contract(s.table, ld, ay.idx, ay.w, ax.idx, ax.w);
-    at::Tensor v = at::where(A > 0.0, B / A, 0.0);
-    v = at::where(ax.ok & ay.ok, v, nan);
-    out.narrow(2, q0, m).copy_(v.reshape({sh.N, sh.K, m}));
-  }
+  for_chunks(table.device(), (s.Q + step - 1) / step, [&](int64_t c0, int64_t c1) {
+    for (int64_t k = c0; k < c1; ++k) {
+      const int64_t q0 = k * step, m = std::min(step, s.Q - q0);
+      Axis ax, ay;
+      axes(s, q0, m, border, false, ax, ay);
+      const at::Tensor A = ax.L * ay.L;
+      const at::Tensor B = contract(s.table, ld, ay.idx, ay.w, ax.idx, ax.w);
+      at::Tensor v = at::where(A > 0.0, B / A, 0.0);
+      v = at::where(ax.ok & ay.ok, v, nan);
+      out.narrow(2, q0, m).copy_(v.reshape({sh.N, sh.K, m}));
+    }
+  });
   return out.view({sh.N, sh.K, sh.Ho, sh.Wo});
 }
 

@@ -15,6 +15,8 @@
 #pragma once
 
 #include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <ATen/core/LegacyTypeDispatch.h>
 
 #include <utility>
 #include <vector>
@@ -32,6 +34,25 @@ constexpr double kMaxExtendedRadius = 1099511627776.0;
 // per box of the chunk, about 40 of them are alive at a time): 2^16 boxes keep a chunk's
 // temporaries near 20 MiB whatever the image size (and each of them within a core's L2 cache).
 constexpr int64_t kChunkBoxes = int64_t{1} << 16;
+
+// Runs body(c0, c1) over the chunks [0, n) of a call. On the CPU the chunks are spread over the
+// threads and each chunk's ATen ops run on one thread (a parallel region inside another runs
+// inline): one parallel region per call instead of one per op. Thousands of small parallel ops,
+// each ending in a barrier that waits for every thread, made two threads 5-12x slower than one on
+// a loaded machine (docs/devices.md). Elsewhere the ops are kernels queued in order from this
+// thread (their streams and devices are this thread's), so the chunks run in turn. The body writes
+// disjoint parts of its outputs and reads shared tensors only.
+template <class F>
+void for_chunks(const at::Device& device, int64_t n, const F& body) {
+  if (device.is_cpu() && n > 1 && at::get_num_threads() > 1 && !at::in_parallel_region()) {
+    at::parallel_for(0, n, 1, [&](int64_t c0, int64_t c1) {
+      at::AutoDispatchBelowADInplaceOrView below;  // plain tensors: no autograd bookkeeping per op
+      body(c0, c1);
+    });
+  } else {
+    body(0, n);
+  }
+}
 
 // The dtype of coordinates, weights and tables: float64, except on MPS, which has no float64.
 inline at::ScalarType work_dtype(const at::Device& device) {
@@ -259,48 +280,42 @@ inline void derivative_terms(const at::Tensor& j, const at::Tensor& s, std::vect
 
 // sum_b sum_a wy[b] wx[a] tab[..., iy[b] * ld + ix[a]]: tab (G, C, L) flattened planes; the term
 // tensors (G, 1 or C, M) are broadcast over the channels. Result (G, C, M) in the weights' dtype.
+// Each cell is one 1D index_select of the flat table over every plane (the planes' offsets added to
+// the indices): on the CPU 2 ns an element, against 5-40 for take or advanced indexing and 50 for a
+// gather over the channels (measured, docs/devices.md).
 inline at::Tensor contract(const at::Tensor& tab, int64_t ld, const std::vector<at::Tensor>& iy,
                            const std::vector<at::Tensor>& wy, const std::vector<at::Tensor>& ix,
                            const std::vector<at::Tensor>& wx) {
-  const int64_t G = tab.size(0), C = tab.size(1), M = iy[0].size(-1), Ci = iy[0].size(1);
+  const int64_t G = tab.size(0), C = tab.size(1), L = tab.size(2), M = iy[0].size(-1);
   const at::ScalarType wt = wx[0].scalar_type();
-  // long rows of boxes: one index_select per plane and cell (2-3x faster than a gather over the
-  // channels on the CPU); otherwise one gather per cell
-  const bool by_plane = M >= 4096 && G * C <= 64;
-  at::Tensor out = by_plane ? at::empty({G, C, M}, tab.options().dtype(wt)) : at::Tensor();
-  bool first = true;
+  const at::Tensor flat = tab.reshape({-1});
+  const at::Tensor base = (at::arange(G * C, iy[0].options()) * L).view({G, C, 1});
+  at::Tensor out;
   for (size_t b = 0; b < iy.size(); ++b) {
-    const at::Tensor row = iy[b] * ld;
-    for (size_t a = 0; a < ix.size(); ++a, first = false) {
-      // the weight and the table position of a cell once per box, not per channel
-      const at::Tensor idx = row + ix[a], w = wy[b] * wx[a];
-      if (!by_plane) {
-        const at::Tensor v = tab.gather(2, idx.expand({G, C, M})).to(wt);
-        out = first ? v.mul_(w) : out.addcmul_(v, w);
-        continue;
-      }
-      for (int64_t g = 0; g < G; ++g)
-        for (int64_t c = 0; c < C; ++c) {
-          const int64_t ci = Ci == 1 ? 0 : c;
-          const at::Tensor v = tab[g][c].index_select(0, idx[g][ci]).to(wt);
-          at::Tensor acc = out[g][c];
-          if (first) at::mul_out(acc, v, w[g][w.size(1) == 1 ? 0 : c]);
-          else acc.addcmul_(v, w[g][w.size(1) == 1 ? 0 : c]);
-        }
+    const at::Tensor row = iy[b] * ld + base;
+    for (size_t a = 0; a < ix.size(); ++a) {
+      // the weight of a cell once per box, not per channel
+      const at::Tensor w = wy[b] * wx[a];
+      const at::Tensor v = flat.index_select(0, (row + ix[a]).view({-1})).view({G, C, M}).to(wt);
+      out = out.defined() ? out.addcmul_(v, w) : v.mul_(w);
     }
   }
   return out;
 }
 
-// The adjoint of contract: add s (G, C, M) times d(contract)/d(tab) into grad (G, C, L).
+// The adjoint of contract: add s (G, C, M) times d(contract)/d(tab) into grad (G, C, L), contiguous.
+// One 1D index_add_ of the flat buffer per cell, the adjoint of contract's index_select
+// (deterministic on the CPU).
 inline void scatter(at::Tensor& grad, int64_t ld, const std::vector<at::Tensor>& iy, const std::vector<at::Tensor>& wy,
                     const std::vector<at::Tensor>& ix, const std::vector<at::Tensor>& wx, const at::Tensor& s) {
-  const int64_t G = grad.size(0), C = grad.size(1), M = iy[0].size(-1);
+  const int64_t G = grad.size(0), C = grad.size(1), L = grad.size(2);
+  at::Tensor flat = grad.view({-1});
+  const at::Tensor base = (at::arange(G * C, iy[0].options()) * L).view({G, C, 1});
   for (size_t b = 0; b < iy.size(); ++b) {
-    const at::Tensor row = iy[b] * ld;
+    const at::Tensor row = iy[b] * ld + base;
     const at::Tensor sb = s * wy[b];
     for (size_t a = 0; a < ix.size(); ++a)
-      grad.scatter_add_(2, (row + ix[a]).expand({G, C, M}), (sb * wx[a]).to(grad.scalar_type()));
+      flat.index_add_(0, (row + ix[a]).view({-1}), (sb * wx[a]).to(grad.scalar_type()).reshape({-1}));
   }
 }
 

@@ -232,20 +232,22 @@ std::tuple<at::Tensor, at::Tensor> glossy_lookup_generic(const at::Tensor& faces
   const at::Tensor nb = at::arange(p.N, faces.options().dtype(at::kLong)).view({p.N, 1});
   const at::Tensor v = view.has_value() && view->defined() ? *view : at::Tensor();
   const int64_t step = std::max<int64_t>(1, kChunkBoxes / (16 * p.N * p.cp));
-  for (int64_t q0 = 0; q0 < p.P; q0 += step) {
-    const int64_t m = std::min(step, p.P - q0);
-    const at::Tensor vc = !v.defined() ? v : (v.size(1) == 1 ? v : v.narrow(1, q0, m));
-    const Dir d = prepare(p, directions.narrow(1, q0, m), vc, exponent.narrow(1, q0, m));
-    at::Tensor acc = at::zeros({p.N, m, p.cp}, flat.options());
-    for (const Box& b : boxes(p, d)) {
-      const at::Tensor val = integral(read_cells(p, flat, nb, b), b, nullptr);
-      const at::Tensor Iw = val.select(-1, 0);
-      // a sliver at the face's edge whose dw rounds to <= 0 is skipped (NaN weights propagate)
-      const at::Tensor skip = (b.wgt == 0.0) | (((Iw <= 0.0) | Iw.isnan()) & (b.wgt == b.wgt));
-      acc = acc + at::where(skip.unsqueeze(-1), 0.0, (b.wgt / Iw).unsqueeze(-1) * val);
+  for_chunks(faces.device(), (p.P + step - 1) / step, [&](int64_t c0, int64_t c1) {
+    for (int64_t k = c0; k < c1; ++k) {
+      const int64_t q0 = k * step, m = std::min(step, p.P - q0);
+      const at::Tensor vc = !v.defined() ? v : (v.size(1) == 1 ? v : v.narrow(1, q0, m));
+      const Dir d = prepare(p, directions.narrow(1, q0, m), vc, exponent.narrow(1, q0, m));
+      at::Tensor acc = at::zeros({p.N, m, p.cp}, flat.options());
+      for (const Box& b : boxes(p, d)) {
+        const at::Tensor val = integral(read_cells(p, flat, nb, b), b, nullptr);
+        const at::Tensor Iw = val.select(-1, 0);
+        // a sliver at the face's edge whose dw rounds to <= 0 is skipped (NaN weights propagate)
+        const at::Tensor skip = (b.wgt == 0.0) | (((Iw <= 0.0) | Iw.isnan()) & (b.wgt == b.wgt));
+        acc = acc + at::where(skip.unsqueeze(-1), 0.0, (b.wgt / Iw).unsqueeze(-1) * val);
+      }
+      out.narrow(2, q0, m).copy_(acc.narrow(2, 1, p.C).permute({0, 2, 1}));
     }
-    out.narrow(2, q0, m).copy_(acc.narrow(2, 1, p.C).permute({0, 2, 1}));
-  }
+  });
   return {out, table};
 }
 
