@@ -4,14 +4,17 @@
 //
 // Forward: the padded table of every plane (cumsum in the work dtype, float64 except on MPS;
 // rounded to float32 for table_dtype=torch.float32, as the CPU rounds its float32 tables once),
-// then the box terms of every pixel contracted with it. Radii constant over each plane take a
-// separable contraction (the y-terms combine table rows, then the x-terms gather columns); other
-// radii are processed in row chunks of about kChunkBoxes pixels, each pixel's box read from 16
-// table cells (25 under wrap/reflect), with the geometry computed once for the channels that share
-// a radius map. Non-finite inputs stay local as on the CPU: the finite values are summed with those
-// zeroed, NaN, +Inf and -Inf are counted in tables of their own.
+// then the box terms of every pixel contracted with it, in row chunks of about kChunkBoxes values.
+// Radii constant over each plane take a separable contraction (the y-terms combine table rows,
+// then the x-terms read columns). Per-pixel radii under the zero and normalize borders read each
+// box corner as the table's bilinear interpolation (16 reads and 12 lerps a box); under the other
+// borders each box is read from 16 table cells (25 under wrap/reflect) with the weights of
+// box_terms.h. The geometry is computed once for the channels that share a radius map, every read
+// is one 1D index_select over all planes of a chunk, and on the CPU the chunks are spread over the
+// threads (for_chunks). Non-finite inputs stay local as on the CPU: the finite values are summed
+// with those zeroed, NaN, +Inf and -Inf are counted in tables of their own.
 //
-// Backward: the adjoint of every lookup scattered onto a table-shaped buffer (scatter_add), then
+// Backward: the adjoint of every lookup added onto a table-shaped buffer (index_add_), then
 // the reverse SAT; radius gradients are the exact derivatives of the table lookups (box_grads).
 #include <ATen/ATen.h>
 #include <torch/library.h>
@@ -201,13 +204,11 @@ int64_t rows_per_chunk(const Filter& f) {
   return std::max<int64_t>(1, std::min<int64_t>(f.H, kChunkBoxes / std::max<int64_t>(per_row, 1)));
 }
 
-// Whether a forward chunk takes the bilinear form: zero/normalize borders, per-pixel radii, few planes
-// (one index_select per plane and read) and long chunks.
+// Whether the forward chunks take the bilinear form: zero/normalize borders and radii that vary
+// within a plane (radii constant over each plane take the separable contraction).
 bool use_bilinear(const Filter& f, Border border) {
   return (border == Border::Zero || border == Border::Normalize) && !f.per_plane;
 }
-
-
 
 Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h, Border border, bool grads,
                  bool bilinear = false) {
@@ -219,7 +220,8 @@ Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h
     const auto opts = f.x.options().dtype(f.work);
     const int64_t Cr = f.shared ? 1 : f.C;
     auto rows = [&](const at::Tensor& r) { return r.narrow(1, 0, Cr).narrow(2, i0, h).to(f.work).contiguous(); };
-    const at::Tensor fx = at::arange(f.W, opts).view({1, 1, 1, f.W}), fy = at::arange(i0, i0 + h, opts).view({1, 1, h, 1});
+    const at::Tensor fx = at::arange(f.W, opts).view({1, 1, 1, f.W});
+    const at::Tensor fy = at::arange(i0, i0 + h, opts).view({1, 1, h, 1});
     ch.bilinear = true;
     ch.bx = bilinear_edges(fx + 0.5, fx, rows(f.rx), f.W, border, ch.ax);
     ch.by = bilinear_edges(fy + 0.5, fy, rows(f.ry), f.H, border, ch.ay);
