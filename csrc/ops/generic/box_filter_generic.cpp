@@ -171,6 +171,33 @@ at::Tensor bilinear_integral(const Chunk& ch, const at::Tensor& tab, at::ScalarT
   return v[0].sub_(v[1]).sub_(v[2].sub_(v[3]));
 }
 
+// The adjoint of bilinear_integral: add s (N, K, M) times d(integral)/d(tab) into the flat buffer G
+// (N, K, H+1, W+1): 16 index_add_ a box, the weights of its 16 reads.
+void bilinear_scatter(const Chunk& ch, at::Tensor& G, const at::Tensor& s) {
+  const int64_t N = G.size(0), K = G.size(1), ld = G.size(3), L = G.size(2) * ld;
+  at::Tensor flat = G.view({-1});
+  const int64_t span = flat.numel() - ld - 1;
+  at::Tensor t[4] = {flat.narrow(0, 0, span), flat.narrow(0, 1, span), flat.narrow(0, ld, span),
+                     flat.narrow(0, ld + 1, span)};
+  const at::Tensor base = (at::arange(N * K, ch.bx.i0.options()) * L).view({N, K, 1});
+  const at::Tensor ry1 = ch.by.i1 * ld + base, ry0 = ch.by.i0 * ld + base;
+  const at::Tensor* ix[4] = {&ch.bx.i1, &ch.bx.i0, &ch.bx.i1, &ch.bx.i0};
+  const at::Tensor* ry[4] = {&ry1, &ry1, &ry0, &ry0};
+  const at::Tensor* fx[4] = {&ch.bx.f1, &ch.bx.f0, &ch.bx.f1, &ch.bx.f0};
+  const at::Tensor* fy[4] = {&ch.by.f1, &ch.by.f1, &ch.by.f0, &ch.by.f0};
+  const at::Tensor neg = -s;
+  for (int q = 0; q < 4; ++q) {
+    const at::Tensor idx = (*ry[q] + *ix[q]).view({-1});
+    const at::Tensor& u = q == 0 || q == 3 ? s : neg;  // signs + - - +
+    const at::Tensor b = u * *fy[q], a = u - b;        // weights of the rows i and i + 1
+    const at::Tensor bx = b * *fx[q], ax = a * *fx[q];
+    t[0].index_add_(0, idx, (a - ax).reshape({-1}));
+    t[1].index_add_(0, idx, ax.reshape({-1}));
+    t[2].index_add_(0, idx, (b - bx).reshape({-1}));
+    t[3].index_add_(0, idx, bx.reshape({-1}));
+  }
+}
+
 // Per-plane radii: the axis terms of all columns / all rows (computed once per call).
 struct PlaneAxes {
   Axis ax, ay;  // ax (N, C, 1, W), ay (N, C, H, 1)
@@ -288,6 +315,7 @@ at::Tensor integral(const Chunk& ch, const at::Tensor& tab) {
 // The adjoint of integral: add s (the chunk's shape) times d(integral)/d(tab) into G (N, C, H+1, W+1).
 void scatter_chunk(const Chunk& ch, at::Tensor& G, const at::Tensor& s) {
   const int64_t N = G.size(0), C = G.size(1), ld = G.size(3);
+  if (ch.bilinear) return bilinear_scatter(ch, G, s);
   if (!ch.separable) {
     at::Tensor G3 = G.view({N, C, -1});
     scatter(G3, ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w, s);
@@ -434,11 +462,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_generic(
     if (!empty) {
       PlaneAxes planes;
       if (f.per_plane) planes = plane_axes(f, border, false);
-      const int64_t step = f.per_plane ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
-                                       : rows_per_chunk(f);
+      const bool bilinear = use_bilinear(f, border);
+      const int64_t step = f.per_plane || bilinear
+                               ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
+                               : rows_per_chunk(f);
+      // one buffer for every chunk: the chunks run in turn
       for (int64_t i0 = 0; i0 < f.H; i0 += step) {
         const int64_t h = std::min(step, f.H - i0);
-        const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false);
+        const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false, bilinear);
         at::Tensor g = g4.narrow(2, i0, h).to(f.work);
         if (!ch.separable) g = g.reshape({f.N, f.C, h * f.W});
         scatter_chunk(ch, G, g * ch.inv);
