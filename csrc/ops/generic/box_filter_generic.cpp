@@ -66,12 +66,13 @@ Filter prepare(const at::Tensor& input, const at::Tensor& radius_y, const at::Te
 // Padded table (N, C, H+1, W+1) of x: a cumsum in the work dtype, rounded once to dtype.
 at::Tensor table_of(const at::Tensor& x, at::ScalarType work, at::ScalarType dtype) {
   at::Tensor t = at::empty({x.size(0), x.size(1), x.size(2) + 1, x.size(3) + 1}, x.options().dtype(work));
+  // zero the first row and column only, then sum in place: no temporary of the table's size
+  // (cumsum_out from x would convert x to the work dtype first, and write a strided out through
+  // a proxy: up to 2 more tables at the peak)
   t.select(2, 0).zero_();
   t.narrow(2, 1, x.size(2)).select(3, 0).zero_();
-  // the row sums written straight into the padded table, then the column sums in place
-  at::Tensor inner = t.narrow(2, 1, x.size(2)).narrow(3, 1, x.size(3));
-  at::cumsum_out(inner, x, -1, work);
-  inner.cumsum_(-2);
+  t.narrow(2, 1, x.size(2)).narrow(3, 1, x.size(3)).copy_(x);
+  t.cumsum_(-1).cumsum_(-2);
   return t.to(dtype);
 }
 
