@@ -19,6 +19,7 @@
 #include <ATen/ATen.h>
 #include <torch/library.h>
 
+#include <cmath>
 #include <limits>
 #include <vector>
 
@@ -85,7 +86,10 @@ struct Tables {
 Tables build_tables(const Filter& f, at::ScalarType tdt, const at::Tensor& off4) {
   Tables t;
   at::Tensor x = f.x;
-  t.nonfinite = !at::isfinite(x).all().item<bool>();
+  {  // two reductions, one synchronisation (NaN propagates into both extremes)
+    const at::Tensor ext = at::stack({x.min(), x.max()}).to(at::kDouble).cpu();
+    t.nonfinite = !std::isfinite(ext[0].item<double>()) || !std::isfinite(ext[1].item<double>());
+  }
   if (t.nonfinite) {
     t.counts = {table_of(at::isnan(x), f.work, f.work), table_of(at::isposinf(x), f.work, f.work),
                 table_of(at::isneginf(x), f.work, f.work)};
@@ -291,7 +295,7 @@ at::Tensor integral(const Chunk& ch, const at::Tensor& tab) {
   if (ch.bilinear) return bilinear_integral(ch, tab, ch.inv.scalar_type());
   if (!ch.separable) return contract(tab.reshape({N, K, -1}), ld, ch.ay.idx, ch.ay.w, ch.ax.idx, ch.ax.w);
   // y-terms combine table rows, then x-terms read columns: 1D index_selects over every plane (the
-  // planes' offsets added to the indices), 10-50x faster than gathers on the CPU
+  // planes' offsets added to the indices; on the CPU far faster than gathers, docs/devices.md)
   const at::ScalarType wt = ch.ay.w[0].scalar_type();
   const int64_t h = ch.h, rows_per_plane = tab.size(2);
   const auto lopts = ch.ay.idx[0].options();
@@ -388,7 +392,14 @@ at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_
     for (int64_t q = c0; q < c1; ++q) {
       const int64_t i0 = q * step, h = std::min(step, f.H - i0);
       const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false, bilinear);
-      at::Tensor v = integral(ch, t.value).mul_(ch.inv);
+      at::Tensor v = integral(ch, t.value);
+      if (!offset.has_value() && !t.nonfinite) {
+        // B / A rounded once to the output's dtype, straight into its rows
+        at::Tensor dst = out4.narrow(2, i0, h);
+        at::mul_out(dst, as_rows(ch, v, f.N, f.C, f.W), as_rows(ch, ch.inv, f.N, ch.inv.size(1), f.W));
+        continue;
+      }
+      v.mul_(ch.inv);
       if (offset.has_value()) {
         // the paper's signed storage: under the zero border only the part inside the image had o removed
         const at::Tensor o = ch.separable ? off4 : off4.reshape({f.N, f.C, 1});

@@ -18,6 +18,9 @@
 #include <ATen/Parallel.h>
 #include <ATen/core/LegacyTypeDispatch.h>
 
+#include <algorithm>
+#include <atomic>
+#include <cmath>
 #include <utility>
 #include <vector>
 
@@ -44,10 +47,14 @@ constexpr int64_t kChunkBoxes = int64_t{1} << 16;
 // disjoint parts of its outputs and reads shared tensors only.
 template <class F>
 void for_chunks(const at::Device& device, int64_t n, const F& body) {
-  if (device.is_cpu() && n > 1 && at::get_num_threads() > 1 && !at::in_parallel_region()) {
-    at::parallel_for(0, n, 1, [&](int64_t c0, int64_t c1) {
+  const int64_t threads = at::get_num_threads();
+  if (device.is_cpu() && n > 1 && threads > 1 && !at::in_parallel_region()) {
+    // each thread takes the next chunk when it is done with one: a thread that the OS deschedules
+    // delays only its own chunk, not a fixed half of them
+    std::atomic<int64_t> next{0};
+    at::parallel_for(0, std::min(threads, n), 1, [&](int64_t, int64_t) {
       at::AutoDispatchBelowADInplaceOrView below;  // plain tensors: no autograd bookkeeping per op
-      body(c0, c1);
+      for (int64_t q = next++; q < n; q = next++) body(q, q + 1);
     });
   } else {
     body(0, n);
@@ -59,15 +66,16 @@ inline at::ScalarType work_dtype(const at::Device& device) {
   return device.type() == at::kMPS ? at::kFloat : at::kDouble;
 }
 
-// Checks on the host that r is finite and >= 0 (one reduction; the minimum only on failure).
-// Returns whether every value is > 0.
+// Checks on the host that r is finite and >= 0 (two reductions, one synchronisation: NaN
+// propagates into both extremes, an infinity shows in one of them). Returns whether every value is > 0.
 inline bool check_nonnegative(const at::Tensor& r, const char* fn, const char* name) {
   check_floating_size(r, fn, name);
   if (r.numel() == 0) return true;
-  const at::Tensor bad = at::stack({at::isfinite(r).logical_not().any(), (r < 0).any(), (r == 0).any()}).cpu();
-  const bool nonfinite = bad[0].item<bool>(), negative = bad[1].item<bool>();
-  if (nonfinite || negative) fail_nonnegative(fn, name, nonfinite, nonfinite ? 0.0 : r.min().item<double>());
-  return !bad[2].item<bool>();
+  const at::Tensor ext = at::stack({r.min(), r.max()}).to(at::kDouble).cpu();
+  const double lo = ext[0].item<double>(), hi = ext[1].item<double>();
+  const bool nonfinite = !std::isfinite(lo) || !std::isfinite(hi);
+  if (nonfinite || lo < 0.0) fail_nonnegative(fn, name, nonfinite, lo);
+  return lo > 0.0;
 }
 
 // One axis of a batch of boxes [c - r, c + r] (all tensors of one shape).
