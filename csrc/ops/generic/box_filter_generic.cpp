@@ -113,7 +113,8 @@ struct Edges {
 // pixels; fills a.L and a.Lin. A box inside one cell (r < 0.5, r == 0 included, and radii below
 // the centre's rounding) is that cell, as in make_axis: its corners are integers, so it reads the
 // pixel's four table entries with weights 1 and a radius of 1e-20 gives the pixel value.
-Edges bilinear_edges(const at::Tensor& c, const at::Tensor& fl, const at::Tensor& r, int64_t n, Border b, Axis& a) {
+Edges bilinear_edges(const at::Tensor& c, const at::Tensor& fl, const at::Tensor& r, int64_t n, Border b, Axis& a,
+                     at::ScalarType index_dtype) {
   const double nd = static_cast<double>(n);
   at::Tensor x0 = c - r, x1 = c + r;
   const at::Tensor deg = at::floor(x0) == at::floor(x1);
@@ -128,8 +129,8 @@ Edges bilinear_edges(const at::Tensor& c, const at::Tensor& fl, const at::Tensor
   const at::Tensor i0 = at::floor(x0).clamp_max_(nd - 1.0), i1 = at::floor(x1).clamp_max_(nd - 1.0);
   e.f0 = x0.sub_(i0);
   e.f1 = x1.sub_(i1);
-  e.i0 = i0.to(at::kLong);
-  e.i1 = i1.to(at::kLong);
+  e.i0 = i0.to(index_dtype);
+  e.i1 = i1.to(index_dtype);
   return e;
 }
 
@@ -140,8 +141,13 @@ struct Chunk {
   bool separable = false;   // per-plane radii: ax (N, C, 1, W), ay (N, C, h, 1)
   bool bilinear = false;    // zero/normalize borders, per-pixel radii: the edges in bx, by (ax, ay hold L, Lin)
   Edges bx, by;
-  int64_t i0 = 0, h = 0;
+  int64_t i0 = 0, h = 0;    // rows [i0, i0 + h)
+  int64_t j0 = 0, w = 0;    // columns [j0, j0 + w) (bilinear chunks are tiles; others span every column)
 };
+
+// Up to this many planes (N * C) bilinear_integral reads plane by plane from each plane's views of
+// the table; beyond, one read over every plane, the planes' offsets added to the indices.
+constexpr int64_t kPlaneReads = 16;
 
 // The box integrals of a bilinear chunk from tab (N, K, H+1, W+1): (N, K, M) in the work dtype.
 // Each corner is 4 index_select reads of the flat table (the table and its views shifted by 1, ld
@@ -151,27 +157,43 @@ struct Chunk {
 // against 5-40 for take or advanced indexing, 50 for gather over the channels).
 at::Tensor bilinear_integral(const Chunk& ch, const at::Tensor& tab, at::ScalarType wt) {
   const int64_t N = tab.size(0), K = tab.size(1), ld = tab.size(3), L = tab.size(2) * ld;
-  const int64_t M = ch.bx.i0.size(2);
+  const int64_t Cr = ch.bx.i0.size(1), M = ch.bx.i0.size(2);
   const at::Tensor flat = tab.reshape({-1});
-  const int64_t span = flat.numel() - ld - 1;
-  const at::Tensor t00 = flat.narrow(0, 0, span), t01 = flat.narrow(0, 1, span), t10 = flat.narrow(0, ld, span),
-                   t11 = flat.narrow(0, ld + 1, span);
-  // the planes' offsets in the flat table
-  const at::Tensor base = (at::arange(N * K, ch.bx.i0.options()) * L).view({N, K, 1});
-  const at::Tensor ry1 = ch.by.i1 * ld + base, ry0 = ch.by.i0 * ld + base;
   // corners (y1, x1), (y1, x0), (y0, x1), (y0, x0), signs + - - +
+  const at::Tensor ry1 = ch.by.i1 * ld, ry0 = ch.by.i0 * ld;
   const at::Tensor* ix[4] = {&ch.bx.i1, &ch.bx.i0, &ch.bx.i1, &ch.bx.i0};
   const at::Tensor* ry[4] = {&ry1, &ry1, &ry0, &ry0};
   const at::Tensor* fx[4] = {&ch.bx.f1, &ch.bx.f0, &ch.bx.f1, &ch.bx.f0};
   const at::Tensor* fy[4] = {&ch.by.f1, &ch.by.f1, &ch.by.f0, &ch.by.f0};
+  // few planes: each plane's reads from its own views of the table (no int64 pass adding the
+  // planes' offsets to the indices, 16% of a 2048^2 forward); many: one read over every plane
+  const bool per_plane = N * K <= kPlaneReads;
+  const at::Tensor base =
+      per_plane ? at::Tensor() : (at::arange(N * K, ch.bx.i0.options().dtype(at::kLong)) * L).view({N, K, 1});
+  const int64_t offs[4] = {0, 1, ld, ld + 1};
   at::Tensor v[4];
   for (int q = 0; q < 4; ++q) {
-    const at::Tensor idx = (*ry[q] + *ix[q]).view({-1});
-    auto read = [&](const at::Tensor& t) { return t.index_select(0, idx).view({N, K, M}).to(wt); };
-    at::Tensor a = read(t00), d = read(t10);
-    a.lerp_(read(t01), *fx[q]);
-    d.lerp_(read(t11), *fx[q]);
-    v[q] = a.lerp_(d, *fy[q]);
+    const at::Tensor k = *ry[q] + *ix[q];  // (N, Cr, M)
+    at::Tensor cell[4];
+    if (per_plane) {
+      for (int e = 0; e < 4; ++e) {
+        cell[e] = at::empty({N, K, M}, tab.options());
+        for (int64_t g = 0; g < N; ++g)
+          for (int64_t c = 0; c < K; ++c) {
+            at::Tensor dst = cell[e][g][c];
+            at::index_select_out(dst, flat.narrow(0, (g * K + c) * L + offs[e], L - ld - 1), 0,
+                                 k[g][Cr == 1 ? 0 : c]);
+          }
+        cell[e] = cell[e].to(wt);
+      }
+    } else {
+      const at::Tensor idx = (k.to(at::kLong) + base).view({-1});
+      for (int e = 0; e < 4; ++e)
+        cell[e] = flat.narrow(0, offs[e], flat.numel() - ld - 1).index_select(0, idx).view({N, K, M}).to(wt);
+    }
+    cell[0].lerp_(cell[1], *fx[q]);
+    cell[2].lerp_(cell[3], *fx[q]);
+    v[q] = cell[0].lerp_(cell[2], *fy[q]);
   }
   return v[0].sub_(v[1]).sub_(v[2].sub_(v[3]));
 }
@@ -184,8 +206,8 @@ void bilinear_scatter(const Chunk& ch, at::Tensor& G, const at::Tensor& s) {
   const int64_t span = flat.numel() - ld - 1;
   at::Tensor t[4] = {flat.narrow(0, 0, span), flat.narrow(0, 1, span), flat.narrow(0, ld, span),
                      flat.narrow(0, ld + 1, span)};
-  const at::Tensor base = (at::arange(N * K, ch.bx.i0.options()) * L).view({N, K, 1});
-  const at::Tensor ry1 = ch.by.i1 * ld + base, ry0 = ch.by.i0 * ld + base;
+  const at::Tensor base = (at::arange(N * K, ch.bx.i0.options().dtype(at::kLong)) * L).view({N, K, 1});
+  const at::Tensor ry1 = ch.by.i1.to(at::kLong) * ld + base, ry0 = ch.by.i0.to(at::kLong) * ld + base;
   const at::Tensor* ix[4] = {&ch.bx.i1, &ch.bx.i0, &ch.bx.i1, &ch.bx.i0};
   const at::Tensor* ry[4] = {&ry1, &ry1, &ry0, &ry0};
   const at::Tensor* fx[4] = {&ch.bx.f1, &ch.bx.f0, &ch.bx.f1, &ch.bx.f0};
@@ -242,28 +264,61 @@ bool use_bilinear(const Filter& f, Border border) {
   return (border == Border::Zero || border == Border::Normalize) && !f.per_plane;
 }
 
+bool bilinear_per_plane(const Filter& f) { return f.N * f.C <= kPlaneReads; }
+
+// The tiles of the bilinear form: about kChunkBoxes values of every plane, at most kTileCols
+// columns wide, so that the table cells a tile's boxes read (its rows and columns widened by the
+// radii) stay in a core's cache while one read runs over a plane: 256 columns of boxes of radius
+// 31 read 320 x 150 cells, 370 KiB of float64 a plane.
+constexpr int64_t kTileCols = 256;
+
+struct Tiling {
+  int64_t rows = 1, cols = 1, row_blocks = 1, col_blocks = 1;
+};
+
+// The chunks of a call: tiles for the bilinear form; whole rows otherwise (the per-plane form's
+// values of every plane, the term form's boxes of the planes' radius maps).
+Tiling chunk_tiling(const Filter& f, bool bilinear) {
+  Tiling t;
+  t.cols = bilinear && f.W > kTileCols + kTileCols / 2 ? kTileCols : f.W;
+  const int64_t planes = bilinear || f.per_plane ? f.N * f.C : f.N * (f.shared ? 1 : f.C);
+  t.rows = std::max<int64_t>(1, std::min<int64_t>(f.H, kChunkBoxes / std::max<int64_t>(planes * t.cols, 1)));
+  t.row_blocks = (f.H + t.rows - 1) / t.rows;
+  t.col_blocks = (f.W + t.cols - 1) / t.cols;
+  return t;
+}
+
 Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h, Border border, bool grads,
-                 bool bilinear = false) {
+                 bool bilinear = false, int64_t j0 = 0, int64_t w = -1) {
   Chunk ch;
   ch.i0 = i0;
   ch.h = h;
+  ch.j0 = j0;
+  ch.w = w < 0 ? f.W : w;
   if (bilinear) {
-    // (N, Cr, h, W) geometry from the centres' broadcast views, flattened to (N, Cr, h * W)
+    // (N, Cr, h, w) geometry from the centres' broadcast views, flattened to (N, Cr, h * w)
     const auto opts = f.x.options().dtype(f.work);
     const int64_t Cr = f.shared ? 1 : f.C;
-    auto rows = [&](const at::Tensor& r) { return r.narrow(1, 0, Cr).narrow(2, i0, h).to(f.work).contiguous(); };
-    const at::Tensor fx = at::arange(f.W, opts).view({1, 1, 1, f.W});
+    w = ch.w;
+    auto tile = [&](const at::Tensor& r) {
+      return r.narrow(1, 0, Cr).narrow(2, i0, h).narrow(3, j0, w).to(f.work).contiguous();
+    };
+    const at::Tensor fx = at::arange(j0, j0 + w, opts).view({1, 1, 1, w});
     const at::Tensor fy = at::arange(i0, i0 + h, opts).view({1, 1, h, 1});
     ch.bilinear = true;
-    ch.bx = bilinear_edges(fx + 0.5, fx, rows(f.rx), f.W, border, ch.ax);
-    ch.by = bilinear_edges(fy + 0.5, fy, rows(f.ry), f.H, border, ch.ay);
-    const std::vector<int64_t> flat = {f.N, Cr, h * f.W};
+    // int32 cells where bilinear_integral reads plane by plane and a plane's flat index fits (AVX2
+    // converts float64 to int32 in vector registers, to int64 one value at a time)
+    const at::ScalarType index_dtype =
+        bilinear_per_plane(f) && (f.H + 1) * (f.W + 1) < (int64_t{1} << 31) ? at::kInt : at::kLong;
+    ch.bx = bilinear_edges(fx + 0.5, fx, tile(f.rx), f.W, border, ch.ax, index_dtype);
+    ch.by = bilinear_edges(fy + 0.5, fy, tile(f.ry), f.H, border, ch.ay, index_dtype);
+    const std::vector<int64_t> flat = {f.N, Cr, h * w};
     for (at::Tensor* t : {&ch.bx.i0, &ch.bx.i1, &ch.bx.f0, &ch.bx.f1, &ch.by.i0, &ch.by.i1, &ch.by.f0, &ch.by.f1,
                           &ch.ax.L, &ch.ax.Lin, &ch.ay.L, &ch.ay.Lin})
       *t = t->reshape(flat);
     ch.A = ch.ax.L * ch.ay.L;
     ch.live = ch.A > 0.0;
-    ch.inv = at::where(ch.live, 1.0 / ch.A, 0.0);
+    ch.inv = at::where(ch.live, ch.A.reciprocal(), 0.0);
     return ch;
   }
   if (planes != nullptr) {
@@ -284,7 +339,7 @@ Chunk make_chunk(const Filter& f, const PlaneAxes* planes, int64_t i0, int64_t h
   }
   ch.A = ch.ax.L * ch.ay.L;
   ch.live = f.known.finite ? ch.A > 0.0 : (ch.A > 0.0) & ch.ax.ok & ch.ay.ok;
-  ch.inv = at::where(ch.live, 1.0 / ch.A, 0.0);
+  ch.inv = at::where(ch.live, ch.A.reciprocal(), 0.0);
   return ch;
 }
 
@@ -352,9 +407,9 @@ void apply_counts(const Chunk& ch, const Tables& t, at::Tensor& v) {
   v = at::where(nan | (pos & neg), at::full({}, std::numeric_limits<double>::quiet_NaN(), o), v);
 }
 
-// Rows [i0, i0 + h) of a chunk's result (N, C, ...) as (N, C, h, W).
-at::Tensor as_rows(const Chunk& ch, const at::Tensor& v, int64_t N, int64_t C, int64_t W) {
-  return ch.separable ? v : v.view({N, C, ch.h, W});
+// A chunk's result (N, C, ...) as (N, C, h, w): its rows [i0, i0 + h) and columns [j0, j0 + w).
+at::Tensor as_rows(const Chunk& ch, const at::Tensor& v, int64_t N, int64_t C) {
+  return ch.separable ? v : v.view({N, C, ch.h, ch.w});
 }
 
 at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_y, const at::Tensor& radius_x,
@@ -385,18 +440,17 @@ at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_
   PlaneAxes planes;
   if (f.per_plane) planes = plane_axes(f, border, false);
   const bool bilinear = use_bilinear(f, border);
-  const int64_t step = f.per_plane || bilinear
-                           ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
-                           : rows_per_chunk(f);
-  for_chunks(input.device(), (f.H + step - 1) / step, [&](int64_t c0, int64_t c1) {
+  const Tiling tl = chunk_tiling(f, bilinear);
+  for_chunks(input.device(), tl.row_blocks * tl.col_blocks, [&](int64_t c0, int64_t c1) {
     for (int64_t q = c0; q < c1; ++q) {
-      const int64_t i0 = q * step, h = std::min(step, f.H - i0);
-      const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false, bilinear);
+      const int64_t i0 = q / tl.col_blocks * tl.rows, h = std::min(tl.rows, f.H - i0);
+      const int64_t j0 = q % tl.col_blocks * tl.cols, w = std::min(tl.cols, f.W - j0);
+      const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false, bilinear, j0, w);
       at::Tensor v = integral(ch, t.value);
+      at::Tensor dst = out4.narrow(2, i0, h).narrow(3, j0, w);
       if (!offset.has_value() && !t.nonfinite) {
         // B / A rounded once to the output's dtype, straight into its rows
-        at::Tensor dst = out4.narrow(2, i0, h);
-        at::mul_out(dst, as_rows(ch, v, f.N, f.C, f.W), as_rows(ch, ch.inv, f.N, ch.inv.size(1), f.W));
+        at::mul_out(dst, as_rows(ch, v, f.N, f.C), as_rows(ch, ch.inv, f.N, ch.inv.size(1)));
         continue;
       }
       v.mul_(ch.inv);
@@ -407,7 +461,7 @@ at::Tensor box_filter_generic(const at::Tensor& input, const at::Tensor& radius_
         v = at::where(ch.A > 0.0, v, 0.0);  // no box: 0 (without an offset B / A is already 0 there)
       }
       if (t.nonfinite) apply_counts(ch, t, v);
-      out4.narrow(2, i0, h).copy_(as_rows(ch, v, f.N, f.C, f.W));
+      dst.copy_(as_rows(ch, v, f.N, f.C));
     }
   });
   return out;
@@ -475,15 +529,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_generic(
       PlaneAxes planes;
       if (f.per_plane) planes = plane_axes(f, border, false);
       const bool bilinear = use_bilinear(f, border);
-      const int64_t step = f.per_plane || bilinear
-                               ? std::max<int64_t>(1, kChunkBoxes / std::max<int64_t>(f.N * f.C * f.W, 1))
-                               : rows_per_chunk(f);
+      const Tiling tl = chunk_tiling(f, bilinear);
       // one buffer for every chunk: the chunks run in turn
-      for (int64_t i0 = 0; i0 < f.H; i0 += step) {
-        const int64_t h = std::min(step, f.H - i0);
-        const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false, bilinear);
-        at::Tensor g = g4.narrow(2, i0, h).to(f.work);
-        if (!ch.separable) g = g.reshape({f.N, f.C, h * f.W});
+      for (int64_t q = 0; q < tl.row_blocks * tl.col_blocks; ++q) {
+        const int64_t i0 = q / tl.col_blocks * tl.rows, h = std::min(tl.rows, f.H - i0);
+        const int64_t j0 = q % tl.col_blocks * tl.cols, w = std::min(tl.cols, f.W - j0);
+        const Chunk ch = make_chunk(f, f.per_plane ? &planes : nullptr, i0, h, border, false, bilinear, j0, w);
+        at::Tensor g = g4.narrow(2, i0, h).narrow(3, j0, w).to(f.work);
+        if (!ch.separable) g = g.reshape({f.N, f.C, h * w});
         scatter_chunk(ch, G, g * ch.inv);
       }
     }
