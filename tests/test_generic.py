@@ -315,7 +315,7 @@ def test_box_filter_bilinear_chunks_and_threads(border: str) -> None:
     # per-pixel radii under zero/normalize borders read each corner as the table's bilinear
     # interpolation, in chunks of 2^16 values of every plane spread over the threads: many chunks,
     # a batch, per-channel and shared maps, r = 0 and tiny radii, boxes wider than the image, float32
-    # tables; every thread count gives the same bits
+    # tables, tiles, many planes, the image gradient; every thread count gives the same bits
     g = gen(17)
     x = torch.rand(2, 3, 150, 301, dtype=F64, generator=g) * 2 - 0.5
     shared = torch.rand(2, 1, 150, 301, dtype=F64, generator=g) * 9
@@ -338,6 +338,18 @@ def test_box_filter_bilinear_chunks_and_threads(border: str) -> None:
         for tdt in (None, torch.float32):
             ref = ops.box_filter(x32, r32, r32, border, tdt)
             assert_match(ops._box_filter_generic(x32, r32, r32, border, tdt), ref, scale)
+        # tiles of 256 columns (and a narrower last one), and more planes than are read one by one
+        for shape in ((1, 2, 40, 600), (6, 3, 9, 11)):
+            xs = torch.rand(shape, dtype=F64, generator=g)
+            rs = torch.rand(shape, dtype=F64, generator=g) * 12
+            ref = ops.box_filter(xs, rs, rs[:, :1], border)
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                assert_match(ops._box_filter_generic(xs, rs, rs[:, :1], border), ref, shape[2] * shape[3] * 1.5)
+            gr = torch.randn(shape, dtype=F64, generator=g)
+            got = ops._box_filter_backward_generic(gr, xs, rs, rs[:, :1], border, [True, False, False])[0]
+            exp = ops._box_filter_backward(gr, xs, rs, rs[:, :1], border, [True, False, False])[0]
+            assert_match(got, exp, shape[2] * shape[3] * 1.5)
     finally:
         torch.set_num_threads(before)
 
