@@ -12,9 +12,9 @@ Each for a scalar radius (2.5) and a per-pixel radius map per sample (``(B, 1, H
 with the images). Also forward+backward: ``vmap(grad(loss))`` per-sample image gradients against
 ``grad`` of the batch loss, and a channels-last batch against a contiguous one (the result and
 the gradients keep the layout): ``box_filter`` forward and forward+backward (the image gradient,
-and for the radius map its gradient too, from an output gradient in the image's layout) for a
-scalar radius and a per-pixel map, and ``sat``. The targets: ``vmap`` <= 1.1x ``one call``, and
-channels-last <= 1.1x contiguous.
+and for a radius tensor its gradient too, from an output gradient in the image's layout) for a
+scalar radius, a per-pixel map and a radius per channel (``(3, 1, 1)``), and ``sat``. The
+targets: ``vmap`` <= 1.1x ``one call``, and channels-last <= 1.1x contiguous.
 
 The methods of a case are timed in turns, one call each per round (``--repeats`` rounds after
 ``--warmup`` untimed calls each), so that a change of load on a shared machine moves them
@@ -96,6 +96,8 @@ def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
     w_cl = w.contiguous(memory_format=torch.channels_last)
     x_req, x_cl_req = x.clone().requires_grad_(), x_cl.clone().requires_grad_()
     r_req = radius_map.clone().requires_grad_()
+    radius_c = 0.5 + 3.5 * torch.rand(3, 1, 1, generator=gen, dtype=torch.float64)  # a radius per channel
+    rc_req = radius_c.clone().requires_grad_()
 
     def fwd_bwd(xi: torch.Tensor, r: torch.Tensor | float, wi: torch.Tensor) -> tuple[torch.Tensor, ...]:
         leaves = (xi, r) if isinstance(r, torch.Tensor) else (xi,)
@@ -122,10 +124,14 @@ def rows(args: argparse.Namespace) -> list[dict[str, Any]]:
         ("channels-last, scalar radius", "channels-last", lambda: torchsat.box_filter(x_cl, 2.5)),
         ("channels-last, per-pixel radius", "contiguous", lambda: torchsat.box_filter(x, radius_map)),
         ("channels-last, per-pixel radius", "channels-last", lambda: torchsat.box_filter(x_cl, radius_map)),
+        ("channels-last, radius per channel", "contiguous", lambda: torchsat.box_filter(x, radius_c)),
+        ("channels-last, radius per channel", "channels-last", lambda: torchsat.box_filter(x_cl, radius_c)),
         ("channels-last, fwd+bwd, scalar radius", "contiguous", lambda: fwd_bwd(x_req, 2.5, w)),
         ("channels-last, fwd+bwd, scalar radius", "channels-last", lambda: fwd_bwd(x_cl_req, 2.5, w_cl)),
         ("channels-last, fwd+bwd, per-pixel radius", "contiguous", lambda: fwd_bwd(x_req, r_req, w)),
         ("channels-last, fwd+bwd, per-pixel radius", "channels-last", lambda: fwd_bwd(x_cl_req, r_req, w_cl)),
+        ("channels-last, fwd+bwd, radius per channel", "contiguous", lambda: fwd_bwd(x_req, rc_req, w)),
+        ("channels-last, fwd+bwd, radius per channel", "channels-last", lambda: fwd_bwd(x_cl_req, rc_req, w_cl)),
         ("channels-last, sat", "contiguous", lambda: torchsat.sat(x)),
         ("channels-last, sat", "channels-last", lambda: torchsat.sat(x_cl)),
     ]

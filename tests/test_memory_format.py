@@ -96,6 +96,87 @@ def test_box_filter_channels_last_vs_reference(simd_level: str, border: str, sha
             torch.testing.assert_close(out32.double(), ref, rtol=2e-6, atol=2e-6)
 
 
+# A radius per channel on a channels-last image: the grouped per-plane task with a box per lane
+# (C up to 16 a task, 17 splits 16 + 1), radii sub-pixel to wider than the image, one per axis.
+PER_CHANNEL_SHAPES = [(2, 3, 9, 11), (1, 2, 5, 7), (1, 4, 6, 1), (1, 5, 1, 6), (1, 16, 4, 5), (1, 17, 3, 4)]
+
+
+def _per_channel_radii(gen: torch.Generator, n: int, c: int, h: int, w: int) -> dict[str, object]:
+    spread = _radius(gen, c, 1, 1, lo=0.1, hi=4.0)
+    spread[0] = 0.3  # a sub-pixel box next to wider ones
+    return {
+        "c11": spread,
+        "nc11": _radius(gen, n, c, 1, 1, lo=0.4, hi=3.0),
+        "per_axis": (_radius(gen, c, 1, 1, lo=0.0, hi=2.5), _radius(gen, n, c, 1, 1, lo=0.5, hi=3.5)),
+        "integer": (torch.arange(c, dtype=torch.float64).view(c, 1, 1) % 3 + 1.0),
+        "wide": _radius(gen, c, 1, 1, lo=1.0, hi=float(max(h, w)) + 6.0),  # boxes past the image
+        "one_axis_per_channel": (1.75, _radius(gen, c, 1, 1, lo=0.2, hi=3.0)),
+    }
+
+
+@pytest.mark.parametrize("border", BORDERS)
+@pytest.mark.parametrize("shape", PER_CHANNEL_SHAPES, ids=lambda s: "x".join(map(str, s)))
+def test_box_filter_channels_last_radius_per_channel(simd_level: str, border: str, shape: tuple) -> None:
+    gen = torch.Generator().manual_seed(zlib.crc32(repr(("per_channel", border, shape)).encode()))
+    x = _cl(torch.randn(shape, generator=gen, dtype=torch.float64))
+    for name, radius in _per_channel_radii(gen, *shape).items():
+        ry, rx = radius if isinstance(radius, tuple) else (radius, radius)
+        key = ("per_channel", border, shape, name)
+        if key not in _REFERENCE:
+            _REFERENCE[key] = box_filter_ref(x, ry, rx, border)
+        ref = _REFERENCE[key]
+        out = torchsat.box_filter(x, radius, border=border)
+        out32 = torchsat.box_filter(x.float(), radius, border=border)
+        assert _is_cl(out) and _is_cl(out32) and out.is_contiguous() == x.is_contiguous(), (name, out.stride())
+        torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12, msg=lambda m, n=name: f"{n}: {m}")
+        torch.testing.assert_close(out32.double(), ref, rtol=2e-6, atol=2e-6, msg=lambda m, n=name: f"{n}: {m}")
+        # the value and the radius derivatives (the training forward), against the contiguous route
+        ry_t = torch.as_tensor(ry, dtype=torch.float64)
+        rx_t = None if not isinstance(radius, tuple) else torch.as_tensor(rx, dtype=torch.float64)
+        got = OPS._box_filter_with_derivs(x, ry_t, rx_t, border)
+        want = OPS._box_filter_with_derivs(x.contiguous(), ry_t, rx_t, border)
+        torch.testing.assert_close(got[0], ref, rtol=1e-12, atol=1e-12)
+        for a, b in zip(got, want):
+            assert a.numel() == 0 or _is_cl(a)
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
+def test_box_filter_channels_last_radius_per_channel_large(simd_level: str, dtype: torch.dtype) -> None:
+    """Several strips and bands, every item its own radii, and boxes too tall for the lanes' ring."""
+    gen = torch.Generator().manual_seed(29)
+    x = torch.rand(2, 3, 300, 530, generator=gen).to(dtype)
+    exact = dtype == torch.float64
+    for radius in (
+        _radius(gen, 3, 1, 1, lo=0.2, hi=9.0),
+        (_radius(gen, 2, 3, 1, 1, hi=5.0), _radius(gen, 3, 1, 1, lo=20.0, hi=60.0)),
+        torch.tensor([300.5, 2.0, 0.3], dtype=torch.float64).view(3, 1, 1),  # one plane per task
+    ):
+        for border in ("reflect", "normalize"):
+            out = torchsat.box_filter(_cl(x), radius, border=border)
+            assert _strictly_cl(out)
+            want = torchsat.box_filter(x, radius, border=border)
+            # both round float64 box means that agree to float64 rounding: at most a unit apart
+            tol = 1e-12 if exact else torch.finfo(dtype).eps
+            torch.testing.assert_close(out.double(), want.double(), rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("border", BORDERS)
+def test_box_filter_channels_last_radius_per_channel_gradcheck(border: str) -> None:
+    gen = torch.Generator().manual_seed(31)
+    x = _cl(torch.rand(2, 3, 5, 6, generator=gen, dtype=torch.float64)).requires_grad_()
+    r_c = _radius(gen, 3, 1, 1, lo=0.6, hi=2.4).requires_grad_()
+    r_nc = _radius(gen, 2, 3, 1, 1, lo=0.6, hi=2.4).requires_grad_()
+    for fn, inputs in (
+        (lambda a, r: torchsat.box_filter(a, r, border=border), (x, r_c)),
+        (lambda a, r: torchsat.box_filter(a, (r, 0.8), border=border), (x, r_nc)),
+    ):
+        assert torch.autograd.gradcheck(fn, inputs)
+        out = fn(*inputs)
+        g_x, g_r = torch.autograd.grad(out, inputs, _cl(torch.ones_like(out)))
+        assert _strictly_cl(out) and _strictly_cl(g_x) and g_r.shape == inputs[1].shape
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_box_filter_channels_last_matches_contiguous(simd_level: str, dtype: torch.dtype) -> None:
     gen = torch.Generator().manual_seed(7)

@@ -42,6 +42,52 @@ struct PlaneIo {
   bool packed() const { return sx == K && (K == 1 || sc == 1); }  // a row of the strip is one run
 };
 
+// The box of one plane radius in a task's local frame (extended column ox + u, extended row
+// oy + r): along x the four prefix cells of column 0 and their weights (column jj reads them
+// shifted by jj); along y, for the task's first output row, the cells b0, b1 of the edge rows,
+// their weights, and the fully covered rows [lo, hi] (perhaps empty). Row k of the task shifts
+// every row by k.
+struct PlaneBox {
+  double x0 = 0, x1 = 0, y0 = 0, y1 = 0, wx[4] = {0, 0, 0, 0}, w_lo = 0, w_hi = 0;
+  int32_t a0 = 0, a1 = 0;
+  int64_t b0 = 0, b1 = 0, lo = 0, hi = 0;
+  bool taps2 = true, part_lo = false, part_hi = false;
+  PlaneBox() = default;
+  // r_local: the first output row in the local frame (i0 - oy)
+  PlaneBox(double rx, double ry, int64_t Rx, int64_t npx, int64_t r_local) {
+    const double dx = pixel_half(rx), dy = pixel_half(ry);  // r < 0.5: the pixel itself
+    x0 = static_cast<double>(Rx) + 0.5 - dx;
+    x1 = static_cast<double>(Rx) + 0.5 + dx;
+    axis_cell_weights(x0, x1, static_cast<int32_t>(npx), a0, a1, wx[0], wx[1], wx[2], wx[3]);
+    taps2 = wx[1] == 0.0 && wx[3] == 0.0;
+    y0 = static_cast<double>(r_local) + 0.5 - dy;
+    y1 = static_cast<double>(r_local) + 0.5 + dy;
+    b0 = static_cast<int64_t>(y0);
+    b1 = static_cast<int64_t>(y1);
+    const double f0 = y0 - static_cast<double>(b0), f1 = y1 - static_cast<double>(b1);
+    const bool same = b0 == b1;
+    w_lo = same ? y1 - y0 : 1.0 - f0;  // weights of rows b0, b1
+    w_hi = same ? 0.0 : f1;
+    part_lo = same || f0 > 0.0;
+    part_hi = w_hi != 0.0;
+    lo = same ? b1 : (part_lo ? b0 + 1 : b0);
+    hi = b1 - 1;
+  }
+  // 1 / the box's height at output row k of the task (normalize: the part inside the H rows)
+  double inv_height(int64_t k, bool norm, int64_t H, int64_t oy) const {
+    const double ya = y0 + static_cast<double>(k), yb = y1 + static_cast<double>(k);
+    return 1.0 / (norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : yb - ya);
+  }
+};
+
+// il[jj] = 1 / the box's width at column jj of the strip (normalize: the part inside the W columns).
+TS_INLINE void inv_lengths(const PlaneBox& bx, int64_t S, int64_t W, int64_t ox, bool norm, double* il) {
+  for (int64_t jj = 0; jj < S; ++jj) {
+    const double xa = bx.x0 + static_cast<double>(jj), xb = bx.x1 + static_cast<double>(jj);
+    il[jj] = 1.0 / (norm ? std::min(xb, static_cast<double>(W - ox)) - std::max(xa, static_cast<double>(-ox)) : xb - xa);
+  }
+}
+
 // P[0] = 0, P[u + 1] = P[u] + v[u] for u < n: log-step doubling inside each vector (four lanes,
 // or two at the baseline, whose registers hold two), the running total carried from vector to
 // vector.
@@ -96,7 +142,7 @@ TS_INLINE void prefix_lanes(const double* v, double* P, int64_t n, int64_t K, in
 }
 
 // Cells of K lanes: P[u + 1] = P[u] + v[u] lane by lane (K = 1: prefix_row; the lanes as chains
-// in registers where the cells are not vectorised, see prefix_cells4).
+// in registers where the cells are not vectorised, see prefix_cells_v).
 template <Simd L>
 TS_INLINE void prefix_cells(const double* v, double* P, int64_t n, int64_t K) {
   if (K == 1) return prefix_row<L>(v, P, n);
@@ -110,65 +156,70 @@ TS_INLINE void prefix_cells(const double* v, double* P, int64_t n, int64_t K) {
   }
 }
 
-// The same with NV vectors of four lanes per cell: cell u of v (K lanes, read four at a time, so
-// v needs 3 values of slack at its end) into cell u of P padded to 4 NV lanes. Two chains, over
-// the two halves of the row, run interleaved; the second half then adds the first half's total.
-template <int NV>
-TS_INLINE void prefix_cells4(const double* v, double* P, int64_t n, int64_t K) {
-  constexpr int64_t Kp = 4 * NV;
-  const v4d z = {};
-  v4d a0[NV], a1[NV];
+// The same with NV vectors of VW lanes per cell (VW = 4, or 2 at the baseline, whose registers
+// hold two doubles: wider vectors would go through the stack): cell u of v (K lanes, read VW at a
+// time, so v needs VW - 1 values of slack at its end) into cell u of P padded to VW NV lanes. Two
+// chains, over the two halves of the row, run interleaved; the second half then adds the first
+// half's total.
+template <int VW, int NV>
+TS_INLINE void prefix_cells_v(const double* v, double* P, int64_t n, int64_t K) {
+  typedef vec<double, VW> vd;
+  constexpr int64_t Kp = VW * NV;
+  const vd z = {};
+  vd a0[NV], a1[NV];
   for (int q = 0; q < NV; ++q) {
     a0[q] = a1[q] = z;
-    storeu<4>(P + 4 * q, z);
+    storeu<VW>(P + VW * q, z);
   }
   const int64_t h = n / 2;
   for (int64_t u = 0; u < h; ++u)
     for (int q = 0; q < NV; ++q) {
-      a0[q] += loadu<4>(v + u * K + 4 * q);
-      a1[q] += loadu<4>(v + (h + u) * K + 4 * q);
-      storeu<4>(P + (u + 1) * Kp + 4 * q, a0[q]);
-      storeu<4>(P + (h + u + 1) * Kp + 4 * q, a1[q]);
+      a0[q] += loadu<VW>(v + u * K + VW * q);
+      a1[q] += loadu<VW>(v + (h + u) * K + VW * q);
+      storeu<VW>(P + (u + 1) * Kp + VW * q, a0[q]);
+      storeu<VW>(P + (h + u + 1) * Kp + VW * q, a1[q]);
     }
   if (n % 2)
     for (int q = 0; q < NV; ++q) {
-      a1[q] += loadu<4>(v + (n - 1) * K + 4 * q);
-      storeu<4>(P + n * Kp + 4 * q, a1[q]);
+      a1[q] += loadu<VW>(v + (n - 1) * K + VW * q);
+      storeu<VW>(P + n * Kp + VW * q, a1[q]);
     }
   for (int64_t u = h + 1; u <= n; ++u)
-    for (int q = 0; q < NV; ++q) storeu<4>(P + u * Kp + 4 * q, loadu<4>(P + u * Kp + 4 * q) + a0[q]);
+    for (int q = 0; q < NV; ++q)
+      storeu<VW>(P + u * Kp + VW * q, loadu<VW>(P + u * Kp + VW * q) + a0[q]);
 }
 
-// Four lanes of an output cell (float and double as one vector store).
-template <typename T>
-TS_INLINE void store4(T* o, v4d r) {
+// VW lanes of an output cell (float and double as one vector store).
+template <int VW, typename T>
+TS_INLINE void store_v(T* o, vec<double, VW> r) {
   if constexpr (std::is_same_v<T, double>) {
-    storeu<4>(o, r);
+    storeu<VW>(o, r);
   } else if constexpr (std::is_same_v<T, float>) {
-    storeu<4>(o, __builtin_convertvector(r, v4f));
+    storeu<VW>(o, __builtin_convertvector(r, vec<float, VW>));
   } else {
-    for (int l = 0; l < 4; ++l) o[l] = static_cast<T>(r[l]);
+    for (int l = 0; l < VW; ++l) o[l] = static_cast<T>(r[l]);
   }
 }
 
 // One output row of a channels-last task from the prefix sums P (cells of Kp lanes): pixel jj's
-// lanes [4 q, 4 q + 4) at o + jj sx + 4 q. A vector may reach past the K channels into the next
-// pixel's, which that pixel then overwrites; the strip's last pixel is written lane by lane.
-template <int NV, bool Taps2, typename T>
-TS_INLINE void emit_cells4(T* o, const double* Pa, const double* Pb, const double* wx, const double* il, double iy,
-                           int64_t S, int64_t K, int64_t sx) {
-  constexpr int64_t Kp = 4 * NV;
+// lanes [VW q, VW q + VW) at o + jj sx + VW q. A vector may reach past the K channels into the
+// next pixel's, which that pixel then overwrites; the strip's last pixel is written lane by lane.
+template <int VW, int NV, bool Taps2, typename T>
+TS_INLINE void emit_cells_v(T* o, const double* Pa, const double* Pb, const double* wx, const double* il, double iy,
+                            int64_t S, int64_t K, int64_t sx) {
+  typedef vec<double, VW> vd;
+  constexpr int64_t Kp = VW * NV;
   for (int64_t jj = 0; jj < S; ++jj) {
     const double sc = il[jj] * iy;
     for (int q = 0; q < NV; ++q) {
-      const int64_t p = jj * Kp + 4 * q;
-      v4d r = wx[0] * loadu<4>(Pa + p) + wx[2] * loadu<4>(Pb + p);
-      if constexpr (!Taps2) r += wx[1] * loadu<4>(Pa + p + Kp) + wx[3] * loadu<4>(Pb + p + Kp);
+      const int64_t p = jj * Kp + VW * q;
+      vd r = wx[0] * loadu<VW>(Pa + p) + wx[2] * loadu<VW>(Pb + p);
+      if constexpr (!Taps2) r += wx[1] * loadu<VW>(Pa + p + Kp) + wx[3] * loadu<VW>(Pb + p + Kp);
       r *= sc;
-      if (jj + 1 < S || 4 * q + 4 <= K) {
-        store4<T>(o + jj * sx + 4 * q, r);
+      if (jj + 1 < S || VW * q + VW <= K) {
+        store_v<VW, T>(o + jj * sx + VW * q, r);
       } else {
-        for (int64_t l = 0; l < K - 4 * q; ++l) o[jj * sx + 4 * q + l] = static_cast<T>(r[l]);
+        for (int64_t l = 0; l < K - VW * q; ++l) o[jj * sx + VW * q + l] = static_cast<T>(r[l]);
       }
     }
   }
@@ -247,7 +298,6 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   const int64_t H = f.H, W = f.W, K = io.K;
   const T* plane = x + f.at(n, c0, 0, 0);
   const double rx = f.rx(n, c0, 0, 0), ry = f.ry(n, c0, 0, 0);
-  const double dx = pixel_half(rx), dy = pixel_half(ry);  // r < 0.5: the pixel itself
   const bool norm = f.border == Border::Normalize;
   // local frame: extended column ox + u, extended row oy + r (origins keep all edges positive)
   const int64_t ox = j0 - Rx, npx = (j1 - j0) + 2 * Rx, S = j1 - j0, oy = i0 - Ry - 1;
@@ -258,32 +308,23 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
     const int64_t y = border_index(oy + r, H, f.border);
     return y < 0 ? nullptr : plane + y * io.sy;
   };
-  // columns: the four prefix cells of column 0 (column jj reads them shifted by jj), 1 / Lx
-  const double x0 = static_cast<double>(Rx) + 0.5 - dx, x1 = static_cast<double>(Rx) + 0.5 + dx;
-  int32_t a0, a1;
-  double wx[4];
-  axis_cell_weights(x0, x1, static_cast<int32_t>(npx), a0, a1, wx[0], wx[1], wx[2], wx[3]);
+  const PlaneBox bx(rx, ry, Rx, npx, i0 - oy);
+  const int32_t a0 = bx.a0, a1 = bx.a1;
+  const double* wx = bx.wx;
   s.inv_x.resize(static_cast<size_t>(S));
   double* il = s.inv_x.data();
-  for (int64_t jj = 0; jj < S; ++jj) {
-    const double xa = x0 + static_cast<double>(jj), xb = x1 + static_cast<double>(jj);
-    il[jj] = 1.0 / (norm ? std::min(xb, static_cast<double>(W - ox)) - std::max(xa, static_cast<double>(-ox)) : xb - xa);
-  }
-  // rows of output row i0: cells b0, b1 and the fractions of the edge rows; rows [lo, hi] count fully
-  const double y0 = static_cast<double>(i0 - oy) + 0.5 - dy, y1 = static_cast<double>(i0 - oy) + 0.5 + dy;
-  const int64_t b0 = static_cast<int64_t>(y0), b1 = static_cast<int64_t>(y1);
-  const double f0 = y0 - static_cast<double>(b0), f1 = y1 - static_cast<double>(b1);
-  const bool same = b0 == b1;
-  const double w_lo = same ? y1 - y0 : 1.0 - f0, w_hi = same ? 0.0 : f1;  // weights of rows b0, b1
-  const bool part_lo = same || f0 > 0.0, part_hi = w_hi != 0.0;
-  const int64_t lo = same ? b1 : (part_lo ? b0 + 1 : b0), hi = same ? b1 - 1 : b1 - 1;  // may be empty
-  // Channels-last cells in vectors of four lanes (NV of them a cell, the prefix sums padded to Kp
+  inv_lengths(bx, S, W, ox, norm, il);
+  const int64_t b0 = bx.b0, b1 = bx.b1, lo = bx.lo, hi = bx.hi;
+  const double w_lo = bx.w_lo, w_hi = bx.w_hi;
+  const bool part_lo = bx.part_lo, part_hi = bx.part_hi;
+  // Channels-last cells in vectors of VW lanes (NV of them a cell, the prefix sums padded to Kp
   // lanes) where a vector reaching past a pixel's K channels stays inside the task's own pixels:
-  // the K channels are all of the pixel's, or a multiple of four. Not at the baseline, whose
-  // two-double registers would take four-lane cells through the stack (its chains measure faster).
-  const bool cells4 = L != Simd::Scalar && K > 1 && K <= 16 && (io.packed() || K % 4 == 0);
-  const int NV = cells4 ? static_cast<int>((K + 3) / 4) : 0;
-  const int64_t Kp = NV ? 4 * NV : K;
+  // the K channels are all of the pixel's, or a multiple of VW. Four lanes, or two at the
+  // baseline, whose two-double registers would take four-lane cells through the stack.
+  constexpr int VW = L == Simd::Scalar ? 2 : 4;
+  const bool cells = K > 1 && K <= 4 * VW && (io.packed() || K % VW == 0);
+  const int NV = cells ? static_cast<int>((K + VW - 1) / VW) : 0;
+  const int64_t Kp = NV ? VW * NV : K;
   s.colsum.assign(static_cast<size_t>(npx * K + 4), 0.0);
   s.vrow.assign(static_cast<size_t>(npx * K + 4), 0.0);
   s.prefix.resize(static_cast<size_t>((npx + 1) * Kp));
@@ -292,7 +333,7 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   double* P = s.prefix.data();
   const int64_t* cols = s.cols.data();
   for (int64_t r = lo; r <= hi; ++r) update_cols<T>(cs, row_ptr(r), nullptr, ox, ua, ub, npx, cols, io);
-  const bool taps2 = wx[1] == 0.0 && wx[3] == 0.0;
+  const bool taps2 = bx.taps2;
   double bad = 0.0;
   for (int64_t i = i0; i < i1; ++i) {
     const int64_t k = i - i0;
@@ -308,16 +349,14 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
       v = vr;
     }
     switch (NV) {
-      case 1: prefix_cells4<1>(v, P, npx, K); break;
-      case 2: prefix_cells4<2>(v, P, npx, K); break;
-      case 3: prefix_cells4<3>(v, P, npx, K); break;
-      case 4: prefix_cells4<4>(v, P, npx, K); break;
+      case 1: prefix_cells_v<VW, 1>(v, P, npx, K); break;
+      case 2: prefix_cells_v<VW, 2>(v, P, npx, K); break;
+      case 3: prefix_cells_v<VW, 3>(v, P, npx, K); break;
+      case 4: prefix_cells_v<VW, 4>(v, P, npx, K); break;
       default: prefix_cells<L>(v, P, npx, K); break;
     }
     for (int64_t c = 0; c < K; ++c) bad += P[npx * Kp + c] - P[npx * Kp + c];  // NaN when a sum is not finite
-    const double ya = y0 + static_cast<double>(k), yb = y1 + static_cast<double>(k);
-    const double ly = norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : yb - ya;
-    const double iy = 1.0 / ly;
+    const double iy = bx.inv_height(k, norm, H, oy);
     T* o = out + f.at(n, c0, i, j0);
     const double* Pa = P + a1 * Kp;
     const double* Pb = P + a0 * Kp;
@@ -325,9 +364,9 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
       auto emit = [&](auto nv) TS_INLINE_LAMBDA {
         constexpr int V = decltype(nv)::value;
         if (taps2)
-          emit_cells4<V, true, T>(o, Pa, Pb, wx, il, iy, S, K, io.sx);
+          emit_cells_v<VW, V, true, T>(o, Pa, Pb, wx, il, iy, S, K, io.sx);
         else
-          emit_cells4<V, false, T>(o, Pa, Pb, wx, il, iy, S, K, io.sx);
+          emit_cells_v<VW, V, false, T>(o, Pa, Pb, wx, il, iy, S, K, io.sx);
       };
       switch (NV) {
         case 1: emit(std::integral_constant<int, 1>{}); break;
@@ -365,6 +404,161 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   return bad == 0.0;
 }
 
+// Channels-last with a radius per channel: the K channels of a task each with its own box. Every
+// input row the task reads is split once into K planar rows of the border-extended strip (a ring
+// of M rows, the rows every lane's boxes reach), and each lane then runs the contiguous route's
+// flat loops on its own planar rows: its column sums move down by its own entering and leaving
+// rows, its own edge rows and weights complete them, its prefix sum and its own four cells give
+// its box means, which a last pass interleaves into the output row. The arithmetic of a lane is
+// the contiguous route's, operation for operation.
+struct LaneScratch {
+  std::vector<double> ring, colsum, vrow, prefix, inv_x, vals;
+  std::vector<int64_t> cols;
+  std::vector<PlaneBox> box;
+};
+
+// Rows [r0, r1) in the local frame at output row k of every lane: what its boxes read there.
+struct LaneWindow {
+  int64_t lo = 0, hi = 0, M = 1;  // rows [lo + k, hi + k] at row k; a ring of M >= hi - lo + 1 rows
+  explicit LaneWindow(const std::vector<PlaneBox>& box) {
+    lo = INT64_MAX;
+    hi = INT64_MIN;
+    for (const PlaneBox& b : box) {
+      lo = std::min({lo, b.lo - 1, b.b0});
+      hi = std::max({hi, b.hi, b.b1});
+    }
+    while (M < hi - lo + 1) M *= 2;
+  }
+};
+
+// Channels [c0, c0 + K) of row `src` (pixel u of the strip at src[(ox + u) sx + c]) into K planar
+// rows of ld doubles (zeros for a null row).
+template <typename T>
+TS_INLINE void split_row(double* dst, int64_t ld, const T* src, int64_t ox, int64_t ua, int64_t ub, int64_t npx,
+                         const int64_t* cols, int64_t K, int64_t sx) {
+  if (!src) {
+    for (int64_t c = 0; c < K; ++c) std::fill(dst + c * ld, dst + c * ld + npx, 0.0);
+    return;
+  }
+  auto lanes = [&](auto kk) TS_INLINE_LAMBDA {
+    constexpr int KK = decltype(kk)::value;  // K known at compile time (0: not)
+    const int64_t k = KK ? KK : K;
+    for (int64_t u = ua; u < ub; ++u) {
+      const T* p = src + (ox + u) * sx;
+      for (int64_t c = 0; c < k; ++c) dst[c * ld + u] = static_cast<double>(p[c]);
+    }
+  };
+  switch (K) {
+    case 2: lanes(std::integral_constant<int, 2>{}); break;
+    case 3: lanes(std::integral_constant<int, 3>{}); break;
+    case 4: lanes(std::integral_constant<int, 4>{}); break;
+    default: lanes(std::integral_constant<int, 0>{}); break;
+  }
+  for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}})
+    for (int64_t u = lo; u < hi; ++u)
+      for (int64_t c = 0; c < K; ++c) dst[c * ld + u] = cols[u] < 0 ? 0.0 : static_cast<double>(src[cols[u] * sx + c]);
+}
+
+// One task of channels-last channels c0 .. c0 + io.K - 1 of item n, each with its own radius,
+// columns [j0, j1), rows [i0, i1). Returns false when a row sum is not finite.
+template <Simd L, typename T>
+TS_INLINE bool lanes_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T* x, T* out, int64_t n, int64_t c0,
+                          const PlaneIo& io, int64_t j0, int64_t j1, int64_t i0, int64_t i1, LaneScratch& s) {
+  const int64_t H = f.H, W = f.W, K = io.K, sx = io.sx;
+  const T* plane = x + f.at(n, c0, 0, 0);  // channel c0 + c of pixel (i, j) at plane[i sy + j sx + c]
+  const bool norm = f.border == Border::Normalize;
+  const int64_t ox = j0 - Rx, npx = (j1 - j0) + 2 * Rx, S = j1 - j0, oy = i0 - Ry - 1;
+  s.cols.resize(static_cast<size_t>(npx));
+  for (int64_t u = 0; u < npx; ++u) s.cols[u] = border_index(ox + u, W, f.border);
+  const int64_t ua = std::min(std::max<int64_t>(-ox, 0), npx), ub = std::max(std::min(W - ox, npx), ua);
+  const int64_t* cols = s.cols.data();
+  s.box.resize(static_cast<size_t>(K));
+  s.inv_x.resize(static_cast<size_t>(K * S));
+  for (int64_t c = 0; c < K; ++c) {
+    s.box[c] = PlaneBox(f.rx(n, c0 + c, 0, 0), f.ry(n, c0 + c, 0, 0), Rx, npx, i0 - oy);
+    inv_lengths(s.box[c], S, W, ox, norm, s.inv_x.data() + c * S);
+  }
+  const LaneWindow win(s.box);
+  const int64_t ld = (npx + 7) / 8 * 8, mask = win.M - 1;  // a planar row; ring slot of row r: r & mask
+  double* ring = (s.ring.resize(static_cast<size_t>(win.M * K * ld)), s.ring.data());
+  auto slot = [&](int64_t r, int64_t c) TS_INLINE_LAMBDA { return ring + ((r & mask) * K + c) * ld; };
+  int64_t loaded = win.lo;  // rows [win.lo, loaded) are in the ring
+  auto load_to = [&](int64_t r1) TS_INLINE_LAMBDA {
+    for (; loaded < r1; ++loaded) {
+      const int64_t y = border_index(oy + loaded, H, f.border);
+      split_row<T>(slot(loaded, 0), ld, y < 0 ? nullptr : plane + y * io.sy, ox, ua, ub, npx, cols, K, sx);
+    }
+  };
+  s.colsum.assign(static_cast<size_t>(K * ld), 0.0);
+  s.vrow.resize(static_cast<size_t>(ld));
+  s.prefix.resize(static_cast<size_t>(ld + 1));
+  s.vals.resize(static_cast<size_t>(K * S));
+  double* vr = s.vrow.data();
+  double* P = s.prefix.data();
+  double* ov = s.vals.data();
+  load_to(win.hi + 1);
+  for (int64_t c = 0; c < K; ++c) {
+    double* cs = s.colsum.data() + c * ld;
+    for (int64_t r = s.box[c].lo; r <= s.box[c].hi; ++r) {
+      const double* a = slot(r, c);
+      for (int64_t u = 0; u < npx; ++u) cs[u] += a[u];
+    }
+  }
+  double bad = 0.0;
+  for (int64_t i = i0; i < i1; ++i) {
+    const int64_t k = i - i0;
+    load_to(win.hi + k + 1);
+    for (int64_t c = 0; c < K; ++c) {
+      const PlaneBox& bx = s.box[c];
+      double* __restrict cs = s.colsum.data() + c * ld;
+      if (k > 0) {
+        const double* a = slot(bx.hi + k, c);
+        const double* b = slot(bx.lo + k - 1, c);
+        for (int64_t u = 0; u < npx; ++u) cs[u] += a[u] - b[u];
+      }
+      const double* v = cs;
+      if (bx.part_lo) {
+        const double* e = slot(bx.b0 + k, c);
+        for (int64_t u = 0; u < npx; ++u) vr[u] = v[u] + bx.w_lo * e[u];
+        v = vr;
+      }
+      if (bx.part_hi) {
+        const double* e = slot(bx.b1 + k, c);
+        for (int64_t u = 0; u < npx; ++u) vr[u] = v[u] + bx.w_hi * e[u];
+        v = vr;
+      }
+      prefix_row<L>(v, P, npx);
+      bad += P[npx] - P[npx];  // NaN when a sum is not finite
+      const double iy = bx.inv_height(k, norm, H, oy);
+      const double* Pa = P + bx.a1;
+      const double* Pb = P + bx.a0;
+      const double* il = s.inv_x.data() + c * S;
+      const double* wx = bx.wx;
+      double* __restrict o = ov + c * S;
+      if (bx.taps2) {
+        for (int64_t jj = 0; jj < S; ++jj) o[jj] = (wx[0] * Pa[jj] + wx[2] * Pb[jj]) * (il[jj] * iy);
+      } else {
+        for (int64_t jj = 0; jj < S; ++jj)
+          o[jj] = ((wx[0] * Pa[jj] + wx[1] * Pa[jj + 1]) + (wx[2] * Pb[jj] + wx[3] * Pb[jj + 1])) * (il[jj] * iy);
+      }
+    }
+    T* o = out + f.at(n, c0, i, j0);
+    auto lanes = [&](auto kk) TS_INLINE_LAMBDA {
+      constexpr int KK = decltype(kk)::value;
+      const int64_t kn = KK ? KK : K;
+      for (int64_t jj = 0; jj < S; ++jj)
+        for (int64_t c = 0; c < kn; ++c) o[jj * sx + c] = static_cast<T>(ov[c * S + jj]);
+    };
+    switch (K) {
+      case 2: lanes(std::integral_constant<int, 2>{}); break;
+      case 3: lanes(std::integral_constant<int, 3>{}); break;
+      case 4: lanes(std::integral_constant<int, 4>{}); break;
+      default: lanes(std::integral_constant<int, 0>{}); break;
+    }
+  }
+  return bad == 0.0;
+}
+
 template <typename T>
 struct PlaneTask {
   template <Simd L, typename... A>
@@ -373,7 +567,17 @@ struct PlaneTask {
   }
 };
 
+template <typename T>
+struct LanesTask {
+  template <Simd L, typename... A>
+  TS_INLINE static bool run(A&&... a) {
+    return lanes_task<L, T>(std::forward<A>(a)...);
+  }
+};
+
 constexpr int64_t kMaxGroup = 16;  // channels a channels-last task runs together
+constexpr int64_t kLaneRing = 256 << 10;     // bytes of a lanes_task's ring, where the strip allows
+constexpr int64_t kMaxLaneRing = 4 << 20;    // larger rings (tall boxes) take one plane per task
 
 }  // namespace
 
@@ -382,18 +586,26 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   const int64_t Ry = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.ry.max)));
   // bands long enough that the first rows of a band (2 Ry + 1 rows summed) cost little
   const int64_t B = std::max<int64_t>(256, 16 * Ry);
-  // Channels-last with one radius for all channels: groups of up to kMaxGroup adjacent channels
-  // per task, their strip rows read as one run; otherwise one plane per task (channels-last:
-  // its pixels C apart).
+  // Channels-last: groups of up to kMaxGroup adjacent channels per task, their strip rows read as
+  // one run; with one radius for all channels in cells of K lanes (plane_task), with a radius per
+  // channel split into planar rows (lanes_task) while its ring of rows stays small enough;
+  // otherwise one plane per task (channels-last: its pixels C apart).
   PlaneIo io;
   io.sy = f.sh;
   io.sx = f.sw;
   io.sc = f.sc;
-  const bool group = f.sw != 1 && f.sc == 1 && f.rx.s1 == 0 && f.ry.s1 == 0;
-  io.K = group ? std::min(f.C, kMaxGroup) : 1;
+  const bool cl = f.sw != 1 && f.sc == 1, shared = f.rx.s1 == 0 && f.ry.s1 == 0;
+  const int64_t K = std::min(f.C, kMaxGroup);
+  int64_t M = 1;  // the lanes' ring: every row their boxes reach, local rows [0, 2 Ry + 1]
+  while (M < 2 * Ry + 2) M *= 2;
+  const int64_t lane_col = M * K * static_cast<int64_t>(sizeof(double));  // ring bytes per column
+  const bool lanes = cl && !shared && lane_col * (128 + 2 * Rx) <= kMaxLaneRing;
+  io.K = cl && (shared || lanes) ? K : 1;
   const int64_t groups = (f.C + io.K - 1) / io.K;
-  // strips of about 512 cells of K lanes (at least 128 columns): the buffers stay in L2
-  const int64_t strip = io.K == 1 ? kPlaneStrip : std::max<int64_t>(128, kPlaneStrip / std::min<int64_t>(io.K, 4));
+  // strips of about 512 cells of K lanes (at least 128 columns): the buffers stay in L2; the
+  // lanes' ring within kLaneRing where it can
+  int64_t strip = io.K == 1 ? kPlaneStrip : std::max<int64_t>(128, kPlaneStrip / std::min<int64_t>(io.K, 4));
+  if (lanes) strip = std::min(kPlaneStrip, std::max<int64_t>(128, kLaneRing / lane_col - 2 * Rx));
   const int64_t strips = (f.W + strip - 1) / strip, bands = (f.H + B - 1) / B;
   const int64_t per_group = strips * bands, tasks = f.N * groups * per_group;
   const Simd level = kernel_level();
@@ -403,6 +615,7 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
       PlaneScratch s;
+      LaneScratch ls;
       for (int64_t t = t0; t < t1 && finite; ++t) {
         const int64_t g = t / per_group, st = (t / bands) % strips, bd = t % bands;
         const int64_t n = g / groups, c0 = (g % groups) * io.K;
@@ -410,7 +623,10 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
         tio.K = std::min(io.K, f.C - c0);
         const int64_t j0 = st * strip, j1 = std::min(f.W, j0 + strip);
         const int64_t i0 = bd * B, i1 = std::min(f.H, i0 + B);
-        if (!dispatch<PlaneTask<scalar_t>>(level, f, Rx, Ry, xp, op, n, c0, tio, j0, j1, i0, i1, s)) finite = false;
+        const bool ok = lanes && tio.K > 1
+                            ? dispatch<LanesTask<scalar_t>>(level, f, Rx, Ry, xp, op, n, c0, tio, j0, j1, i0, i1, ls)
+                            : dispatch<PlaneTask<scalar_t>>(level, f, Rx, Ry, xp, op, n, c0, tio, j0, j1, i0, i1, s);
+        if (!ok) finite = false;
       }
     });
   });
