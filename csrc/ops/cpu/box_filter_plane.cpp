@@ -406,13 +406,13 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
 
 // Channels-last with a radius per channel: the K channels of a task each with its own box. Every
 // input row the task reads is split once into K planar rows of the border-extended strip (a ring
-// of M rows, the rows every lane's boxes reach), and each lane then runs the contiguous route's
-// flat loops on its own planar rows: its column sums move down by its own entering and leaving
-// rows, its own edge rows and weights complete them, its prefix sum and its own four cells give
-// its box means, which a last pass interleaves into the output row. The arithmetic of a lane is
-// the contiguous route's, operation for operation.
+// of M rows, the rows every lane's boxes reach); then, per output row and lane, one pass over its
+// planar rows moves its column sums down by its own entering and leaving rows, adds its own
+// weighted edge rows and takes the prefix sum (lane_rows, lanes side by side), and one pass over the output row reads
+// every lane's four cells and writes the lanes' means interleaved (lane_emit). The arithmetic of a
+// lane is the contiguous route's, operation for operation, in fewer passes.
 struct LaneScratch {
-  std::vector<double> ring, colsum, vrow, prefix, inv_x, vals;
+  std::vector<double> ring, colsum, prefix, inv_x, vals, zero;
   std::vector<int64_t> cols;
   std::vector<PlaneBox> box;
 };
@@ -431,11 +431,59 @@ struct LaneWindow {
   }
 };
 
+// Four pixels of KK = 2, 3 or 4 channels (4 KK values of T, pixel after pixel) as KK vectors of
+// four pixels, one a channel, and back: two-input shuffles of four-double vectors.
+template <int KK, typename T>
+TS_INLINE void load_pixels4(const T* p, v4d l[KK]) {
+  v4d q[KK];
+  for (int k = 0; k < KK; ++k) {
+    if constexpr (std::is_same_v<T, float>)
+      q[k] = __builtin_convertvector(loadu<4>(p + 4 * k), v4d);
+    else
+      q[k] = loadu<4>(p + 4 * k);
+  }
+  if constexpr (KK == 2) {
+    l[0] = __builtin_shuffle(q[0], q[1], v4i64{0, 2, 4, 6});
+    l[1] = __builtin_shuffle(q[0], q[1], v4i64{1, 3, 5, 7});
+  } else if constexpr (KK == 3) {
+    // q0 = {p0c0 p0c1 p0c2 p1c0}, q1 = {p1c1 p1c2 p2c0 p2c1}, q2 = {p2c2 p3c0 p3c1 p3c2}
+    l[0] = __builtin_shuffle(__builtin_shuffle(q[0], q[1], v4i64{0, 3, 6, 0}), q[2], v4i64{0, 1, 2, 5});
+    l[1] = __builtin_shuffle(__builtin_shuffle(q[0], q[1], v4i64{1, 4, 7, 0}), q[2], v4i64{0, 1, 2, 6});
+    l[2] = __builtin_shuffle(__builtin_shuffle(q[0], q[1], v4i64{2, 5, 0, 0}), q[2], v4i64{0, 1, 4, 7});
+  } else {
+    for (int k = 0; k < 4; ++k) l[k] = q[k];
+    transpose4(l[0], l[1], l[2], l[3]);
+  }
+}
+
+template <int KK, typename T>
+TS_INLINE void store_pixels4(T* o, const v4d l[KK]) {
+  v4d q[KK];
+  if constexpr (KK == 2) {
+    q[0] = __builtin_shuffle(l[0], l[1], v4i64{0, 4, 1, 5});
+    q[1] = __builtin_shuffle(l[0], l[1], v4i64{2, 6, 3, 7});
+  } else if constexpr (KK == 3) {
+    q[0] = __builtin_shuffle(__builtin_shuffle(l[0], l[1], v4i64{0, 4, 0, 1}), l[2], v4i64{0, 1, 4, 3});
+    q[1] = __builtin_shuffle(__builtin_shuffle(l[0], l[1], v4i64{5, 0, 2, 6}), l[2], v4i64{0, 5, 2, 3});
+    q[2] = __builtin_shuffle(__builtin_shuffle(l[0], l[1], v4i64{0, 3, 7, 0}), l[2], v4i64{6, 1, 2, 7});
+  } else {
+    for (int k = 0; k < 4; ++k) q[k] = l[k];
+    transpose4(q[0], q[1], q[2], q[3]);
+  }
+  for (int k = 0; k < KK; ++k) store_v<4, T>(o + 4 * k, q[k]);
+}
+
+// Whether a row of K lanes a pixel (pixels sx apart) takes load_pixels4 / store_pixels4.
+template <Simd L, typename T>
+constexpr bool pixels4(int KK) {
+  return L != Simd::Scalar && KK >= 2 && KK <= 4 && (std::is_same_v<T, float> || std::is_same_v<T, double>);
+}
+
 // Channels [c0, c0 + K) of row `src` (pixel u of the strip at src[(ox + u) sx + c]) into K planar
 // rows of ld doubles (zeros for a null row).
-template <typename T>
-TS_INLINE void split_row(double* dst, int64_t ld, const T* src, int64_t ox, int64_t ua, int64_t ub, int64_t npx,
-                         const int64_t* cols, int64_t K, int64_t sx) {
+template <Simd L, typename T>
+TS_INLINE void split_row(double* __restrict dst, int64_t ld, const T* src, int64_t ox, int64_t ua, int64_t ub,
+                         int64_t npx, const int64_t* cols, int64_t K, int64_t sx) {
   if (!src) {
     for (int64_t c = 0; c < K; ++c) std::fill(dst + c * ld, dst + c * ld + npx, 0.0);
     return;
@@ -443,7 +491,16 @@ TS_INLINE void split_row(double* dst, int64_t ld, const T* src, int64_t ox, int6
   auto lanes = [&](auto kk) TS_INLINE_LAMBDA {
     constexpr int KK = decltype(kk)::value;  // K known at compile time (0: not)
     const int64_t k = KK ? KK : K;
-    for (int64_t u = ua; u < ub; ++u) {
+    int64_t u = ua;
+    if constexpr (pixels4<L, T>(KK)) {
+      if (sx == KK)
+        for (; u + 4 <= ub; u += 4) {
+          v4d l[KK];
+          load_pixels4<KK, T>(src + (ox + u) * KK, l);
+          for (int c = 0; c < KK; ++c) storeu<4>(dst + c * ld + u, l[c]);
+        }
+    }
+    for (; u < ub; ++u) {
       const T* p = src + (ox + u) * sx;
       for (int64_t c = 0; c < k; ++c) dst[c * ld + u] = static_cast<double>(p[c]);
     }
@@ -457,6 +514,100 @@ TS_INLINE void split_row(double* dst, int64_t ld, const T* src, int64_t ox, int6
   for (const auto& [lo, hi] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}})
     for (int64_t u = lo; u < hi; ++u)
       for (int64_t c = 0; c < K; ++c) dst[c * ld + u] = cols[u] < 0 ? 0.0 : static_cast<double>(src[cols[u] * sx + c]);
+}
+
+// G lanes' vertical box sums of an output row and their prefix sums along the row, in one pass
+// with the lanes' carry chains interleaved: lane g's cs[g] += a[g] - b[g] (the rows entering and
+// leaving), v = cs[g] + wl[g] el[g] + wh[g] eh[g] (its edge rows), and P[g][0] = 0,
+// P[g][u + 1] = P[g][u] + v[u] by prefix_row's vectors (four lanes, or two at the baseline) and
+// carry. A row or term a lane lacks is a row of zeros (with weight 0): the same values.
+template <Simd L, int G>
+TS_INLINE void lane_rows(double* const* cs, const double* const* a, const double* const* b, const double* const* el,
+                         const double* wl, const double* const* eh, const double* wh, double* const* P, int64_t n) {
+  constexpr int VW = L == Simd::Scalar ? 2 : 4;
+  typedef vec<double, VW> vd;
+  typedef vec<int64_t, VW> vi;
+  const vd z = {};
+  vd carry[G];
+  for (int g = 0; g < G; ++g) {
+    P[g][0] = 0.0;
+    carry[g] = z;
+  }
+  int64_t u = 0;
+  for (; u + VW <= n; u += VW)
+    for (int g = 0; g < G; ++g) {
+      vd c = loadu<VW>(cs[g] + u) + (loadu<VW>(a[g] + u) - loadu<VW>(b[g] + u));
+      storeu<VW>(cs[g] + u, c);
+      vd v = (c + wl[g] * loadu<VW>(el[g] + u)) + wh[g] * loadu<VW>(eh[g] + u);
+      if constexpr (VW == 2) {
+        v += __builtin_shuffle(v, z, vi{2, 0});
+        storeu<2>(P[g] + u + 1, v + carry[g]);
+        carry[g] += __builtin_shuffle(v, vi{1, 1});
+      } else {
+        v += __builtin_shuffle(v, z, vi{4, 0, 1, 2});
+        v += __builtin_shuffle(v, z, vi{4, 5, 0, 1});
+        storeu<4>(P[g] + u + 1, v + carry[g]);
+        carry[g] += __builtin_shuffle(v, vi{3, 3, 3, 3});
+      }
+    }
+  for (int g = 0; g < G; ++g) {
+    double run = carry[g][0];
+    for (int64_t t = u; t < n; ++t) {
+      const double c = cs[g][t] + (a[g][t] - b[g][t]);
+      cs[g][t] = c;
+      run += (c + wl[g] * el[g][t]) + wh[g] * eh[g][t];
+      P[g][t + 1] = run;
+    }
+  }
+}
+
+// Box means of one lane at columns jj .. jj + 3 (mean1: at jj) from its prefix sums P (the
+// arithmetic of plane_task's contiguous rows).
+TS_INLINE v4d lane_mean4(const double* P, const PlaneBox& bx, const double* il, double iy, int64_t jj) {
+  const double* Pa = P + bx.a1 + jj;
+  const double* Pb = P + bx.a0 + jj;
+  const v4d sc = loadu<4>(il + jj) * iy;
+  if (bx.taps2) return (bx.wx[0] * loadu<4>(Pa) + bx.wx[2] * loadu<4>(Pb)) * sc;
+  return ((bx.wx[0] * loadu<4>(Pa) + bx.wx[1] * loadu<4>(Pa + 1)) +
+          (bx.wx[2] * loadu<4>(Pb) + bx.wx[3] * loadu<4>(Pb + 1))) *
+         sc;
+}
+TS_INLINE double lane_mean1(const double* P, const PlaneBox& bx, const double* il, double iy, int64_t jj) {
+  const double* Pa = P + bx.a1 + jj;
+  const double* Pb = P + bx.a0 + jj;
+  if (bx.taps2) return (bx.wx[0] * Pa[0] + bx.wx[2] * Pb[0]) * (il[jj] * iy);
+  return ((bx.wx[0] * Pa[0] + bx.wx[1] * Pa[1]) + (bx.wx[2] * Pb[0] + bx.wx[3] * Pb[1])) * (il[jj] * iy);
+}
+
+// An output row of a lanes task: lane c's means (its prefix sums at P + c pld, 1 / widths at
+// il + c S, 1 / height iy[c]) at o[jj sx + c]; four pixels at a time with the lanes interleaved in
+// registers where store_pixels4 applies, else lane by lane.
+template <Simd L, typename T>
+TS_INLINE void lane_emit(T* o, const double* P, int64_t pld, const PlaneBox* box, const double* il, const double* iy,
+                         int64_t S, int64_t K, int64_t sx) {
+  auto lanes = [&](auto kk) TS_INLINE_LAMBDA {
+    constexpr int KK = decltype(kk)::value;
+    int64_t j4 = 0;
+    if constexpr (pixels4<L, T>(KK)) {
+      if (sx == KK)
+        for (; j4 + 4 <= S; j4 += 4) {
+          v4d r[KK];
+          for (int c = 0; c < KK; ++c) r[c] = lane_mean4(P + c * pld, box[c], il + c * S, iy[c], j4);
+          store_pixels4<KK, T>(o + j4 * KK, r);
+        }
+    }
+    for (int64_t c = 0; c < K; ++c) {
+      const double* Pc = P + c * pld;
+      const double* ilc = il + c * S;
+      for (int64_t jj = j4; jj < S; ++jj) o[jj * sx + c] = static_cast<T>(lane_mean1(Pc, box[c], ilc, iy[c], jj));
+    }
+  };
+  switch (K) {
+    case 2: lanes(std::integral_constant<int, 2>{}); break;
+    case 3: lanes(std::integral_constant<int, 3>{}); break;
+    case 4: lanes(std::integral_constant<int, 4>{}); break;
+    default: lanes(std::integral_constant<int, 0>{}); break;
+  }
 }
 
 // One task of channels-last channels c0 .. c0 + io.K - 1 of item n, each with its own radius,
@@ -486,16 +637,17 @@ TS_INLINE bool lanes_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   auto load_to = [&](int64_t r1) TS_INLINE_LAMBDA {
     for (; loaded < r1; ++loaded) {
       const int64_t y = border_index(oy + loaded, H, f.border);
-      split_row<T>(slot(loaded, 0), ld, y < 0 ? nullptr : plane + y * io.sy, ox, ua, ub, npx, cols, K, sx);
+      split_row<L, T>(slot(loaded, 0), ld, y < 0 ? nullptr : plane + y * io.sy, ox, ua, ub, npx, cols, K, sx);
     }
   };
   s.colsum.assign(static_cast<size_t>(K * ld), 0.0);
-  s.vrow.resize(static_cast<size_t>(ld));
-  s.prefix.resize(static_cast<size_t>(ld + 1));
-  s.vals.resize(static_cast<size_t>(K * S));
-  double* vr = s.vrow.data();
+  const int64_t pld = ld + 8;  // a lane's prefix sums: npx + 1 values
+  s.prefix.resize(static_cast<size_t>(K * pld));
+  s.vals.resize(static_cast<size_t>(K));
+  s.zero.assign(static_cast<size_t>(ld), 0.0);
+  const double* zero = s.zero.data();
   double* P = s.prefix.data();
-  double* ov = s.vals.data();
+  double* iy = s.vals.data();
   load_to(win.hi + 1);
   for (int64_t c = 0; c < K; ++c) {
     double* cs = s.colsum.data() + c * ld;
@@ -508,53 +660,34 @@ TS_INLINE bool lanes_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   for (int64_t i = i0; i < i1; ++i) {
     const int64_t k = i - i0;
     load_to(win.hi + k + 1);
-    for (int64_t c = 0; c < K; ++c) {
-      const PlaneBox& bx = s.box[c];
-      double* __restrict cs = s.colsum.data() + c * ld;
-      if (k > 0) {
-        const double* a = slot(bx.hi + k, c);
-        const double* b = slot(bx.lo + k - 1, c);
-        for (int64_t u = 0; u < npx; ++u) cs[u] += a[u] - b[u];
+    for (int64_t g0 = 0; g0 < K; g0 += 4) {
+      const int G = static_cast<int>(std::min<int64_t>(4, K - g0));
+      double* cs[4];
+      double* Pg[4];
+      const double *a[4], *b[4], *el[4], *eh[4];
+      double wl[4], wh[4];
+      for (int g = 0; g < G; ++g) {
+        const int64_t c = g0 + g;
+        const PlaneBox& bx = s.box[c];
+        cs[g] = s.colsum.data() + c * ld;
+        Pg[g] = P + c * pld;
+        a[g] = k > 0 ? slot(bx.hi + k, c) : zero;
+        b[g] = k > 0 ? slot(bx.lo + k - 1, c) : zero;
+        el[g] = bx.part_lo ? slot(bx.b0 + k, c) : zero;
+        eh[g] = bx.part_hi ? slot(bx.b1 + k, c) : zero;
+        wl[g] = bx.part_lo ? bx.w_lo : 0.0;
+        wh[g] = bx.part_hi ? bx.w_hi : 0.0;
+        iy[c] = bx.inv_height(k, norm, H, oy);
       }
-      const double* v = cs;
-      if (bx.part_lo) {
-        const double* e = slot(bx.b0 + k, c);
-        for (int64_t u = 0; u < npx; ++u) vr[u] = v[u] + bx.w_lo * e[u];
-        v = vr;
+      switch (G) {
+        case 1: lane_rows<L, 1>(cs, a, b, el, wl, eh, wh, Pg, npx); break;
+        case 2: lane_rows<L, 2>(cs, a, b, el, wl, eh, wh, Pg, npx); break;
+        case 3: lane_rows<L, 3>(cs, a, b, el, wl, eh, wh, Pg, npx); break;
+        default: lane_rows<L, 4>(cs, a, b, el, wl, eh, wh, Pg, npx); break;
       }
-      if (bx.part_hi) {
-        const double* e = slot(bx.b1 + k, c);
-        for (int64_t u = 0; u < npx; ++u) vr[u] = v[u] + bx.w_hi * e[u];
-        v = vr;
-      }
-      prefix_row<L>(v, P, npx);
-      bad += P[npx] - P[npx];  // NaN when a sum is not finite
-      const double iy = bx.inv_height(k, norm, H, oy);
-      const double* Pa = P + bx.a1;
-      const double* Pb = P + bx.a0;
-      const double* il = s.inv_x.data() + c * S;
-      const double* wx = bx.wx;
-      double* __restrict o = ov + c * S;
-      if (bx.taps2) {
-        for (int64_t jj = 0; jj < S; ++jj) o[jj] = (wx[0] * Pa[jj] + wx[2] * Pb[jj]) * (il[jj] * iy);
-      } else {
-        for (int64_t jj = 0; jj < S; ++jj)
-          o[jj] = ((wx[0] * Pa[jj] + wx[1] * Pa[jj + 1]) + (wx[2] * Pb[jj] + wx[3] * Pb[jj + 1])) * (il[jj] * iy);
-      }
+      for (int g = 0; g < G; ++g) bad += Pg[g][npx] - Pg[g][npx];  // NaN when a sum is not finite
     }
-    T* o = out + f.at(n, c0, i, j0);
-    auto lanes = [&](auto kk) TS_INLINE_LAMBDA {
-      constexpr int KK = decltype(kk)::value;
-      const int64_t kn = KK ? KK : K;
-      for (int64_t jj = 0; jj < S; ++jj)
-        for (int64_t c = 0; c < kn; ++c) o[jj * sx + c] = static_cast<T>(ov[c * S + jj]);
-    };
-    switch (K) {
-      case 2: lanes(std::integral_constant<int, 2>{}); break;
-      case 3: lanes(std::integral_constant<int, 3>{}); break;
-      case 4: lanes(std::integral_constant<int, 4>{}); break;
-      default: lanes(std::integral_constant<int, 0>{}); break;
-    }
+    lane_emit<L, T>(out + f.at(n, c0, i, j0), P, pld, s.box.data(), s.inv_x.data(), iy, S, K, sx);
   }
   return bad == 0.0;
 }
