@@ -56,6 +56,9 @@ def _simd_levels(sanitize: bool) -> int:
 
 def _extension() -> CppExtension:
     sources = sorted(glob.glob(os.path.join("csrc", "**", "*.cpp"), recursive=True))
+    # The CPU kernels (the longest compiles) first: ninja starts jobs in this order, so the short
+    # files fill the last slots instead of one long file finishing alone.
+    sources.sort(key=lambda path: not path.startswith(os.path.join("csrc", "ops", "cpu", "")))
     debug = os.environ.get("TORCHSAT_DEBUG", "0") == "1"
     sanitize = os.environ.get("TORCHSAT_SANITIZE", "0") == "1"
     profile = os.environ.get("TORCHSAT_PROFILE", "0") == "1"

@@ -2,13 +2,13 @@
 # Build torchsat with AddressSanitizer + UndefinedBehaviorSanitizer and run tests under it.
 #
 # Usage:
-#   scripts/sanitize.sh                      # the core op tests (see DEFAULT_TESTS below)
+#   scripts/sanitize.sh                      # the core op tests (see DEFAULT_TESTS below), not torch.compile
 #   scripts/sanitize.sh tests/test_sat.py -k grad    # any pytest arguments
 #   scripts/sanitize.sh tests                # the whole suite
 #
 # The main development build is never touched: the source tree (without .venv, build
 # outputs, compiled modules and caches) is copied to a separate directory, built there with
-# `TORCHSAT_SANITIZE=1 python setup.py build_ext --inplace` (-O0 -g
+# `TORCHSAT_SANITIZE=1 python setup.py build_ext --inplace` (-O0 -g1
 # -fsanitize=address,undefined -fno-sanitize-recover=undefined, see setup.py), and pytest runs
 # there with PYTHONPATH pointing at the copy. The copy's build/ directory is kept between runs,
 # so a second run only recompiles the C++ files that changed.
@@ -147,11 +147,13 @@ EOF
 
 # 5. The tests.
 if [ $# -eq 0 ]; then
-  set -- -m "not slow"
+  # torch.compile tests check graph capture and the fake kernels, not the C++ kernels' memory
+  # accesses (their eager twins in the same files run those), and under ASan each costs 5-25 s.
+  set -- -m "not slow" -k "not compile"
   for t in "${DEFAULT_TESTS[@]}"; do
     if [ -e "$WORK/$t" ]; then set -- "$@" "$t"; fi
   done
-  if [ $# -eq 2 ]; then
+  if [ $# -eq 4 ]; then
     echo "sanitize.sh: none of the default test files exist: ${DEFAULT_TESTS[*]}" >&2
     exit 2
   fi

@@ -87,8 +87,10 @@ phase "creating a fresh venv in $TMP/venv"
 VPY="$TMP/venv/bin/python"
 PINS=$(grep -E '^(numpy|kornia)\b' requirements.txt | tr '\n' ' ')
 # pip's notes about configured index folders that do not exist are noise here; errors still show.
+# --no-compile: no .pyc for torch's thousands of modules (about half of its install time); the
+# few interpreters below compile what they import.
 vpip() {
-  "$VPY" -m pip install --quiet "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }
+  "$VPY" -m pip install --quiet --no-compile "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }
   return "${PIPESTATUS[0]}"
 }
 vpip torch==2.13.0
