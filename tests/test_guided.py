@@ -132,8 +132,13 @@ def test_errors() -> None:
         torchsat.guided_filter(g, g, 1, 0.0)
     with pytest.raises(RuntimeError, match=r"expected subsample to be an integer >= 1"):
         torchsat.guided_filter(g, g, 1, 0.1, subsample=0)
-    with pytest.raises(RuntimeError, match=r"box_filter\(\): expected radius_y to be finite and >= 0"):
+    radius = r"guided_filter\(\): expected radius to be a finite number >= 0, but got "
+    with pytest.raises(RuntimeError, match=radius + "-2"):
         torchsat.guided_filter(g, g, -2, 0.1)
+    with pytest.raises(RuntimeError, match=radius + "'2'"):
+        torchsat.guided_filter(g, g, "2", 0.1)
+    with pytest.raises(RuntimeError, match=r"box_filter\(\): expected radius_y to be finite and >= 0"):
+        torchsat.guided_filter(g, g, torch.tensor(-2.0), 0.1)
 
 
 def test_module(gen: torch.Generator) -> None:

@@ -125,11 +125,11 @@ def guided_filter(
     dtype = torch.promote_types(guide.dtype, input.dtype)
     guide, input = guide.to(dtype), input.to(dtype)
     full = guide
-    r = radius if isinstance(radius, Tensor) else torch.tensor(float(radius), dtype=torch.float64)
+    r = radius if isinstance(radius, Tensor) else _checks.number(radius, "radius", "guided_filter")
     if subsample > 1:
         guide = F.avg_pool2d(guide, subsample, ceil_mode=True)
         input = F.avg_pool2d(input, subsample, ceil_mode=True)
-        if r.dim() >= 2 and r.shape[-2:].numel() > 1:
+        if isinstance(r, Tensor) and r.dim() >= 2 and r.shape[-2:].numel() > 1:
             r = F.interpolate(
                 r.expand(guide.shape[0], 1, *full.shape[-2:]).to(dtype),
                 size=guide.shape[-2:],
