@@ -13,10 +13,12 @@ Run: ``python benchmarks/bench_guided.py [--size 2048] [--threads 2] [--json PAT
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import sys
 
 import torch
 from _common import format_time, machine_info, num_threads, print_table, run_caption, time_fn, write_json
+from _tables import target
 
 import torchsat
 
@@ -65,6 +67,47 @@ def guided_cumsum(guide: torch.Tensor, p: torch.Tensor, r: int, eps: float) -> t
     return (ma * guide.unsqueeze(2)).sum(1) + mean(b)
 
 
+def report(info: dict, started: str, settings: dict, results: dict) -> dict:
+    """The JSON of a run in the layout of the other benchmarks (peers, torchsat per level, targets)."""
+
+    def records(name: str) -> list[dict]:
+        return [
+            {"case": mode.replace("_", "+"), "method": name, "timing": results[name][mode]}
+            for mode in ("forward", "forward_backward")
+        ]
+
+    t = results["torchsat"]
+    targets = [
+        target(
+            f"kornia / torchsat, {mode.replace('_', '+')} ≥ 10",
+            results["kornia"][mode].median / t[mode].median,
+            10.0,
+            False,
+        )
+        for mode in ("forward", "forward_backward")
+    ] + [
+        target(
+            f"cumsum / torchsat, {mode.replace('_', '+')} ≥ 1",
+            results["cumsum"][mode].median / t[mode].median,
+            1.0,
+            False,
+        )
+        for mode in ("forward", "forward_backward")
+    ]
+    level = info.get("simd_default")
+    return {
+        "benchmark": "bench_guided",
+        "started": started,
+        "machine": info,
+        "settings": settings,
+        "max_abs_error_vs_float64": {name: r["max_abs_error"] for name, r in results.items()},
+        "peers": records("kornia") + records("cumsum"),
+        "levels": {
+            level: {"simd": level, "threads": settings["threads"], "timings": records("torchsat"), "targets": targets}
+        },
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--size", type=int, default=2048, help="image side (default 2048)")
@@ -77,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     import kornia
 
     info = machine_info(threads=args.threads)
+    started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     g = torch.Generator().manual_seed(0)
     s, r, eps = args.size, args.radius, 1e-2
     guide = torch.rand(1, 3, s, s, generator=g)
@@ -124,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         caption=run_caption(info, info.get("simd_default"), args.threads),
     )
     if args.json:
-        write_json(args.json, {"machine": info, "size": s, "radius": r, "eps": eps, "results": results})
+        write_json(args.json, report(info, started, vars(args), results))
     return 0
 
 
