@@ -610,11 +610,19 @@ def test_tonemap_and_srgb() -> None:
 def test_io_errors(tmp_path) -> None:  # noqa: ANN001
     with pytest.raises(FileNotFoundError, match="no such image file"):
         read_image(tmp_path / "missing.exr")
-    with pytest.raises(ValueError, match=r"image must be a floating \(C, H, W\) tensor"):
+    shape = r"write_image\(\): expected image of shape \(C, H, W\) with C = 1, 3 or 4, but got "
+    with pytest.raises(RuntimeError, match=shape + r"\[4, 4\]"):
         write_image(tmp_path / "x.png", torch.rand(4, 4))
-    with pytest.raises(ValueError, match="1, 3 or 4 channels"):
+    with pytest.raises(RuntimeError, match=shape + r"\[2, 4, 4\]"):
         write_image(tmp_path / "x.png", torch.rand(2, 4, 4))
-    with pytest.raises(ValueError, match="operator must be one of"):
+    with pytest.raises(RuntimeError, match=r"write_image\(\): expected image to be floating, but got torch.uint8"):
+        write_image(tmp_path / "x.png", torch.zeros(3, 4, 4, dtype=torch.uint8))
+    with pytest.raises(TypeError, match=r"write_image\(\): expected image to be a tensor, but got ndarray"):
+        write_image(tmp_path / "x.png", np.zeros((3, 4, 4)))
+    dtypes = r"write_image\(\): expected dtype to be one of torch.float16, torch.float32, but got torch.float64"
+    with pytest.raises(RuntimeError, match=dtypes):
+        write_image(tmp_path / "x.exr", torch.rand(3, 4, 4), dtype=torch.float64)
+    with pytest.raises(RuntimeError, match=r"tonemap\(\): expected operator to be one of .*, but got 'filmic'"):
         tonemap(torch.rand(3), operator="filmic")
 
 

@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchsat import _checks
+
 try:
     import OpenImageIO as oiio
 except ImportError as e:  # an optional dependency: the `io` extra
@@ -97,8 +99,7 @@ def tonemap(image: Tensor, *, exposure: float = 0.0, operator: str = "reinhard")
     Note:
         Elementwise.
     """
-    if operator not in _TONEMAPS:
-        raise ValueError(f"operator must be one of {_TONEMAPS}, got {operator!r}")
+    _checks.choice(operator, _TONEMAPS, "operator", "tonemap")
     x = image.clamp(min=0.0) * (2.0 ** float(exposure))
     if operator == "reinhard":
         x = x / (1 + x)
@@ -192,13 +193,14 @@ def write_image(
     Note:
         One OpenImageIO write of a CPU copy; needs OpenImageIO (pip install 'torchsat[io]').
     """
-    if not isinstance(image, Tensor) or image.ndim != 3 or not image.is_floating_point():
-        got = tuple(image.shape) if isinstance(image, Tensor) else type(image).__name__
-        raise ValueError(f"image must be a floating (C, H, W) tensor, got {got}")
-    if image.shape[0] not in (1, 3, 4):
-        raise ValueError(f"image must have 1, 3 or 4 channels, got {image.shape[0]}")
-    if dtype not in (torch.float16, torch.float32):
-        raise ValueError(f"dtype must be torch.float16 or torch.float32, got {dtype}")
+    fn = "write_image"
+    if not isinstance(image, Tensor):
+        _checks.fail_type(fn, f"expected image to be a tensor, but got {type(image).__name__}")
+    if image.ndim != 3 or image.shape[0] not in (1, 3, 4):
+        _checks.fail(fn, f"expected image of shape (C, H, W) with C = 1, 3 or 4, but got {list(image.shape)}")
+    if not image.is_floating_point():
+        _checks.fail(fn, f"expected image to be floating, but got {image.dtype}")
+    _checks.choice(dtype, (torch.float16, torch.float32), "dtype", fn)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     c, h, w = image.shape
