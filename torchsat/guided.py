@@ -35,26 +35,25 @@ def _check(guide: Tensor, input: Tensor, eps: float | Tensor, subsample: int) ->
     _checks.count(subsample, "subsample", "guided_filter", what="an integer")
 
 
-def _solve(cov: Tensor, var: Tensor, eps: Tensor, c: int) -> Tensor:
-    """``a = (var + eps I)^-1 cov`` per pixel: var ``(N, c, c, H, W)``, cov ``(N, c, K, H, W)``."""
-    if c == 1:
-        return cov / (var + eps)
-    eye = torch.eye(c, dtype=var.dtype, device=var.device).view(1, c, c, 1, 1)
-    m = var + eps * eye
-    if c == 3:  # the adjugate: elementwise, no batched LU over millions of 3 x 3 systems
-        a, b, cc = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
-        d, e, f = m[:, 1, 1], m[:, 1, 2], m[:, 2, 2]
+def _solve(cov: list[Tensor], var: list[list[Tensor]], eps: Tensor, cg: int) -> list[Tensor]:
+    """``a = (var + eps I)^-1 cov`` per pixel: ``var[i][j]`` ``(N, 1, H, W)``, ``cov[i]`` ``(N, C, H, W)``.
+
+    Entries are kept as separate tensors (split, never indexed out of a stack): the backward of an
+    index into a stacked tensor fills a zero tensor of the whole stack for every entry.
+    """
+    m = [[var[i][j] + eps if i == j else var[i][j] for j in range(cg)] for i in range(cg)]
+    if cg == 1:
+        return [cov[0] / m[0][0]]
+    if cg == 3:  # the adjugate: elementwise, no batched LU over millions of 3 x 3 systems
+        (a, b, cc), (_, d, e), (_, _, f) = m
         i00, i01, i02 = d * f - e * e, cc * e - b * f, b * e - cc * d
         i11, i12, i22 = a * f - cc * cc, b * cc - a * e, a * d - b * b
         rdet = 1.0 / (a * i00 + b * i01 + cc * i02)
-        inv = [[t.unsqueeze(1) for t in row] for row in ((i00, i01, i02), (i01, i11, i12), (i02, i12, i22))]
-        rows = [
-            (inv[i][0] * cov[:, 0] + inv[i][1] * cov[:, 1] + inv[i][2] * cov[:, 2]) * rdet.unsqueeze(1)
-            for i in range(3)
-        ]
-        return torch.stack(rows, 1)
-    sol = torch.linalg.solve(m.permute(0, 3, 4, 1, 2), cov.permute(0, 3, 4, 1, 2))
-    return sol.permute(0, 3, 4, 1, 2)
+        inv = ((i00, i01, i02), (i01, i11, i12), (i02, i12, i22))
+        return [(inv[i][0] * cov[0] + inv[i][1] * cov[1] + inv[i][2] * cov[2]) * rdet for i in range(3)]
+    lhs = torch.stack([torch.cat(row, 1) for row in m], 1).permute(0, 3, 4, 1, 2)  # (N, H, W, cg, cg)
+    rhs = torch.stack(cov, 1).permute(0, 3, 4, 1, 2)  # (N, H, W, cg, C)
+    return list(torch.linalg.solve(lhs, rhs).permute(0, 3, 4, 1, 2).unbind(1))
 
 
 def guided_filter(
@@ -141,22 +140,23 @@ def guided_filter(
     n, cg, h, w = guide.shape
     c = input.shape[1]
     eps_t = torch.as_tensor(eps, dtype=dtype, device=guide.device)
-    eps_t = eps_t.reshape(-1, 1, 1, 1, 1) if eps_t.dim() > 0 else eps_t
+    eps_t = eps_t.reshape(-1, 1, 1, 1) if eps_t.dim() > 0 else eps_t
     pairs = [(i, j) for i in range(cg) for j in range(i, cg)]  # the upper triangle of I I^T
     slot = {p: k for k, p in enumerate(pairs)} | {(j, i): k for k, (i, j) in enumerate(pairs)}
-    gg = torch.stack([guide[:, i] * guide[:, j] for i, j in pairs], 1)
-    gp = (guide.unsqueeze(2) * input.unsqueeze(1)).flatten(1, 2)  # I_i p_k, (N, Cg * C)
-    stats = box_filter(torch.cat([guide, input, gg, gp], 1), box, border=border)
     q = len(pairs)
-    mean_i, mean_p = stats[:, :cg], stats[:, cg : cg + c]
-    cross = stats[:, cg + c : cg + c + q] - torch.stack([mean_i[:, i] * mean_i[:, j] for i, j in pairs], 1)
-    m_gp = stats[:, cg + c + q :].unflatten(1, (cg, c))
-    var = torch.stack([cross[:, slot[i, j]] for i in range(cg) for j in range(cg)], 1).unflatten(1, (cg, cg))
-    cov = m_gp - mean_i.unsqueeze(2) * mean_p.unsqueeze(1)  # (N, Cg, C, H, W)
+    g = guide.split(1, 1)  # planes (N, 1, H, W); split, not indexing (see _solve)
+    gg = [g[i] * g[j] for i, j in pairs]
+    gp = [gi * input for gi in g]  # I_i p, (N, C, H, W) each
+    stats = box_filter(torch.cat([*g, input, *gg, *gp], 1), box, border=border)
+    parts = stats.split([1] * cg + [c] + [1] * q + [c] * cg, 1)
+    mean_i, mean_p = parts[:cg], parts[cg]
+    cross = [parts[cg + 1 + k] - mean_i[i] * mean_i[j] for k, (i, j) in enumerate(pairs)]
+    var = [[cross[slot[i, j]] for j in range(cg)] for i in range(cg)]
+    cov = [m_gp - mi * mean_p for m_gp, mi in zip(parts[cg + 1 + q :], mean_i)]
     a = _solve(cov, var, eps_t, cg)
-    b = mean_p - (a * mean_i.unsqueeze(2)).sum(1)
-    coef = box_filter(torch.cat([a.flatten(1, 2), b], 1), box, border=border)
+    b = mean_p - sum(ai * mi for ai, mi in zip(a, mean_i))
+    coef = box_filter(torch.cat([*a, b], 1), box, border=border)
     if subsample > 1:
         coef = F.interpolate(coef, size=full.shape[-2:], mode="bilinear", align_corners=False)
-    mean_a, mean_b = coef[:, : cg * c].unflatten(1, (cg, c)), coef[:, cg * c :]
-    return (mean_a * full.unsqueeze(2)).sum(1) + mean_b
+    *mean_a, mean_b = coef.split(c, 1)
+    return sum(ma * fi for ma, fi in zip(mean_a, full.split(1, 1))) + mean_b
