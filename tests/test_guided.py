@@ -75,6 +75,21 @@ def test_paper_equations_with_a_radius_map(border: str, cg: int, c: int, gen: to
     torch.testing.assert_close(out, guided_ref(guide, x, r, 5e-3, border), rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("cg, c, subsample", [(3, 3, 1), (1, 2, 1), (2, 1, 1), (3, 1, 2)], ids=str)
+def test_row_blocks_equal_one_call(cg: int, c: int, subsample: int, gen: torch.Generator) -> None:
+    # Without gradients the pixelwise steps run in blocks of 2^16 // W rows (65 here, the last one
+    # short); with gradients in one call. Same arithmetic, so the same result.
+    guide = torch.rand(2, cg, 150, 1000, generator=gen, dtype=torch.float64)
+    x = torch.rand(2, c, 150, 1000, generator=gen, dtype=torch.float64)
+    radius = torch.rand(2, 1, 150, 1000, generator=gen, dtype=torch.float64) * 4
+    eps = torch.tensor([1e-2, 1e-3], dtype=torch.float64)
+    for r in (3, radius):
+        blocks = torchsat.guided_filter(guide, x, r, eps, subsample=subsample)
+        one = torchsat.guided_filter(guide.requires_grad_(), x, r, eps, subsample=subsample)
+        guide.requires_grad_(False)
+        torch.testing.assert_close(blocks, one.detach(), rtol=0, atol=1e-13)
+
+
 def test_gradcheck_guide_input_eps_radius(gen: torch.Generator) -> None:
     guide = torch.rand(1, 3, 5, 6, generator=gen, dtype=torch.float64, requires_grad=True)
     x = torch.rand(1, 2, 5, 6, generator=gen, dtype=torch.float64, requires_grad=True)

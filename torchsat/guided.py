@@ -56,6 +56,26 @@ def _solve(cov: list[Tensor], var: list[list[Tensor]], eps: Tensor, cg: int) -> 
     return list(torch.linalg.solve(lhs, rhs).permute(0, 3, 4, 1, 2).unbind(1))
 
 
+def _rowwise(fn, *images: Tensor, also: tuple[Tensor, ...] = ()) -> Tensor:
+    """``fn(*images)`` for pixelwise ``fn``: in one call under autograd, else in blocks of rows.
+
+    Blocks of about 2^16 pixels keep every temporary small enough for the allocator to reuse:
+    fresh image-sized temporaries cost more in first-touch page faults than in arithmetic. ``also``
+    are the other tensors ``fn`` uses (whether they need gradients).
+    """
+    h, w = images[0].shape[-2:]
+    rows = max(1, (1 << 16) // max(w, 1))
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (*images, *also))
+    if grad or h <= rows or torch.compiler.is_compiling():
+        return fn(*images)
+    first = fn(*(t[..., :rows, :] for t in images))
+    out = first.new_empty((*first.shape[:-2], h, w))
+    out[..., :rows, :] = first
+    for y in range(rows, h, rows):
+        out[..., y : y + rows, :] = fn(*(t[..., y : y + rows, :] for t in images))
+    return out
+
+
 def guided_filter(
     guide: Tensor,
     input: Tensor,
@@ -144,19 +164,29 @@ def guided_filter(
     pairs = [(i, j) for i in range(cg) for j in range(i, cg)]  # the upper triangle of I I^T
     slot = {p: k for k, p in enumerate(pairs)} | {(j, i): k for k, (i, j) in enumerate(pairs)}
     q = len(pairs)
-    g = guide.split(1, 1)  # planes (N, 1, H, W); split, not indexing (see _solve)
-    gg = [g[i] * g[j] for i, j in pairs]
-    gp = [gi * input for gi in g]  # I_i p, (N, C, H, W) each
-    stats = box_filter(torch.cat([*g, input, *gg, *gp], 1), box, border=border)
-    parts = stats.split([1] * cg + [c] + [1] * q + [c] * cg, 1)
-    mean_i, mean_p = parts[:cg], parts[cg]
-    cross = [parts[cg + 1 + k] - mean_i[i] * mean_i[j] for k, (i, j) in enumerate(pairs)]
-    var = [[cross[slot[i, j]] for j in range(cg)] for i in range(cg)]
-    cov = [m_gp - mi * mean_p for m_gp, mi in zip(parts[cg + 1 + q :], mean_i)]
-    a = _solve(cov, var, eps_t, cg)
-    b = mean_p - sum(ai * mi for ai, mi in zip(a, mean_i))
-    coef = box_filter(torch.cat([*a, b], 1), box, border=border)
+
+    def statistics(guide: Tensor, input: Tensor) -> Tensor:
+        g = guide.split(1, 1)  # planes (N, 1, H, W); split, not indexing (see _solve)
+        gg = [g[i] * g[j] for i, j in pairs]
+        gp = [gi * input for gi in g]  # I_i p, (N, C, H, W) each
+        return torch.cat([*g, input, *gg, *gp], 1)
+
+    def coefficients(stats: Tensor) -> Tensor:
+        parts = stats.split([1] * cg + [c] + [1] * q + [c] * cg, 1)
+        mean_i, mean_p = parts[:cg], parts[cg]
+        cross = [parts[cg + 1 + k] - mean_i[i] * mean_i[j] for k, (i, j) in enumerate(pairs)]
+        var = [[cross[slot[i, j]] for j in range(cg)] for i in range(cg)]
+        cov = [m_gp - mi * mean_p for m_gp, mi in zip(parts[cg + 1 + q :], mean_i)]
+        a = _solve(cov, var, eps_t, cg)
+        b = mean_p - sum(ai * mi for ai, mi in zip(a, mean_i))
+        return torch.cat([*a, b], 1)
+
+    def output(coef: Tensor, full: Tensor) -> Tensor:
+        *mean_a, mean_b = coef.split(c, 1)
+        return sum(ma * fi for ma, fi in zip(mean_a, full.split(1, 1))) + mean_b
+
+    stats = box_filter(_rowwise(statistics, guide, input), box, border=border)
+    coef = box_filter(_rowwise(coefficients, stats, also=(eps_t,)), box, border=border)
     if subsample > 1:
         coef = F.interpolate(coef, size=full.shape[-2:], mode="bilinear", align_corners=False)
-    *mean_a, mean_b = coef.split(c, 1)
-    return sum(ma * fi for ma, fi in zip(mean_a, full.split(1, 1))) + mean_b
+    return _rowwise(output, coef, full)
