@@ -138,7 +138,9 @@ def guided_filter(
         Two :func:`torchsat.box_filter` calls over stacked channels: ``Cg + C + Cg (Cg + 1) / 2 +
         Cg C`` statistics, then ``(Cg + 1) C`` coefficients (a colour guide and a colour input:
         21, then 12 planes), each O(1) per pixel for any radius; the rest is elementwise (a closed
-        form 3 x 3 inverse for colour guides, ``torch.linalg.solve`` for other ``Cg > 1``).
+        form 3 x 3 inverse for colour guides, ``torch.linalg.solve`` for other ``Cg > 1``), in
+        blocks of rows when no gradient is needed (3 x 2048² colour, 2 threads, AVX2: about
+        0.7 s forward, 4.9 s forward + backward).
     """
     _check(guide, input, eps, subsample)
     dtype = torch.promote_types(guide.dtype, input.dtype)
