@@ -79,19 +79,12 @@ def report(info: dict, started: str, settings: dict, results: dict) -> dict:
     t = results["torchsat"]
     targets = [
         target(
-            f"kornia / torchsat, {mode.replace('_', '+')} ≥ 10",
-            results["kornia"][mode].median / t[mode].median,
-            10.0,
+            f"{peer} / torchsat, {mode.replace('_', '+')} ≥ {limit:g}",
+            results[peer][mode].median / t[mode].median,
+            limit,
             False,
         )
-        for mode in ("forward", "forward_backward")
-    ] + [
-        target(
-            f"cumsum / torchsat, {mode.replace('_', '+')} ≥ 1",
-            results["cumsum"][mode].median / t[mode].median,
-            1.0,
-            False,
-        )
+        for peer, limit in (("kornia", 10.0), ("cumsum", 1.0))
         for mode in ("forward", "forward_backward")
     ]
     level = info.get("simd_default")

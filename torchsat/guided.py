@@ -159,8 +159,7 @@ def guided_filter(
             )
         r = r / subsample
     box = r + 0.5
-    n, cg, h, w = guide.shape
-    c = input.shape[1]
+    cg, c = guide.shape[1], input.shape[1]
     eps_t = torch.as_tensor(eps, dtype=dtype, device=guide.device)
     eps_t = eps_t.reshape(-1, 1, 1, 1) if eps_t.dim() > 0 else eps_t
     pairs = [(i, j) for i in range(cg) for j in range(i, cg)]  # the upper triangle of I I^T
