@@ -571,6 +571,12 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   const Border border = parse_border(border_name, "box_filter");
   FilterArgs a = check_filter_args(input, radius_y, radius_x, "box_filter");
   const at::ScalarType tdt = check_table_dtype(table_dtype, at::kDouble);
+  // Half and bfloat16 images run the float32 kernels, rounded to their type at the end: the same
+  // values (the kernels sum in float64 and round each result to float32, as c10::Half and
+  // c10::BFloat16 convert through float anyway), with no kernel compiled per reduced type.
+  if (input.scalar_type() == at::kHalf || input.scalar_type() == at::kBFloat16)
+    return box_filter_cpu(input.to(at::kFloat), radius_y, radius_x, border_name, table_dtype, offset)
+        .to(input.scalar_type());
   at::Tensor off4, offp;
   if (offset.has_value()) {
     const std::vector<int64_t> osz = check_offset_shape(input, *offset);
@@ -595,7 +601,7 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   a.to_double();
   const Tables tabs = build_tables(a, tdt, offset, off4);
   const double* off = offset.has_value() ? offp.const_data_ptr<double>() : nullptr;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, input.scalar_type(), "box_filter_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "box_filter_cpu", [&] {
     using out_t = scalar_t;
     if (tdt == at::kDouble) {
       filter_forward<double, out_t>(a, tabs, border, off, out.mutable_data_ptr<out_t>());

@@ -117,7 +117,7 @@ bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   const int64_t tasks = gr.count * strips * bands;
   const Simd level = kernel_level();
   std::atomic<bool> finite{true};
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "box_filter_local", [&] {
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "box_filter_local", [&] {
     const scalar_t* xp = x.const_data_ptr<scalar_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
     constexpr bool der_ok = std::is_same_v<scalar_t, float> || std::is_same_v<scalar_t, double>;

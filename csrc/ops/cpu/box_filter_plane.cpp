@@ -743,7 +743,7 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   const int64_t per_group = strips * bands, tasks = f.N * groups * per_group;
   const Simd level = kernel_level();
   std::atomic<bool> finite{true};
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "box_filter_plane", [&] {
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "box_filter_plane", [&] {
     const scalar_t* xp = x.const_data_ptr<scalar_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
     at::parallel_for(0, tasks, 1, [&](int64_t t0, int64_t t1) {
