@@ -2,7 +2,7 @@
 # Build torchsat with AddressSanitizer + UndefinedBehaviorSanitizer and run tests under it.
 #
 # Usage:
-#   scripts/sanitize.sh                      # the core op tests (see DEFAULT_TESTS below), not torch.compile
+#   scripts/sanitize.sh                      # the core op tests (see DEFAULT_TESTS below), not torch.compile/opcheck
 #   scripts/sanitize.sh tests/test_sat.py -k grad    # any pytest arguments
 #   scripts/sanitize.sh tests                # the whole suite
 #
@@ -147,9 +147,10 @@ EOF
 
 # 5. The tests.
 if [ $# -eq 0 ]; then
-  # torch.compile tests check graph capture and the fake kernels, not the C++ kernels' memory
-  # accesses (their eager twins in the same files run those), and under ASan each costs 5-25 s.
-  set -- -m "not slow" -k "not compile"
+  # torch.compile and opcheck tests check graph capture, the fake kernels and the registrations,
+  # and the import test a fresh interpreter, not the C++ kernels' memory accesses (the other
+  # tests in the same files run those kernels); under ASan each costs 5-25 s.
+  set -- -m "not slow" -k "not compile and not opcheck and not import_without"
   for t in "${DEFAULT_TESTS[@]}"; do
     if [ -e "$WORK/$t" ]; then set -- "$@" "$t"; fi
   done
