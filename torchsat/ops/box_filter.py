@@ -145,7 +145,14 @@ def _same_radius(radius_y: Tensor, radius_x: Tensor, in_dims) -> bool:
 
 
 def _box_filter_vmap(info, in_dims, input, radius_y, radius_x, border, table_dtype, offset):
-    x, ry, rx, off = batch_broadcast(info.batch_size, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset)
+    x = batch_first(input, in_dims[0], info.batch_size)
+    # The operator broadcasts the radii and the offset to the image from the right, so an unbatched
+    # one broadcasts to the batch as it is (two tensor ops fewer each; under vmap each op costs
+    # about 10 us, against 2-3 ms for a 64 x 3 x 128² batch).
+    ry, rx, off = (
+        a if d is None else batch_padded(a, d, x.dim() - 1)
+        for a, d in zip((radius_y, radius_x, offset), in_dims[1:3] + in_dims[5:])
+    )
     if _same_radius(radius_y, radius_x, in_dims[1:3]):
         rx = ry
     return _lib.box_filter(x, ry, rx, border, table_dtype, off), 0
