@@ -91,7 +91,8 @@ def assert_box_sample_compiles(x: torch.Tensor, grid: torch.Tensor, half: torch.
     def f(x: torch.Tensor, grid: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
         return torchsat.box_sample(torchsat.sat(x * 2.0), grid.clamp(-1.2, 1.2), half * 1.5, border=border)
 
-    out, ref = torch.compile(f, fullgraph=True)(x, grid, half), f(x, grid, half)
+    # aot_eager: capture, fake kernels and AOT autograd; Inductor runs every op in test_nn/test_func
+    out, ref = torch.compile(f, fullgraph=True, backend="aot_eager")(x, grid, half), f(x, grid, half)
     torch.testing.assert_close(out, ref)
     for a, b in zip(torch.autograd.grad(out.sum(), (x, grid, half)), torch.autograd.grad(ref.sum(), (x, grid, half))):
         torch.testing.assert_close(a, b)

@@ -134,7 +134,8 @@ def test_compile(gen: torch.Generator) -> None:
     x = torch.rand(2, 3, 8, 9, generator=gen, requires_grad=True)
     params = [p.float().requires_grad_() for p in random_boxes(3, 2, 8, 9, gen)]
     f = lambda *a: box_conv2d(*a, normalized=False)  # noqa: E731
-    cf = torch.compile(f, fullgraph=True)
+    # aot_eager: capture, fake kernels and AOT autograd; Inductor runs every op in test_nn/test_func
+    cf = torch.compile(f, fullgraph=True, backend="aot_eager")
     out, ref = cf(x, *params), f(x, *params)
     torch.testing.assert_close(out, ref)
     g = torch.rand(out.shape, generator=gen)

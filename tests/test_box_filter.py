@@ -454,7 +454,8 @@ def test_compile(route: str, gen: torch.Generator) -> None:
     def f(x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         return torchsat.box_filter(x * 2.0, (r, r + 0.5), border="reflect") - 1.0
 
-    cf = torch.compile(f, fullgraph=True)
+    # aot_eager: capture, fake kernels and AOT autograd; Inductor runs every op in test_nn/test_func
+    cf = torch.compile(f, fullgraph=True, backend="aot_eager")
     x = torch.rand(2, 3, 9, 10, generator=gen, requires_grad=True)
     r = (torch.rand(1, 3, 9, 10, generator=gen) * 3).requires_grad_()
     out, ref = cf(x, r), f(x, r)
@@ -1103,7 +1104,7 @@ def test_compile_with_derivs_matches_eager(gen: torch.Generator) -> None:
     g = torch.rand(2, 3, 9, 10, generator=gen)
     eager = f(x, r)
     eg = torch.autograd.grad((eager * g).sum(), (x, r))
-    compiled = torch.compile(f, fullgraph=True)(x, r)
+    compiled = torch.compile(f, fullgraph=True, backend="aot_eager")(x, r)
     cg = torch.autograd.grad((compiled * g).sum(), (x, r))
     torch.testing.assert_close(compiled, eager)
     for a, b in zip(cg, eg):

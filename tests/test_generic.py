@@ -566,6 +566,7 @@ def test_compile_generic_matches_eager() -> None:
         s = ops._box_sample_generic(table, grid, pix[:1, 0, :2, :2, None].expand(1, 2, 2, 2), "zero")
         return s, ops._glossy_lookup_generic(faces, sa, d, n, *scalars)[0]
 
-    cf = torch.compile(f, fullgraph=True)
+    # aot_eager: capture, fake kernels and AOT autograd; Inductor runs every op in test_nn/test_func
+    cf = torch.compile(f, fullgraph=True, backend="aot_eager")
     for a, b in zip(cf(x, pix, faces, d, n), f(x, pix, faces, d, n)):
         torch.testing.assert_close(a, b, rtol=0, atol=0)

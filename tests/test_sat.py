@@ -329,7 +329,8 @@ def test_compile_dynamic(algorithm: str, gen: torch.Generator) -> None:
     def f(x: torch.Tensor) -> torch.Tensor:
         return torchsat.sat(x * 2.0, algorithm=algorithm)[..., 1:, 1:] - 1.0
 
-    cf = torch.compile(f, fullgraph=True, dynamic=True)
+    # aot_eager: capture, fake kernels and AOT autograd; Inductor runs every op in test_nn/test_func
+    cf = torch.compile(f, fullgraph=True, dynamic=True, backend="aot_eager")
     for shape in [(5, 7), (3, 9, 4), (12, 31)]:
         x = torch.rand(shape, generator=gen, requires_grad=True)
         out = cf(x)
