@@ -18,6 +18,7 @@
 #include <ATen/core/Tensor.h>
 
 #include "ops/common.h"
+#include "ops/cpu/simd.h"
 
 namespace torchsat {
 namespace cpu {
@@ -40,6 +41,12 @@ struct LocalFilter {
   RadiusMap ry, rx;
   Border border = Border::Normalize;
   bool per_plane = false;  // radii constant over each plane (strides 0 along H and W)
+  // The SIMD level of the call and the channels a task takes when the radii are shared by the
+  // channels: 4, or 2 at the scalar level, whose 16-byte registers (x86-64 baseline, NEON) hold
+  // no 4-lane float64 cell (GCC keeps such cells on the stack and builds every broadcast weight
+  // there: store-forwarding stalls that made the scalar level's forward+backward 2x slower).
+  Simd level = Simd::Scalar;
+  int lanes = 4;
   // The strides of the image-shaped tensors (input, output, output gradient, image gradient,
   // derivatives): contiguous (C H W, H W, W, 1) or channels-last (H W C, 1, W C, C), set_layout.
   int64_t sn = 0, sc = 0, sh = 0, sw = 1;

@@ -232,7 +232,9 @@ template <int CL, typename T>
 struct BackwardTask {
   template <Simd L, typename... A>
   TS_INLINE static bool run(A&&... a) {
-    return backward_task<L, CL, T>(std::forward<A>(a)...);
+    if constexpr (compiled_lanes<L, CL>()) return backward_task<L, CL, T>(std::forward<A>(a)...);
+    TORCH_INTERNAL_ASSERT(false, "box_filter_local_backward: 4-lane task at the scalar level");
+    return false;
   }
 };
 
@@ -244,7 +246,7 @@ bool local_filter_backward(const LocalFilter& f, const at::Tensor& x, const at::
   const Plan pl(f);
   const Groups gr(f);
   const int64_t strips = (f.W + pl.S - 1) / pl.S, tasks = gr.count * strips;
-  const Simd level = kernel_level();
+  const Simd level = f.level;
   const Edge ec(f.W, pl.Rx, f.border);
   at::Tensor frame;
   if (gin && ec.on) frame = at::zeros({f.N * f.C, f.H, ec.slots()}, g.options().dtype(at::kDouble));

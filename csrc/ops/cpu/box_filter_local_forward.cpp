@@ -82,7 +82,9 @@ template <int CL, typename T, bool DER>
 struct ForwardTask {
   template <Simd L, typename... A>
   TS_INLINE static bool run(A&&... a) {
-    return forward_task<L, CL, T, DER>(std::forward<A>(a)...);
+    if constexpr (compiled_lanes<L, CL>()) return forward_task<L, CL, T, DER>(std::forward<A>(a)...);
+    TORCH_INTERNAL_ASSERT(false, "box_filter_local: 4-lane task at the scalar level");
+    return false;
   }
 };
 
@@ -115,7 +117,7 @@ bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   const Groups gr(f);
   const int64_t strips = (f.W + pl.S - 1) / pl.S, bands = (f.H + pl.B - 1) / pl.B;
   const int64_t tasks = gr.count * strips * bands;
-  const Simd level = kernel_level();
+  const Simd level = f.level;
   std::atomic<bool> finite{true};
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "box_filter_local", [&] {
     const scalar_t* xp = x.const_data_ptr<scalar_t>();
