@@ -117,7 +117,6 @@ LocalFilter local_filter(const FilterArgs& a, Border border) {
   f.border = border;
   f.per_plane = a.per_plane;
   f.level = kernel_level();
-  f.lanes = f.level == Simd::Scalar ? 2 : 4;
   for (auto [m, r, mx] : {std::tuple<RadiusMap*, const at::Tensor*, double>{&f.ry, &a.ry, a.ry_max},
                           std::tuple<RadiusMap*, const at::Tensor*, double>{&f.rx, &a.rx, a.rx_max}}) {
     m->f32 = r->scalar_type() == at::kFloat;

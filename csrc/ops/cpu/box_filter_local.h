@@ -46,7 +46,7 @@ struct LocalFilter {
   // no 4-lane float64 cell (GCC keeps such cells on the stack and builds every broadcast weight
   // there: store-forwarding stalls that made the scalar level's forward+backward 2x slower).
   Simd level = Simd::Scalar;
-  int lanes = 4;
+  int lanes() const { return level == Simd::Scalar ? 2 : 4; }
   // The strides of the image-shaped tensors (input, output, output gradient, image gradient,
   // derivatives): contiguous (C H W, H W, W, 1) or channels-last (H W C, 1, W C, C), set_layout.
   int64_t sn = 0, sc = 0, sh = 0, sw = 1;

@@ -600,26 +600,26 @@ TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock&
 }
 
 
-// Channel groups: radii shared by the channels give chunks of up to f.lanes channels per task.
+// Channel groups: radii shared by the channels give chunks of up to f.lanes() channels per task.
 struct Groups {
   int64_t count = 0, per_item = 0;
   bool shared = false;
   Groups(const LocalFilter& f) {
     shared = f.ry.s1 == 0 && f.rx.s1 == 0;
-    per_item = shared ? (f.C + f.lanes - 1) / f.lanes : f.C;
+    per_item = shared ? (f.C + f.lanes() - 1) / f.lanes() : f.C;
     count = f.N * per_item;
   }
   // item n, first channel c0 and channel count cl of group g
   void get(const LocalFilter& f, int64_t g, int64_t& n, int64_t& c0, int& cl) const {
     n = g / per_item;
     const int64_t k = g % per_item;
-    c0 = shared ? f.lanes * k : k;
-    cl = shared ? static_cast<int>(std::min<int64_t>(f.lanes, f.C - c0)) : 1;
+    c0 = shared ? f.lanes() * k : k;
+    cl = shared ? static_cast<int>(std::min<int64_t>(f.lanes(), f.C - c0)) : 1;
   }
 };
 
 // Whether a task body of CL lanes is compiled for level L: 4-lane cells only above the scalar
-// level, which takes two channels a task (LocalFilter::lanes).
+// level, which takes two channels a task (LocalFilter::lanes()).
 template <Simd L, int CL>
 constexpr bool compiled_lanes() {
   return CL < 4 || L != Simd::Scalar;
