@@ -224,6 +224,16 @@ def batch_broadcast(size: int, in_dims, first: Tensor, *rest: Tensor | None) -> 
     return x, *(batch_padded(a, d, x.dim() - 1) for a, d in zip(rest, in_dims[1:]))
 
 
+def batch_broadcast_right(size: int, in_dims, first: Tensor, *rest: Tensor | None) -> tuple[Tensor | None, ...]:
+    """:func:`batch_broadcast` for operators that broadcast ``rest`` to ``first`` from the right.
+
+    An unbatched argument then broadcasts to the batch as it is: it is passed on unchanged (under
+    vmap each tensor op costs about 10 us, against 2-3 ms for a 64 x 3 x 128² box_filter batch).
+    """
+    x = batch_first(first, in_dims[0], size)
+    return x, *(a if d is None else batch_padded(a, d, x.dim() - 1) for a, d in zip(rest, in_dims[1:]))
+
+
 def fold(x: Tensor) -> Tensor:
     """A ``(B, N, ...)`` tensor as ``(B * N, ...)``: the vmapped batch folded into the operator's batch."""
     return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])

@@ -6,7 +6,16 @@ import torch
 from torch import Tensor
 
 from torchsat import _checks, _func
-from torchsat._func import add, batch_broadcast, batch_first, batch_padded, logical_shape, masked, save, zeros_for_none
+from torchsat._func import (
+    add,
+    batch_broadcast_right,
+    batch_first,
+    batch_padded,
+    logical_shape,
+    masked,
+    save,
+    zeros_for_none,
+)
 from torchsat.ops._common import _NATIVE, _check_border, _check_image_dims, _expandable, _lib, _nonempty, _OpSet
 
 
@@ -145,13 +154,8 @@ def _same_radius(radius_y: Tensor, radius_x: Tensor, in_dims) -> bool:
 
 
 def _box_filter_vmap(info, in_dims, input, radius_y, radius_x, border, table_dtype, offset):
-    x = batch_first(input, in_dims[0], info.batch_size)
-    # The operator broadcasts the radii and the offset to the image from the right, so an unbatched
-    # one broadcasts to the batch as it is (two tensor ops fewer each; under vmap each op costs
-    # about 10 us, against 2-3 ms for a 64 x 3 x 128² batch).
-    ry, rx, off = (
-        a if d is None else batch_padded(a, d, x.dim() - 1)
-        for a, d in zip((radius_y, radius_x, offset), in_dims[1:3] + in_dims[5:])
+    x, ry, rx, off = batch_broadcast_right(
+        info.batch_size, in_dims[:3] + in_dims[5:], input, radius_y, radius_x, offset
     )
     if _same_radius(radius_y, radius_x, in_dims[1:3]):
         rx = ry
@@ -216,7 +220,7 @@ def _box_filter_with_derivs_jvp(ctx, inputs, output, t_input, t_ry, t_rx, *_):
 
 
 def _box_filter_with_derivs_vmap(info, in_dims, input, radius_y, radius_x, border):
-    x, ry, rx = batch_broadcast(info.batch_size, in_dims[:3], input, radius_y, radius_x)
+    x, ry, rx = batch_broadcast_right(info.batch_size, in_dims[:3], input, radius_y, radius_x)
     out, deriv_y, deriv_x = _lib._box_filter_with_derivs(x, ry, rx, border)
     return (out, deriv_y, deriv_x), (0, 0, None if rx is None else 0)
 
