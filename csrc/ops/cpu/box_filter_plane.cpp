@@ -201,15 +201,54 @@ TS_INLINE void store_v(T* o, vec<double, VW> r) {
   }
 }
 
+// Four pixels of KK = 2 or 3 channels, cells of four lanes (r[p] for pixel p), stored as the 4 KK
+// values they are in the row: two-input shuffles of four-lane vectors of T.
+template <int KK, typename T>
+TS_INLINE void store_packed4(T* o, const vec<double, 4> r[4]) {
+  typedef vec<T, 4> vt;
+  typedef vec<std::conditional_t<sizeof(T) == 8, int64_t, int32_t>, 4> vi;
+  vt c[4];
+  for (int p = 0; p < 4; ++p) c[p] = __builtin_convertvector(r[p], vt);
+  if constexpr (KK == 2) {
+    const vi m = {0, 1, 4, 5};
+    storeu<4>(o, __builtin_shuffle(c[0], c[1], m));
+    storeu<4>(o + 4, __builtin_shuffle(c[2], c[3], m));
+  } else {
+    const vi m0 = {0, 1, 2, 4}, m1 = {1, 2, 4, 5}, m2 = {2, 4, 5, 6};
+    storeu<4>(o, __builtin_shuffle(c[0], c[1], m0));
+    storeu<4>(o + 4, __builtin_shuffle(c[1], c[2], m1));
+    storeu<4>(o + 8, __builtin_shuffle(c[2], c[3], m2));
+  }
+}
+
 // One output row of a channels-last task from the prefix sums P (cells of Kp lanes): pixel jj's
 // lanes [VW q, VW q + VW) at o + jj sx + VW q. A vector may reach past the K channels into the
 // next pixel's, which that pixel then overwrites; the strip's last pixel is written lane by lane.
+// Pixels of 2 or 3 channels side by side (sx = K) go four at a time, packed (store_packed4).
 template <int VW, int NV, bool Taps2, typename T>
 TS_INLINE void emit_cells_v(T* o, const double* Pa, const double* Pb, const double* wx, const double* il, double iy,
                             int64_t S, int64_t K, int64_t sx) {
   typedef vec<double, VW> vd;
   constexpr int64_t Kp = VW * NV;
-  for (int64_t jj = 0; jj < S; ++jj) {
+  int64_t jj = 0;
+  if constexpr (VW == 4 && NV == 1 && (std::is_same_v<T, float> || std::is_same_v<T, double>)) {
+    auto packed = [&](auto kk) TS_INLINE_LAMBDA {
+      constexpr int KK = decltype(kk)::value;
+      for (; jj + 4 <= S; jj += 4) {
+        vd r[4];
+        for (int p = 0; p < 4; ++p) {
+          const int64_t q = (jj + p) * Kp;
+          r[p] = wx[0] * loadu<VW>(Pa + q) + wx[2] * loadu<VW>(Pb + q);
+          if constexpr (!Taps2) r[p] += wx[1] * loadu<VW>(Pa + q + Kp) + wx[3] * loadu<VW>(Pb + q + Kp);
+          r[p] *= il[jj + p] * iy;
+        }
+        store_packed4<KK, T>(o + jj * KK, r);
+      }
+    };
+    if (sx == K && K == 2) packed(std::integral_constant<int, 2>{});
+    if (sx == K && K == 3) packed(std::integral_constant<int, 3>{});
+  }
+  for (; jj < S; ++jj) {
     const double sc = il[jj] * iy;
     for (int q = 0; q < NV; ++q) {
       const int64_t p = jj * Kp + VW * q;

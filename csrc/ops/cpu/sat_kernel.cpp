@@ -139,6 +139,79 @@ TS_INLINE void scan_lanes(const in_t* x, acc_t* acc, out_t* out, int64_t W, int6
     }
 }
 
+// The same row for C = 2, 3 or 4 lanes a cell, float64 sums of float32 or float64 values, N cells
+// at a time (C vectors of N = 4 or 8 lanes, the lanes as they lie in memory): the running sums
+// along the row are the paper's doubling across lanes, lane shifts by C, 2C, 4C (a shift across
+// two vectors is one shuffle, lanes_window); the group's totals, the last C lanes, are carried
+// into the next group with one permute a vector. The cells past the last whole group run lane by
+// lane from the carried sums.
+template <int C, typename in_t, typename out_t>
+struct ScanCells {
+  template <Simd L>
+  TS_INLINE static void run(const in_t* x, double* acc, out_t* out, int64_t W) {
+    constexpr int N = lanes8<L>() ? 8 : 4;
+    static_assert(C >= 2 && C <= 4 && C <= N);
+    typedef vec<double, N> vd;
+    const vd zero = {};
+    vd cr[C];
+    for (int m = 0; m < C; ++m) cr[m] = zero;
+    int64_t j = 0;
+    for (; j + N <= W; j += N) {
+      const int64_t q0 = j * C;
+      vd v[C];
+      for (int m = 0; m < C; ++m) {
+        if constexpr (std::is_same_v<in_t, float>)
+          v[m] = __builtin_convertvector(loadu<N>(x + q0 + m * N), vd);
+        else
+          v[m] = loadu<N>(x + q0 + m * N);
+      }
+      // lane g += lane g - s, for s = C, 2C, 4C, ... < C N, vector m from the last one down (it
+      // reads vectors m - 1 and m, not yet updated)
+      static_for<3>([&](auto k) TS_INLINE_LAMBDA {
+        constexpr int s = C << decltype(k)::value;
+        if constexpr (s < C * N) {
+          static_for<C>([&](auto mm) TS_INLINE_LAMBDA {
+            constexpr int m = C - 1 - decltype(mm)::value;
+            constexpr int lo = m * N - s;  // first source lane of vector m's window
+            if constexpr (lo + N > 0) {
+              constexpr int q = lo >= 0 ? lo / N : -((-lo + N - 1) / N);
+              constexpr int o = lo - q * N;
+              const vd a = q >= 0 ? v[q >= 0 ? q : 0] : zero;
+              const vd b = q + 1 >= 0 ? v[q + 1 >= 0 ? q + 1 : 0] : zero;
+              v[m] += lanes_window<o>(a, b);
+            }
+          });
+        }
+      });
+      const vd last = v[C - 1];
+      static_for<C>([&](auto mm) TS_INLINE_LAMBDA {
+        constexpr int m = decltype(mm)::value;
+        // lane l of vector m is channel (m N + l) % C, whose group total is lane N - C + that
+        constexpr auto mask = lane_mask<double, N>([=](int l) { return N - C + (m * N + l) % C; });
+        v[m] += cr[m];
+        cr[m] += __builtin_shuffle(last, mask);
+      });
+      for (int m = 0; m < C; ++m) {
+        const vd a = loadu<N>(acc + q0 + m * N) + v[m];
+        storeu<N>(acc + q0 + m * N, a);
+        if constexpr (std::is_same_v<out_t, float>)
+          storeu<N>(out + q0 + m * N, __builtin_convertvector(a, vec<float, N>));
+        else
+          storeu<N>(out + q0 + m * N, a);
+      }
+    }
+    double run[C];
+    for (int c = 0; c < C; ++c) run[c] = cr[0][c];  // lane c of vector 0 is channel c
+    for (; j < W; ++j)
+      for (int c = 0; c < C; ++c) {
+        const int64_t q = j * C + c;
+        run[c] += static_cast<double>(x[q]);
+        acc[q] += run[c];
+        out[q] = static_cast<out_t>(acc[q]);
+      }
+  }
+};
+
 // sat of channels-last planes, read and written as they are: item n's rows are runs of W cells
 // of C channels (x + n sN + k sH), its table (H + 1) x (W + 1) cells of C channels. The column
 // sums of a row of cells are one vector loop over W C values (as sat_auto's, blocked the same
@@ -160,6 +233,7 @@ void sat_auto_cl(const in_t* x, int64_t sN, int64_t sH, out_t* out, int64_t N, i
       }
     }
   };
+  const Simd level = kernel_level();
   auto rows = [&](int64_t n, int64_t k0, int64_t k1, acc_t* acc) {
     out_t* o = out + n * plane;
     if (k0 == 0) std::fill_n(o, row_out, out_t(0));
@@ -167,6 +241,15 @@ void sat_auto_cl(const in_t* x, int64_t sN, int64_t sH, out_t* out, int64_t N, i
       out_t* orow = o + (k + 1) * row_out;
       std::fill_n(orow, C, out_t(0));
       const in_t* xr = x + n * sN + k * sH;
+      constexpr bool kCells = std::is_same_v<acc_t, double> && (std::is_same_v<in_t, float> || std::is_same_v<in_t, double>);
+      if constexpr (kCells) {
+        if (C >= 2 && C <= 4 && level != Simd::Scalar) {
+          if (C == 2) dispatch<ScanCells<2, in_t, out_t>>(level, xr, acc, orow + C, W);
+          if (C == 3) dispatch<ScanCells<3, in_t, out_t>>(level, xr, acc, orow + C, W);
+          if (C == 4) dispatch<ScanCells<4, in_t, out_t>>(level, xr, acc, orow + C, W);
+          continue;
+        }
+      }
       for (int64_t c0 = 0; c0 < C; c0 += 4) {
         switch (std::min<int64_t>(4, C - c0)) {
           case 1: scan_lanes<1>(xr, acc, orow + C, W, C, c0); break;

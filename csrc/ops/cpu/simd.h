@@ -23,6 +23,7 @@
 
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <utility>
 
 #if defined(__x86_64__)
@@ -158,6 +159,48 @@ inline void stream_fence() {
 #if defined(__x86_64__)
   _mm_sfence();
 #endif
+}
+
+// ---------------------------------------------------------------------------------------------
+// Lane shuffles with masks fixed at compile time. lane_mask<T, N>(f) is the shuffle mask whose
+// lane l is f(l) (a constexpr function of l); f runs in the compiler, never at run time.
+
+template <typename T>
+using lane_index_t = std::conditional_t<sizeof(T) == 8, int64_t, int32_t>;
+
+template <typename T, int N, typename F, size_t... I>
+constexpr vec<lane_index_t<T>, N> lane_mask_of(F f, std::index_sequence<I...>) {
+  return vec<lane_index_t<T>, N>{static_cast<lane_index_t<T>>(f(static_cast<int>(I)))...};
+}
+template <typename T, int N, typename F>
+constexpr vec<lane_index_t<T>, N> lane_mask(F f) {
+  return lane_mask_of<T, N>(f, std::make_index_sequence<N>{});
+}
+
+// Lanes [O, O + N) of the 2N lanes a ++ b (0 <= O < N): a shift across two vectors, one
+// two-input shuffle (valignq on AVX-512; a lane permute and a blend on AVX2).
+template <int O, typename V>
+TS_INLINE V lanes_window(V a, V b) {
+  typedef std::remove_cv_t<std::remove_reference_t<decltype(a[0])>> T;
+  constexpr int N = static_cast<int>(sizeof(V) / sizeof(T));
+  static_assert(O >= 0 && O < N);
+  if constexpr (O == 0) {
+    return a;
+  } else {
+    constexpr auto m = lane_mask<T, N>([](int l) { return O + l; });
+    return __builtin_shuffle(a, b, m);
+  }
+}
+
+// f(std::integral_constant<int, 0>{}) ... f(std::integral_constant<int, N - 1>{}): a loop whose
+// index is a compile-time constant (for masks that depend on it).
+template <int N, typename F, int... I>
+TS_INLINE void static_for_impl(F&& f, std::integer_sequence<int, I...>) {
+  (f(std::integral_constant<int, I>{}), ...);
+}
+template <int N, typename F>
+TS_INLINE void static_for(F&& f) {
+  static_for_impl<N>(f, std::make_integer_sequence<int, N>{});
 }
 
 // ---------------------------------------------------------------------------------------------
