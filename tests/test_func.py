@@ -282,6 +282,36 @@ def test_vmap(case: Case, gen: torch.Generator) -> None:
 
 
 @pytest.mark.parametrize("case", CASES, ids=repr)
+def test_vmap_under_plain_autograd_and_forward_ad(case: Case, gen: torch.Generator) -> None:
+    """vmap of tensors that require grad or carry tangents keeps the derivatives (no shortcut past autograd)."""
+    samples = [case.make(gen) for _ in range(B)]
+    args = [torch.stack([s[i] for s in samples]) for i in range(len(samples[0]))]
+    argnums = _argnums(samples[0])
+    leaves = [a.clone().requires_grad_() if i in argnums else a for i, a in enumerate(args)]
+    out = vmap(case.fn)(*leaves)
+    weight = torch.randn(out.shape, generator=gen, dtype=out.dtype)
+    got = torch.autograd.grad((out * weight).sum(), [leaves[i] for i in argnums])
+    per = [[s[i].clone().requires_grad_() if i in argnums else s[i] for i in range(len(s))] for s in samples]
+    expected = [
+        torch.autograd.grad((case.fn(*p) * weight[k]).sum(), [p[i] for i in argnums]) for k, p in enumerate(per)
+    ]
+    for j in range(len(argnums)):
+        torch.testing.assert_close(got[j], torch.stack([e[j] for e in expected]), rtol=1e-10, atol=1e-10)
+    tangents = [torch.randn(a.shape, generator=gen, dtype=a.dtype) for a in args]
+    with torch.autograd.forward_ad.dual_level():
+        fad = torch.autograd.forward_ad
+        duals = [fad.make_dual(a, t) if i in argnums else a for i, (a, t) in enumerate(zip(args, tangents))]
+        tangent = fad.unpack_dual(vmap(case.fn)(*duals)).tangent
+
+    def batched(*primals):
+        return vmap(case.fn)(*[primals[argnums.index(i)] if i in argnums else a for i, a in enumerate(args)])
+
+    _, want = jvp(batched, tuple(args[i] for i in argnums), tuple(tangents[i] for i in argnums))
+    assert tangent is not None
+    torch.testing.assert_close(tangent, want, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("case", CASES, ids=repr)
 def test_vmap_grad(case: Case, gen: torch.Generator) -> None:
     """Per-sample gradients, every argument batched and then only the first (shared parameters)."""
     samples = [case.make(gen) for _ in range(B)]

@@ -297,7 +297,8 @@ def test_box_filter_ops_keep_the_layout() -> None:
 def test_sat_channels_last(simd_level: str, dtype: torch.dtype) -> None:
     gen = torch.Generator().manual_seed(13)
     # C = 2, 3, 4 run the vectorised cell scan (whole groups of 4 or 8 cells, then a tail), other C lane by lane
-    for shape in ((2, 3, 9, 11), (1, 5, 1, 6), (1, 17, 6, 1), (3, 4, 300, 7), (1, 2, 4, 37), (2, 4, 3, 19), (1, 3, 2, 64)):
+    shapes = ((2, 3, 9, 11), (1, 5, 1, 6), (1, 17, 6, 1), (3, 4, 300, 7), (1, 2, 4, 37), (2, 4, 3, 19), (1, 3, 2, 64))
+    for shape in shapes:
         base = torch.rand(shape, generator=gen, dtype=torch.float64)
         x = (base * 50).to(dtype) if not dtype.is_floating_point else (base - 0.5).to(dtype)
         for algorithm in ("auto", "doubling"):

@@ -135,15 +135,23 @@ def _apply_vmap_rule(interpreter, rule: Callable, fn: type[torch.autograd.Functi
     """
     level = interpreter.level()
     unwrapped, in_dims = [], []
+    grad = False
     for a in args:
         value, bdim = _unwrap_batched(a, level) if isinstance(a, Tensor) else (a, None)
         unwrapped.append(value)
         in_dims.append(bdim)
+        grad = grad or (isinstance(value, Tensor) and value.requires_grad)
     with interpreter.lower():
         if all(d is None for d in in_dims):  # nothing batched at this level
             return fn.apply(*unwrapped)
         info = VmapInfo(batch_size=interpreter.batch_size(), randomness=interpreter.randomness())
-        out, out_dims = rule(info, tuple(in_dims), *unwrapped)
+        if grad or forward_ad._current_level >= 0 or torch._C._functorch.peek_interpreter_stack() is not None:
+            out, out_dims = rule(info, tuple(in_dims), *unwrapped)
+        else:
+            # plain tensors that need no derivative, no transform below: the operators' autograd
+            # kernels would only redispatch (about 4 us each)
+            with torch._C._AutoDispatchBelowAutograd():
+                out, out_dims = rule(info, tuple(in_dims), *unwrapped)
     if isinstance(out, tuple):
         return tuple(o if d is None else _add_batch_dim(o, d, level) for o, d in zip(out, out_dims))
     return out if out_dims is None else _add_batch_dim(out, out_dims, level)
@@ -195,6 +203,8 @@ def batch_first(x: Tensor | None, bdim: int | None, size: int) -> Tensor | None:
     """``x`` with its vmapped dimension first, or expanded (a view) to ``size`` along a new first one."""
     if x is None:
         return None
+    if bdim == 0:
+        return x
     return x.movedim(bdim, 0) if bdim is not None else x.expand(size, *x.shape)
 
 
