@@ -363,6 +363,28 @@ def test_gradcheck_broadcast_radius(route: str, gen: torch.Generator) -> None:
 
 
 @pytest.mark.parametrize("border", BORDERS)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_per_plane_image_gradient_matches_the_per_pixel_route(border: str, dtype: torch.dtype, gen) -> None:
+    """A radius constant over each plane takes the image gradient from the forward filter of the
+    output gradient (the operator's transpose is itself, up to edge or area weights); the same radii
+    as dense maps take the adjoint scatter of the per-pixel route. Sub-pixel boxes, boxes wider
+    than the image, one-pixel axes, a radius per channel."""
+    ops = torch.ops.torchsat
+    tol = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {"rtol": 2e-6, "atol": 2e-6}
+    for shape in ((2, 3, 7, 9), (1, 1, 1, 6), (1, 2, 5, 1), (1, 1, 40, 33)):
+        x = torch.rand(shape, generator=gen, dtype=dtype)
+        g = torch.randn(shape, generator=gen, dtype=dtype)
+        per_channel = fractional_radii((shape[1], 1, 1), gen, 0, 6)
+        for ry, rx in ((0.0, 0.0), (0.3, 1e-20), (2.5, 1.25), (12.7, 3.3), (per_channel, 2.0), (1.6, per_channel)):
+            ry_t, rx_t = (torch.as_tensor(r, dtype=torch.float64) for r in (ry, rx))
+            got = ops._box_filter_backward(g, x, ry_t, rx_t, border, [True, False, False])[0]
+            dense_y, dense_x = (r.expand(shape).contiguous() for r in (ry_t, rx_t))
+            want = ops._box_filter_backward(g, x, dense_y, dense_x, border, [True, False, False])[0]
+            assert got.dtype == dtype and torch.isfinite(got).all()
+            torch.testing.assert_close(got, want, **tol, msg=lambda m, r=(ry, rx), s=shape: f"{s} {r}: {m}")
+
+
+@pytest.mark.parametrize("border", BORDERS)
 def test_gradgradcheck_input(border: str, route: str, gen: torch.Generator) -> None:
     x = torch.rand(1, 2, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     r = fractional_radii((1, 2, 4, 5), gen, 0, 4)

@@ -688,6 +688,56 @@ at::Tensor radius_grad_from_derivs(const at::Tensor& grad, const at::Tensor& der
   return out.view(radius.sizes());
 }
 
+// The image gradient for radii constant over each plane, from the forward kernel. Along each
+// axis the forward is M = R B E / A: E the border extension, B the box sum over the extended axis
+// (weights w(k - i) with w even: a centred box), R the restriction to the image, A the divisor.
+// The image gradient is M^T g.
+// - zeros, symmetric and circular: A is the full area and M is symmetric, M[i, j] = M[j, i] (the
+//   extended positions of j are j + p m, and -1 - j + p m for symmetric, p the period, and w is
+//   even), so the gradient is the forward filter of g with the same border, boxes wider than the
+//   image included.
+// - reflect: the positions of an edge pixel are one class (j = -j mod p), those of the others
+//   two, so M = S D with S symmetric and D = 1/2 on the edge pixels: M^T = D M D^-1, the forward
+//   filter of g doubled on the edge rows and columns, halved there after (exact in floating point).
+// - normalize: A is the area inside the image, M = diag(1 / A) R B R^T: g scaled by full / inside
+//   area (exactly 1 where the box is inside the image), then the zero-border forward filter.
+// - replicate folds every outside position onto the edge pixel, M is not symmetric: undefined
+//   (the strip-local backward).
+at::Tensor per_plane_image_grad(const at::Tensor& grad, const FilterArgs& a, const at::Tensor& radius_y,
+                                const at::Tensor& radius_x, Border border, c10::string_view border_name) {
+  if (border == Border::Replicate) return at::Tensor();
+  if (border == Border::Reflect) {
+    auto edges = [&](at::Tensor t, double f) {
+      const at::Tensor t4 = to4d(t);
+      for (int64_t d : {2, 3}) {
+        const int64_t n = t4.size(d);
+        t4.narrow(d, 0, 1).mul_(f);
+        if (n > 1) t4.narrow(d, n - 1, 1).mul_(f);
+      }
+      return t;
+    };
+    at::Tensor out = box_filter_cpu(edges(grad.clone(), 2.0), radius_y, radius_x, border_name, c10::nullopt, c10::nullopt);
+    return edges(out, 0.5);
+  }
+  if (border != Border::Normalize)
+    return box_filter_cpu(grad, radius_y, radius_x, border_name, c10::nullopt, c10::nullopt);
+  auto scale = [&](const at::Tensor& r4, int64_t n, std::vector<int64_t> shape) {
+    // (N, C, 1, 1) float64 radii, a dimension along which they do not vary kept at size 1
+    std::vector<int64_t> own{r4.size(0), r4.size(1), 1, 1};
+    for (int d = 0; d < 2; ++d)
+      if (r4.stride(d) == 0) own[d] = 1;
+    const at::Tensor r = r4.as_strided(own, {r4.stride(0), r4.stride(1), 0, 0}).to(at::kDouble);
+    const at::Tensor c = (at::arange(n, r.options()) + 0.5).view(shape);
+    const at::Tensor lo = c - r, hi = c + r;
+    const double len = static_cast<double>(n);
+    const at::Tensor inside = at::logical_and(lo >= 0.0, hi <= len);
+    return at::where(inside, at::ones_like(lo), (2.0 * r) / (hi.clamp_max(len) - lo.clamp_min(0.0)));
+  };
+  const at::Tensor s = scale(a.ry, a.H, {1, 1, a.H, 1}) * scale(a.rx, a.W, {1, 1, 1, a.W});
+  const at::Tensor g = to4d(grad);
+  return box_filter_cpu(g * s.to(g.scalar_type()), radius_y, radius_x, "zeros", c10::nullopt, c10::nullopt);
+}
+
 std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
     const at::Tensor& grad_in, const c10::optional<at::Tensor>& input, const at::Tensor& radius_y,
     const at::Tensor& radius_x, c10::string_view border_name, std::array<bool, 3> mask,
@@ -707,6 +757,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
   FilterArgs a = check_filter_args(input.has_value() ? *input : grad_in, radius_y, radius_x, fn);
   const bool want_r = mask[1] || mask[2];
   const auto gdt = grad_in.scalar_type();
+  if (mask[0] && !want_r && a.per_plane && (gdt == at::kFloat || gdt == at::kDouble) && grad_in.numel() > 0) {
+    const at::Tensor gi = per_plane_image_grad(grad_in, a, radius_y, radius_x, border, border_name);
+    if (gi.defined()) {
+      auto none = [&](const at::Tensor& like) { return at::empty({0}, grad_in.options().dtype(like.scalar_type())); };
+      return {gi.view(grad_in.sizes()).contiguous(result_format(grad_in)), none(radius_y), none(radius_x)};
+    }
+  }
   if ((gdt == at::kFloat || gdt == at::kDouble) && (!want_r || input->scalar_type() == gdt) &&
       (mask[0] || want_r) && grad_in.numel() > 0) {
     const LocalFilter lf = local_filter(a, border);
