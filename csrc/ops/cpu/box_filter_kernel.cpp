@@ -721,21 +721,36 @@ at::Tensor per_plane_image_grad(const at::Tensor& grad, const FilterArgs& a, con
   }
   if (border != Border::Normalize)
     return box_filter_cpu(grad, radius_y, radius_x, border_name, c10::nullopt, c10::nullopt);
-  auto scale = [&](const at::Tensor& r4, int64_t n, std::vector<int64_t> shape) {
-    // (N, C, 1, 1) float64 radii, a dimension along which they do not vary kept at size 1
-    std::vector<int64_t> own{r4.size(0), r4.size(1), 1, 1};
-    for (int d = 0; d < 2; ++d)
-      if (r4.stride(d) == 0) own[d] = 1;
+  // full / inside length along each axis: 1 except on the rows (columns) whose boxes leave the
+  // image, which are scaled in place on a copy of g (whole-image passes of a small broadcast
+  // factor would run channels-last images C values at a time)
+  at::Tensor g = to4d(grad).clone();
+  for (int64_t d : {2, 3}) {
+    const at::Tensor& r4 = d == 2 ? a.ry : a.rx;
+    const int64_t n = g.size(d);
+    const double len = static_cast<double>(n), r_max = d == 2 ? a.ry_max : a.rx_max;
+    // pixels i with i + 0.5 - r < 0 at each end (the box leaves the image)
+    const int64_t k = std::min<int64_t>(n, static_cast<int64_t>(std::ceil(std::max(r_max - 0.5, 0.0))));
+    if (k == 0) continue;
+    // (N or 1, C or 1) float64 radii: a dimension along which they do not vary kept at size 1
+    std::vector<int64_t> own{r4.size(0), r4.size(1), 1, 1}, shape{1, 1, 1, 1};
+    for (int e = 0; e < 2; ++e)
+      if (r4.stride(e) == 0) own[e] = 1;
     const at::Tensor r = r4.as_strided(own, {r4.stride(0), r4.stride(1), 0, 0}).to(at::kDouble);
+    shape[d] = n;
     const at::Tensor c = (at::arange(n, r.options()) + 0.5).view(shape);
     const at::Tensor lo = c - r, hi = c + r;
-    const double len = static_cast<double>(n);
     const at::Tensor inside = at::logical_and(lo >= 0.0, hi <= len);
-    return at::where(inside, at::ones_like(lo), (2.0 * r) / (hi.clamp_max(len) - lo.clamp_min(0.0)));
-  };
-  const at::Tensor s = scale(a.ry, a.H, {1, 1, a.H, 1}) * scale(a.rx, a.W, {1, 1, 1, a.W});
-  const at::Tensor g = to4d(grad);
-  return box_filter_cpu(g * s.to(g.scalar_type()), radius_y, radius_x, "zeros", c10::nullopt, c10::nullopt);
+    const at::Tensor f =
+        at::where(inside, at::ones_like(lo), (2.0 * r) / (hi.clamp_max(len) - lo.clamp_min(0.0))).to(g.scalar_type());
+    if (2 * k >= n) {
+      g.mul_(f);
+    } else {
+      g.narrow(d, 0, k).mul_(f.narrow(d, 0, k));
+      g.narrow(d, n - k, k).mul_(f.narrow(d, n - k, k));
+    }
+  }
+  return box_filter_cpu(g, radius_y, radius_x, "zeros", c10::nullopt, c10::nullopt);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
