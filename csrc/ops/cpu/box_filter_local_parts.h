@@ -259,13 +259,13 @@ TS_INLINE void load_lanes(const T* const* src, int cl, int64_t k0, int64_t k1, d
     if constexpr (lanes8<L>()) {
       for (; k + 8 <= k1; k += 8) {
         v8d ch[4];
-        for (int c = 0; c < 4; ++c) ch[c] = c < cl ? __builtin_convertvector(loadu<8>(src[c] + k), v8d) : v8d{};
+        for (int c = 0; c < 4; ++c) ch[c] = c < cl ? loadu_f64<8>(src[c] + k) : v8d{};
         interleave8(ch, dst + k * 4);
       }
     } else {
       for (; k + 4 <= k1; k += 4) {
         v4d ch[4];
-        for (int c = 0; c < 4; ++c) ch[c] = c < cl ? __builtin_convertvector(loadu<4>(src[c] + k), v4d) : v4d{};
+        for (int c = 0; c < 4; ++c) ch[c] = c < cl ? loadu_f64<4>(src[c] + k) : v4d{};
         interleave4(ch, dst + k * 4);
       }
     }

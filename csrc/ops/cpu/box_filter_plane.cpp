@@ -475,12 +475,7 @@ struct LaneWindow {
 template <int KK, typename T>
 TS_INLINE void load_pixels4(const T* p, v4d l[KK]) {
   v4d q[KK];
-  for (int k = 0; k < KK; ++k) {
-    if constexpr (std::is_same_v<T, float>)
-      q[k] = __builtin_convertvector(loadu<4>(p + 4 * k), v4d);
-    else
-      q[k] = loadu<4>(p + 4 * k);
-  }
+  for (int k = 0; k < KK; ++k) q[k] = loadu_f64<4>(p + 4 * k);
   if constexpr (KK == 2) {
     l[0] = __builtin_shuffle(q[0], q[1], v4i64{0, 2, 4, 6});
     l[1] = __builtin_shuffle(q[0], q[1], v4i64{1, 3, 5, 7});

@@ -159,12 +159,7 @@ struct ScanCells {
     for (; j + N <= W; j += N) {
       const int64_t q0 = j * C;
       vd v[C];
-      for (int m = 0; m < C; ++m) {
-        if constexpr (std::is_same_v<in_t, float>)
-          v[m] = __builtin_convertvector(loadu<N>(x + q0 + m * N), vd);
-        else
-          v[m] = loadu<N>(x + q0 + m * N);
-      }
+      for (int m = 0; m < C; ++m) v[m] = loadu_f64<N>(x + q0 + m * N);
       // lane g += lane g - s, for s = C, 2C, 4C, ... < C N, vector m from the last one down (it
       // reads vectors m - 1 and m, not yet updated)
       static_for<3>([&](auto k) TS_INLINE_LAMBDA {

@@ -136,6 +136,21 @@ TS_INLINE void storeu(T* p, vec<T, N> v) {
   *reinterpret_cast<typename VecOf<T, N>::unaligned*>(p) = v;
 }
 
+// N values of T as N doubles, any alignment. Built lane by lane, which GCC turns into one
+// widening load (vcvtps2pd from memory); __builtin_convertvector of a loaded float vector is split
+// by GCC 12 into halves under the levels' target attributes (five instructions for one).
+template <int N, typename T, size_t... I>
+TS_INLINE vec<double, N> loadu_f64_of(const T* p, std::index_sequence<I...>) {
+  return vec<double, N>{static_cast<double>(p[I])...};
+}
+template <int N, typename T>
+TS_INLINE vec<double, N> loadu_f64(const T* p) {
+  if constexpr (std::is_same_v<T, double>)
+    return loadu<N>(p);
+  else
+    return loadu_f64_of<N>(p, std::make_index_sequence<N>{});
+}
+
 // Four floats to p, bypassing the caches where p is 16-byte aligned (x86-64): for outputs that
 // are written once and not read back soon. Call stream_fence() before another thread reads them.
 TS_INLINE void stream4(float* p, v4f v) {
