@@ -50,4 +50,8 @@ PYBIND11_MODULE(_C, m) {
   m.def("set_local_tables", &torchsat::cpu::set_local_tables, pybind11::arg("enabled"),
         "Let box_filter use strip-local tables where it can (the default) or always the image-sized "
         "table (for tests and benchmarks); returns the previous setting.");
+  m.def("local_tables_route", &torchsat::cpu::local_tables_route, pybind11::arg("n"), pybind11::arg("c"),
+        pybind11::arg("h"), pybind11::arg("w"), pybind11::arg("ry_max"), pybind11::arg("rx_max"),
+        "Whether box_filter with per-pixel radii up to (ry_max, rx_max), shared by the c channels of an "
+        "(n, c, h, w) image, takes the strip-local tables at this SIMD level and thread count (for tests).");
 }

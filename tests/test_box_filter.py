@@ -1,7 +1,8 @@
 """Tests for ``torchsat.box_filter``, by behaviour, on each of its routes.
 
 ``box_filter`` reaches its result by one of several routes: per-plane running sums (radii constant
-over a plane), strip-local tables (per-pixel radii <= 128, finite input, the default table) or an
+over a plane), strip-local tables (per-pixel radii <= 128, or larger while their memory stays below
+the image-sized tables', finite input, the default table) or an
 image-sized float64 table (everything else, or ``torchsat._C.set_local_tables(False)``); with a
 radius map that wants a gradient, the forward also returns ``d(output)/d(radius)``
 (``_box_filter_with_derivs``) instead of the backward recomputing it. The ``route`` fixture runs a
@@ -397,6 +398,31 @@ def test_gradcheck_float32_input_float64_radius_dtype(gen: torch.Generator) -> N
     r = fractional_radii((1, 1, 5, 5), gen).float().requires_grad_()
     gx, gr = torch.autograd.grad(torchsat.box_filter(x, r).sum(), (x, r))
     assert gx.dtype == torch.float32 and gr.dtype == torch.float32
+
+
+@pytest.mark.usefixtures("restore_threads")
+def test_route_above_the_local_radius_follows_memory(gen: torch.Generator) -> None:
+    """Per-pixel radii up to 128 always take the strip-local tables; larger ones while the rings
+    (one a thread) take no more memory than the image-sized tables, the faster route at every
+    radius measured. Values and gradients agree with the image-sized table just above 128."""
+    torch.set_num_threads(1)  # one ring
+    route = torchsat._C.local_tables_route
+    assert route(1, 3, 64, 64, 128.0, 128.0) and route(1, 1, 5, 5, 0.0, 0.0)
+    assert not route(1, 3, 64, 64, 129.0, 129.0)  # a small image: its tables are the smaller
+    # rings of 512 rows of 200 + 2 R cells against 3 tables of 201 columns
+    assert route(1, 3, 1700, 200, 140.0, 140.0) and not route(1, 3, 1500, 200, 140.0, 140.0)
+    assert not route(1, 3, 1700, 200, 300.0, 300.0) and not route(1, 3, 1700, 200, 128.0, 1e6)
+    shape = (1, 3, 1700, 200)
+    x = torch.rand(shape, generator=gen, dtype=torch.float64, requires_grad=True)
+    r = (128.5 + 11.5 * torch.rand(1, 1, *shape[2:], generator=gen, dtype=torch.float64)).requires_grad_()
+    g = torch.randn(shape, generator=gen, dtype=torch.float64)
+    results = []
+    for local in (True, False):
+        with local_tables(local):
+            out = torchsat.box_filter(x, r, border="reflect")
+            results.append((out, *torch.autograd.grad(out, (x, r), g)))
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.usefixtures("restore_threads")

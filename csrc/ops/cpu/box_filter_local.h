@@ -66,11 +66,17 @@ struct LocalFilter {
 // for tests and benchmarks). Returns the previous setting.
 bool set_local_tables(bool enabled);
 
-// True when local tables are enabled and the radii are small enough for them (the ring of table
-// rows stays a few hundred kilobytes per task); larger boxes take the image-sized table. With
-// `forward`, radii constant over each plane apply up to the image size as well (they take
-// plane_filter_forward, whose cost per pixel does not grow with the box).
+// True when local tables are enabled and the radii suit them: up to kMaxLocalRadius always, larger
+// ones while the rings of table rows (one a thread) take no more memory than the image-sized
+// tables would; other boxes take the image-sized table. With `forward`, radii constant over each
+// plane apply up to the image size as well (they take plane_filter_forward, whose cost per pixel
+// does not grow with the box).
 bool local_filter_applies(const LocalFilter& f, bool forward = false);
+
+// Whether a per-pixel box_filter of an (N, C, H, W) image with radii up to (ry_max, rx_max),
+// shared by the channels, takes the local tables at the current SIMD level and thread count
+// (local_filter_applies, for the tests of the route).
+bool local_tables_route(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max);
 
 // out = box_filter(x) for x (N, C, H, W) and out of its dtype and shape, both in f's layout; with vy and vx
 // (float32 or float64 x only: tensors like out) also the derivatives dout/dry and dout/drx, the

@@ -102,13 +102,43 @@ bool local_channel_sum(const LocalFilter& f) {
 
 bool set_local_tables(bool enabled) { return g_local_tables.exchange(enabled); }
 
+namespace {
+
+double local_ring_bytes(const LocalFilter& f) {
+  const Plan pl(f);
+  const double threads = static_cast<double>(std::max(1, at::get_num_threads()));
+  const int64_t npx = std::min(pl.S, f.W) + 2 * pl.Rx;
+  return threads * static_cast<double>(pl.M) * static_cast<double>(ring_ld(npx, f.lanes())) * sizeof(double);
+}
+
+}  // namespace
+
 bool local_filter_applies(const LocalFilter& f, bool forward) {
   if (!g_local_tables.load() || f.H == 0 || f.W == 0) return false;
   // per-plane radii up to the image size too (wider boxes take the exact periodic sums of the
   // image-sized table rather than summing the extended image row by row)
   const double lim_x = forward && f.per_plane ? std::max<double>(kMaxLocalRadius, f.W) : kMaxLocalRadius;
   const double lim_y = forward && f.per_plane ? std::max<double>(kMaxLocalRadius, f.H) : kMaxLocalRadius;
-  return f.rx.max <= lim_x && f.ry.max <= lim_y;
+  if (f.rx.max <= lim_x && f.ry.max <= lim_y) return true;
+  // Larger boxes too while the rings (one a thread) take no more memory than the image-sized
+  // tables (a float64 table a plane): measured, the local tables are the faster route at every
+  // radius (docs/design/box_filter.md, "Where the cost still depends on the box"); what grows
+  // with the box is their memory, 2 R + 2 rows (rounded up to a power of two) of S + 2 R cells.
+  const double tables = static_cast<double>(f.N * f.C) * static_cast<double>(f.H + 1) *
+                        static_cast<double>(f.W + 1) * sizeof(double);
+  return local_ring_bytes(f) <= tables;
+}
+
+bool local_tables_route(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max) {
+  LocalFilter f;
+  f.N = N;
+  f.C = C;
+  f.H = H;
+  f.W = W;
+  f.ry.max = ry_max;
+  f.rx.max = rx_max;
+  f.level = kernel_level();
+  return local_filter_applies(f);
 }
 
 bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy, at::Tensor* vx) {
