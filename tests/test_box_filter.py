@@ -383,6 +383,14 @@ def test_per_plane_image_gradient_matches_the_per_pixel_route(border: str, dtype
             want = ops._box_filter_backward(g, x, dense_y, dense_x, border, [True, False, False])[0]
             assert got.dtype == dtype and torch.isfinite(got).all()
             torch.testing.assert_close(got, want, **tol, msg=lambda m, r=(ry, rx), s=shape: f"{s} {r}: {m}")
+    # a 5-d output gradient with permuted strides
+    x = torch.rand(2, 2, 3, 7, 9, generator=gen, dtype=dtype)
+    g = torch.randn(2, 3, 2, 7, 9, generator=gen, dtype=dtype).transpose(1, 2)
+    r = torch.tensor(2.3, dtype=torch.float64)
+    got = ops._box_filter_backward(g, x, r, r, border, [True, False, False])[0]
+    dense = r.expand(x.shape).contiguous()
+    want = ops._box_filter_backward(g, x, dense, dense, border, [True, False, False])[0]
+    torch.testing.assert_close(got, want, **tol)
 
 
 @pytest.mark.parametrize("border", BORDERS)

@@ -707,16 +707,16 @@ at::Tensor per_plane_image_grad(const at::Tensor& grad, const FilterArgs& a, con
                                 const at::Tensor& radius_x, Border border, c10::string_view border_name) {
   if (border == Border::Replicate) return at::Tensor();
   if (border == Border::Reflect) {
-    auto edges = [&](at::Tensor t, double f) {
-      const at::Tensor t4 = to4d(t);
+    auto edges = [&](const at::Tensor& t4, double f) {  // in place, on a 4-d tensor of its own
       for (int64_t d : {2, 3}) {
         const int64_t n = t4.size(d);
         t4.narrow(d, 0, 1).mul_(f);
         if (n > 1) t4.narrow(d, n - 1, 1).mul_(f);
       }
-      return t;
+      return t4;
     };
-    at::Tensor out = box_filter_cpu(edges(grad.clone(), 2.0), radius_y, radius_x, border_name, c10::nullopt, c10::nullopt);
+    const at::Tensor out =
+        box_filter_cpu(edges(to4d(grad).clone(), 2.0), radius_y, radius_x, border_name, c10::nullopt, c10::nullopt);
     return edges(out, 0.5);
   }
   if (border != Border::Normalize)

@@ -104,11 +104,15 @@ bool set_local_tables(bool enabled) { return g_local_tables.exchange(enabled); }
 
 namespace {
 
+// The rings of the strip-local tables at once: one a thread, M rows of the strip's cells (the
+// lanes of a task: the channels that share their radii, three taking four).
 double local_ring_bytes(const LocalFilter& f) {
   const Plan pl(f);
+  const Groups gr(f);
+  const int lanes = gr.shared ? static_cast<int>(std::min<int64_t>(f.lanes(), f.C == 3 ? 4 : f.C)) : 1;
   const double threads = static_cast<double>(std::max(1, at::get_num_threads()));
   const int64_t npx = std::min(pl.S, f.W) + 2 * pl.Rx;
-  return threads * static_cast<double>(pl.M) * static_cast<double>(ring_ld(npx, f.lanes())) * sizeof(double);
+  return threads * static_cast<double>(pl.M) * static_cast<double>(ring_ld(npx, lanes)) * sizeof(double);
 }
 
 }  // namespace
