@@ -48,6 +48,15 @@ namespace {
 // Overlaps smaller than this (in pixel^2) do not count as covering a non-finite pixel.
 constexpr double kCoverEps = 1e-9;
 
+// The tensor that a stride-0 expansion of `r` was expanded from: size 1 along every dimension of
+// stride 0, the same storage (a radius per plane gives (N or 1, C or 1, 1, 1)).
+at::Tensor unexpanded(const at::Tensor& r) {
+  std::vector<int64_t> own(r.sizes().begin(), r.sizes().end());
+  for (int64_t d = 0; d < r.dim(); ++d)
+    if (r.stride(d) == 0) own[d] = 1;
+  return r.as_strided(own, r.strides());
+}
+
 struct FilterArgs {
   at::Tensor x;       // (N, C, H, W)
   at::Tensor ry, rx;  // float64 (or contiguous float32 before to_double), expanded to (N, C, H, W)
@@ -60,11 +69,7 @@ struct FilterArgs {
   void to_double() {
     const bool same = rx.data_ptr() == ry.data_ptr() && rx.strides() == ry.strides();
     auto convert = [](const at::Tensor& r) {
-      if (r.scalar_type() == at::kDouble) return r;
-      std::vector<int64_t> own(r.sizes().begin(), r.sizes().end());
-      for (int d = 0; d < 4; ++d)
-        if (r.stride(d) == 0) own[d] = 1;
-      return r.as_strided(own, r.strides()).to(at::kDouble).expand(r.sizes());
+      return r.scalar_type() == at::kDouble ? r : unexpanded(r).to(at::kDouble).expand(r.sizes());
     };
     ry = convert(ry);
     rx = same ? ry : convert(rx);
@@ -732,11 +737,8 @@ at::Tensor per_plane_image_grad(const at::Tensor& grad, const FilterArgs& a, con
     // pixels i with i + 0.5 - r < 0 at each end (the box leaves the image)
     const int64_t k = std::min<int64_t>(n, static_cast<int64_t>(std::ceil(std::max(r_max - 0.5, 0.0))));
     if (k == 0) continue;
-    // (N or 1, C or 1) float64 radii: a dimension along which they do not vary kept at size 1
-    std::vector<int64_t> own{r4.size(0), r4.size(1), 1, 1}, shape{1, 1, 1, 1};
-    for (int e = 0; e < 2; ++e)
-      if (r4.stride(e) == 0) own[e] = 1;
-    const at::Tensor r = r4.as_strided(own, {r4.stride(0), r4.stride(1), 0, 0}).to(at::kDouble);
+    const at::Tensor r = unexpanded(r4).to(at::kDouble);  // (N or 1, C or 1, 1, 1): per plane
+    std::vector<int64_t> shape{1, 1, 1, 1};
     shape[d] = n;
     const at::Tensor c = (at::arange(n, r.options()) + 0.5).view(shape);
     const at::Tensor lo = c - r, hi = c + r;
@@ -760,8 +762,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
   const char* fn = "_box_filter_backward";
   const Border border = parse_border(border_name, fn);
   check_filter_backward_args(grad_in, input, deriv_y, deriv_x, mask, fn);
+  // the placeholder of a gradient not asked for, in the dtype of its argument
+  auto none = [&](const at::Tensor& like) { return at::empty({0}, grad_in.options().dtype(like.scalar_type())); };
   if (deriv_y.has_value() || deriv_x.has_value()) {
-    auto none = [&](const at::Tensor& like) { return at::empty({0}, grad_in.options().dtype(like.scalar_type())); };
     at::Tensor gi = mask[0] ? std::get<0>(box_filter_backward_cpu(grad_in, input, radius_y, radius_x, border_name,
                                                                   {true, false, false}, c10::nullopt, c10::nullopt))
                             : none(grad_in);
@@ -774,10 +777,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
   const auto gdt = grad_in.scalar_type();
   if (mask[0] && !want_r && a.per_plane && (gdt == at::kFloat || gdt == at::kDouble) && grad_in.numel() > 0) {
     const at::Tensor gi = per_plane_image_grad(grad_in, a, radius_y, radius_x, border, border_name);
-    if (gi.defined()) {
-      auto none = [&](const at::Tensor& like) { return at::empty({0}, grad_in.options().dtype(like.scalar_type())); };
+    if (gi.defined())
       return {gi.view(grad_in.sizes()).contiguous(result_format(grad_in)), none(radius_y), none(radius_x)};
-    }
   }
   if ((gdt == at::kFloat || gdt == at::kDouble) && (!want_r || input->scalar_type() == gdt) &&
       (mask[0] || want_r) && grad_in.numel() > 0) {
@@ -805,10 +806,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
       lfl.set_layout(g4);
       if (local_filter_backward(lfl, x4, g4, mask[0] ? &gi4 : nullptr,
                                 mask[1] ? &gy4 : nullptr, mask[2] ? &gx4 : nullptr, rsum)) {
-        auto none = [&](at::ScalarType t) { return at::empty({0}, grad_in.options().dtype(t)); };
-        return {mask[0] ? gi : none(gdt),
-                mask[1] ? at::sum_to(gy, radius_y.sizes()).to(radius_y.scalar_type()) : none(radius_y.scalar_type()),
-                mask[2] ? at::sum_to(gx, radius_x.sizes()).to(radius_x.scalar_type()) : none(radius_x.scalar_type())};
+        return {mask[0] ? gi : none(grad_in),
+                mask[1] ? at::sum_to(gy, radius_y.sizes()).to(radius_y.scalar_type()) : none(radius_y),
+                mask[2] ? at::sum_to(gx, radius_x.sizes()).to(radius_x.scalar_type()) : none(radius_x)};
       }
     }
   }

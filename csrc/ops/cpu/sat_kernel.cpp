@@ -171,9 +171,12 @@ struct ScanCells {
             if constexpr (lo + N > 0) {
               constexpr int q = lo >= 0 ? lo / N : -((-lo + N - 1) / N);
               constexpr int o = lo - q * N;
-              const vd a = q >= 0 ? v[q >= 0 ? q : 0] : zero;
-              const vd b = q + 1 >= 0 ? v[q + 1 >= 0 ? q + 1 : 0] : zero;
-              v[m] += lanes_window<o>(a, b);
+              // vectors q and q + 1 of the group, zero before its start
+              auto at = [&](auto qq) TS_INLINE_LAMBDA -> vd {
+                if constexpr (decltype(qq)::value >= 0) return v[decltype(qq)::value];
+                else return zero;
+              };
+              v[m] += lanes_window<o>(at(std::integral_constant<int, q>{}), at(std::integral_constant<int, q + 1>{}));
             }
           });
         }
