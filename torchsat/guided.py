@@ -10,12 +10,16 @@ on the radius, the radius may be a per-pixel map, and everything is differentiab
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from torchsat import _checks
+from torchsat import _checks, _func
 from torchsat.functional import box_filter
+from torchsat.ops._common import _lib
+from torchsat.ops.guided import FUSED_BORDERS
 
 __all__ = ["guided_filter"]
 
@@ -145,14 +149,40 @@ def guided_filter(
     _check(guide, input, eps, subsample)
     dtype = torch.promote_types(guide.dtype, input.dtype)
     guide, input = guide.to(dtype), input.to(dtype)
-    full = guide
     r = radius if isinstance(radius, Tensor) else _checks.number(radius, "radius", "guided_filter")
+    eps_t = torch.as_tensor(eps, dtype=dtype, device=guide.device)
+    eps_t = eps_t.reshape(-1, 1, 1, 1) if eps_t.dim() > 0 else eps_t
+    if subsample == 1 and _fused(guide, r, eps_t, border):
+        eps_n = eps_t.reshape(-1).expand(guide.shape[0]) if eps_t.numel() == 1 else eps_t.reshape(-1)
+        return _lib._guided_filter(guide, input, r, eps_n, border)
+    return composed(guide, input, r, eps_t, border, subsample)
+
+
+def _fused(guide: Tensor, r: float | Tensor, eps: Tensor, border: str) -> bool:
+    """Whether the fused CPU kernel applies (torch.func transforms take the composition)."""
+    return (
+        not isinstance(r, Tensor)
+        and guide.device.type == "cpu"
+        and guide.dtype in (torch.float32, torch.float64)
+        and guide.shape[1] in (1, 3)
+        and border in FUSED_BORDERS
+        and math.floor(r) + 1 < min(guide.shape[-2:])
+        and eps.numel() in (1, guide.shape[0])
+        and not _func.transformed()
+    )
+
+
+def composed(
+    guide: Tensor, input: Tensor, r: float | Tensor, eps_t: Tensor, border: str, subsample: int = 1
+) -> Tensor:
+    """The guided filter as two :func:`torchsat.box_filter` calls and pointwise steps (any case)."""
+    full = guide
     if subsample > 1:
         guide = F.avg_pool2d(guide, subsample, ceil_mode=True)
         input = F.avg_pool2d(input, subsample, ceil_mode=True)
         if isinstance(r, Tensor) and r.dim() >= 2 and r.shape[-2:].numel() > 1:
             r = F.interpolate(
-                r.expand(guide.shape[0], 1, *full.shape[-2:]).to(dtype),
+                r.expand(guide.shape[0], 1, *full.shape[-2:]).to(guide.dtype),
                 size=guide.shape[-2:],
                 mode="bilinear",
                 align_corners=False,
@@ -160,8 +190,6 @@ def guided_filter(
         r = r / subsample
     box = r + 0.5
     cg, c = guide.shape[1], input.shape[1]
-    eps_t = torch.as_tensor(eps, dtype=dtype, device=guide.device)
-    eps_t = eps_t.reshape(-1, 1, 1, 1) if eps_t.dim() > 0 else eps_t
     pairs = [(i, j) for i in range(cg) for j in range(i, cg)]  # the upper triangle of I I^T
     slot = {p: k for k, p in enumerate(pairs)} | {(j, i): k for k, (i, j) in enumerate(pairs)}
     q = len(pairs)

@@ -197,4 +197,37 @@ inline void check_glossy_backward(const at::Tensor& grad, const at::Tensor& tabl
               dtype_name(table.scalar_type()));
 }
 
+// _guided_filter and _guided_filter_backward: guide (N, Cg, H, W) with Cg 1 or 3, input (N, C, H, W),
+// both float32 or both float64 on one device; radius He et al.'s r (finite, >= 0, r + 1 < H and W:
+// the fused kernel's window never folds twice); eps (N,) floating, finite and > 0 (checked on its
+// values by the kernel); border one the fused kernel has an adjoint of.
+inline void check_guided_args(const at::Tensor& guide, const at::Tensor& input, double radius, const at::Tensor& eps,
+                              Border border, const char* fn) {
+  TORCH_CHECK(guide.dim() == 4 && input.dim() == 4, fn, "(): expected guide and input of 4 dimensions (N, C, H, W), "
+              "but got shapes ", guide.sizes(), " and ", input.sizes());
+  TORCH_CHECK(guide.size(1) == 1 || guide.size(1) == 3, fn, "(): expected guide with 1 or 3 channels, but got ",
+              guide.size(1));
+  TORCH_CHECK(guide.size(0) == input.size(0) && guide.size(2) == input.size(2) && guide.size(3) == input.size(3), fn,
+              "(): expected guide and input with the same N, H and W, but got shapes ", guide.sizes(), " and ",
+              input.sizes());
+  TORCH_CHECK((guide.scalar_type() == at::kFloat || guide.scalar_type() == at::kDouble) &&
+                  input.scalar_type() == guide.scalar_type(),
+              fn, "(): expected guide and input both float32 or both float64, but got ",
+              dtype_name(guide.scalar_type()), " and ", dtype_name(input.scalar_type()));
+  TORCH_CHECK(input.device() == guide.device() && eps.device() == guide.device(), fn,
+              "(): expected guide, input and eps on one device");
+  TORCH_CHECK(std::isfinite(radius) && radius >= 0.0, fn, "(): expected radius to be finite and >= 0, but got ",
+              radius);
+  const double k1 = std::floor(radius) + 1.0;
+  TORCH_CHECK(k1 < static_cast<double>(guide.size(2)) && k1 < static_cast<double>(guide.size(3)), fn,
+              "(): expected floor(radius) + 1 < H and W, but got radius ", radius, " for H, W = ", guide.size(2), ", ",
+              guide.size(3));
+  TORCH_CHECK(eps.dim() == 1 && eps.size(0) == guide.size(0) && at::isFloatingType(eps.scalar_type()), fn,
+              "(): expected eps to be a floating tensor of shape (N,) = (", guide.size(0), ",), but got ",
+              dtype_name(eps.scalar_type()), " of shape ", eps.sizes());
+  TORCH_CHECK(border == Border::Zero || border == Border::Normalize || border == Border::Reflect ||
+                  border == Border::Symmetric,
+              fn, "(): border must be one of 'zeros', 'normalize', 'reflect', 'symmetric'");
+}
+
 }  // namespace torchsat

@@ -66,5 +66,45 @@ inline void scan_row(const in_t* x, acc_t* acc, out_t* out, int64_t W, bool stre
   }
 }
 
+// P[0] = 0, P[u + 1] = P[u] + v[u] for u < n: log-step doubling inside each vector (four lanes,
+// or two at the baseline, whose registers hold two), the running total carried from vector to
+// vector.
+template <Simd L>
+TS_INLINE void prefix_row(const double* v, double* P, int64_t n) {
+  P[0] = 0.0;
+  int64_t u = 0;
+  double run = 0.0;
+  if constexpr (L == Simd::Scalar) {
+    typedef vec<double, 2> v2d;
+    typedef vec<int64_t, 2> v2i;
+    const v2d z = {};
+    const v2i s1 = {2, 0}, last = {1, 1};
+    v2d carry = z;
+    for (; u + 2 <= n; u += 2) {
+      v2d s = loadu<2>(v + u);
+      s += __builtin_shuffle(s, z, s1);
+      storeu<2>(P + u + 1, s + carry);
+      carry += __builtin_shuffle(s, last);
+    }
+    run = carry[0];
+  } else {
+    const v4d z = {};
+    const v4i64 s1 = {4, 0, 1, 2}, s2 = {4, 5, 0, 1}, last = {3, 3, 3, 3};
+    v4d carry = z;
+    for (; u + 4 <= n; u += 4) {
+      v4d s = loadu<4>(v + u);
+      s += __builtin_shuffle(s, z, s1);
+      s += __builtin_shuffle(s, z, s2);
+      storeu<4>(P + u + 1, s + carry);
+      carry += __builtin_shuffle(s, last);
+    }
+    run = carry[0];
+  }
+  for (; u < n; ++u) {
+    run += v[u];
+    P[u + 1] = run;
+  }
+}
+
 }  // namespace cpu
 }  // namespace torchsat
