@@ -172,9 +172,7 @@ def _fused(guide: Tensor, r: float | Tensor, eps: Tensor, border: str) -> bool:
     )
 
 
-def composed(
-    guide: Tensor, input: Tensor, r: float | Tensor, eps_t: Tensor, border: str, subsample: int = 1
-) -> Tensor:
+def composed(guide: Tensor, input: Tensor, r: float | Tensor, eps_t: Tensor, border: str, subsample: int = 1) -> Tensor:
     """The guided filter as two :func:`torchsat.box_filter` calls and pointwise steps (any case)."""
     full = guide
     if subsample > 1:

@@ -34,7 +34,9 @@ def check_args(guide: Tensor, input: Tensor, radius: float, eps: Tensor, border:
             f"{list(input.shape)}",
         )
     if guide.dtype not in (torch.float32, torch.float64) or input.dtype != guide.dtype:
-        _checks.fail(fn, f"expected guide and input both float32 or both float64, but got {guide.dtype} and {input.dtype}")
+        _checks.fail(
+            fn, f"expected guide and input both float32 or both float64, but got {guide.dtype} and {input.dtype}"
+        )
     if input.device != guide.device or eps.device != guide.device:
         _checks.fail(fn, "expected guide, input and eps on one device")
     if not math.isfinite(radius) or radius < 0:
@@ -43,7 +45,8 @@ def check_args(guide: Tensor, input: Tensor, radius: float, eps: Tensor, border:
     if not (k1 < guide.shape[2] and k1 < guide.shape[3]):
         _checks.fail(
             fn,
-            f"expected floor(radius) + 1 < H and W, but got radius {radius} for H, W = {guide.shape[2]}, {guide.shape[3]}",
+            f"expected floor(radius) + 1 < H and W, but got radius {radius} for H, W = "
+            f"{guide.shape[2]}, {guide.shape[3]}",
         )
     if eps.dim() != 1 or eps.shape[0] != guide.shape[0] or not eps.dtype.is_floating_point:
         _checks.fail(
@@ -91,7 +94,11 @@ def _backward(ctx, grad: Tensor):
         g_guide, g_input, g_eps = _lib._guided_filter_backward(
             grad.contiguous(), guide, input, ctx.radius, eps, ctx.border, [need_g, need_p, need_e]
         )
-        grads[0], grads[1], grads[3] = (g_guide if need_g else None), (g_input if need_p else None), g_eps if need_e else None
+        grads[0], grads[1], grads[3] = (
+            (g_guide if need_g else None),
+            (g_input if need_p else None),
+            g_eps if need_e else None,
+        )
     return tuple(grads)
 
 
@@ -119,7 +126,9 @@ def _backward_backward(ctx, *grads: Tensor):
             return None, None, None, None, None, None, None
         second = torch.autograd.grad([f for f, _ in pairs], leaves, [g for _, g in pairs], allow_unused=True)
     wanted = ctx.needs_input_grad
-    g_grad, g_guide, g_input, g_eps = (s if w else None for s, w in zip(second, (wanted[0], wanted[1], wanted[2], wanted[4])))
+    g_grad, g_guide, g_input, g_eps = (
+        s if w else None for s, w in zip(second, (wanted[0], wanted[1], wanted[2], wanted[4]))
+    )
     return g_grad, g_guide, g_input, None, g_eps, None, None
 
 
