@@ -49,10 +49,12 @@ def _solve(cov: list[Tensor], var: list[list[Tensor]], eps: Tensor, cg: int) -> 
     if cg == 1:
         return [cov[0] / m[0][0]]
     if cg == 3:  # the adjugate: elementwise, no batched LU over millions of 3 x 3 systems
-        (a, b, cc), (_, d, e), (_, _, f) = m
+        # of the matrix over its mean diagonal t (> 0): the determinant neither under- nor overflows
+        t = (m[0][0] + m[1][1] + m[2][2]) / 3
+        (a, b, cc), (_, d, e), (_, _, f) = ((v / t for v in row) for row in m)
         i00, i01, i02 = d * f - e * e, cc * e - b * f, b * e - cc * d
         i11, i12, i22 = a * f - cc * cc, b * cc - a * e, a * d - b * b
-        rdet = 1.0 / (a * i00 + b * i01 + cc * i02)
+        rdet = 1.0 / (t * (a * i00 + b * i01 + cc * i02))
         inv = ((i00, i01, i02), (i01, i11, i12), (i02, i12, i22))
         return [(inv[i][0] * cov[0] + inv[i][1] * cov[1] + inv[i][2] * cov[2]) * rdet for i in range(3)]
     lhs = torch.stack([torch.cat(row, 1) for row in m], 1).permute(0, 3, 4, 1, 2)  # (N, H, W, cg, cg)

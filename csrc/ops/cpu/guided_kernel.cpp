@@ -292,11 +292,12 @@ TS_INLINE void inverse_at(const double* m, int64_t W, int64_t C, double eps, V i
       s[i][j] = s[j][i] = ld<V>(mII + pair_slot<CG>(i, j) * W) - mI[i] * mI[j] + (i == j ? eps : 0.0);
   if constexpr (CG == 1) {
     inv[0][0] = 1.0 / s[0][0];
-  } else {  // the adjugate, as torchsat/guided.py's _solve
-    const V a = s[0][0], b = s[0][1], c = s[0][2], d = s[1][1], e = s[1][2], f = s[2][2];
+  } else {  // the adjugate of the matrix over its mean diagonal t, as torchsat/guided.py's _solve
+    const V t = (s[0][0] + s[1][1] + s[2][2]) * (1.0 / 3.0), u = 1.0 / t;
+    const V a = s[0][0] * u, b = s[0][1] * u, c = s[0][2] * u, d = s[1][1] * u, e = s[1][2] * u, f = s[2][2] * u;
     const V i00 = d * f - e * e, i01 = c * e - b * f, i02 = b * e - c * d;
     const V i11 = a * f - c * c, i12 = b * c - a * e, i22 = a * d - b * b;
-    const V rdet = 1.0 / (a * i00 + b * i01 + c * i02);
+    const V rdet = 1.0 / (t * (a * i00 + b * i01 + c * i02));
     inv[0][0] = i00 * rdet, inv[0][1] = inv[1][0] = i01 * rdet, inv[0][2] = inv[2][0] = i02 * rdet;
     inv[1][1] = i11 * rdet, inv[1][2] = inv[2][1] = i12 * rdet, inv[2][2] = i22 * rdet;
   }
