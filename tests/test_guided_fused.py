@@ -78,7 +78,7 @@ def test_float32_against_float64(simd_level, gen) -> None:
 def test_autograd_and_double_backward(gen) -> None:
     guide, x, eps = (t.requires_grad_() for t in _case(gen, 2, 3, 2, 8, 9))
     for border in BORDERS:
-        fn = lambda g, p, e: _lib._guided_filter(g, p, 1.6, e, border)  # noqa: E731
+        fn = lambda g, p, e, border=border: _lib._guided_filter(g, p, 1.6, e, border)  # noqa: E731
         assert torch.autograd.gradcheck(fn, (guide, x, eps))
         assert torch.autograd.gradgradcheck(fn, (guide, x, eps))
     gray = guide[:, :1].detach().clone().requires_grad_()
@@ -134,9 +134,7 @@ def test_layouts_and_empty(gen) -> None:
     torch.testing.assert_close(cl, ref, rtol=0, atol=0)
     empty = _lib._guided_filter(guide, x[:, :0], 2.0, eps, "reflect")
     assert empty.shape == (2, 0, 11, 14)
-    g_g, g_p, g_e = _lib._guided_filter_backward(
-        empty, guide, x[:, :0], 2.0, eps, "reflect", [True, True, True]
-    )
+    g_g, g_p, g_e = _lib._guided_filter_backward(empty, guide, x[:, :0], 2.0, eps, "reflect", [True, True, True])
     assert g_g.shape == guide.shape and not g_g.any() and g_p.shape == (2, 0, 11, 14) and not g_e.any()
     none = _lib._guided_filter(guide[:0], x[:0], 2.0, eps[:0], "reflect")
     assert none.shape == (0, 3, 11, 14)
