@@ -141,12 +141,14 @@ def guided_filter(
         tensor(True)
 
     Note:
-        Two :func:`torchsat.box_filter` calls over stacked channels: ``Cg + C + Cg (Cg + 1) / 2 +
-        Cg C`` statistics, then ``(Cg + 1) C`` coefficients (a colour guide and a colour input:
-        21, then 12 planes), each O(1) per pixel for any radius; the rest is elementwise (a closed
-        form 3 x 3 inverse for colour guides, ``torch.linalg.solve`` for other ``Cg > 1``), in
-        blocks of rows when no gradient is needed (3 x 2048² colour, 2 threads, AVX2: about
-        0.7 s forward, 4.9 s forward + backward).
+        On the CPU, with a number radius, ``Cg`` 1 or 3, float32 or float64 (after promotion), the
+        borders ``"reflect"``, ``"symmetric"``, ``"normalize"``, ``"zeros"`` and windows inside
+        the image (``floor(radius) + 1 < H, W``), fused kernels stream bands of rows and write
+        only the result, forward and backward: O(1) per pixel for any radius (3 x 2048² colour,
+        r = 8, 2 threads, an AVX-512 EPYC: about 0.22 s forward, 0.8 s forward + backward; 33 and 22
+        times ``kornia.filters.guided_blur``). Otherwise two :func:`torchsat.box_filter` calls over
+        stacked channels (``Cg + C + Cg (Cg + 1) / 2 + Cg C`` statistics, then ``(Cg + 1) C``
+        coefficients) and elementwise steps, about 3 times slower forward.
     """
     _check(guide, input, eps, subsample)
     dtype = torch.promote_types(guide.dtype, input.dtype)
