@@ -80,11 +80,12 @@ def test_gradcheck(gen: torch.Generator) -> None:
 def test_chunks_and_gradients_vs_reference(chunk: int, monkeypatch: pytest.MonkeyPatch, gen: torch.Generator) -> None:
     # every chunking of the input channels: values, the image gradient against autograd through the
     # explicit kernels, and the edge gradients against central differences of them
+    # of the box_sample composition (the route off the CPU; the CPU's fused kernel: test_box_conv_fused)
     monkeypatch.setattr(torchsat._box_conv, "_BOX_CONV_CHUNK", chunk)
     x = torch.rand(2, 3, 6, 7, generator=gen, dtype=torch.float64, requires_grad=True)
     params = [p.requires_grad_() for p in random_boxes(3, 2, 6, 7, gen)]
     for normalized in (True, False):
-        out = box_conv2d(x, *params, normalized=normalized)
+        out = torchsat._box_conv._BoxConv.apply(x, torch.stack(params, -1), normalized)
         ref = box_conv_ref(x, *params, normalized)
         torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
         g = torch.rand(out.shape, generator=gen, dtype=torch.float64)

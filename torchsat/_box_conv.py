@@ -9,7 +9,7 @@ import torch
 from torch import Tensor, nn
 
 import torchsat
-from torchsat import _checks
+from torchsat import _checks, _func
 
 __all__ = ["BoxConv2d", "box_conv2d"]
 
@@ -67,9 +67,7 @@ def box_conv2d(
         for t, name in ((x_min, "x_min"), (x_max, "x_max"), (y_min, "y_min"), (y_max, "y_max")):
             _checks.finite(t, name, "box_conv2d")
         if bool((x_max.detach() - x_min.detach() < -1).any()) or bool((y_max.detach() - y_min.detach() < -1).any()):
-            raise RuntimeError(
-                "box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)"
-            )
+            raise RuntimeError("box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)")
     return _box_conv_sample(input, x_min, x_max, y_min, y_max, normalized)
 
 
@@ -165,9 +163,14 @@ class _BoxConv(torch.autograd.Function):
 
 
 def _box_conv_sample(input: Tensor, x_min: Tensor, x_max: Tensor, y_min: Tensor, y_max: Tensor, normalized: bool):
-    """box_conv2d through :class:`_BoxConv` (the four edges stacked as ``(C, F, 4)``)."""
+    """box_conv2d: the fused CPU kernel for float32 and float64 images, else :class:`_BoxConv`.
+
+    The four edges go stacked as ``(C, F, 4)``.
+    """
     params = torch.stack((x_min, x_max, y_min, y_max), -1)
     dtype = torch.promote_types(params.dtype, torch.float32)
+    if input.device.type == "cpu" and input.dtype in (torch.float32, torch.float64) and not _func.transformed():
+        return torch.ops.torchsat._box_conv2d(input, params.to(dtype), normalized)
     return _BoxConv.apply(input, params.to(dtype), normalized)
 
 

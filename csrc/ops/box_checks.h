@@ -230,4 +230,17 @@ inline void check_guided_args(const at::Tensor& guide, const at::Tensor& input, 
               fn, "(): border must be one of 'zeros', 'normalize', 'reflect', 'symmetric'");
 }
 
+// _box_conv2d and _box_conv2d_backward: input (N, C, H, W) float32 or float64, params (C, F, 4)
+// floating on input's device (finite, with x_max >= x_min - 1 and y_max >= y_min - 1: checked on
+// its values by the kernel).
+inline void check_box_conv_args(const at::Tensor& input, const at::Tensor& params, const char* fn) {
+  TORCH_CHECK(input.dim() == 4, fn, "(): expected input of shape (N, C, H, W), but got ", input.sizes());
+  TORCH_CHECK(input.scalar_type() == at::kFloat || input.scalar_type() == at::kDouble, fn,
+              "(): expected input of dtype float32 or float64, but got ", dtype_name(input.scalar_type()));
+  TORCH_CHECK(params.dim() == 3 && params.size(0) == input.size(1) && params.size(2) == 4, fn,
+              "(): expected params of shape (C, F, 4) = (", input.size(1), ", F, 4), but got ", params.sizes());
+  TORCH_CHECK(at::isFloatingType(params.scalar_type()) && params.device() == input.device(), fn,
+              "(): expected params to be a floating tensor on the device of input");
+}
+
 }  // namespace torchsat

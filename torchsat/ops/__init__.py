@@ -10,7 +10,7 @@ registered operators, so that double backward, ``torch.compile`` and ``torch.exp
 from __future__ import annotations
 
 # importing the modules registers the fake kernels and autograd formulas of the operators
-from torchsat.ops import _common, box_filter, box_sample, generic, glossy, guided, sat  # noqa: F401
+from torchsat.ops import _common, box_conv, box_filter, box_sample, generic, glossy, guided, sat  # noqa: F401
 from torchsat.ops._common import ALGORITHMS, BORDER_ALIASES, BORDERS, _check_border, sat_result_dtype  # noqa: F401
 from torchsat.ops.generic import generic_name  # noqa: F401
 
