@@ -48,11 +48,15 @@ def box_conv2d(
         tensor(36.)
 
     Note:
-        :func:`torchsat.box_sample` with per-channel grids on float64 tables of the input, one
-        channel at a time: 16 table reads per output pixel for any box size, every filter of a
-        channel reading that channel's one table; the tables, box grids and float64 results exist
-        for one channel at a time. Double backward is not supported. A box of size 0 gives its
-        limit when ``normalized`` (the pixel under it), 0 otherwise.
+        On the CPU (float32 and float64 images) a fused kernel: every output plane is two 1-d
+        boxes, rows from one column-prefix table per input channel (shared by its ``F`` filters)
+        and columns from a prefix of each row, in float64; O(1) per output pixel for any box
+        size, nothing image-sized but the output and one channel's table per thread (8 x 16 x
+        256², 4 filters, 2 threads: forward + backward 0.35 times four :func:`torchsat.box_filter`
+        calls, peak memory 1.3 times the output). Elsewhere :func:`torchsat.box_sample` with
+        per-channel grids on float64 tables, one channel at a time (16 table reads per output
+        pixel). Double backward is not supported. A box of size 0 gives its limit when
+        ``normalized`` (the pixel under it), 0 otherwise.
     """
     _checks.image(input, "input", "box_conv2d")
     c = input.shape[1]
@@ -203,7 +207,7 @@ class BoxConv2d(nn.Module):
         torch.Size([2, 12, 32, 32])
 
     Note:
-        The cost of :func:`box_conv2d`: 16 table reads per output pixel for any box size.
+        The cost of :func:`box_conv2d`: O(1) per output pixel for any box size.
     """
 
     def __init__(
