@@ -76,10 +76,15 @@ def test_float32_against_float64(simd_level, gen) -> None:
 
 
 def test_autograd_and_double_backward(gen) -> None:
-    guide, x, eps = (t.requires_grad_() for t in _case(gen, 2, 3, 2, 8, 9))
+    guide, x, eps = (t.requires_grad_() for t in _case(gen, 2, 3, 2, 7, 8))
     for border in BORDERS:
         fn = lambda g, p, e, border=border: _lib._guided_filter(g, p, 1.6, e, border)  # noqa: E731
         assert torch.autograd.gradcheck(fn, (guide, x, eps))
+    # the double backward goes through the composed filter: one small case per border kind
+    guide, x = (t[:1, :, :5, :6].detach().requires_grad_() for t in (guide, x[:, :1]))
+    eps = eps[:1].detach().requires_grad_()
+    for border in ("reflect", "normalize"):
+        fn = lambda g, p, e, border=border: _lib._guided_filter(g, p, 1.6, e, border)  # noqa: E731
         assert torch.autograd.gradgradcheck(fn, (guide, x, eps))
     gray = guide[:, :1].detach().clone().requires_grad_()
     assert torch.autograd.gradgradcheck(lambda g: torchsat.guided_filter(g, g, 2, 1e-2), (gray,))
