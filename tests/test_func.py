@@ -51,8 +51,9 @@ class Case:
         make: Callable[[torch.Generator], tuple[torch.Tensor, ...]],
         op: torch._ops.OpOverload,
         twice: tuple[int, ...] = (),
+        calls: int = 1,
     ) -> None:
-        self.name, self.fn, self.make, self.op, self.twice = name, fn, make, op, twice
+        self.name, self.fn, self.make, self.op, self.twice, self.calls = name, fn, make, op, twice, calls
 
     def __repr__(self) -> str:
         return self.name
@@ -66,6 +67,27 @@ CASES = [
         lambda g: (_u(g, 2, 3, 6, 7), _radii(g, 2, 1, 6, 7)),
         _lib.box_filter.default,
         twice=(0,),
+    ),
+    Case(  # radii per plane of a 4-d image: the image gradient by the forward filter
+        "box_filter_plane",
+        lambda x, r: torchsat.box_filter(x, r, border="reflect"),
+        lambda g: (_u(g, 2, 3, 6, 7), _radii(g, 3, 1, 1)),
+        _lib.box_filter.default,
+        twice=(0,),
+    ),
+    Case(
+        "box_filter_plane_normalize",
+        lambda x, r: torchsat.box_filter(x, r, border="normalize"),
+        lambda g: (_u(g, 2, 3, 6, 7), _radii(g)),
+        _lib.box_filter.default,
+        twice=(0,),
+    ),
+    Case(  # the composed filter (transforms take it): two box_filter calls
+        "guided_filter",
+        lambda guide, x: torchsat.guided_filter(guide, x, 1.5, 1e-2),
+        lambda g: (_u(g, 1, 3, 6, 7), _u(g, 1, 2, 6, 7)),
+        _lib.box_filter.default,
+        calls=2,
     ),
     Case(
         "box_filter_pair",
@@ -271,7 +293,7 @@ def _check_vmap(case: Case, which: tuple[bool, ...], gen: torch.Generator) -> No
     calls = capture_calls(case.op, lambda: out.append(vmap(case.fn, in_dims=in_dims)(*args)))
     expected = torch.stack([case.fn(*(s[i] if b else samples[0][i] for i, b in enumerate(which))) for s in samples])
     torch.testing.assert_close(out[0], expected, **TOL, msg=lambda m: f"batched {which}: {m}")
-    assert len(calls) == 1, f"batched {which}: {len(calls)} calls of {case.op}"
+    assert len(calls) == case.calls, f"batched {which}: {len(calls)} calls of {case.op}"
 
 
 @pytest.mark.parametrize("case", CASES, ids=repr)

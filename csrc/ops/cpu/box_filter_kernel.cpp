@@ -720,8 +720,9 @@ at::Tensor per_plane_image_grad(const at::Tensor& grad, const FilterArgs& a, con
       }
       return t4;
     };
+    // the radii as expanded to the 4-d view (radii of more dimensions do not broadcast to it)
     const at::Tensor out =
-        box_filter_cpu(edges(to4d(grad).clone(), 2.0), radius_y, radius_x, border_name, c10::nullopt, c10::nullopt);
+        box_filter_cpu(edges(to4d(grad).clone(), 2.0), a.ry, a.rx, border_name, c10::nullopt, c10::nullopt);
     return edges(out, 0.5);
   }
   if (border != Border::Normalize)
@@ -752,7 +753,7 @@ at::Tensor per_plane_image_grad(const at::Tensor& grad, const FilterArgs& a, con
       g.narrow(d, n - k, k).mul_(f.narrow(d, n - k, k));
     }
   }
-  return box_filter_cpu(g, radius_y, radius_x, "zeros", c10::nullopt, c10::nullopt);
+  return box_filter_cpu(g, a.ry, a.rx, "zeros", c10::nullopt, c10::nullopt);
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
