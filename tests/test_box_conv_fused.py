@@ -109,3 +109,20 @@ def test_errors(gen) -> None:
             _lib._box_conv2d(*args)
     with pytest.raises(RuntimeError, match=r"_box_conv2d_backward\(\): expected grad of shape \[1, 2, 5, 5\]"):
         _lib._box_conv2d_backward(x[:, :1], x, p, True, [True, True])
+
+
+@pytest.mark.parametrize("kind", ["inside", "beyond", "small"])
+@pytest.mark.parametrize("normalized", [True, False])
+def test_edge_tangents_against_finite_differences(simd_level, kind, normalized, gen) -> None:
+    x = torch.rand(2, 2, 8, 9, generator=gen, dtype=torch.float64)
+    params = _params(gen, 2, 3, 8, 9, kind)
+    params = params + 0.01 * (params.frac() == 0)  # off the integers: no kink within the steps
+    params[:, 0, 1::2] += 0.3  # the small kind's boxes of size 0 (not differentiable there) get one
+    t = torch.randn(params.shape, generator=gen, dtype=torch.float64)
+    got = _lib._box_conv2d_jvp(x, params, t, normalized)
+    step = 1e-6
+    fd = (_lib._box_conv2d(x, params + step * t, normalized) - _lib._box_conv2d(x, params - step * t, normalized)) / (
+        2 * step
+    )
+    torch.testing.assert_close(got, fd, rtol=1e-6, atol=1e-6)
+    torch.library.opcheck(_lib._box_conv2d_jvp, (x, params, t, normalized))

@@ -20,7 +20,7 @@ from torch.func import functional_call, grad, jacfwd, jacrev, jvp, vjp, vmap
 
 import torchsat
 from torchsat import envmap
-from torchsat.nn import BoxFilter2d
+from torchsat.nn import BoxFilter2d, box_conv2d
 
 TOL = {"rtol": 1e-10, "atol": 1e-10}
 B = 3  # vmapped batch size
@@ -88,6 +88,18 @@ CASES = [
         lambda g: (_u(g, 1, 3, 6, 7), _u(g, 1, 2, 6, 7)),
         _lib.box_filter.default,
         calls=2,
+    ),
+    Case(  # box edges off the integers (no kink within the finite-difference steps)
+        "box_conv2d",
+        lambda x, x0, x1, y0, y1: box_conv2d(x, x0, x1, y0, y1),
+        lambda g: (
+            _u(g, 2, 2, 6, 7),
+            _u(g, 2, 3, lo=-1.9, hi=-1.1),
+            _u(g, 2, 3, lo=0.1, hi=0.9),
+            _u(g, 2, 3, lo=-2.9, hi=-2.1),
+            _u(g, 2, 3, lo=-0.9, hi=-0.1),
+        ),
+        _lib._box_conv2d.default,
     ),
     Case(
         "box_filter_pair",

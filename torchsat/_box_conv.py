@@ -66,13 +66,16 @@ def box_conv2d(
                 f"box_conv2d(): expected {name} of shape (C, F) = ({c}, F), the same for all four, "
                 f"but got {list(t.shape)}"
             )
-    # value checks (skipped while compiling: box_sample then rejects a negative or non-finite size)
+    # value checks (skipped while compiling: the kernels then reject a negative or non-finite size);
+    # under vmap on every sample at once, the pairs of edges from one stacked tensor
+    params = torch.stack((x_min, x_max, y_min, y_max), -1)
     if not torch.compiler.is_compiling():
         for t, name in ((x_min, "x_min"), (x_max, "x_max"), (y_min, "y_min"), (y_max, "y_max")):
-            _checks.finite(t, name, "box_conv2d")
-        if bool((x_max.detach() - x_min.detach() < -1).any()) or bool((y_max.detach() - y_min.detach() < -1).any()):
+            _checks.finite(_func.plain(t), name, "box_conv2d")
+        p = _func.plain(params).detach()
+        if bool((p[..., 1] - p[..., 0] < -1).any()) or bool((p[..., 3] - p[..., 2] < -1).any()):
             raise RuntimeError("box_conv2d(): expected x_max >= x_min - 1 and y_max >= y_min - 1 (boxes of size >= 0)")
-    return _box_conv_sample(input, x_min, x_max, y_min, y_max, normalized)
+    return _box_conv_sample(input, params, normalized)
 
 
 # Input channels per box_sample call of box_conv2d: the call's float64 table (cc channels), grid
@@ -166,14 +169,13 @@ class _BoxConv(torch.autograd.Function):
         return g_input, g_params, None
 
 
-def _box_conv_sample(input: Tensor, x_min: Tensor, x_max: Tensor, y_min: Tensor, y_max: Tensor, normalized: bool):
-    """box_conv2d: the fused CPU kernel for float32 and float64 images, else :class:`_BoxConv`.
+def _box_conv_sample(input: Tensor, params: Tensor, normalized: bool):
+    """box_conv2d of the four edges stacked as ``(C, F, 4)``.
 
-    The four edges go stacked as ``(C, F, 4)``.
+    The fused CPU kernel for float32 and float64 images, else :class:`_BoxConv`.
     """
-    params = torch.stack((x_min, x_max, y_min, y_max), -1)
     dtype = torch.promote_types(params.dtype, torch.float32)
-    if input.device.type == "cpu" and input.dtype in (torch.float32, torch.float64) and not _func.transformed():
+    if input.device.type == "cpu" and input.dtype in (torch.float32, torch.float64):
         return torch.ops.torchsat._box_conv2d(input, params.to(dtype), normalized)
     return _BoxConv.apply(input, params.to(dtype), normalized)
 

@@ -13,4 +13,7 @@ TORCH_LIBRARY_FRAGMENT(torchsat, m) {
   m.def(
       "_box_conv2d_backward(Tensor grad, Tensor input, Tensor params, bool normalized, bool[2] output_mask) -> "
       "(Tensor, Tensor)");
+  // The tangent of _box_conv2d for a tangent t_params of params (the forward-mode derivative with
+  // respect to the box edges; the one of the input is _box_conv2d of its tangent).
+  m.def("_box_conv2d_jvp(Tensor input, Tensor params, Tensor t_params, bool normalized) -> Tensor");
 }

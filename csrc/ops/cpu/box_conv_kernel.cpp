@@ -1,4 +1,4 @@
-// CPU kernels of torchsat::_box_conv2d and torchsat::_box_conv2d_backward.
+// CPU kernels of torchsat::_box_conv2d, torchsat::_box_conv2d_backward and torchsat::_box_conv2d_jvp.
 //
 // A box of box convolution is fixed per (channel, filter): along each axis it is a correlation
 // with the weights of a box [lo, hi] over the pixel cells [k, k + 1] (cells floor(lo) and
@@ -252,6 +252,53 @@ struct BackwardPlane {
   }
 };
 
+// out[j] += w * v[j + d] over the j with 0 <= j + d < n.
+TS_INLINE void add_shifted(double* out, const double* v, int64_t n, int64_t d, double w) {
+  const int64_t j0 = std::min(std::max(-d, int64_t(0)), n), j1 = std::max(j0, std::min(n - d, n));
+  for (int64_t j = j0; j < j1; ++j) out[j] += w * v[j + d];
+}
+
+// The tangent of the output planes of one input plane for tangents t (F x 4) of its filters'
+// edges: the edge derivatives of BackwardPlane per pixel, weighted by the tangents.
+template <typename scalar_t>
+struct JvpPlane {
+  template <Simd L>
+  TS_INLINE static void run(const Boxes& b, const scalar_t* x, const double* t, int64_t n, int64_t c, scalar_t* out) {
+    const int64_t H = b.H, W = b.W, F = b.F, HW = H * W;
+    std::vector<double> X(HW), P((H + 1) * W), HX(HW), v(W), q(W + 1), o(W), r(W);
+    to_double(x + (n * b.C + c) * HW, HW, X.data());
+    column_prefix(X.data(), H, W, P.data());
+    for (int64_t f = 0; f < F; ++f) {
+      const Edges &ey = b.ey[c * F + f], &ex = b.ex[c * F + f];
+      const double scale = ey.scale * ex.scale;
+      const double* tf = t + (c * F + f) * 4;  // tangents of x_min, x_max, y_min, y_max
+      if (!ey.point)  // the columns' box of every input row, under the row edges
+        for (int64_t k = 0; k < H; ++k) cols_box<L>(ex, X.data() + k * W, W, 1.0, q.data(), HX.data() + k * W);
+      double k_out = 0.0;  // the normalized boxes' d(1 / size)
+      if (b.normalized && !ey.point) k_out += (tf[0] - tf[1]) / ey.size;
+      if (b.normalized && !ex.point) k_out += (tf[2] - tf[3]) / ex.size;
+      scalar_t* dst = out + ((n * b.C + c) * F + f) * HW;
+      for (int64_t i = 0; i < H; ++i) {
+        rows_box(ey, X.data(), P.data(), H, W, i, v.data());
+        std::fill(r.begin(), r.end(), 0.0);
+        if (k_out != 0.0) {
+          cols_box<L>(ex, v.data(), W, scale, q.data(), o.data());
+          for (int64_t j = 0; j < W; ++j) r[j] = k_out * o[j];
+        }
+        if (!ex.point) {
+          add_shifted(r.data(), v.data(), W, ex.b, scale * tf[3]);
+          add_shifted(r.data(), v.data(), W, ex.a, -scale * tf[2]);
+        }
+        if (!ey.point) {
+          if (i + ey.b >= 0 && i + ey.b < H) add_shifted(r.data(), HX.data() + (i + ey.b) * W, W, 0, scale * tf[1]);
+          if (i + ey.a >= 0 && i + ey.a < H) add_shifted(r.data(), HX.data() + (i + ey.a) * W, W, 0, -scale * tf[0]);
+        }
+        for (int64_t j = 0; j < W; ++j) dst[i * W + j] = static_cast<scalar_t>(r[j]);
+      }
+    }
+  }
+};
+
 at::Tensor box_conv2d_cpu(const at::Tensor& input_in, const at::Tensor& params, bool normalized) {
   const char* fn = "_box_conv2d";
   check_box_conv_args(input_in, params, fn);
@@ -305,11 +352,34 @@ std::tuple<at::Tensor, at::Tensor> box_conv2d_backward_cpu(const at::Tensor& gra
   return {g_input, g_params};
 }
 
+at::Tensor box_conv2d_jvp_cpu(const at::Tensor& input_in, const at::Tensor& params, const at::Tensor& t_params,
+                              bool normalized) {
+  const char* fn = "_box_conv2d_jvp";
+  check_box_conv_args(input_in, params, fn);
+  TORCH_CHECK(t_params.sizes() == params.sizes() && at::isFloatingType(t_params.scalar_type()), fn,
+              "(): expected t_params to be a floating tensor of the params shape ", params.sizes(), ", but got ",
+              t_params.sizes());
+  const Boxes b = boxes_of(input_in, params, normalized, fn);
+  const at::Tensor input = input_in.contiguous(), t = t_params.to(at::kDouble).contiguous();
+  at::Tensor out = at::empty({b.N, b.C * b.F, b.H, b.W}, input.options());
+  if (out.numel() == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "box_conv2d_jvp_cpu", [&] {
+    const scalar_t* x = input.const_data_ptr<scalar_t>();
+    scalar_t* o = out.data_ptr<scalar_t>();
+    at::parallel_for(0, b.N * b.C, 1, [&](int64_t t0, int64_t t1) {
+      for (int64_t k = t0; k < t1; ++k)
+        dispatch<JvpPlane<scalar_t>>(kernel_level(), b, x, t.const_data_ptr<double>(), k / b.C, k % b.C, o);
+    });
+  });
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY_IMPL(torchsat, CPU, m) {
   m.impl("_box_conv2d", &box_conv2d_cpu);
   m.impl("_box_conv2d_backward", &box_conv2d_backward_cpu);
+  m.impl("_box_conv2d_jvp", &box_conv2d_jvp_cpu);
 }
 
 }  // namespace cpu
