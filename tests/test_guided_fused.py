@@ -112,9 +112,14 @@ def test_route(gen) -> None:
     fused = "torchsat::_guided_filter"
     assert fused in _ops(lambda: torchsat.guided_filter(guide, x, 2, 1e-2))
     assert fused in _ops(lambda: torchsat.guided_filter(guide, x, 2, torch.tensor([1e-2])))
+    assert fused in _ops(lambda: torchsat.nn.GuidedFilter(2, 1e-2)(guide, x))  # a 0-d radius buffer
     others = {
         "circular border": lambda: torchsat.guided_filter(guide, x, 2, 1e-2, border="circular"),
-        "radius tensor": lambda: torchsat.guided_filter(guide, x, torch.tensor(2.0), 1e-2),
+        "radius map": lambda: torchsat.guided_filter(guide, x, torch.full((1, 1, 12, 12), 2.0), 1e-2),
+        "radius needing a gradient": lambda: torchsat.guided_filter(
+            guide, x, torch.tensor(2.0, requires_grad=True), 1e-2
+        ),
+        "learnable module": lambda: torchsat.nn.GuidedFilter(2, 1e-2, learnable=True)(guide, x),
         "subsample": lambda: torchsat.guided_filter(guide, x, 2, 1e-2, subsample=2),
         "window wider than the image": lambda: torchsat.guided_filter(guide, x, 11, 1e-2),
         "two guide channels": lambda: torchsat.guided_filter(guide[:, :2], x, 2, 1e-2),

@@ -156,17 +156,31 @@ def guided_filter(
     r = radius if isinstance(radius, Tensor) else _checks.number(radius, "radius", "guided_filter")
     eps_t = torch.as_tensor(eps, dtype=dtype, device=guide.device)
     eps_t = eps_t.reshape(-1, 1, 1, 1) if eps_t.dim() > 0 else eps_t
-    if subsample == 1 and _fused(guide, r, eps_t, border):
+    number = _number(r)
+    if subsample == 1 and number is not None and _fused(guide, number, eps_t, border):
         eps_n = eps_t.reshape(-1).expand(guide.shape[0]) if eps_t.numel() == 1 else eps_t.reshape(-1)
-        return _lib._guided_filter(guide, input, r, eps_n, border)
+        return _lib._guided_filter(guide, input, number, eps_n, border)
     return composed(guide, input, r, eps_t, border, subsample)
 
 
-def _fused(guide: Tensor, r: float | Tensor, eps: Tensor, border: str) -> bool:
+def _number(r: float | Tensor) -> float | None:
+    """The radius as a number where it is one, else None.
+
+    A number, or a 0-d tensor that needs no gradient (nn.GuidedFilter's buffer), finite and >= 0
+    (else the composition words the error).
+    """
+    if not isinstance(r, Tensor):
+        return r
+    if r.dim() != 0 or r.requires_grad or torch.compiler.is_compiling() or _func.transformed():
+        return None
+    v = float(r)
+    return v if math.isfinite(v) and v >= 0 else None
+
+
+def _fused(guide: Tensor, r: float, eps: Tensor, border: str) -> bool:
     """Whether the fused CPU kernel applies (torch.func transforms take the composition)."""
     return (
-        not isinstance(r, Tensor)
-        and guide.device.type == "cpu"
+        guide.device.type == "cpu"
         and guide.dtype in (torch.float32, torch.float64)
         and guide.shape[1] in (1, 3)
         and border in FUSED_BORDERS

@@ -361,8 +361,9 @@ class GuidedFilter(nn.Module):
         True
 
     Note:
-        The cost of :func:`torchsat.guided_filter`: two box filters over stacked statistics,
-        O(1) per pixel for any radius.
+        The cost of :func:`torchsat.guided_filter`: O(1) per pixel for any radius; a learnable
+        radius is a tensor, which takes the composed filter (two box filters over stacked
+        statistics, about 3 times the fused kernels' forward).
     """
 
     def __init__(
