@@ -327,7 +327,9 @@ std::tuple<at::Tensor, at::Tensor> box_conv2d_backward_cpu(const at::Tensor& gra
               "(): expected grad of shape ", at::IntArrayRef(oshape), " and the input's dtype, but got ",
               dtype_name(grad_in.scalar_type()), " of shape ", grad_in.sizes());
   const at::Tensor input = input_in.contiguous(), grad = grad_in.contiguous();
-  at::Tensor g_input = mask[0] ? (b.F > 0 ? at::empty_like(input) : at::zeros_like(input)) : at::empty({0}, input.options());
+  // every plane is written once where there are filters to write it
+  at::Tensor g_input = mask[0] ? (b.F > 0 ? at::empty_like(input) : at::zeros_like(input))
+                               : at::empty({0}, input.options());
   std::vector<double> shares(mask[1] ? b.N * b.C * b.F * 4 : 0, 0.0);
   if (input.numel() > 0 && b.F > 0 && (mask[0] || mask[1])) {
     AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "box_conv2d_backward_cpu", [&] {

@@ -14,6 +14,11 @@
 //   made and kept in a ring of the 2 K + 3 rows that the vertical windows read; a running sum
 //   over the ring gives the output rows.
 //
+// The row kernels (statistics, boxes along x, window steps, the pixelwise solve and chain rule,
+// the output rows) are compiled once per SIMD level and dispatched per row; the bands that drive
+// them are plain code. Inlining the bands into each level's body instead compiled 9x slower
+// (184 s against 20 s for this file) for 5 % of speed.
+//
 // A window of radius r (He et al.'s; box_filter radius r + 0.5) along an axis covers the pixels
 // within K = floor(r) whole and the two pixels at K + 1 by f = r - K. Every sum is float64, and
 // running sums are updated by differences: their error is that of a window, not of an image.
@@ -45,6 +50,7 @@
 #include "ops/cpu/box_common.h"
 #include "ops/cpu/scan.h"
 #include "ops/cpu/simd.h"
+#include "ops/cpu/vec.h"
 
 namespace torchsat {
 namespace cpu {
@@ -116,16 +122,14 @@ TS_INLINE double lane_sum(V v) {
   }
 }
 
-// The box of one row along x: out[x] = scale * post[x] * (window sum at x of pre * row).
-template <Simd L>
-class RowBox {
- public:
-  explicit RowBox(const BoxAxis& a) : a_(a), pad_(a.n + 2 * a.K + 2), d_(a.n), cum_(a.n + 1) {}
-
-  TS_INLINE void run(const double* row, const double* pre, const double* post, double scale, double* out) {
-    const int64_t n = a_.n, K = a_.K, L2 = n + 2 * K + 2;
-    const int64_t* map = a_.map.data();
-    double* p = pad_.data();
+// The box of one row along x: out[x] = scale * post[x] * (window sum at x of pre * row); pad, d
+// and cum are scratch of n + 2 K + 2, n and n + 1 values.
+struct RowBoxKernel {
+  template <Simd L>
+  TS_INLINE static void run(const BoxAxis& a, double* p, double* d, double* cum, const double* row, const double* pre,
+                            const double* post, double scale, double* out) {
+    const int64_t n = a.n, K = a.K, L2 = n + 2 * K + 2;
+    const int64_t* map = a.map.data();
     // the border cells through the map, the image itself as a copy
     for (int64_t j = 0; j < K + 1; ++j) p[j] = map[j] < 0 ? 0.0 : pre ? row[map[j]] * pre[map[j]] : row[map[j]];
     for (int64_t j = n + K + 1; j < L2; ++j) p[j] = map[j] < 0 ? 0.0 : pre ? row[map[j]] * pre[map[j]] : row[map[j]];
@@ -137,27 +141,42 @@ class RowBox {
     double acc0 = 0.0;
     for (int64_t j = 1; j <= 2 * K + 1; ++j) acc0 += p[j];
     // the window sum at x + 1 is that at x plus d[x]; cum[x] = d[0] + ... + d[x - 1]
-    double* d = d_.data();
-    double* cum = cum_.data();
     for (int64_t x = 0; x + 1 < n; ++x) d[x] = p[x + 2 * K + 2] - p[x + 1];
     prefix_row<L>(d, cum, n - 1);
-    const double f = a_.f;
+    const double f = a.f;
     const double* hi = p + 2 * K + 2;
     for (int64_t x = 0; x < n; ++x) out[x] = scale * post[x] * (acc0 + cum[x] + f * (p[x] + hi[x]));
+  }
+};
+
+class RowBox {
+ public:
+  explicit RowBox(const BoxAxis& a) : a_(a), pad_(a.n + 2 * a.K + 2), d_(a.n), cum_(a.n + 1) {}
+
+  void run(const double* row, const double* pre, const double* post, double scale, double* out) {
+    dispatch<RowBoxKernel>(level_, a_, pad_.data(), d_.data(), cum_.data(), row, pre, post, scale, out);
   }
 
  private:
   const BoxAxis& a_;
   std::vector<double> pad_, d_, cum_;
+  Simd level_ = kernel_level();
 };
 
 // out[k] = sum[k] + f * (a[k] + c[k]); sum[k] += a[k] - b[k].
-TS_INLINE void window_step(double* out, double* sum, const double* a, const double* b, const double* c, double f,
-                           int64_t m) {
-  for (int64_t k = 0; k < m; ++k) {
-    out[k] = sum[k] + f * (a[k] + c[k]);
-    sum[k] += a[k] - b[k];
+struct WindowStep {
+  template <Simd L>
+  TS_INLINE static void run(double* out, double* sum, const double* a, const double* b, const double* c, double f,
+                            int64_t m) {
+    for (int64_t k = 0; k < m; ++k) {
+      out[k] = sum[k] + f * (a[k] + c[k]);
+      sum[k] += a[k] - b[k];
+    }
   }
+};
+inline void window_step(double* out, double* sum, const double* a, const double* b, const double* c, double f,
+                        int64_t m) {
+  dispatch<WindowStep>(kernel_level(), out, sum, a, b, c, f, m);
 }
 
 // Window sums along y of P planes of rows made on demand: make(r, out) writes the P planes (row
@@ -169,16 +188,15 @@ class ColumnStream {
   ColumnStream(const BoxAxis& ay, int64_t P, int64_t W, Make& make)
       : ay_(ay), m_(P * W), make_(make), sum_(m_), a_(m_), b_(m_), c_(m_), zero_(m_, 0.0) {}
 
-  TS_INLINE void start(int64_t r) {
+  void start(int64_t r) {
     r_ = r;
     std::fill(sum_.begin(), sum_.end(), 0.0);
     for (int64_t v = r - ay_.K; v <= r + ay_.K; ++v) {
-      const double* row = make(ay_.src(v), a_.data());
-      for (int64_t k = 0; k < m_; ++k) sum_[k] += row[k];
+      accumulate(sum_.data(), make(ay_.src(v), a_.data()), m_);
     }
   }
 
-  TS_INLINE void next(double* out) {
+  void next(double* out) {
     const int64_t K = ay_.K;
     const double* a = make(ay_.src(r_ + K + 1), a_.data());
     const double* b = make(ay_.src(r_ - K), b_.data());
@@ -188,7 +206,7 @@ class ColumnStream {
   }
 
  private:
-  TS_INLINE const double* make(int64_t s, double* buf) {
+  const double* make(int64_t s, double* buf) {
     if (s < 0) return zero_.data();
     make_(s, buf);
     return buf;
@@ -207,24 +225,23 @@ class RowRing {
   RowRing(const BoxAxis& ay, int64_t P, int64_t W)
       : ay_(ay), m_(P * W), slots_(2 * ay.K + 3), rows_(slots_ * m_), sum_(m_), zero_(m_, 0.0) {}
 
-  TS_INLINE double* slot(int64_t r) { return rows_.data() + (r % slots_) * m_; }
+  double* slot(int64_t r) { return rows_.data() + (r % slots_) * m_; }
 
-  TS_INLINE void start(int64_t y) {
+  void start(int64_t y) {
     std::fill(sum_.begin(), sum_.end(), 0.0);
     for (int64_t v = y - ay_.K; v <= y + ay_.K; ++v) {
-      const double* row = at(v);
-      for (int64_t k = 0; k < m_; ++k) sum_[k] += row[k];
+      accumulate(sum_.data(), at(v), m_);
     }
   }
 
   // The unscaled window sum at y (the row after the last one asked for, or the one of start()).
-  TS_INLINE void next(int64_t y, double* out) {
+  void next(int64_t y, double* out) {
     const int64_t K = ay_.K;
     window_step(out, sum_.data(), at(y + K + 1), at(y - K), ay_.f != 0.0 ? at(y - K - 1) : zero_.data(), ay_.f, m_);
   }
 
  private:
-  TS_INLINE const double* at(int64_t v) {
+  const double* at(int64_t v) {
     const int64_t s = ay_.src(v);
     return s < 0 ? zero_.data() : slot(s);
   }
@@ -245,6 +262,7 @@ constexpr int pair_slot(int i, int j) {
 // The problem: contiguous (N, Cg, H, W) guide, (N, C, H, W) input, the two axes, eps per sample.
 template <typename scalar_t, int CG>
 struct Guided {
+  static constexpr int kGuide = CG;
   const scalar_t* guide;
   const scalar_t* input;
   int64_t N, C, H, W;
@@ -370,6 +388,144 @@ TS_INLINE V chain_at(const double* m, const double* ga, int64_t W, int64_t C, do
   return g_eps;
 }
 
+// The row kernels of the bands, one body per SIMD level (the bands themselves only orchestrate).
+
+// The S statistic planes of row r (Guided::statistics).
+struct StatisticsRow {
+  template <Simd L, typename G>
+  TS_INLINE static void run(const G& g, int64_t n, int64_t r, double* out) {
+    g.statistics(n, r, out);
+  }
+};
+
+// The P = (Cg + 1) C products of row r of the output gradient, pre-scaled by the adjoint boxes'
+// pre_t, after the S statistics in out: grad_c I_i (plane i * C + c), grad_c (plane Cg C + c).
+struct GradientRow {
+  template <Simd L, typename G, typename scalar_t>
+  TS_INLINE static void run(const G& g, const scalar_t* grad, int64_t n, int64_t r, double* out) {
+    constexpr int CG = G::kGuide;
+    const int64_t W = g.W, C = g.C;
+    g.statistics(n, r, out);
+    double* o = out + g.S() * W;
+    const double w = g.ay.pre_t[r];
+    for (int64_t c = 0; c < C; ++c) {
+      const scalar_t* gq = grad + ((n * C + c) * g.H + r) * W;
+      double* gb = o + (CG * C + c) * W;
+      if (g.ax.plain_t)
+        for (int64_t x = 0; x < W; ++x) gb[x] = w * static_cast<double>(gq[x]);
+      else
+        for (int64_t x = 0; x < W; ++x) gb[x] = w * g.ax.pre_t[x] * static_cast<double>(gq[x]);
+      for (int i = 0; i < CG; ++i) {
+        double* ga = o + (i * C + c) * W;
+        for (int64_t x = 0; x < W; ++x) ga[x] = gb[x] * out[i * W + x];
+      }
+    }
+  }
+};
+
+// coefficients_at over a row of W pixels.
+template <int CG>
+struct CoefficientRow {
+  template <Simd L>
+  TS_INLINE static void run(const double* m, int64_t W, int64_t C, double eps, double* coef) {
+    constexpr int N = lanes8<L>() ? 8 : 4;
+    int64_t x = 0;
+    for (; x + N <= W; x += N) coefficients_at<CG, vec<double, N>>(m + x, W, C, eps, coef + x);
+    for (; x < W; ++x) coefficients_at<CG, double>(m + x, W, C, eps, coef + x);
+  }
+};
+
+// chain_at over a row of W pixels; returns the row's d(loss)/d(eps).
+template <int CG>
+struct ChainRow {
+  template <Simd L>
+  TS_INLINE static double run(const double* m, const double* ga, int64_t W, int64_t C, double eps, double* gm,
+                              double* a_out) {
+    constexpr int N = lanes8<L>() ? 8 : 4;
+    vec<double, N> acc = vec<double, N>{} + 0.0;
+    double tail = 0.0;
+    int64_t x = 0;
+    for (; x + N <= W; x += N)
+      acc += chain_at<CG, vec<double, N>>(m + x, ga + x, W, C, eps, gm + x, a_out ? a_out + x : nullptr);
+    for (; x < W; ++x) tail += chain_at<CG, double>(m + x, ga + x, W, C, eps, gm + x, a_out ? a_out + x : nullptr);
+    return tail + lane_sum(acc);
+  }
+};
+
+// Output row y of a band: q_c = (mean(a) . I + mean(b))_c from the ring's window sums o.
+struct OutputRow {
+  template <Simd L, typename G, typename scalar_t>
+  TS_INLINE static void run(const G& g, int64_t n, int64_t y, const double* o, scalar_t* out) {
+    constexpr int CG = G::kGuide;
+    const int64_t W = g.W, C = g.C, H = g.H;
+    const double sy = g.ay.post[y];
+    const scalar_t* I[CG];
+    for (int i = 0; i < CG; ++i) I[i] = g.guide_row(n, i, y);
+    for (int64_t c = 0; c < C; ++c) {
+      scalar_t* q = out + ((n * C + c) * H + y) * W;
+      const double* mb = o + (CG * C + c) * W;
+      const double* ma[CG];
+      for (int i = 0; i < CG; ++i) ma[i] = o + (i * C + c) * W;
+      for (int64_t x = 0; x < W; ++x) {
+        double acc = mb[x];
+        for (int i = 0; i < CG; ++i) acc += ma[i][x] * static_cast<double>(I[i][x]);
+        q[x] = static_cast<scalar_t>(sy * acc);
+      }
+    }
+  }
+};
+
+// Gradient row y of a band from the ring's window sums o: the A = Cg C coefficient means (where
+// the guide's gradient is asked for), then B^T of the statistics' gradients; acc: W scratch.
+struct GradientOutputRow {
+  template <Simd L, typename G, typename scalar_t>
+  TS_INLINE static void run(const G& g, const scalar_t* grad, int64_t n, int64_t y, const double* o, int64_t A,
+                            double* acc, scalar_t* out_g, scalar_t* out_p) {
+    constexpr int CG = G::kGuide;
+    const int64_t W = g.W, C = g.C, H = g.H, ip = CG + C + pairs_of(CG);
+    auto grad_row = [&](int64_t c, int64_t r) TS_INLINE_LAMBDA { return grad + ((n * C + c) * H + r) * W; };
+    const double sa = g.ay.post[y], sg = g.ay.post_t[y];
+    const double* gs = o + A * W;  // B^T of the statistics' gradients (unscaled along y)
+    const scalar_t* I[CG];
+    for (int i = 0; i < CG; ++i) I[i] = g.guide_row(n, i, y);
+    if (out_p) {
+      for (int64_t c = 0; c < C; ++c) {
+        scalar_t* gp = out_p + ((n * C + c) * H + y) * W;
+        const double* gmp = gs + (CG + c) * W;
+        const double* gip[CG];
+        for (int i = 0; i < CG; ++i) gip[i] = gs + (ip + i * C + c) * W;
+        for (int64_t x = 0; x < W; ++x) {
+          double s = gmp[x];
+          for (int i = 0; i < CG; ++i) s += gip[i][x] * static_cast<double>(I[i][x]);
+          gp[x] = static_cast<scalar_t>(sg * s);
+        }
+      }
+    }
+    if (out_g) {
+      for (int i = 0; i < CG; ++i) {
+        const double* gii[CG];
+        for (int j = 0; j < CG; ++j) gii[j] = gs + (CG + C + pair_slot<CG>(i, j)) * W;
+        const double* gmi = gs + i * W;
+        for (int64_t x = 0; x < W; ++x) {
+          double s = gmi[x];
+          for (int j = 0; j < CG; ++j) s += gii[j][x] * static_cast<double>(I[j][x]) * (i == j ? 2.0 : 1.0);
+          acc[x] = sg * s;
+        }
+        for (int64_t c = 0; c < C; ++c) {
+          const double* gip = gs + (ip + i * C + c) * W;
+          const double* ma = o + (i * C + c) * W;
+          const scalar_t* p = g.input_row(n, c, y);
+          const scalar_t* gq = grad_row(c, y);
+          for (int64_t x = 0; x < W; ++x)
+            acc[x] += sg * gip[x] * static_cast<double>(p[x]) + sa * ma[x] * static_cast<double>(gq[x]);
+        }
+        scalar_t* gI = out_g + ((n * CG + i) * H + y) * W;
+        for (int64_t x = 0; x < W; ++x) gI[x] = static_cast<scalar_t>(acc[x]);
+      }
+    }
+  }
+};
+
 // Bands of rows per sample: enough tasks for the threads, each band at least a few windows high
 // (the rows above and below a band are made twice).
 int64_t bands_of(int64_t N, int64_t H, int64_t K) {
@@ -379,170 +535,90 @@ int64_t bands_of(int64_t N, int64_t H, int64_t K) {
 }
 
 template <typename scalar_t, int CG>
-struct ForwardBand {
-  template <Simd L>
-  TS_INLINE static void run(const Guided<scalar_t, CG>& g, int64_t n, int64_t y0, int64_t y1, scalar_t* out) {
-    constexpr int N = lanes8<L>() ? 8 : 4;
-    const int64_t W = g.W, H = g.H, C = g.C, S = g.S(), P = g.coefs(), K = g.ay.K;
-    const BoxAxis &ay = g.ay, &ax = g.ax;
-    const double eps = g.eps[n];
-    auto make = [&](int64_t r, double* buf) TS_INLINE_LAMBDA { g.statistics(n, r, buf); };
-    ColumnStream<decltype(make)> column(ay, S, W, make);
-    RowRing ring(ay, P, W);
-    RowBox<L> box(ax);
-    std::vector<double> v(S * W), m(S * W), coef(P * W), o(P * W);
-    const int64_t lo = std::max<int64_t>(0, y0 - K - 1);
-    column.start(lo);
-    int64_t next = lo;
-    auto upto = [&](int64_t y) TS_INLINE_LAMBDA {
-      for (const int64_t last = std::min(H - 1, y + K + 1); next <= last; ++next) {
-        column.next(v.data());
-        for (int64_t s = 0; s < S; ++s) box.run(v.data() + s * W, nullptr, ax.post.data(), ay.post[next], m.data() + s * W);
-        int64_t x = 0;
-        for (; x + N <= W; x += N) coefficients_at<CG, vec<double, N>>(m.data() + x, W, C, eps, coef.data() + x);
-        for (; x < W; ++x) coefficients_at<CG, double>(m.data() + x, W, C, eps, coef.data() + x);
-        double* dst = ring.slot(next);
-        for (int64_t q = 0; q < P; ++q) box.run(coef.data() + q * W, nullptr, ax.post.data(), 1.0, dst + q * W);
-      }
-    };
-    upto(y0);
-    ring.start(y0);
-    for (int64_t y = y0; y < y1; ++y) {
-      upto(y);
-      ring.next(y, o.data());
-      const double sy = ay.post[y];
-      const scalar_t* I[CG];
-      for (int i = 0; i < CG; ++i) I[i] = g.guide_row(n, i, y);
-      for (int64_t c = 0; c < C; ++c) {
-        scalar_t* q = out + ((n * C + c) * H + y) * W;
-        const double* mb = o.data() + (CG * C + c) * W;
-        const double* ma[CG];
-        for (int i = 0; i < CG; ++i) ma[i] = o.data() + (i * C + c) * W;
-        for (int64_t x = 0; x < W; ++x) {
-          double acc = mb[x];
-          for (int i = 0; i < CG; ++i) acc += ma[i][x] * static_cast<double>(I[i][x]);
-          q[x] = static_cast<scalar_t>(sy * acc);
-        }
-      }
+void forward_band(const Guided<scalar_t, CG>& g, int64_t n, int64_t y0, int64_t y1, scalar_t* out) {
+  const Simd level = kernel_level();
+  const int64_t W = g.W, H = g.H, C = g.C, S = g.S(), P = g.coefs(), K = g.ay.K;
+  const BoxAxis &ay = g.ay, &ax = g.ax;
+  const double eps = g.eps[n];
+  auto make = [&](int64_t r, double* buf) { dispatch<StatisticsRow>(level, g, n, r, buf); };
+  ColumnStream<decltype(make)> column(ay, S, W, make);
+  RowRing ring(ay, P, W);
+  RowBox box(ax);
+  std::vector<double> v(S * W), m(S * W), coef(P * W), o(P * W);
+  const int64_t lo = std::max<int64_t>(0, y0 - K - 1);
+  column.start(lo);
+  int64_t next = lo;
+  auto upto = [&](int64_t y) {
+    for (const int64_t last = std::min(H - 1, y + K + 1); next <= last; ++next) {
+      column.next(v.data());
+      for (int64_t s = 0; s < S; ++s)
+        box.run(v.data() + s * W, nullptr, ax.post.data(), ay.post[next], m.data() + s * W);
+      dispatch<CoefficientRow<CG>>(level, m.data(), W, C, eps, coef.data());
+      double* dst = ring.slot(next);
+      for (int64_t q = 0; q < P; ++q) box.run(coef.data() + q * W, nullptr, ax.post.data(), 1.0, dst + q * W);
     }
+  };
+  upto(y0);
+  ring.start(y0);
+  for (int64_t y = y0; y < y1; ++y) {
+    upto(y);
+    ring.next(y, o.data());
+    dispatch<OutputRow>(level, g, n, y, o.data(), out);
   }
-};
+}
 
 // The gradients of one band: guide and input (where out_g / out_p are given) and the band's
 // share of d(loss)/d(eps) (the return value).
 template <typename scalar_t, int CG>
-struct BackwardBand {
-  template <Simd L>
-  TS_INLINE static double run(const Guided<scalar_t, CG>& g, const scalar_t* grad, int64_t n, int64_t y0, int64_t y1,
-                              scalar_t* out_g, scalar_t* out_p) {
-    constexpr int N = lanes8<L>() ? 8 : 4;
-    const int64_t W = g.W, H = g.H, C = g.C, S = g.S(), P = g.coefs(), K = g.ay.K;
-    const BoxAxis &ay = g.ay, &ax = g.ax;
-    const double eps = g.eps[n];
-    const bool ring_needed = out_g || out_p;
-    const int64_t A = out_g ? CG * C : 0;  // the coefficient planes of the ring (the guide's direct term)
-    auto grad_row = [&](int64_t c, int64_t r) TS_INLINE_LAMBDA { return grad + ((n * C + c) * H + r) * W; };
-    // rows of the vertical-first pass: the S statistics, then the P products of the gradient
-    auto make = [&](int64_t r, double* buf) TS_INLINE_LAMBDA {
-      g.statistics(n, r, buf);
-      double* o = buf + S * W;
-      const double w = ay.pre_t[r];
-      for (int64_t c = 0; c < C; ++c) {
-        const scalar_t* gq = grad_row(c, r);
-        double* gb = o + (CG * C + c) * W;
-        if (ax.plain_t)
-          for (int64_t x = 0; x < W; ++x) gb[x] = w * static_cast<double>(gq[x]);
-        else
-          for (int64_t x = 0; x < W; ++x) gb[x] = w * ax.pre_t[x] * static_cast<double>(gq[x]);
-        for (int i = 0; i < CG; ++i) {
-          double* ga = o + (i * C + c) * W;
-          for (int64_t x = 0; x < W; ++x) ga[x] = gb[x] * buf[i * W + x];
-        }
-      }
-    };
-    ColumnStream<decltype(make)> column(ay, S + P, W, make);
-    RowRing ring(ay, ring_needed ? A + S : 0, W);
-    RowBox<L> box(ax);
-    std::vector<double> v((S + P) * W), m((S + P) * W), gm(S * W), a(A * W), o((A + S) * W), acc(W);
-    const int64_t lo = ring_needed ? std::max<int64_t>(0, y0 - K - 1) : y0;
-    column.start(lo);
-    int64_t next = lo;
-    double g_eps = 0.0;
-    auto upto = [&](int64_t y) TS_INLINE_LAMBDA {
-      for (const int64_t last = ring_needed ? std::min(H - 1, y + K + 1) : y; next <= last; ++next) {
-        column.next(v.data());
-        for (int64_t s = 0; s < S; ++s) box.run(v.data() + s * W, nullptr, ax.post.data(), ay.post[next], m.data() + s * W);
-        for (int64_t s = S; s < S + P; ++s)
-          box.run(v.data() + s * W, nullptr, ax.post_t.data(), ay.post_t[next], m.data() + s * W);
-        const double* gq = m.data() + S * W;
-        double* ap = A ? a.data() : nullptr;
-        vec<double, N> row_v = vec<double, N>{} + 0.0;
-        double row_eps = 0.0;
-        int64_t x = 0;
-        for (; x + N <= W; x += N)
-          row_v += chain_at<CG, vec<double, N>>(m.data() + x, gq + x, W, C, eps, gm.data() + x, ap ? ap + x : nullptr);
-        for (; x < W; ++x) row_eps += chain_at<CG, double>(m.data() + x, gq + x, W, C, eps, gm.data() + x, ap ? ap + x : nullptr);
-        if (next >= y0 && next < y1) g_eps += row_eps + lane_sum(row_v);
-        if (!ring_needed) continue;
-        double* dst = ring.slot(next);
-        for (int64_t q = 0; q < A; ++q) box.run(a.data() + q * W, nullptr, ax.post.data(), 1.0, dst + q * W);
-        const double* pre = ax.plain_t ? nullptr : ax.pre_t.data();
-        for (int64_t s = 0; s < S; ++s) box.run(gm.data() + s * W, pre, ax.post_t.data(), ay.pre_t[next], dst + (A + s) * W);
-      }
-    };
-    if (!ring_needed) {
-      upto(y1 - 1);
-      return g_eps;
+double backward_band(const Guided<scalar_t, CG>& g, const scalar_t* grad, int64_t n, int64_t y0, int64_t y1,
+                     scalar_t* out_g, scalar_t* out_p) {
+  const Simd level = kernel_level();
+  const int64_t W = g.W, H = g.H, C = g.C, S = g.S(), P = g.coefs(), K = g.ay.K;
+  const BoxAxis &ay = g.ay, &ax = g.ax;
+  const double eps = g.eps[n];
+  const bool ring_needed = out_g || out_p;
+  const int64_t A = out_g ? CG * C : 0;  // the coefficient planes of the ring (the guide's direct term)
+  // rows of the vertical-first pass: the S statistics, then the P products of the gradient
+  auto make = [&](int64_t r, double* buf) { dispatch<GradientRow>(level, g, grad, n, r, buf); };
+  ColumnStream<decltype(make)> column(ay, S + P, W, make);
+  RowRing ring(ay, ring_needed ? A + S : 0, W);
+  RowBox box(ax);
+  std::vector<double> v((S + P) * W), m((S + P) * W), gm(S * W), a(A * W), o((A + S) * W), acc(W);
+  const int64_t lo = ring_needed ? std::max<int64_t>(0, y0 - K - 1) : y0;
+  column.start(lo);
+  int64_t next = lo;
+  double g_eps = 0.0;
+  auto upto = [&](int64_t y) {
+    for (const int64_t last = ring_needed ? std::min(H - 1, y + K + 1) : y; next <= last; ++next) {
+      column.next(v.data());
+      for (int64_t s = 0; s < S; ++s)
+        box.run(v.data() + s * W, nullptr, ax.post.data(), ay.post[next], m.data() + s * W);
+      for (int64_t s = S; s < S + P; ++s)
+        box.run(v.data() + s * W, nullptr, ax.post_t.data(), ay.post_t[next], m.data() + s * W);
+      const double row_eps = dispatch<ChainRow<CG>>(level, m.data(), m.data() + S * W, W, C, eps, gm.data(),
+                                                    A ? a.data() : nullptr);
+      if (next >= y0 && next < y1) g_eps += row_eps;
+      if (!ring_needed) continue;
+      double* dst = ring.slot(next);
+      for (int64_t q = 0; q < A; ++q) box.run(a.data() + q * W, nullptr, ax.post.data(), 1.0, dst + q * W);
+      const double* pre = ax.plain_t ? nullptr : ax.pre_t.data();
+      for (int64_t s = 0; s < S; ++s)
+        box.run(gm.data() + s * W, pre, ax.post_t.data(), ay.pre_t[next], dst + (A + s) * W);
     }
-    upto(y0);
-    ring.start(y0);
-    const int64_t ip = CG + C + pairs_of(CG);
-    for (int64_t y = y0; y < y1; ++y) {
-      upto(y);
-      ring.next(y, o.data());
-      const double sa = ay.post[y], sg = ay.post_t[y];
-      const double* gs = o.data() + A * W;  // B^T of the statistics' gradients (unscaled along y)
-      const scalar_t* I[CG];
-      for (int i = 0; i < CG; ++i) I[i] = g.guide_row(n, i, y);
-      if (out_p) {
-        for (int64_t c = 0; c < C; ++c) {
-          scalar_t* gp = out_p + ((n * C + c) * H + y) * W;
-          const double* gmp = gs + (CG + c) * W;
-          const double* gip[CG];
-          for (int i = 0; i < CG; ++i) gip[i] = gs + (ip + i * C + c) * W;
-          for (int64_t x = 0; x < W; ++x) {
-            double s = gmp[x];
-            for (int i = 0; i < CG; ++i) s += gip[i][x] * static_cast<double>(I[i][x]);
-            gp[x] = static_cast<scalar_t>(sg * s);
-          }
-        }
-      }
-      if (out_g) {
-        for (int i = 0; i < CG; ++i) {
-          const double* gii[CG];
-          for (int j = 0; j < CG; ++j) gii[j] = gs + (CG + C + pair_slot<CG>(i, j)) * W;
-          const double* gmi = gs + i * W;
-          for (int64_t x = 0; x < W; ++x) {
-            double s = gmi[x];
-            for (int j = 0; j < CG; ++j) s += gii[j][x] * static_cast<double>(I[j][x]) * (i == j ? 2.0 : 1.0);
-            acc[x] = sg * s;
-          }
-          for (int64_t c = 0; c < C; ++c) {
-            const double* gip = gs + (ip + i * C + c) * W;
-            const double* ma = o.data() + (i * C + c) * W;
-            const scalar_t* p = g.input_row(n, c, y);
-            const scalar_t* gq = grad_row(c, y);
-            for (int64_t x = 0; x < W; ++x)
-              acc[x] += sg * gip[x] * static_cast<double>(p[x]) + sa * ma[x] * static_cast<double>(gq[x]);
-          }
-          scalar_t* gI = out_g + ((n * CG + i) * H + y) * W;
-          for (int64_t x = 0; x < W; ++x) gI[x] = static_cast<scalar_t>(acc[x]);
-        }
-      }
-    }
+  };
+  if (!ring_needed) {
+    upto(y1 - 1);
     return g_eps;
   }
-};
+  upto(y0);
+  ring.start(y0);
+  for (int64_t y = y0; y < y1; ++y) {
+    upto(y);
+    ring.next(y, o.data());
+    dispatch<GradientOutputRow>(level, g, grad, n, y, o.data(), A, acc.data(), out_g, out_p);
+  }
+  return g_eps;
+}
 
 template <typename scalar_t, int CG>
 Guided<scalar_t, CG> make_guided(const at::Tensor& guide, const at::Tensor& input, double radius,
@@ -587,8 +663,7 @@ at::Tensor guided_filter_cpu(const at::Tensor& guide_in, const at::Tensor& input
       at::parallel_for(0, g.N * bands, 1, [&](int64_t t0, int64_t t1) {
         for (int64_t t = t0; t < t1; ++t) {
           const int64_t n = t / bands, b = t % bands;
-          dispatch<ForwardBand<scalar_t, decltype(cg)::value>>(kernel_level(), g, n, g.H * b / bands,
-                                                                     g.H * (b + 1) / bands, o);
+          forward_band(g, n, g.H * b / bands, g.H * (b + 1) / bands, o);
         }
       });
     });
@@ -607,7 +682,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> guided_filter_backward_cpu(
               " of shape ", grad_in.sizes());
   const at::Tensor guide = guide_in.contiguous(), input = input_in.contiguous(), grad = grad_in.contiguous();
   // every row of a band is written once (zeros where there is no input channel to write them)
-  auto result = [&](const at::Tensor& t) { return input.numel() ? at::empty(t.sizes(), t.options()) : at::zeros_like(t); };
+  auto result = [&](const at::Tensor& t) {
+    return input.numel() ? at::empty(t.sizes(), t.options()) : at::zeros_like(t);
+  };
   at::Tensor g_guide = mask[0] ? result(guide) : at::Tensor();
   at::Tensor g_input = mask[1] ? result(input) : at::Tensor();
   at::Tensor g_eps = mask[2] ? at::zeros(eps.sizes(), eps.options().dtype(at::kDouble)) : at::Tensor();
@@ -622,8 +699,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> guided_filter_backward_cpu(
         at::parallel_for(0, g.N * bands, 1, [&](int64_t t0, int64_t t1) {
           for (int64_t t = t0; t < t1; ++t) {
             const int64_t n = t / bands, b = t % bands;
-            shares[t] = dispatch<BackwardBand<scalar_t, decltype(cg)::value>>(
-                kernel_level(), g, grad.const_data_ptr<scalar_t>(), n, g.H * b / bands, g.H * (b + 1) / bands, og, op);
+            shares[t] = backward_band(g, grad.const_data_ptr<scalar_t>(), n, g.H * b / bands,
+                                      g.H * (b + 1) / bands, og, op);
           }
         });
         if (mask[2]) {
