@@ -145,7 +145,7 @@ def guided_filter(
         borders ``"reflect"``, ``"symmetric"``, ``"normalize"``, ``"zeros"`` and windows inside
         the image (``floor(radius) + 1 < H, W``), fused kernels stream bands of rows and write
         only the result, forward and backward: O(1) per pixel for any radius (3 x 2048² colour,
-        r = 8, 2 threads, an AVX-512 EPYC: about 0.22 s forward, 0.8 s forward + backward; 33 and 22
+        r = 8, 2 threads, an AVX-512 EPYC: about 0.24 s forward, 0.8 s forward + backward; 19 and 15
         times ``kornia.filters.guided_blur``). Otherwise two :func:`torchsat.box_filter` calls over
         stacked channels (``Cg + C + Cg (Cg + 1) / 2 + Cg C`` statistics, then ``(Cg + 1) C``
         coefficients) and elementwise steps, about 3 times slower forward.
