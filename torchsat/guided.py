@@ -141,14 +141,15 @@ def guided_filter(
         tensor(True)
 
     Note:
-        On the CPU, with a number radius, ``Cg`` 1 or 3, float32 or float64 (after promotion), the
-        borders ``"reflect"``, ``"symmetric"``, ``"normalize"``, ``"zeros"`` and windows inside
-        the image (``floor(radius) + 1 < H, W``), fused kernels stream bands of rows and write
-        only the result, forward and backward: O(1) per pixel for any radius (3 x 2048² colour,
-        r = 8, 2 threads, an AVX-512 EPYC: about 0.24 s forward, 0.8 s forward + backward; 19 and 15
-        times ``kornia.filters.guided_blur``). Otherwise two :func:`torchsat.box_filter` calls over
-        stacked channels (``Cg + C + Cg (Cg + 1) / 2 + Cg C`` statistics, then ``(Cg + 1) C``
-        coefficients) and elementwise steps, about 3 times slower forward.
+        On the CPU, with a number radius (or a 0-d tensor that needs no gradient), ``Cg`` 1 or 3,
+        float32 or float64 (after promotion), the borders ``"reflect"``, ``"symmetric"``,
+        ``"normalize"``, ``"zeros"`` and windows inside the image (``floor(radius) + 1 < H, W``),
+        fused kernels stream bands of rows and write only the result, forward and backward: O(1)
+        per pixel for any radius (3 x 2048² colour, r = 8, 2 threads, an AVX-512 EPYC: about
+        0.24 s forward, 0.8 s forward + backward; 19 and 15 times ``kornia.filters.guided_blur``).
+        Otherwise two :func:`torchsat.box_filter` calls over stacked channels (``Cg + C +
+        Cg (Cg + 1) / 2 + Cg C`` statistics, then ``(Cg + 1) C`` coefficients) and elementwise
+        steps, about 3 times slower forward.
     """
     _check(guide, input, eps, subsample)
     dtype = torch.promote_types(guide.dtype, input.dtype)
@@ -171,7 +172,9 @@ def _number(r: float | Tensor) -> float | None:
     """
     if not isinstance(r, Tensor):
         return r
-    if r.dim() != 0 or r.requires_grad or torch.compiler.is_compiling() or _func.transformed():
+    if r.dim() != 0 or r.requires_grad or r.device.type != "cpu":
+        return None
+    if torch.compiler.is_compiling() or _func.transformed():
         return None
     v = float(r)
     return v if math.isfinite(v) and v >= 0 else None
