@@ -181,7 +181,9 @@ inline void window_step(double* out, double* sum, const double* a, const double*
 
 // Window sums along y of P planes of rows made on demand: make(r, out) writes the P planes (row
 // length W, plane stride W) of real row r. next() gives the unscaled window sum of the row the
-// stream is at and moves it one row down.
+// stream is at and moves it one row down. A step reads the rows entering (r + K + 1) and leaving
+// (r - K) the window and, for fractional windows, the one before (r - K - 1): the row that left
+// at the step before, kept rather than made again.
 template <typename Make>
 class ColumnStream {
  public:
@@ -190,6 +192,7 @@ class ColumnStream {
 
   void start(int64_t r) {
     r_ = r;
+    left_ = nullptr;
     std::fill(sum_.begin(), sum_.end(), 0.0);
     for (int64_t v = r - ay_.K; v <= r + ay_.K; ++v) {
       accumulate(sum_.data(), make(ay_.src(v), a_.data()), m_);
@@ -200,8 +203,12 @@ class ColumnStream {
     const int64_t K = ay_.K;
     const double* a = make(ay_.src(r_ + K + 1), a_.data());
     const double* b = make(ay_.src(r_ - K), b_.data());
-    const double* c = ay_.f != 0.0 ? make(ay_.src(r_ - K - 1), c_.data()) : zero_.data();
+    const double* c = ay_.f == 0.0 ? zero_.data() : left_ ? left_ : make(ay_.src(r_ - K - 1), c_.data());
     window_step(out, sum_.data(), a, b, c, ay_.f, m_);
+    if (ay_.f != 0.0) {  // row r - K is the next step's r - K - 1: its buffer becomes c_
+      std::swap(b_, c_);
+      left_ = b == zero_.data() ? b : c_.data();
+    }
     ++r_;
   }
 
@@ -215,6 +222,7 @@ class ColumnStream {
   int64_t m_;
   Make& make_;
   std::vector<double> sum_, a_, b_, c_, zero_;
+  const double* left_ = nullptr;  // the row that left the window at the step before
   int64_t r_ = 0;
 };
 
