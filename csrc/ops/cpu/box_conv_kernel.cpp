@@ -79,6 +79,10 @@ Edges edges_of(double lo, double hi, bool normalized, int64_t n) {
   return e;
 }
 
+// The j in [0, n) with j + d >= 0 start at from(d, n); those with j + d < n end at to(d, n).
+TS_INLINE int64_t from(int64_t d, int64_t n) { return std::min(std::max(-d, int64_t(0)), n); }
+TS_INLINE int64_t to(int64_t d, int64_t n) { return std::min(std::max(n - d, int64_t(0)), n); }
+
 // out[x] = the box (e) along the rows at output row i of a plane (rows of W values, X) from its
 // column-prefix table P ((n + 1) rows: P[r] the sum of the rows above r).
 TS_INLINE void rows_box(const Edges& e, const double* X, const double* P, int64_t n, int64_t W, int64_t i,
@@ -107,7 +111,7 @@ template <Simd L>
 TS_INLINE void cols_box(const Edges& e, const double* v, int64_t n, double scale, double* Q, double* out) {
   auto at = [&](int64_t k) TS_INLINE_LAMBDA { return k >= 0 && k < n ? v[k] : 0.0; };
   if (e.one) {
-    const int64_t j0 = std::min(std::max(-e.a, int64_t(0)), n), j1 = std::min(std::max(n - e.a, int64_t(0)), n);
+    const int64_t j0 = from(e.a, n), j1 = to(e.a, n);
     const double w = scale * e.wa;
     for (int64_t j = 0; j < j0; ++j) out[j] = 0.0;
     for (int64_t j = j0; j < j1; ++j) out[j] = w * v[j + e.a];
@@ -117,7 +121,7 @@ TS_INLINE void cols_box(const Edges& e, const double* v, int64_t n, double scale
   prefix_row<L>(v, Q, n);
   auto q = [&](int64_t k) TS_INLINE_LAMBDA { return Q[std::min(std::max(k, int64_t(0)), n)]; };
   // the columns whose four reads are all inside: j + a >= 0 and j + b <= n - 1
-  const int64_t j0 = std::min(std::max(-e.a, int64_t(0)), n), j1 = std::max(j0, std::min(n - e.b, n));
+  const int64_t j0 = from(e.a, n), j1 = std::max(j0, to(e.b, n));
   for (int64_t j = 0; j < j0; ++j)
     out[j] = scale * (q(j + e.b) - q(j + e.a + 1) + e.wa * at(j + e.a) + e.wb * at(j + e.b));
   {
@@ -131,9 +135,8 @@ TS_INLINE void cols_box(const Edges& e, const double* v, int64_t n, double scale
 
 // sum_j g[j] * v[j + d] over the j with 0 <= j + d < n.
 TS_INLINE double shifted_dot(const double* g, const double* v, int64_t n, int64_t d) {
-  const int64_t j0 = std::min(std::max(-d, int64_t(0)), n), j1 = std::max(j0, std::min(n - d, n));
   double s = 0.0;
-  for (int64_t j = j0; j < j1; ++j) s += g[j] * v[j + d];
+  for (int64_t j = from(d, n), j1 = to(d, n); j < j1; ++j) s += g[j] * v[j + d];
   return s;
 }
 
@@ -254,8 +257,7 @@ struct BackwardPlane {
 
 // out[j] += w * v[j + d] over the j with 0 <= j + d < n.
 TS_INLINE void add_shifted(double* out, const double* v, int64_t n, int64_t d, double w) {
-  const int64_t j0 = std::min(std::max(-d, int64_t(0)), n), j1 = std::max(j0, std::min(n - d, n));
-  for (int64_t j = j0; j < j1; ++j) out[j] += w * v[j + d];
+  for (int64_t j = from(d, n), j1 = to(d, n); j < j1; ++j) out[j] += w * v[j + d];
 }
 
 // The tangent of the output planes of one input plane for tangents t (F x 4) of its filters'
