@@ -52,7 +52,7 @@ def box_conv2d(
         boxes, rows from one column-prefix table per input channel (shared by its ``F`` filters)
         and columns from a prefix of each row, in float64; O(1) per output pixel for any box
         size, nothing image-sized but the output and one channel's table per thread (8 x 16 x
-        256², 4 filters, 2 threads: forward + backward 0.35 times four :func:`torchsat.box_filter`
+        256², 4 filters, 2 threads: forward + backward 0.4 times four :func:`torchsat.box_filter`
         calls, peak memory 1.3 times the output). Elsewhere :func:`torchsat.box_sample` with
         per-channel grids on float64 tables, one channel at a time (16 table reads per output
         pixel). Double backward is not supported. A box of size 0 gives its limit when
