@@ -393,6 +393,23 @@ def test_per_plane_image_gradient_matches_the_per_pixel_route(border: str, dtype
     torch.testing.assert_close(got, want, **tol)
 
 
+@pytest.mark.parametrize("border", ["normalize", "reflect", "zeros"])
+def test_expanded_plane_radius_stays_one_value_a_plane(border: str, gen: torch.Generator) -> None:
+    """A radius per plane broadcast to the image (stride 0, as autograd and `expand` pass it) is
+    converted and checked as the values it was expanded from: neither the forward nor the
+    backward makes a float64 map of the image's size (which also sent the backward to the
+    per-pixel kernels, several times slower)."""
+    x = torch.rand(1, 3, 64, 64, generator=gen, requires_grad=True)
+    g = torch.randn(1, 3, 64, 64, generator=gen)
+    r = torch.tensor([2.5, 0.75, 9.0], dtype=torch.float64).view(1, 3, 1, 1)
+    with torch.profiler.profile(profile_memory=True) as prof:
+        torchsat.box_filter(x, r.expand(x.shape), border=border).backward(g)
+    image_bytes = x.numel() * x.element_size()  # the output and the image gradient
+    assert max(e.cpu_memory_usage for e in prof.events()) <= image_bytes
+    want = torch.autograd.grad(torchsat.box_filter(x, r, border=border), x, g)[0]
+    torch.testing.assert_close(x.grad, want, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("border", BORDERS)
 def test_gradgradcheck_input(border: str, route: str, gen: torch.Generator) -> None:
     x = torch.rand(1, 2, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)

@@ -15,6 +15,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <vector>
 
 #include <ATen/Parallel.h>
 
@@ -29,12 +30,27 @@
 namespace torchsat {
 namespace cpu {
 
+// The tensor that a stride-0 expansion of `r` was expanded from: size 1 along every dimension of
+// stride 0, the same storage (a radius per plane gives (N or 1, C or 1, 1, 1)).
+inline at::Tensor unexpanded(const at::Tensor& r) {
+  std::vector<int64_t> own(r.sizes().begin(), r.sizes().end());
+  for (int64_t d = 0; d < r.dim(); ++d)
+    if (r.stride(d) == 0) own[d] = 1;
+  return r.as_strided(own, r.strides());
+}
+
 // Converts a radius or half size to float64 (its own shape) and checks in one pass that it is
 // finite and >= 0; *max_out (when given) receives its maximum (0 when empty). With keep_float, a
-// contiguous float32 tensor is checked as it is and returned itself (no float64 copy).
+// contiguous float32 tensor is checked as it is and returned itself (no float64 copy). An
+// expanded tensor (stride-0 dimensions) is converted and scanned as the tensor it was expanded
+// from and returned expanded again: a radius per plane, broadcast to the image, stays one value
+// a plane instead of becoming a per-pixel map (which would also take the per-pixel kernels).
 inline at::Tensor checked_nonnegative(const at::Tensor& r, const char* fn, const char* name,
                                       double* max_out = nullptr, bool keep_float = false) {
   check_floating_size(r, fn, name);
+  for (int64_t d = 0; d < r.dim(); ++d)
+    if (r.stride(d) == 0 && r.size(d) > 1)
+      return checked_nonnegative(unexpanded(r), fn, name, max_out, keep_float).expand(r.sizes());
   at::Tensor d = r;
   const bool as_float = keep_float && r.scalar_type() == at::kFloat && r.is_contiguous();
   if (!as_float && (r.scalar_type() != at::kDouble || !r.is_contiguous())) {

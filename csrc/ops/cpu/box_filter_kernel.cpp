@@ -48,14 +48,6 @@ namespace {
 // Overlaps smaller than this (in pixel^2) do not count as covering a non-finite pixel.
 constexpr double kCoverEps = 1e-9;
 
-// The tensor that a stride-0 expansion of `r` was expanded from: size 1 along every dimension of
-// stride 0, the same storage (a radius per plane gives (N or 1, C or 1, 1, 1)).
-at::Tensor unexpanded(const at::Tensor& r) {
-  std::vector<int64_t> own(r.sizes().begin(), r.sizes().end());
-  for (int64_t d = 0; d < r.dim(); ++d)
-    if (r.stride(d) == 0) own[d] = 1;
-  return r.as_strided(own, r.strides());
-}
 
 struct FilterArgs {
   at::Tensor x;       // (N, C, H, W)
