@@ -15,6 +15,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <limits>
 #include <vector>
 
 #include "ops/cpu/box_common.h"
@@ -30,7 +31,7 @@ namespace {
 constexpr int64_t kPlaneStrip = 512;  // columns per task
 
 struct PlaneScratch {
-  std::vector<double> colsum, vrow, prefix, inv_x;
+  std::vector<double> colsum, vrow, ext, prefix, inv_x;
   std::vector<int64_t> cols;
 };
 
@@ -325,35 +326,88 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   const bool cells = K > 1 && K <= 4 * VW && (io.packed() || K % VW == 0);
   const int NV = cells ? static_cast<int>((K + VW - 1) / VW) : 0;
   const int64_t Kp = NV ? VW * NV : K;
-  s.colsum.assign(static_cast<size_t>(npx * K + 4), 0.0);
-  s.vrow.assign(static_cast<size_t>(npx * K + 4), 0.0);
-  s.prefix.resize(static_cast<size_t>((npx + 1) * Kp));
+  // Folded: a strip whose extended columns outnumber the image's (boxes about as wide as the
+  // image or wider) sums the image columns only, vertically, and reads the extended row's sums
+  // through the border's index map: the vertical work stays W columns however wide the box.
+  const bool fold = npx > W, clip = f.border == Border::Zero || norm;
+  const int64_t vx0 = fold ? 0 : ox, vn = fold ? W : npx, va = fold ? 0 : ua, vb = fold ? W : ub;
+  s.colsum.assign(static_cast<size_t>(vn * K + 4), 0.0);
+  s.vrow.assign(static_cast<size_t>(vn * K + 4), 0.0);
+  if (fold && !clip) s.ext.assign(static_cast<size_t>(npx * K + 4), 0.0);
+  if (fold && clip)
+    s.prefix.assign(static_cast<size_t>((npx + 1) * Kp), 0.0);  // [0, ua) stays 0
+  else
+    s.prefix.resize(static_cast<size_t>((npx + 1) * Kp));
   double* cs = s.colsum.data();
   double* vr = s.vrow.data();
   double* P = s.prefix.data();
   const int64_t* cols = s.cols.data();
-  for (int64_t r = lo; r <= hi; ++r) update_cols<T>(cs, row_ptr(r), nullptr, ox, ua, ub, npx, cols, io);
+  if (hi - lo + 1 <= H) {
+    for (int64_t r = lo; r <= hi; ++r) update_cols<T>(cs, row_ptr(r), nullptr, vx0, va, vb, vn, cols, io);
+  } else {  // more rows than the image has: each image row once, times the rows it stands for
+    std::vector<int64_t> times(static_cast<size_t>(H), 0);
+    for (int64_t r = lo; r <= hi; ++r) {
+      const int64_t y = border_index(oy + r, H, f.border);
+      if (y >= 0) ++times[y];
+    }
+    for (int64_t y = 0; y < H; ++y)
+      if (times[y] == 1)
+        update_cols<T>(cs, plane + y * io.sy, nullptr, vx0, va, vb, vn, cols, io);
+      else if (times[y] > 1) {
+        add_scaled<T>(vr, cs, plane + y * io.sy, static_cast<double>(times[y]), vx0, va, vb, vn, cols, io);
+        std::swap(cs, vr);
+      }
+  }
   const bool taps2 = bx.taps2;
   double bad = 0.0;
   for (int64_t i = i0; i < i1; ++i) {
     const int64_t k = i - i0;
-    if (k > 0) update_cols<T>(cs, row_ptr(hi + k), row_ptr(lo + k - 1), ox, ua, ub, npx, cols, io);
+    if (k > 0) update_cols<T>(cs, row_ptr(hi + k), row_ptr(lo + k - 1), vx0, va, vb, vn, cols, io);
     // the vertical box sums of the extended columns
     const double* v = cs;
     if (part_lo) {
-      add_scaled<T>(vr, v, row_ptr(b0 + k), w_lo, ox, ua, ub, npx, cols, io);
+      add_scaled<T>(vr, v, row_ptr(b0 + k), w_lo, vx0, va, vb, vn, cols, io);
       v = vr;
     }
     if (part_hi) {
-      add_scaled<T>(vr, v, row_ptr(b1 + k), w_hi, ox, ua, ub, npx, cols, io);
+      add_scaled<T>(vr, v, row_ptr(b1 + k), w_hi, vx0, va, vb, vn, cols, io);
       v = vr;
     }
+    // With the zero extensions (zeros, normalize) the halo's sums are 0: the prefix sums are those
+    // of the image's columns, 0 before them and their total after.
+    int64_t p0 = 0, pn = npx;
+    if (fold && clip) {
+      v += (ox + ua) * K;
+      p0 = ua;
+      pn = ub - ua;
+    } else if (fold) {  // the image's columns as they are, the halo through the index map
+      double* e = s.ext.data();
+      std::copy(v + (ox + ua) * K, v + (ox + ub) * K, e + ua * K);
+      for (const auto& [u0, u1] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}}) {
+        if (K == 1) {  // these borders map every column into the image
+          for (int64_t u = u0; u < u1; ++u) e[u] = v[cols[u]];
+        } else {
+          for (int64_t u = u0; u < u1; ++u)
+            for (int64_t c = 0; c < K; ++c) e[u * K + c] = v[cols[u] * K + c];
+        }
+      }
+      v = e;
+    }
+    double* Pp = P + p0 * Kp;
     switch (NV) {
-      case 1: prefix_cells_v<VW, 1>(v, P, npx, K); break;
-      case 2: prefix_cells_v<VW, 2>(v, P, npx, K); break;
-      case 3: prefix_cells_v<VW, 3>(v, P, npx, K); break;
-      case 4: prefix_cells_v<VW, 4>(v, P, npx, K); break;
-      default: prefix_cells<L>(v, P, npx, K); break;
+      case 1: prefix_cells_v<VW, 1>(v, Pp, pn, K); break;
+      case 2: prefix_cells_v<VW, 2>(v, Pp, pn, K); break;
+      case 3: prefix_cells_v<VW, 3>(v, Pp, pn, K); break;
+      case 4: prefix_cells_v<VW, 4>(v, Pp, pn, K); break;
+      default: prefix_cells<L>(v, Pp, pn, K); break;
+    }
+    if (p0 + pn < npx) {  // the total after the image's columns (zero extensions)
+      const double* last = Pp + pn * Kp;
+      if (Kp == 1)
+        std::fill(P + p0 + pn + 1, P + npx + 1, last[0]);
+      else
+        for (int64_t u = p0 + pn + 1; u <= npx; ++u)
+          for (int64_t c = 0; c < Kp; ++c) P[u * Kp + c] = last[c];
     }
     for (int64_t c = 0; c < K; ++c) bad += P[npx * Kp + c] - P[npx * Kp + c];  // NaN when a sum is not finite
     const double iy = bx.inv_height(k, norm, H, oy);
@@ -707,6 +761,27 @@ constexpr int64_t kMaxGroup = 16;  // channels a channels-last task runs togethe
 constexpr int64_t kLaneRing = 256 << 10;     // bytes of a lanes_task's ring, where the strip allows
 constexpr int64_t kMaxLaneRing = 4 << 20;    // larger rings (tall boxes) take one plane per task
 
+// The bands a plane is cut into: at least `fewest` (bands of B rows), more where the threads
+// would otherwise idle. A task costs its first rows (up to 2 Ry + 1 rows summed, about a third of
+// an output row each) and its output rows; the count with the least modelled time wins (tasks
+// run ceil(tasks / threads) rounds). Wide boxes give few strips, and one band a plane leaves a
+// thread idle whenever the planes do not divide among the threads.
+int64_t plane_bands(int64_t columns, int64_t H, int64_t fewest, int64_t Ry) {
+  const int64_t threads = std::max(1, at::get_num_threads());
+  const double first = static_cast<double>(std::min(2 * Ry + 1, H)) / 3.0;
+  int64_t best = fewest;
+  double best_time = std::numeric_limits<double>::infinity();
+  for (int64_t nb = fewest; nb <= std::min(4 * fewest, H); ++nb) {
+    const int64_t rounds = (columns * nb + threads - 1) / threads;
+    const double time = static_cast<double>(rounds) * (first + static_cast<double>((H + nb - 1) / nb));
+    if (time < best_time) {
+      best_time = time;
+      best = nb;
+    }
+  }
+  return best;
+}
+
 }  // namespace
 
 bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
@@ -734,7 +809,11 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   // lanes' ring within kLaneRing where it can
   int64_t strip = io.K == 1 ? kPlaneStrip : std::max<int64_t>(128, kPlaneStrip / std::min<int64_t>(io.K, 4));
   if (lanes) strip = std::min(kPlaneStrip, std::max<int64_t>(128, kLaneRing / lane_col - 2 * Rx));
-  const int64_t strips = (f.W + strip - 1) / strip, bands = (f.H + B - 1) / B;
+  // Wide boxes: strips of at least 8 Rx columns, so that the 2 Rx columns of halo add at most a
+  // quarter to a strip's vertical sums; a strip as wide as the image folds its halo onto it.
+  if (!lanes) strip = std::min(f.W, std::max(strip, 8 * Rx));
+  const int64_t strips = (f.W + strip - 1) / strip;
+  const int64_t bands = plane_bands(f.N * groups * strips, f.H, (f.H + B - 1) / B, Ry);
   const int64_t per_group = strips * bands, tasks = f.N * groups * per_group;
   const Simd level = kernel_level();
   std::atomic<bool> finite{true};
