@@ -470,6 +470,85 @@ def test_route_above_the_local_radius_follows_memory(gen: torch.Generator) -> No
 
 
 @pytest.mark.usefixtures("restore_threads")
+def test_forward_route_by_radius_and_border() -> None:
+    """Per-pixel radii up to 256 (384 at the scalar level) take the rings; larger ones, under the
+    zero extensions, the table of channel cells (measured faster from there, and its memory does
+    not grow with the box); under the other borders the rings while their memory allows, then the
+    tables a plane."""
+    torch.set_num_threads(1)
+    route = torchsat._C.forward_route
+    for border in ("normalize", "zeros"):
+        assert route(1, 3, 2048, 2048, 128.0, 128.0, border) == "local"
+        assert route(1, 3, 2048, 2048, 256.0, 31.0, border) == "local"
+        assert route(1, 3, 2048, 2048, 31.0, 385.0, border) == "cell table"
+        assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "cell table"
+        assert route(1, 3, 64, 64, 129.0, 129.0, border) == "cell table"  # rings larger than the tables
+        assert route(2, 5, 300, 200, 3000.0, 1.0, border) == "cell table"
+    for border in ("reflect", "symmetric", "circular", "replicate"):
+        assert route(1, 3, 2048, 2048, 385.0, 385.0, border) == "local"
+        assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "tables"
+        assert route(1, 3, 64, 64, 129.0, 129.0, border) == "tables"
+    assert route(1, 3, 1, 1, 0.0, 0.0) == "local"
+
+
+CELL_TABLE_SHAPES = [(1, 1, 1, 1), (1, 3, 1, 9), (2, 5, 7, 9), (1, 2, 33, 70), (3, 4, 16, 5)]
+
+
+@pytest.mark.parametrize("border", ["zeros", "normalize"])
+@pytest.mark.parametrize("shape", CELL_TABLE_SHAPES, ids=str)
+def test_cell_table_against_the_tables_a_plane(border: str, shape, simd_level: str, both_paths, gen) -> None:
+    """The table of channel cells (radii beyond the rings) against the float64 tables a plane: maps
+    shared by the channels (cells of 1, 2 and 4 lanes, five channels in two groups), a map per
+    channel (one lane), per-plane radii larger than the image, zero radii, boxes far wider than the
+    image, channels-last and strided inputs, every float dtype, at every SIMD level."""
+    n, c, h, w = shape
+    x = torch.rand(shape, generator=gen, dtype=torch.float64) * 4 - 1
+    shared = mixed_radii((n, 1, h, w), gen, hi=300.0)
+    shared.view(-1)[0] = 300.0  # past the rings: the table of channel cells
+    own = mixed_radii(shape, gen, hi=40.0)
+    own.view(-1)[-1] = 300.0
+    radii = [shared, own, (shared, 0.0), (0.0, own), 1e4, torch.full((c, 1, 1), 250.0, dtype=torch.float64)]
+    for radius in radii:
+        for layout in ("contiguous", "channels_last", "strided"):
+            if layout == "channels_last":
+                xl = x.contiguous(memory_format=torch.channels_last)
+            elif layout == "strided":
+                xl = torch.rand(n, c, h, 2 * w, generator=gen, dtype=torch.float64)[..., ::2]
+            else:
+                xl = x
+            for dtype in (torch.float64, torch.float32, torch.float16):
+                xd = xl.to(dtype)
+                loc, tab = both_paths(lambda xd=xd, r=radius: torchsat.box_filter(xd, r, border=border))
+                assert loc.dtype == dtype and loc.shape == tab.shape
+                rtol, atol = {torch.float64: (1e-12, 1e-12), torch.float32: (1.2e-7, 1.2e-7)}.get(dtype, (1e-3, 1e-3))
+                what = f"{dtype} {layout} {radius_desc(radius)}"
+                torch.testing.assert_close(loc, tab, rtol=rtol, atol=atol, msg=lambda m, w=what: f"{w}: {m}")
+                if layout == "channels_last" and c > 1 and h * w > 1:
+                    assert loc.is_contiguous(memory_format=torch.channels_last)
+
+
+@pytest.mark.usefixtures("restore_threads")
+def test_cell_table_thread_count_and_nonfinite(gen: torch.Generator) -> None:
+    """The table of channel cells gives the same bits at every thread count (its bands are fixed);
+    a non-finite input takes the tables a plane, which keep NaN and Inf to the boxes covering them."""
+    x = torch.rand(2, 3, 150, 170, generator=gen)
+    r = torch.rand(2, 1, 150, 170, generator=gen) * 400
+    assert torchsat._C.forward_route(2, 3, 150, 170, 400.0, 400.0) == "cell table"
+    outs = []
+    for threads in (1, 2, 3):
+        torch.set_num_threads(threads)
+        outs.append(torchsat.box_filter(x, r))
+    assert all(torch.equal(outs[0], o) for o in outs[1:])
+    x[1, 2, 40, 50] = float("nan")
+    r[1, 0, :3, :3] = 0.0  # boxes that stay clear of the NaN
+    with local_tables(False):
+        want = torchsat.box_filter(x, r)
+    got = torchsat.box_filter(x, r)
+    torch.testing.assert_close(got, want, rtol=1.2e-7, atol=1.2e-7, equal_nan=True)
+    assert torch.isfinite(got[1, 2, :3, :3]).all() and torch.isfinite(got[0]).all()
+
+
+@pytest.mark.usefixtures("restore_threads")
 def test_determinism(route: str, gen: torch.Generator) -> None:
     x = torch.rand(2, 3, 150, 170, generator=gen, requires_grad=True)
     r = (torch.rand(2, 3, 150, 170, generator=gen) * 20).requires_grad_()
@@ -995,7 +1074,10 @@ def test_non_finite_input_falls_back(border: str, both_paths, gen: torch.Generat
 
 
 @pytest.mark.parametrize("border", BORDERS)
-def test_radius_above_128_takes_the_table(border: str, both_paths, gen: torch.Generator) -> None:
+def test_radius_above_128_takes_an_image_sized_table(border: str, both_paths, gen: torch.Generator) -> None:
+    """Boxes the rings do not take read an image-sized table: under the zero extensions the table
+    of channel cells (the same float64 sums as the tables a plane, in another order), under the
+    other borders the tables a plane, bit for bit the route of ``set_local_tables(False)``."""
     x = torch.rand(1, 2, 10, 10, generator=gen, dtype=torch.float64)
     rmap = mixed_radii((1, 1, 10, 10), gen)
     rmap[0, 0, 3, 4] = 200.0  # one large box sends the whole call to the image-sized table
@@ -1003,10 +1085,16 @@ def test_radius_above_128_takes_the_table(border: str, both_paths, gen: torch.Ge
         for dtype in (torch.float64, torch.float32):
             xd = x.to(dtype)
             loc, tab = both_paths(lambda xd=xd, radius=radius: torchsat.box_filter(xd, radius, border=border))
-            assert torch.equal(loc, tab), (border, dtype, radius_desc(radius))
+            if border in ("zeros", "normalize"):
+                tol = 1e-12 if dtype == torch.float64 else 1.2e-7  # float32: one rounding of nearly equal sums
+                torch.testing.assert_close(loc, tab, rtol=tol, atol=tol, msg=f"{border} {dtype} {radius_desc(radius)}")
+            else:
+                assert torch.equal(loc, tab), (border, dtype, radius_desc(radius))
+    # the gradients come from the tables a plane on both paths
     g = torch.rand(x.shape, generator=gen, dtype=torch.float64)
     loc, tab = both_paths(lambda: filter_and_grads(x, (rmap,), border, g))
-    for a, b in zip(loc, tab):
+    torch.testing.assert_close(loc[0], tab[0], rtol=1e-12, atol=1e-12)
+    for a, b in zip(loc[1:], tab[1:]):
         assert torch.equal(a, b)
 
 

@@ -588,10 +588,13 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   advise_huge_pages(out);
   if (tdt == at::kDouble && !offset.has_value()) {
     LocalFilter lf = local_filter(a, border);
-    if (local_filter_applies(lf, /*forward=*/true)) {
+    const ForwardRoute route = forward_route(lf);
+    if (route != ForwardRoute::Tables) {
       at::Tensor out4 = to4d(out);
       lf.set_layout(out4);
-      if (local_filter_forward(lf, a.x.contiguous(fmt), out4)) return out;
+      const at::Tensor xin = a.x.contiguous(fmt);
+      if (route == ForwardRoute::Local ? local_filter_forward(lf, xin, out4) : table_filter_forward(lf, xin, out4))
+        return out;
     }
   }
   // the image-sized tables: planes in the contiguous layout (a channels-last result is copied)

@@ -17,6 +17,8 @@
 
 #include <ATen/core/Tensor.h>
 
+#include <string>
+
 #include "ops/common.h"
 #include "ops/cpu/simd.h"
 
@@ -65,6 +67,7 @@ struct LocalFilter {
 // Whether box_filter may use the local tables (default true; false forces the image-sized table,
 // for tests and benchmarks). Returns the previous setting.
 bool set_local_tables(bool enabled);
+bool local_tables_enabled();
 
 // True when local tables are enabled and the radii suit them: up to kMaxLocalRadius always, larger
 // ones while the rings of table rows (one a thread) take no more memory than the image-sized
@@ -90,6 +93,29 @@ bool local_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
 // separable running sums (box_filter_plane.cpp). Returns false when an input is not finite (or a
 // float64 sum overflowed): out is then incomplete, as above.
 bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out);
+
+// Whether table_filter_forward takes f: local tables enabled (set_local_tables), the zero
+// extensions (zeros, normalize), and tables whose row offsets fit int32.
+bool table_filter_applies(const LocalFilter& f);
+
+// out = box_filter(x) (x, out as for local_filter_forward) from one image-sized table of channel
+// cells a channel group, built once (box_filter_table.cpp): boxes of any size for the same reads,
+// where the strip-local rings would outgrow the image-sized tables. Returns false when an input
+// is not finite (or a float64 sum overflowed): out is then not written.
+bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out);
+
+// The route of a plain forward pass (no radius derivatives), as box_filter takes it: the
+// strip-local rings or per-plane sums (local_filter_forward), the table of channel cells
+// (table_filter_forward: boxes above r = 256, or beyond the rings, under the zero
+// extensions), or the image-sized float64 tables a plane.
+enum class ForwardRoute { Local, CellTable, Tables };
+ForwardRoute forward_route(const LocalFilter& f);
+
+// forward_route of a per-pixel box_filter of an (N, C, H, W) image with radii up to (ry_max,
+// rx_max) shared by the channels, at the current SIMD level and thread count: "local",
+// "cell table" or "tables" (for the tests of the route).
+const char* forward_route_name(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max,
+                               const std::string& border);
 
 // True when the radii are shared by all C (2..4) channels, one channel group per item: the
 // backward can then sum the radius gradients over the channels itself (rsum below).

@@ -102,6 +102,8 @@ bool local_channel_sum(const LocalFilter& f) {
 
 bool set_local_tables(bool enabled) { return g_local_tables.exchange(enabled); }
 
+bool local_tables_enabled() { return g_local_tables.load(); }
+
 namespace {
 
 // The rings of the strip-local tables at once: one a thread, M rows of the strip's cells (the

@@ -69,6 +69,11 @@ struct Frame {
   int CL;
 };
 
+//
+// Clip: the frame is an image-sized table of the image itself (origin 0, every row, mask ~0), for
+// the zero extensions: a box edge outside the image reads the table at the image's edge, where
+// the integral of the zero-extended image stays.
+template <bool Clip = false>
 TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, int64_t c, int64_t i, int64_t jb,
                               int cnt, Block& b) {
   for (auto [m, dst] : {std::pair<const RadiusMap*, double*>{&f.rx, b.rx}, std::pair<const RadiusMap*, double*>{&f.ry, b.ry}}) {
@@ -124,8 +129,12 @@ TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, 
     const double dx = pixel_half(rx[k]);
     const double cx = cx0 + static_cast<double>(k);
     gcx[k] = cxg + static_cast<double>(k);
-    const double x0 = cx - dx, x1 = cx + dx;
+    double x0 = cx - dx, x1 = cx + dx;
     gLx[k] = std::min(x1, xhi) - std::max(x0, xlo);
+    if constexpr (Clip) {
+      x0 = std::max(x0, 0.0);
+      x1 = std::min(x1, static_cast<double>(npx));
+    }
     int32_t a0, a1;
     double w0, w1, w2, w3;
     axis_cell_weights(x0, x1, npx, a0, a1, w0, w1, w2, w3);
@@ -138,13 +147,17 @@ TS_INLINE void block_geometry(const LocalFilter& f, const Frame& fr, int64_t n, 
   }
   for (int k = 0; k < cnt; ++k) {
     const double dy = pixel_half(ry[k]);
-    const double y0 = cy - dy, y1 = cy + dy;
+    double y0 = cy - dy, y1 = cy + dy;
     const double Ly = std::min(y1, yhi) - std::max(y0, ylo);
     gLy[k] = Ly;
     inv[k] = 1.0 / (gLx[k] * Ly);
+    if constexpr (Clip) {
+      y0 = std::max(y0, 0.0);
+      y1 = std::min(y1, static_cast<double>(f.H));
+    }
     int32_t a0, a1;
     double w0, w1, w2, w3;
-    axis_cell_weights(y0, y1, int32_t(1 << 30), a0, a1, w0, w1, w2, w3);
+    axis_cell_weights(y0, y1, Clip ? static_cast<int32_t>(f.H) : int32_t(1 << 30), a0, a1, w0, w1, w2, w3);
     wy0[k] = w0;
     wy1[k] = w1;
     wy2[k] = w2;

@@ -1,0 +1,261 @@
+// box_filter from one image-sized table of channel cells: the forward route for boxes too large
+// for the strip-local rings, under the zero extensions (zeros, normalize).
+//
+// The rings of box_filter_local_forward.cpp hold the 2R + 2 table rows a strip's boxes reach, each
+// of strip + 2R cells, and rebuild every row for every strip: for radii of a few hundred pixels
+// they outgrow an image-sized table and the rebuilding outgrows the filtering. Under the zero
+// extensions a box reaching outside the image reads the table of the image itself at its edges
+// clamped to the image (the integral of the zero-extended image is constant outside it), so one
+// table of (H + 1) x (W + 1) cells, built once, serves boxes of every size. Its cells hold the
+// channels that share their radii side by side, as the rings do: a box's 16 reads are 8 pairs of
+// adjacent cells, one or two cache lines each for all channels (the planar tables of the
+// image-sized route read 16 a channel), and the box geometry is the rings' (block_geometry with
+// Clip), computed once for the channels.
+//
+// The table is built in bands of kBand rows, each summed from zero (build_row, in place on one
+// row), and then every band adds the totals of the bands above it: the same sums whatever the
+// thread count.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+
+#include <atomic>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+#include "ops/cpu/box_filter_local_parts.h"
+#include "ops/cpu/sat_kernel.h"
+
+namespace torchsat {
+namespace cpu {
+
+namespace {
+
+using namespace local;
+
+constexpr int64_t kBand = 64;  // table rows a build task sums from zero
+
+// The table of a channel group: (H + 1) rows of ld doubles, cells of CL lanes.
+struct Table {
+  double* p;
+  int64_t ld;
+};
+
+// Rows t0 + 1 .. t1 of the table of channels c0 .. c0 + cl - 1 of item n: the image rows t0 .. t1 - 1
+// summed from zero at row t0 (the band's share; the carry comes after).
+template <Simd L, int CL, typename T>
+TS_INLINE void build_band(const LocalFilter& f, const T* x, int64_t n, int64_t c0, int cl, Table tb, int64_t t0,
+                          int64_t t1, Scratch& s) {
+  Frame fr;
+  fr.ox = 0;
+  fr.oy = 0;
+  fr.npx = f.W;
+  fr.mask = 0;  // one row, summed in place
+  fr.ld = tb.ld;
+  fr.CL = CL;
+  double* acc = s.ring.assign(static_cast<size_t>(tb.ld), 0.0);
+  s.ext.assign(static_cast<size_t>(f.W * CL), 0.0);
+  s.cols.resize(static_cast<size_t>(f.W));  // every column is inside the frame: never read
+  Planes<T> src;
+  src.cl = cl;
+  src.sy = f.sh;
+  src.sx = f.sw;
+  for (int c = 0; c < cl; ++c) src.p[c] = x + f.at(n, c0 + c, 0, 0);
+  for (int64_t t = t0; t < t1; ++t) {
+    build_row<L, CL, T>(fr, src, f.H, f.W, f.border, s.cols.data(), s.ext.data(), acc, t + 1, 1);
+    std::memcpy(tb.p + (t + 1) * tb.ld, acc, static_cast<size_t>(tb.ld) * sizeof(double));
+  }
+}
+
+// Output rows [i0, i1) of channels c0 .. c0 + cl - 1 of item n from their table.
+template <Simd L, int CL, typename T>
+TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, int64_t n, int64_t c0, int cl, int64_t i0,
+                           int64_t i1, Scratch& s) {
+  Frame fr;
+  fr.ox = 0;
+  fr.oy = 0;
+  fr.npx = f.W;
+  fr.mask = -1;  // every row
+  fr.ld = tb.ld;
+  fr.CL = CL;
+  s.vals.resize(static_cast<size_t>(kBlk * CL));
+  double* vals = s.vals.data();
+  Block& b = s.blk;
+  for (int64_t i = i0; i < i1; ++i) {
+    if (i + kAhead < f.H) prefetch_radii(f, n, c0, i + kAhead, 0, f.W);
+    for (int64_t jb = 0; jb < f.W; jb += kBlk) {
+      const int cnt = static_cast<int>(std::min<int64_t>(kBlk, f.W - jb));
+      block_geometry<true>(f, fr, n, c0, i, jb, cnt, b);
+      for (int k = 0; k < cnt; ++k) box_mean<L, CL>(tb.p, b, k, vals + k * CL);
+      T* o[4];
+      for (int c = 0; c < cl; ++c) o[c] = out + f.at(n, c0 + c, i, jb);
+      store_lanes<L, CL, T, true>(vals, cnt, cl, o, f.sw);
+    }
+  }
+  stream_fence();
+}
+
+template <int CL, typename T>
+struct BuildBand {
+  template <Simd L, typename... A>
+  TS_INLINE static bool run(A&&... a) {
+    if constexpr (compiled_lanes<L, CL>()) build_band<L, CL, T>(std::forward<A>(a)...);
+    return true;
+  }
+};
+
+template <int CL, typename T>
+struct FilterRows {
+  template <Simd L, typename... A>
+  TS_INLINE static bool run(A&&... a) {
+    if constexpr (compiled_lanes<L, CL>()) filter_rows<L, CL, T>(std::forward<A>(a)...);
+    return true;
+  }
+};
+
+// The lanes of a group's cells: its channel count, three taking four.
+int group_lanes(int cl) { return cl == 1 ? 1 : (cl == 2 ? 2 : 4); }
+
+// Calls body(std::integral_constant<int, CL>) for the lanes of cl channels.
+template <typename F>
+TS_INLINE void with_lanes(int cl, F&& body) {
+  if (cl == 1)
+    body(std::integral_constant<int, 1>{});
+  else if (cl == 2)
+    body(std::integral_constant<int, 2>{});
+  else
+    body(std::integral_constant<int, 4>{});
+}
+
+}  // namespace
+
+// Per-pixel boxes above these radii take the table of channel cells rather than the rings. The
+// rings rebuild strip + 2 R cells a row for each strip, the table W cells once; measured
+// (docs/design/box_filter.md, "Where the cost still depends on the box"), the table is as fast
+// for maps of random radii from r_max = 256 at avx2 and avx512f (384 at the scalar level, whose
+// two-lane cells make its reads dearer) and faster for smooth maps from 128.
+constexpr double kCellTableRadius = 256.0;
+constexpr double kCellTableRadiusScalar = 384.0;
+
+ForwardRoute forward_route(const LocalFilter& f) {
+  const bool local = local_filter_applies(f, /*forward=*/true), table = table_filter_applies(f);
+  const double above = f.level == Simd::Scalar ? kCellTableRadiusScalar : kCellTableRadius;
+  if (!f.per_plane && table && std::max(f.rx.max, f.ry.max) > above) return ForwardRoute::CellTable;
+  if (local) return ForwardRoute::Local;
+  return table ? ForwardRoute::CellTable : ForwardRoute::Tables;
+}
+
+const char* forward_route_name(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max,
+                               const std::string& border) {
+  LocalFilter f;
+  f.N = N;
+  f.C = C;
+  f.H = H;
+  f.W = W;
+  f.ry.max = ry_max;
+  f.rx.max = rx_max;
+  f.border = parse_border(border, "forward_route");
+  f.level = kernel_level();
+  switch (forward_route(f)) {
+    case ForwardRoute::Local: return "local";
+    case ForwardRoute::CellTable: return "cell table";
+    default: return "tables";
+  }
+}
+
+bool table_filter_applies(const LocalFilter& f) {
+  if (f.border != Border::Zero && f.border != Border::Normalize) return false;
+  if (!local_tables_enabled() || f.H == 0 || f.W == 0) return false;
+  // the rows' offsets are int32 (block_geometry)
+  const Groups gr(f);
+  const int lanes = gr.shared ? group_lanes(static_cast<int>(std::min<int64_t>(f.lanes(), f.C))) : 1;
+  return static_cast<double>(f.H + 1) * static_cast<double>(ring_ld(f.W, lanes)) <
+         static_cast<double>(std::numeric_limits<int32_t>::max()) - 8.0 * lanes;
+}
+
+bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
+  const Groups gr(f);
+  const int lanes = gr.shared ? group_lanes(static_cast<int>(std::min<int64_t>(f.lanes(), f.C))) : 1;
+  const int64_t ld = ring_ld(f.W, lanes), rows = f.H + 1, bands = (f.H + kBand - 1) / kBand;
+  at::Tensor tables = at::empty({gr.count, rows * ld}, x.options().dtype(at::kDouble));
+  advise_huge_pages(tables);
+  double* tp = tables.mutable_data_ptr<double>();
+  auto table = [&](int64_t g) { return Table{tp + g * rows * ld, ld}; };
+  const Simd level = f.level;
+  std::atomic<bool> finite{true};
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "box_filter_table", [&] {
+    const scalar_t* xp = x.const_data_ptr<scalar_t>();
+    scalar_t* op = out.mutable_data_ptr<scalar_t>();
+    // 1. every band of every group, summed from zero
+    at::parallel_for(0, gr.count * bands, 1, [&](int64_t t0, int64_t t1) {
+      Scratch s;
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t g = t / bands, bd = t % bands;
+        int64_t n, c0;
+        int cl;
+        gr.get(f, g, n, c0, cl);
+        const int64_t r0 = bd * kBand, r1 = std::min(f.H, r0 + kBand);
+        if (bd == 0) std::fill(table(g).p, table(g).p + ld, 0.0);
+        with_lanes(cl, [&](auto cl_tag) {
+          constexpr int CL = decltype(cl_tag)::value;
+          dispatch<BuildBand<CL, scalar_t>>(level, f, xp, n, c0, cl, table(g), r0, r1, s);
+        });
+      }
+    });
+    // 2. the carry of band b: the totals of bands 0 .. b - 1 (their last rows summed in band
+    // order, one group at a time), then added to its rows, all bands at once
+    std::vector<double> carry(static_cast<size_t>(gr.count * bands * ld), 0.0);
+    at::parallel_for(0, gr.count, 1, [&](int64_t g0, int64_t g1) {
+      for (int64_t g = g0; g < g1; ++g) {
+        double* cg = carry.data() + g * bands * ld;
+        for (int64_t bd = 1; bd < bands; ++bd) {
+          const double* last = table(g).p + bd * kBand * ld;  // band bd - 1's last row, from zero
+          for (int64_t q = 0; q < ld; ++q) cg[bd * ld + q] = cg[(bd - 1) * ld + q] + last[q];
+        }
+      }
+    });
+    at::parallel_for(0, gr.count * bands, 1, [&](int64_t t0, int64_t t1) {
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t g = t / bands, bd = t % bands;
+        if (bd == 0) continue;
+        const double* cb = carry.data() + t * ld;
+        const int64_t r0 = bd * kBand + 1, r1 = std::min(f.H, (bd + 1) * kBand) + 1;
+        for (int64_t r = r0; r < r1; ++r) {
+          double* row = table(g).p + r * ld;
+          for (int64_t q = 0; q < ld; ++q) row[q] += cb[q];
+        }
+      }
+    });
+    // a non-finite input (or an overflow) shows in a group's total
+    for (int64_t g = 0; g < gr.count; ++g) {
+      int64_t n, c0;
+      int cl;
+      gr.get(f, g, n, c0, cl);
+      const double* total = table(g).p + f.H * ld + f.W * group_lanes(cl);
+      for (int c = 0; c < cl; ++c)
+        if (!std::isfinite(total[c])) finite = false;
+    }
+    if (!finite) return;
+    // 3. the boxes, in bands of output rows
+    const int64_t out_bands = (f.H + kBand - 1) / kBand;
+    at::parallel_for(0, gr.count * out_bands, 1, [&](int64_t t0, int64_t t1) {
+      Scratch s;
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t g = t / out_bands, bd = t % out_bands;
+        int64_t n, c0;
+        int cl;
+        gr.get(f, g, n, c0, cl);
+        const int64_t i0 = bd * kBand, i1 = std::min(f.H, i0 + kBand);
+        with_lanes(cl, [&](auto cl_tag) {
+          constexpr int CL = decltype(cl_tag)::value;
+          dispatch<FilterRows<CL, scalar_t>>(level, f, table(g), op, n, c0, cl, i0, i1, s);
+        });
+      }
+    });
+  });
+  return finite;
+}
+
+}  // namespace cpu
+}  // namespace torchsat
