@@ -162,6 +162,21 @@ def test_wide_plane_boxes_on_a_wide_image(border: str, gen: torch.Generator) -> 
         torch.testing.assert_close(torchsat.box_filter(x, (ry, rx), border=border), want, rtol=1e-10, atol=1e-10)
 
 
+def test_normalize_plane_boxes_beyond_the_image(gen: torch.Generator) -> None:
+    """Under normalize a box past both ends of an axis from every pixel averages that axis, as the
+    box of the axis's size does (the per-plane sums take such radii clipped to the image): against
+    the image-sized tables and the plain mean."""
+    x = torch.rand(2, 3, 37, 50, generator=gen, dtype=torch.float64)
+    per_channel = torch.tensor([40.0, 2.5, 1e7], dtype=torch.float64).view(3, 1, 1)
+    for ry, rx in [(1e5, 77.3), (12.5, 50.0), (36.9, 3e12), (per_channel, 60.5)]:
+        got = torchsat.box_filter(x, (ry, rx), border="normalize")
+        with local_tables(False):
+            want = torchsat.box_filter(x, (ry, rx), border="normalize")
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12, msg=lambda m, r=(ry, rx): f"{r}: {m}")
+    got = torchsat.box_filter(x.float(), 1e9, border="normalize")
+    torch.testing.assert_close(got, x.float().mean((-2, -1), keepdim=True).expand_as(got), rtol=2e-7, atol=2e-7)
+
+
 @pytest.mark.parametrize("border", BORDERS)
 @pytest.mark.parametrize("shape", [(1, 1), (1, 9), (9, 1), (2, 7), (5, 13, 6), (2, 3, 2, 5, 4)], ids=str)
 def test_shapes(border: str, shape: tuple[int, ...], route: str, gen: torch.Generator) -> None:

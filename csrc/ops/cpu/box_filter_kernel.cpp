@@ -29,6 +29,7 @@
 
 #include <atomic>
 #include <limits>
+#include <tuple>
 #include <type_traits>
 #include <vector>
 
@@ -87,6 +88,19 @@ FilterArgs check_filter_args(const at::Tensor& input, const at::Tensor& radius_y
   a.rx = to4d(rx.expand(input.sizes()));
   a.per_plane = a.ry.stride(2) == 0 && a.ry.stride(3) == 0 && a.rx.stride(2) == 0 && a.rx.stride(3) == 0;
   return a;
+}
+
+// Under normalize, a box reaching past both ends of an axis from every pixel (r >= n) averages the
+// whole axis, as the box of r = n does: per-plane radii beyond the image are clipped to its size,
+// which keeps them on the per-plane sums (whose extended rows and columns grow with the radius).
+void clip_plane_radii(FilterArgs& a) {
+  for (auto [r, mx, n] : {std::tuple<at::Tensor*, double*, int64_t>{&a.ry, &a.ry_max, a.H},
+                          std::tuple<at::Tensor*, double*, int64_t>{&a.rx, &a.rx_max, a.W}}) {
+    const double nd = static_cast<double>(n);
+    if (*mx <= nd) continue;
+    *r = unexpanded(*r).clamp_max(nd).expand(r->sizes());
+    *mx = nd;
+  }
 }
 
 // A strided (N, C, H, W) float64 view, indexed without going through at::Tensor.
@@ -568,6 +582,7 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
                           const c10::optional<at::Tensor>& offset) {
   const Border border = parse_border(border_name, "box_filter");
   FilterArgs a = check_filter_args(input, radius_y, radius_x, "box_filter");
+  if (border == Border::Normalize && a.per_plane) clip_plane_radii(a);
   const at::ScalarType tdt = check_table_dtype(table_dtype, at::kDouble);
   // Half and bfloat16 images run the float32 kernels, rounded to their type at the end: the same
   // values (the kernels sum in float64 and round each result to float32, as c10::Half and
