@@ -542,6 +542,35 @@ def test_cell_table_against_the_tables_a_plane(border: str, shape, simd_level: s
                     assert loc.is_contiguous(memory_format=torch.channels_last)
 
 
+@pytest.mark.parametrize("border", ["zeros", "normalize"])
+@pytest.mark.parametrize("shape", CELL_TABLE_SHAPES, ids=str)
+def test_cell_table_radius_derivatives(border: str, shape, simd_level: str, both_paths, gen) -> None:
+    """``_box_filter_with_derivs`` on the table of channel cells against the tables a plane (the
+    unit-gradient backward): one radius for both axes and a pair of maps, box edges exactly on the
+    image's edges (the one-sided derivatives there), edges outside it (derivative 0: the table's
+    extra row and column), zero radii (derivative 0), channels-last."""
+    ops = torch.ops.torchsat
+    n, c, h, w = shape
+    x = torch.rand(shape, generator=gen, dtype=torch.float64)
+    r = torch.rand(n, 1, h, w, generator=gen, dtype=torch.float64) * 60
+    flat = r.view(-1)
+    flat[::7] = torch.arange(0, flat.numel(), 7).remainder(w).double() + 0.5  # x0 = 0 exactly
+    flat[1::5] = torch.arange(1, flat.numel(), 5).remainder(w).neg().add(w - 0.5).double()  # x1 = W
+    flat[::11] = 0.0
+    flat[0] = 300.0  # past the rings: the table of channel cells
+    own = torch.rand(shape, generator=gen, dtype=torch.float64) * 40
+    own.view(-1)[-1] = 300.0
+    for ry, rx in [(r, None), (r, own), (own, r)]:
+        for xl in (x, x.contiguous(memory_format=torch.channels_last)):
+            for dtype in (torch.float64, torch.float32):
+                xd = xl.to(dtype)
+                got, want = both_paths(lambda xd=xd, ry=ry, rx=rx: ops._box_filter_with_derivs(xd, ry, rx, border))
+                tol = 1e-10 if dtype == torch.float64 else 2e-6
+                for name, a, b in zip(("value", "dV/dry", "dV/drx"), got, want):
+                    assert a.dtype == b.dtype and a.shape == b.shape
+                    torch.testing.assert_close(a, b, rtol=tol, atol=tol, msg=lambda m, q=name, d=dtype: f"{q} {d}: {m}")
+
+
 @pytest.mark.usefixtures("restore_threads")
 def test_cell_table_thread_count_and_nonfinite(gen: torch.Generator) -> None:
     """The table of channel cells gives the same bits at every thread count (its bands are fixed);
@@ -1105,12 +1134,15 @@ def test_radius_above_128_takes_an_image_sized_table(border: str, both_paths, ge
                 torch.testing.assert_close(loc, tab, rtol=tol, atol=tol, msg=f"{border} {dtype} {radius_desc(radius)}")
             else:
                 assert torch.equal(loc, tab), (border, dtype, radius_desc(radius))
-    # the gradients come from the tables a plane on both paths
+    # the image gradient comes from the tables a plane on both paths; the value and the radius
+    # derivatives of a training step from the table of channel cells under the zero extensions
     g = torch.rand(x.shape, generator=gen, dtype=torch.float64)
     loc, tab = both_paths(lambda: filter_and_grads(x, (rmap,), border, g))
-    torch.testing.assert_close(loc[0], tab[0], rtol=1e-12, atol=1e-12)
-    for a, b in zip(loc[1:], tab[1:]):
-        assert torch.equal(a, b)
+    for a, b in zip(loc, tab):
+        if border in ("zeros", "normalize"):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+        else:
+            assert torch.equal(a, b)
 
 
 @pytest.mark.parametrize("border", BORDERS)

@@ -967,10 +967,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_with_derivs_cpu(const 
     if (t->numel() > 0) advise_huge_pages(*t);
   if (input.scalar_type() == ddt) {
     LocalFilter lf = local_filter(a, border);
-    if (local_filter_applies(lf)) {
+    const ForwardRoute route = forward_route(lf, /*derivs=*/true);
+    if (route != ForwardRoute::Tables) {
       at::Tensor out4 = to4d(out), vy4 = to4d(vy), vx4 = iso ? vx : to4d(vx);
       lf.set_layout(out4);
-      if (local_filter_forward(lf, a.x.contiguous(fmt), out4, &vy4, iso ? nullptr : &vx4)) return {out, vy, vx};
+      const at::Tensor xin = a.x.contiguous(fmt);
+      at::Tensor* dx = iso ? nullptr : &vx4;
+      if (route == ForwardRoute::Local ? local_filter_forward(lf, xin, out4, &vy4, dx)
+                                       : table_filter_forward(lf, xin, out4, &vy4, dx))
+        return {out, vy, vx};
     }
   }
   // the other paths: the value, then the derivatives as the radius gradients of a unit grad with

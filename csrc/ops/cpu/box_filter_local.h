@@ -98,18 +98,19 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
 // extensions (zeros, normalize), and tables whose row offsets fit int32.
 bool table_filter_applies(const LocalFilter& f);
 
-// out = box_filter(x) (x, out as for local_filter_forward) from one image-sized table of channel
-// cells a channel group, built once (box_filter_table.cpp): boxes of any size for the same reads,
-// where the strip-local rings would outgrow the image-sized tables. Returns false when an input
-// is not finite (or a float64 sum overflowed): out is then not written.
-bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out);
+// out = box_filter(x) (x, out, vy, vx as for local_filter_forward) from one image-sized table of
+// channel cells a channel group, built once (box_filter_table.cpp): boxes of any size for the same
+// reads, where the strip-local rings would outgrow the image-sized tables. Returns false when an
+// input is not finite (or a float64 sum overflowed): the outputs are then not written.
+bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy = nullptr,
+                          at::Tensor* vx = nullptr);
 
-// The route of a plain forward pass (no radius derivatives), as box_filter takes it: the
-// strip-local rings or per-plane sums (local_filter_forward), the table of channel cells
-// (table_filter_forward: boxes above r = 256, or beyond the rings, under the zero
+// The route of a forward pass, as box_filter (or, with derivs, _box_filter_with_derivs) takes it:
+// the strip-local rings or per-plane sums (local_filter_forward), the table of channel cells
+// (table_filter_forward: per-pixel boxes above r = 256, or beyond the rings, under the zero
 // extensions), or the image-sized float64 tables a plane.
 enum class ForwardRoute { Local, CellTable, Tables };
-ForwardRoute forward_route(const LocalFilter& f);
+ForwardRoute forward_route(const LocalFilter& f, bool derivs = false);
 
 // forward_route of a per-pixel box_filter of an (N, C, H, W) image with radii up to (ry_max,
 // rx_max) shared by the channels, at the current SIMD level and thread count: "local",

@@ -500,7 +500,10 @@ TS_INLINE bool grad_terms(const LocalFilter& f, int64_t i, int cnt, const Block&
 }
 
 // The derivative cells of a block. Returns true when every pixel's are the cells its value reads.
-template <bool Reflect>
+// Clip (block_geometry's): the table has one more cell before and after each row and one more row
+// before and after, copies of the edge ones, and an edge outside the image reads two equal cells
+// there: its derivative is 0, as the zero-extended image's.
+template <bool Reflect, bool Clip = false>
 TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
                           GradBlock& gb) {
   const bool left_at_n = !Reflect && f.border != Border::Replicate;
@@ -516,14 +519,21 @@ TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int 
     const int32_t a1 = static_cast<int32_t>(std::floor(x1 - oxd)), a0 = static_cast<int32_t>(std::floor(x0 - oxd));
     // kept inside the table row (only the r = 0 limit, whose gradient is 0, reaches its end)
     const int32_t d1 = deriv_cell<Reflect>(x1, a1, Wd, px, left_at_n), d0 = deriv_cell<Reflect>(x0, a0, Wd, px, left_at_n);
-    gb.dx1[k] = std::min(std::max(d1, 0), last) * CL;
-    gb.dx0[k] = std::min(std::max(d0, 0), last) * CL;
+    constexpr int32_t first = Clip ? -1 : 0;
+    const int32_t end = Clip ? last + 1 : last;
+    gb.dx1[k] = std::min(std::max(d1, first), end) * CL;
+    gb.dx0[k] = std::min(std::max(d0, first), end) * CL;
   }
   for (int k = 0; k < cnt; ++k) {
     const double dy = pixel_half(b.ry[k]);
     const double y0 = cy - dy, y1 = cy + dy;
     const int32_t a1 = static_cast<int32_t>(std::floor(y1 - oyd)), a0 = static_cast<int32_t>(std::floor(y0 - oyd));
-    const int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, py, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, py, left_at_n);
+    int32_t r1 = deriv_cell<Reflect>(y1, a1, Hd, py, left_at_n), r0 = deriv_cell<Reflect>(y0, a0, Hd, py, left_at_n);
+    if constexpr (Clip) {
+      const int32_t h = static_cast<int32_t>(f.H);
+      r1 = std::min(std::max(r1, -1), h);
+      r0 = std::min(std::max(r0, -1), h);
+    }
     gb.dy1[0][k] = (r1 & mask) * ld;
     gb.dy1[1][k] = ((r1 + 1) & mask) * ld;
     gb.dy0[0][k] = (r0 & mask) * ld;
@@ -537,9 +547,19 @@ TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int 
 
 // grad_terms, and grad_cells where a kink is possible. Returns true when every pixel's derivative
 // cells are the cells its value reads.
+template <bool Clip = false>
 TS_INLINE bool grad_geometry(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
                              GradBlock& gb) {
   const bool plain = grad_terms(f, i, cnt, b, gb);
+  if constexpr (Clip) {  // the zero extensions: kinks at the image's edges, none outside it
+    const double Wd = static_cast<double>(f.W), Hd = static_cast<double>(f.H), cy = static_cast<double>(i) + 0.5;
+    int32_t out = 0;
+    for (int k = 0; k < cnt; ++k) {
+      const double dx = pixel_half(b.rx[k]), dy = pixel_half(b.ry[k]);
+      out |= (b.cx[k] - dx < 0.0) | (b.cx[k] + dx > Wd) | (cy - dy < 0.0) | (cy + dy > Hd);
+    }
+    return (plain && out == 0) || grad_cells<false, true>(f, fr, i, cnt, b, gb);
+  }
   if (f.border == Border::Reflect || f.border == Border::Symmetric) return grad_cells<true>(f, fr, i, cnt, b, gb);
   return plain || grad_cells<false>(f, fr, i, cnt, b, gb);
 }

@@ -22,6 +22,7 @@
 #include <atomic>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 #include <vector>
 
 #include "ops/cpu/box_filter_local_parts.h"
@@ -36,10 +37,16 @@ using namespace local;
 
 constexpr int64_t kBand = 64;  // table rows a build task sums from zero
 
-// The table of a channel group: (H + 1) rows of ld doubles, cells of CL lanes.
+// The table of a channel group, cells of CL lanes: rows -1 .. H + 1 of ld doubles, each with
+// cells -1 .. W + 1. Rows 0 .. H and cells 0 .. W are the summed-area table; row -1 and cell -1
+// are 0, row H + 1 and cell W + 1 copies of row H and cell W (the table's values outside the
+// image under the zero extensions, which give an edge outside the image a derivative of 0,
+// grad_cells<Clip>). p: cell 0 of row 0.
 struct Table {
   double* p;
   int64_t ld;
+  int CL;
+  double* row(int64_t r) const { return p - CL + r * ld; }  // cell -1 of row r
 };
 
 // Rows t0 + 1 .. t1 of the table of channels c0 .. c0 + cl - 1 of item n: the image rows t0 .. t1 - 1
@@ -54,7 +61,7 @@ TS_INLINE void build_band(const LocalFilter& f, const T* x, int64_t n, int64_t c
   fr.mask = 0;  // one row, summed in place
   fr.ld = tb.ld;
   fr.CL = CL;
-  double* acc = s.ring.assign(static_cast<size_t>(tb.ld), 0.0);
+  double* acc = s.ring.assign(static_cast<size_t>(tb.ld), 0.0);  // cell -1 stays 0
   s.ext.assign(static_cast<size_t>(f.W * CL), 0.0);
   s.cols.resize(static_cast<size_t>(f.W));  // every column is inside the frame: never read
   Planes<T> src;
@@ -63,15 +70,18 @@ TS_INLINE void build_band(const LocalFilter& f, const T* x, int64_t n, int64_t c
   src.sx = f.sw;
   for (int c = 0; c < cl; ++c) src.p[c] = x + f.at(n, c0 + c, 0, 0);
   for (int64_t t = t0; t < t1; ++t) {
-    build_row<L, CL, T>(fr, src, f.H, f.W, f.border, s.cols.data(), s.ext.data(), acc, t + 1, 1);
-    std::memcpy(tb.p + (t + 1) * tb.ld, acc, static_cast<size_t>(tb.ld) * sizeof(double));
+    build_row<L, CL, T>(fr, src, f.H, f.W, f.border, s.cols.data(), s.ext.data(), acc + CL, t + 1, 1);
+    for (int c = 0; c < CL; ++c) acc[(f.W + 2) * CL + c] = acc[(f.W + 1) * CL + c];
+    std::memcpy(tb.row(t + 1), acc, static_cast<size_t>(tb.ld) * sizeof(double));
   }
 }
 
-// Output rows [i0, i1) of channels c0 .. c0 + cl - 1 of item n from their table.
-template <Simd L, int CL, typename T>
-TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, int64_t n, int64_t c0, int cl, int64_t i0,
-                           int64_t i1, Scratch& s) {
+// Output rows [i0, i1) of channels c0 .. c0 + cl - 1 of item n from their table; with DER also
+// dV/dry and dV/drx into vy and vx (shaped like out; vx null: their sum into vy), as the rings'
+// forward_task computes them.
+template <Simd L, int CL, typename T, bool DER>
+TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, T* vy, T* vx, int64_t n, int64_t c0, int cl,
+                           int64_t i0, int64_t i1, Scratch& s) {
   Frame fr;
   fr.ox = 0;
   fr.oy = 0;
@@ -82,13 +92,28 @@ TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, int64_t n, in
   s.vals.resize(static_cast<size_t>(kBlk * CL));
   double* vals = s.vals.data();
   Block& b = s.blk;
+  GradBlock gb;
+  double dvals[DER ? 2 * kBlk * CL : 1];
   for (int64_t i = i0; i < i1; ++i) {
     if (i + kAhead < f.H) prefetch_radii(f, n, c0, i + kAhead, 0, f.W);
     for (int64_t jb = 0; jb < f.W; jb += kBlk) {
       const int cnt = static_cast<int>(std::min<int64_t>(kBlk, f.W - jb));
       block_geometry<true>(f, fr, n, c0, i, jb, cnt, b);
-      for (int k = 0; k < cnt; ++k) box_mean<L, CL>(tb.p, b, k, vals + k * CL);
       T* o[4];
+      if constexpr (DER) {
+        const bool usual = grad_geometry<true>(f, fr, i, cnt, b, gb);
+        double* dyv = dvals;
+        double* dxv = dvals + kBlk * CL;
+        block_derivs<CL>(tb.p, b, gb, usual, 0, cnt, vals, dyv, vx ? dxv : nullptr);
+        for (int c = 0; c < cl; ++c) o[c] = vy + f.at(n, c0 + c, i, jb);
+        store_lanes<L, CL, T, true>(dyv, cnt, cl, o, f.sw);
+        if (vx) {
+          for (int c = 0; c < cl; ++c) o[c] = vx + f.at(n, c0 + c, i, jb);
+          store_lanes<L, CL, T, true>(dxv, cnt, cl, o, f.sw);
+        }
+      } else {
+        for (int k = 0; k < cnt; ++k) box_mean<L, CL>(tb.p, b, k, vals + k * CL);
+      }
       for (int c = 0; c < cl; ++c) o[c] = out + f.at(n, c0 + c, i, jb);
       store_lanes<L, CL, T, true>(vals, cnt, cl, o, f.sw);
     }
@@ -105,11 +130,11 @@ struct BuildBand {
   }
 };
 
-template <int CL, typename T>
+template <int CL, typename T, bool DER>
 struct FilterRows {
   template <Simd L, typename... A>
   TS_INLINE static bool run(A&&... a) {
-    if constexpr (compiled_lanes<L, CL>()) filter_rows<L, CL, T>(std::forward<A>(a)...);
+    if constexpr (compiled_lanes<L, CL>()) filter_rows<L, CL, T, DER>(std::forward<A>(a)...);
     return true;
   }
 };
@@ -138,8 +163,8 @@ TS_INLINE void with_lanes(int cl, F&& body) {
 constexpr double kCellTableRadius = 256.0;
 constexpr double kCellTableRadiusScalar = 384.0;
 
-ForwardRoute forward_route(const LocalFilter& f) {
-  const bool local = local_filter_applies(f, /*forward=*/true), table = table_filter_applies(f);
+ForwardRoute forward_route(const LocalFilter& f, bool derivs) {
+  const bool local = local_filter_applies(f, /*forward=*/!derivs), table = table_filter_applies(f);
   const double above = f.level == Simd::Scalar ? kCellTableRadiusScalar : kCellTableRadius;
   if (!f.per_plane && table && std::max(f.rx.max, f.ry.max) > above) return ForwardRoute::CellTable;
   if (local) return ForwardRoute::Local;
@@ -164,30 +189,50 @@ const char* forward_route_name(int64_t N, int64_t C, int64_t H, int64_t W, doubl
   }
 }
 
+namespace {
+
+// The lanes of f's widest channel group and the row length of its tables (cells -1 .. W + 1).
+int table_lanes(const LocalFilter& f) {
+  const Groups gr(f);
+  return gr.shared ? group_lanes(static_cast<int>(std::min<int64_t>(f.lanes(), f.C))) : 1;
+}
+int64_t table_ld(const LocalFilter& f) { return ring_ld(f.W + 2, table_lanes(f)); }
+
+}  // namespace
+
 bool table_filter_applies(const LocalFilter& f) {
   if (f.border != Border::Zero && f.border != Border::Normalize) return false;
   if (!local_tables_enabled() || f.H == 0 || f.W == 0) return false;
-  // the rows' offsets are int32 (block_geometry)
-  const Groups gr(f);
-  const int lanes = gr.shared ? group_lanes(static_cast<int>(std::min<int64_t>(f.lanes(), f.C))) : 1;
-  return static_cast<double>(f.H + 1) * static_cast<double>(ring_ld(f.W, lanes)) <
-         static_cast<double>(std::numeric_limits<int32_t>::max()) - 8.0 * lanes;
+  // the cells' offsets from cell 0 of row 0 are int32 (block_geometry, grad_cells)
+  return static_cast<double>(f.H + 2) * static_cast<double>(table_ld(f)) <
+         static_cast<double>(std::numeric_limits<int32_t>::max());
 }
 
-bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
+bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy,
+                          at::Tensor* vx) {
   const Groups gr(f);
-  const int lanes = gr.shared ? group_lanes(static_cast<int>(std::min<int64_t>(f.lanes(), f.C))) : 1;
-  const int64_t ld = ring_ld(f.W, lanes), rows = f.H + 1, bands = (f.H + kBand - 1) / kBand;
+  const int64_t ld = table_ld(f), rows = f.H + 3, bands = (f.H + kBand - 1) / kBand;
   at::Tensor tables = at::empty({gr.count, rows * ld}, x.options().dtype(at::kDouble));
   advise_huge_pages(tables);
   double* tp = tables.mutable_data_ptr<double>();
-  auto table = [&](int64_t g) { return Table{tp + g * rows * ld, ld}; };
+  std::vector<int> lanes(static_cast<size_t>(gr.count));
+  for (int64_t g = 0; g < gr.count; ++g) {
+    int64_t n, c0;
+    int cl;
+    gr.get(f, g, n, c0, cl);
+    lanes[g] = group_lanes(cl);
+  }
+  auto table = [&](int64_t g) { return Table{tp + g * rows * ld + ld + lanes[g], ld, lanes[g]}; };
   const Simd level = f.level;
   std::atomic<bool> finite{true};
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "box_filter_table", [&] {
     const scalar_t* xp = x.const_data_ptr<scalar_t>();
     scalar_t* op = out.mutable_data_ptr<scalar_t>();
-    // 1. every band of every group, summed from zero
+    constexpr bool der_ok = std::is_same_v<scalar_t, float> || std::is_same_v<scalar_t, double>;
+    TORCH_INTERNAL_ASSERT(!vy || der_ok, "box_filter_table: derivatives need float32 or float64 input");
+    scalar_t* dyp = vy ? vy->mutable_data_ptr<scalar_t>() : nullptr;
+    scalar_t* dxp = vx ? vx->mutable_data_ptr<scalar_t>() : nullptr;
+    // 1. every band of every group, summed from zero; rows -1 and 0 are 0
     at::parallel_for(0, gr.count * bands, 1, [&](int64_t t0, int64_t t1) {
       Scratch s;
       for (int64_t t = t0; t < t1; ++t) {
@@ -196,7 +241,7 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
         int cl;
         gr.get(f, g, n, c0, cl);
         const int64_t r0 = bd * kBand, r1 = std::min(f.H, r0 + kBand);
-        if (bd == 0) std::fill(table(g).p, table(g).p + ld, 0.0);
+        if (bd == 0) std::fill(table(g).row(-1), table(g).row(1), 0.0);
         with_lanes(cl, [&](auto cl_tag) {
           constexpr int CL = decltype(cl_tag)::value;
           dispatch<BuildBand<CL, scalar_t>>(level, f, xp, n, c0, cl, table(g), r0, r1, s);
@@ -204,13 +249,13 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
       }
     });
     // 2. the carry of band b: the totals of bands 0 .. b - 1 (their last rows summed in band
-    // order, one group at a time), then added to its rows, all bands at once
+    // order, one group at a time), then added to its rows, all bands at once; row H + 1 last
     std::vector<double> carry(static_cast<size_t>(gr.count * bands * ld), 0.0);
     at::parallel_for(0, gr.count, 1, [&](int64_t g0, int64_t g1) {
       for (int64_t g = g0; g < g1; ++g) {
         double* cg = carry.data() + g * bands * ld;
         for (int64_t bd = 1; bd < bands; ++bd) {
-          const double* last = table(g).p + bd * kBand * ld;  // band bd - 1's last row, from zero
+          const double* last = table(g).row(bd * kBand);  // band bd - 1's last row, from zero
           for (int64_t q = 0; q < ld; ++q) cg[bd * ld + q] = cg[(bd - 1) * ld + q] + last[q];
         }
       }
@@ -222,17 +267,19 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
         const double* cb = carry.data() + t * ld;
         const int64_t r0 = bd * kBand + 1, r1 = std::min(f.H, (bd + 1) * kBand) + 1;
         for (int64_t r = r0; r < r1; ++r) {
-          double* row = table(g).p + r * ld;
+          double* row = table(g).row(r);
           for (int64_t q = 0; q < ld; ++q) row[q] += cb[q];
         }
       }
     });
-    // a non-finite input (or an overflow) shows in a group's total
     for (int64_t g = 0; g < gr.count; ++g) {
+      const Table tb = table(g);
+      std::copy(tb.row(f.H), tb.row(f.H) + ld, tb.row(f.H + 1));
+      // a non-finite input (or an overflow) shows in a group's total
       int64_t n, c0;
       int cl;
       gr.get(f, g, n, c0, cl);
-      const double* total = table(g).p + f.H * ld + f.W * group_lanes(cl);
+      const double* total = tb.p + f.H * ld + f.W * tb.CL;
       for (int c = 0; c < cl; ++c)
         if (!std::isfinite(total[c])) finite = false;
     }
@@ -249,7 +296,11 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
         const int64_t i0 = bd * kBand, i1 = std::min(f.H, i0 + kBand);
         with_lanes(cl, [&](auto cl_tag) {
           constexpr int CL = decltype(cl_tag)::value;
-          dispatch<FilterRows<CL, scalar_t>>(level, f, table(g), op, n, c0, cl, i0, i1, s);
+          if constexpr (der_ok)
+            if (dyp)
+              return dispatch<FilterRows<CL, scalar_t, true>>(level, f, table(g), op, dyp, dxp, n, c0, cl, i0, i1, s);
+          scalar_t* none = nullptr;
+          return dispatch<FilterRows<CL, scalar_t, false>>(level, f, table(g), op, none, none, n, c0, cl, i0, i1, s);
         });
       }
     });
