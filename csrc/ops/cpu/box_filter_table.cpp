@@ -232,21 +232,24 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
     TORCH_INTERNAL_ASSERT(!vy || der_ok, "box_filter_table: derivatives need float32 or float64 input");
     scalar_t* dyp = vy ? vy->mutable_data_ptr<scalar_t>() : nullptr;
     scalar_t* dxp = vx ? vx->mutable_data_ptr<scalar_t>() : nullptr;
+    // body(g, n, c0, cl, rows [r0, r1), scratch) for every band of kBand rows of every group
+    auto each_band = [&](auto&& body) {
+      at::parallel_for(0, gr.count * bands, 1, [&](int64_t t0, int64_t t1) {
+        Scratch s;
+        for (int64_t t = t0; t < t1; ++t) {
+          const int64_t g = t / bands, r0 = (t % bands) * kBand;
+          int64_t n, c0;
+          int cl;
+          gr.get(f, g, n, c0, cl);
+          with_lanes(cl, [&](auto cl_tag) { body(cl_tag, g, n, c0, cl, r0, std::min(f.H, r0 + kBand), s); });
+        }
+      });
+    };
     // 1. every band of every group, summed from zero; rows -1 and 0 are 0
-    at::parallel_for(0, gr.count * bands, 1, [&](int64_t t0, int64_t t1) {
-      Scratch s;
-      for (int64_t t = t0; t < t1; ++t) {
-        const int64_t g = t / bands, bd = t % bands;
-        int64_t n, c0;
-        int cl;
-        gr.get(f, g, n, c0, cl);
-        const int64_t r0 = bd * kBand, r1 = std::min(f.H, r0 + kBand);
-        if (bd == 0) std::fill(table(g).row(-1), table(g).row(1), 0.0);
-        with_lanes(cl, [&](auto cl_tag) {
-          constexpr int CL = decltype(cl_tag)::value;
-          dispatch<BuildBand<CL, scalar_t>>(level, f, xp, n, c0, cl, table(g), r0, r1, s);
-        });
-      }
+    each_band([&](auto cl_tag, int64_t g, int64_t n, int64_t c0, int cl, int64_t r0, int64_t r1, Scratch& s) {
+      constexpr int CL = decltype(cl_tag)::value;
+      if (r0 == 0) std::fill(table(g).row(-1), table(g).row(1), 0.0);
+      dispatch<BuildBand<CL, scalar_t>>(level, f, xp, n, c0, cl, table(g), r0, r1, s);
     });
     // 2. the carry of band b: the totals of bands 0 .. b - 1 (their last rows summed in band
     // order, one group at a time), then added to its rows, all bands at once; row H + 1 last
@@ -284,25 +287,13 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
         if (!std::isfinite(total[c])) finite = false;
     }
     if (!finite) return;
-    // 3. the boxes, in bands of output rows
-    const int64_t out_bands = (f.H + kBand - 1) / kBand;
-    at::parallel_for(0, gr.count * out_bands, 1, [&](int64_t t0, int64_t t1) {
-      Scratch s;
-      for (int64_t t = t0; t < t1; ++t) {
-        const int64_t g = t / out_bands, bd = t % out_bands;
-        int64_t n, c0;
-        int cl;
-        gr.get(f, g, n, c0, cl);
-        const int64_t i0 = bd * kBand, i1 = std::min(f.H, i0 + kBand);
-        with_lanes(cl, [&](auto cl_tag) {
-          constexpr int CL = decltype(cl_tag)::value;
-          if constexpr (der_ok)
-            if (dyp)
-              return dispatch<FilterRows<CL, scalar_t, true>>(level, f, table(g), op, dyp, dxp, n, c0, cl, i0, i1, s);
-          scalar_t* none = nullptr;
-          return dispatch<FilterRows<CL, scalar_t, false>>(level, f, table(g), op, none, none, n, c0, cl, i0, i1, s);
-        });
-      }
+    // 3. the boxes, in the same bands of output rows
+    each_band([&](auto cl_tag, int64_t g, int64_t n, int64_t c0, int cl, int64_t i0, int64_t i1, Scratch& s) {
+      constexpr int CL = decltype(cl_tag)::value;
+      if constexpr (der_ok)
+        if (dyp) return dispatch<FilterRows<CL, scalar_t, true>>(level, f, table(g), op, dyp, dxp, n, c0, cl, i0, i1, s);
+      scalar_t* none = nullptr;
+      return dispatch<FilterRows<CL, scalar_t, false>>(level, f, table(g), op, none, none, n, c0, cl, i0, i1, s);
     });
   });
   return finite;
