@@ -49,7 +49,6 @@ namespace {
 // Overlaps smaller than this (in pixel^2) do not count as covering a non-finite pixel.
 constexpr double kCoverEps = 1e-9;
 
-
 struct FilterArgs {
   at::Tensor x;       // (N, C, H, W)
   at::Tensor ry, rx;  // float64 (or contiguous float32 before to_double), expanded to (N, C, H, W)

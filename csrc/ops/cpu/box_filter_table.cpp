@@ -1,12 +1,14 @@
-// box_filter from one image-sized table of channel cells: the forward route for boxes too large
-// for the strip-local rings, under the zero extensions (zeros, normalize).
+// box_filter from one image-sized table of channel cells: the forward route, with or without the
+// radius derivatives, for per-pixel boxes too large for the strip-local rings, under the zero
+// extensions (zeros, normalize).
 //
 // The rings of box_filter_local_forward.cpp hold the 2R + 2 table rows a strip's boxes reach, each
 // of strip + 2R cells, and rebuild every row for every strip: for radii of a few hundred pixels
 // they outgrow an image-sized table and the rebuilding outgrows the filtering. Under the zero
 // extensions a box reaching outside the image reads the table of the image itself at its edges
 // clamped to the image (the integral of the zero-extended image is constant outside it), so one
-// table of (H + 1) x (W + 1) cells, built once, serves boxes of every size. Its cells hold the
+// table of (H + 1) x (W + 1) cells (and one more row and cell on each side, for the derivatives:
+// Table), built once, serves boxes of every size. Its cells hold the
 // channels that share their radii side by side, as the rings do: a box's 16 reads are 8 pairs of
 // adjacent cells, one or two cache lines each for all channels (the planar tables of the
 // image-sized route read 16 a channel), and the box geometry is the rings' (block_geometry with
