@@ -162,19 +162,31 @@ def test_wide_plane_boxes_on_a_wide_image(border: str, gen: torch.Generator) -> 
         torch.testing.assert_close(torchsat.box_filter(x, (ry, rx), border=border), want, rtol=1e-10, atol=1e-10)
 
 
-def test_normalize_plane_boxes_beyond_the_image(gen: torch.Generator) -> None:
-    """Under normalize a box past both ends of an axis from every pixel averages that axis, as the
-    box of the axis's size does (the per-plane sums take such radii clipped to the image): against
-    the image-sized tables and the plain mean."""
+@pytest.mark.parametrize("border", ["normalize", "zeros"])
+def test_plane_boxes_beyond_the_image(border: str, gen: torch.Generator) -> None:
+    """A box past both ends of an axis from every pixel sums that whole axis, as the box of the
+    axis's size does; normalize divides by the part inside (the per-plane sums clip such radii to
+    the image), zeros by the box's own length (the per-plane sums cap its cells): against the
+    image-sized tables, the image's mean and its total over the box's area, and the image
+    gradient against the per-pixel route's."""
     x = torch.rand(2, 3, 37, 50, generator=gen, dtype=torch.float64)
     per_channel = torch.tensor([40.0, 2.5, 1e7], dtype=torch.float64).view(3, 1, 1)
     for ry, rx in [(1e5, 77.3), (12.5, 50.0), (36.9, 3e12), (per_channel, 60.5)]:
-        got = torchsat.box_filter(x, (ry, rx), border="normalize")
+        got = torchsat.box_filter(x, (ry, rx), border=border)
         with local_tables(False):
-            want = torchsat.box_filter(x, (ry, rx), border="normalize")
+            want = torchsat.box_filter(x, (ry, rx), border=border)
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12, msg=lambda m, r=(ry, rx): f"{r}: {m}")
-    got = torchsat.box_filter(x.float(), 1e9, border="normalize")
-    torch.testing.assert_close(got, x.float().mean((-2, -1), keepdim=True).expand_as(got), rtol=2e-7, atol=2e-7)
+    r = 1e4
+    got = torchsat.box_filter(x.float(), r, border=border)
+    mean = x.float().mean((-2, -1), keepdim=True)
+    want = mean if border == "normalize" else mean * (37 * 50) / (2 * r) ** 2
+    torch.testing.assert_close(got, want.expand_as(got), rtol=2e-7, atol=0.0)
+    ops = torch.ops.torchsat
+    g = torch.randn(x.shape, generator=gen, dtype=torch.float64)
+    r64 = torch.tensor(80.25, dtype=torch.float64)
+    plane = ops._box_filter_backward(g, x, r64, r64, border, [True, False, False])[0]
+    dense = r64.expand(x.shape).contiguous()
+    torch.testing.assert_close(plane, ops._box_filter_backward(g, x, dense, dense, border, [True, False, False])[0])
 
 
 @pytest.mark.parametrize("border", BORDERS)

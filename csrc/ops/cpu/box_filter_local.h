@@ -62,6 +62,12 @@ struct LocalFilter {
     sw = t.stride(3);
   }
   bool channels_last() const { return sc == 1 && C > 1; }
+  // Under zeros a per-plane box past both ends of an axis from every pixel sums the whole axis as
+  // the half size n does (divided by its own length): the per-plane sums cap the half sizes' cells
+  // at the axes' lengths (box_filter_plane.cpp), so that any size costs the same.
+  double cap_x() const { return per_plane && border == Border::Zero ? static_cast<double>(W) : kNoCap; }
+  double cap_y() const { return per_plane && border == Border::Zero ? static_cast<double>(H) : kNoCap; }
+  static constexpr double kNoCap = 1e300;
 };
 
 // Whether box_filter may use the local tables (default true; false forces the image-sized table,

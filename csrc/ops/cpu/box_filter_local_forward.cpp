@@ -122,10 +122,14 @@ double local_ring_bytes(const LocalFilter& f) {
 bool local_filter_applies(const LocalFilter& f, bool forward) {
   if (!g_local_tables.load() || f.H == 0 || f.W == 0) return false;
   // per-plane radii up to the image size too (wider boxes take the exact periodic sums of the
-  // image-sized table rather than summing the extended image row by row)
-  const double lim_x = forward && f.per_plane ? std::max<double>(kMaxLocalRadius, f.W) : kMaxLocalRadius;
-  const double lim_y = forward && f.per_plane ? std::max<double>(kMaxLocalRadius, f.H) : kMaxLocalRadius;
-  if (f.rx.max <= lim_x && f.ry.max <= lim_y) return true;
+  // image-sized table rather than summing the extended image row by row; under zeros the
+  // per-plane sums cap them at the image's size, LocalFilter::cap_x)
+  const bool plane = forward && f.per_plane;
+  const double lim_x = plane ? std::max<double>(kMaxLocalRadius, f.W) : kMaxLocalRadius;
+  const double lim_y = plane ? std::max<double>(kMaxLocalRadius, f.H) : kMaxLocalRadius;
+  const double rx = plane ? std::min(f.rx.max, f.cap_x()) : f.rx.max;
+  const double ry = plane ? std::min(f.ry.max, f.cap_y()) : f.ry.max;
+  if (rx <= lim_x && ry <= lim_y) return true;
   // Larger boxes too while the rings (one a thread) take no more memory than the image-sized
   // tables (a float64 table a plane): measured, the local tables are the faster route at every
   // radius (docs/design/box_filter.md, "Where the cost still depends on the box"); what grows

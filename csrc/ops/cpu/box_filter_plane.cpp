@@ -49,15 +49,24 @@ struct PlaneIo {
 // shifted by jj); along y, for the task's first output row, the cells b0, b1 of the edge rows,
 // their weights, and the fully covered rows [lo, hi] (perhaps empty). Row k of the task shifts
 // every row by k.
+//
+// Under zeros a box past both ends of an axis from every pixel (half size >= n) sums the whole
+// axis, as the half size n does, and divides by its own length: the cells come from the half size
+// capped at the axis's length (f's plane_caps), the length from the radius.
 struct PlaneBox {
-  double x0 = 0, x1 = 0, y0 = 0, y1 = 0, wx[4] = {0, 0, 0, 0}, w_lo = 0, w_hi = 0;
+  // len_x, len_y: the box's length along an axis whose half size was capped, else 0 (the
+  // length is then the cells' x1 - x0)
+  double x0 = 0, x1 = 0, y0 = 0, y1 = 0, wx[4] = {0, 0, 0, 0}, w_lo = 0, w_hi = 0, len_x = 0, len_y = 0;
   int32_t a0 = 0, a1 = 0;
   int64_t b0 = 0, b1 = 0, lo = 0, hi = 0;
   bool taps2 = true, part_lo = false, part_hi = false;
   PlaneBox() = default;
-  // r_local: the first output row in the local frame (i0 - oy)
-  PlaneBox(double rx, double ry, int64_t Rx, int64_t npx, int64_t r_local) {
-    const double dx = pixel_half(rx), dy = pixel_half(ry);  // r < 0.5: the pixel itself
+  // r_local: the first output row in the local frame (i0 - oy); cap_x, cap_y: the half sizes'
+  // caps (the axes' lengths under zeros, else infinite)
+  PlaneBox(double rx, double ry, int64_t Rx, int64_t npx, int64_t r_local, double cap_x, double cap_y) {
+    const double dx = std::min(pixel_half(rx), cap_x), dy = std::min(pixel_half(ry), cap_y);  // r < 0.5: the pixel
+    if (dx < pixel_half(rx)) len_x = 2.0 * pixel_half(rx);
+    if (dy < pixel_half(ry)) len_y = 2.0 * pixel_half(ry);
     x0 = static_cast<double>(Rx) + 0.5 - dx;
     x1 = static_cast<double>(Rx) + 0.5 + dx;
     axis_cell_weights(x0, x1, static_cast<int32_t>(npx), a0, a1, wx[0], wx[1], wx[2], wx[3]);
@@ -78,7 +87,7 @@ struct PlaneBox {
   // 1 / the box's height at output row k of the task (normalize: the part inside the H rows)
   double inv_height(int64_t k, bool norm, int64_t H, int64_t oy) const {
     const double ya = y0 + static_cast<double>(k), yb = y1 + static_cast<double>(k);
-    return 1.0 / (norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : yb - ya);
+    return 1.0 / (norm ? std::min(yb, static_cast<double>(H - oy)) - std::max(ya, static_cast<double>(-oy)) : (len_y > 0.0 ? len_y : yb - ya));
   }
 };
 
@@ -86,7 +95,7 @@ struct PlaneBox {
 TS_INLINE void inv_lengths(const PlaneBox& bx, int64_t S, int64_t W, int64_t ox, bool norm, double* il) {
   for (int64_t jj = 0; jj < S; ++jj) {
     const double xa = bx.x0 + static_cast<double>(jj), xb = bx.x1 + static_cast<double>(jj);
-    il[jj] = 1.0 / (norm ? std::min(xb, static_cast<double>(W - ox)) - std::max(xa, static_cast<double>(-ox)) : xb - xa);
+    il[jj] = 1.0 / (norm ? std::min(xb, static_cast<double>(W - ox)) - std::max(xa, static_cast<double>(-ox)) : (bx.len_x > 0.0 ? bx.len_x : xb - xa));
   }
 }
 
@@ -309,7 +318,7 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
     const int64_t y = border_index(oy + r, H, f.border);
     return y < 0 ? nullptr : plane + y * io.sy;
   };
-  const PlaneBox bx(rx, ry, Rx, npx, i0 - oy);
+  const PlaneBox bx(rx, ry, Rx, npx, i0 - oy, f.cap_x(), f.cap_y());
   const int32_t a0 = bx.a0, a1 = bx.a1;
   const double* wx = bx.wx;
   s.inv_x.resize(static_cast<size_t>(S));
@@ -675,7 +684,7 @@ TS_INLINE bool lanes_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   s.box.resize(static_cast<size_t>(K));
   s.inv_x.resize(static_cast<size_t>(K * S));
   for (int64_t c = 0; c < K; ++c) {
-    s.box[c] = PlaneBox(f.rx(n, c0 + c, 0, 0), f.ry(n, c0 + c, 0, 0), Rx, npx, i0 - oy);
+    s.box[c] = PlaneBox(f.rx(n, c0 + c, 0, 0), f.ry(n, c0 + c, 0, 0), Rx, npx, i0 - oy, f.cap_x(), f.cap_y());
     inv_lengths(s.box[c], S, W, ox, norm, s.inv_x.data() + c * S);
   }
   const LaneWindow win(s.box);
@@ -785,8 +794,8 @@ int64_t plane_bands(int64_t columns, int64_t H, int64_t fewest, int64_t Ry) {
 }  // namespace
 
 bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out) {
-  const int64_t Rx = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.rx.max)));
-  const int64_t Ry = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(f.ry.max)));
+  const int64_t Rx = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(std::min(f.rx.max, f.cap_x()))));
+  const int64_t Ry = std::max<int64_t>(1, static_cast<int64_t>(std::ceil(std::min(f.ry.max, f.cap_y()))));
   // bands long enough that the first rows of a band (2 Ry + 1 rows summed) cost little
   const int64_t B = std::max<int64_t>(256, 16 * Ry);
   // Channels-last: groups of up to kMaxGroup adjacent channels per task, their strip rows read as
