@@ -501,8 +501,8 @@ TS_INLINE bool grad_terms(const LocalFilter& f, int64_t i, int cnt, const Block&
 
 // The derivative cells of a block. Returns true when every pixel's are the cells its value reads.
 // Clip (block_geometry's): the table has one more cell before and after each row and one more row
-// before and after, copies of the edge ones, and an edge outside the image reads two equal cells
-// there: its derivative is 0, as the zero-extended image's.
+// before and after (zeros before, copies of the edge after), and an edge outside the image reads
+// two equal cells there: its derivative is 0, as the zero-extended image's.
 template <bool Reflect, bool Clip = false>
 TS_INLINE bool grad_cells(const LocalFilter& f, const Frame& fr, int64_t i, int cnt, const Block& b,
                           GradBlock& gb) {
