@@ -145,19 +145,20 @@ def test_boxes_larger_than_image(border: str, route: str, gen: torch.Generator) 
 
 @pytest.mark.parametrize("border", BORDERS)
 def test_wide_plane_boxes_on_a_wide_image(border: str, gen: torch.Generator) -> None:
-    """Radii constant over the plane on an image wider than a strip: strips of 512 columns with
-    their halo (r = 60), strips widened to 8 r (r = 130: two strips, the halo folded onto the
-    image), one strip (r = 600), and boxes taller than the image (the first rows of a band: each
-    image row once, times the rows it stands for), contiguous and channels-last."""
-    x = torch.rand(1, 2, 37, 1100, generator=gen, dtype=torch.float64)
-    for ky, kx in [(3, 60), (20, 130), (40, 600), (18, 300), (100, 1099)]:
+    """Radii constant over the plane on an image wider than a strip: strips of 2048 cells with
+    their halo (r = 60), strips widened to 8 r (r = 300: two strips), a strip as wide as the image
+    whose halo folds onto it (r = 600, 2000), boxes wider than the image and boxes taller than it
+    (the first rows of a band: each image row once, times the rows it stands for), contiguous and
+    channels-last."""
+    x = torch.rand(1, 2, 13, 4500, generator=gen, dtype=torch.float64)
+    for ky, kx in [(3, 60), (10, 300), (6, 600), (20, 2000), (100, 4499)]:
         want = scipy_box(x, ky, kx, border)
         for layout in (x, x.contiguous(memory_format=torch.channels_last)):
             out = torchsat.box_filter(layout, (ky + 0.5, kx + 0.5), border=border)
             torch.testing.assert_close(out, want, rtol=1e-10, atol=1e-10)
     # fractional boxes against the same radii as per-pixel maps (the table routes)
     for ry, rx in [(19.3, 141.7), (52.6, 611.2)]:
-        dense = tuple(torch.full((1, 1, 37, 1100), r, dtype=torch.float64) for r in (ry, rx))
+        dense = tuple(torch.full((1, 1, 13, 4500), r, dtype=torch.float64) for r in (ry, rx))
         want = torchsat.box_filter(x, dense, border=border)
         torch.testing.assert_close(torchsat.box_filter(x, (ry, rx), border=border), want, rtol=1e-10, atol=1e-10)
 

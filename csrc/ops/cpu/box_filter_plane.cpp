@@ -28,7 +28,8 @@ namespace cpu {
 
 namespace {
 
-constexpr int64_t kPlaneStrip = 512;  // columns per task
+constexpr int64_t kPlaneStrip = 512;  // columns per task, before the widening for one radius a task
+constexpr int64_t kWideStrip = 2048;  // cells per task with one radius (plane_task)
 
 struct PlaneScratch {
   std::vector<double> colsum, vrow, ext, prefix, inv_x;
@@ -818,9 +819,11 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   // lanes' ring within kLaneRing where it can
   int64_t strip = io.K == 1 ? kPlaneStrip : std::max<int64_t>(128, kPlaneStrip / std::min<int64_t>(io.K, 4));
   if (lanes) strip = std::min(kPlaneStrip, std::max<int64_t>(128, kLaneRing / lane_col - 2 * Rx));
-  // Wide boxes: strips of at least 8 Rx columns, so that the 2 Rx columns of halo add at most a
-  // quarter to a strip's vertical sums; a strip as wide as the image folds its halo onto it.
-  if (!lanes) strip = std::min(f.W, std::max(strip, 8 * Rx));
+  // Strips of at least 2048 cells (their buffers still fit L2; narrower strips measured 25-40 %
+  // slower for r = 0.5 .. 64.5 at 2048 x 2048, their halos and first rows repeated), and for wide
+  // boxes at least 8 Rx columns, so that the 2 Rx columns of halo add at most a quarter to a
+  // strip's vertical sums; a strip as wide as the image folds its halo onto it.
+  if (!lanes) strip = std::min(f.W, std::max({strip, 8 * Rx, kWideStrip / std::min<int64_t>(io.K, 4)}));
   const int64_t strips = (f.W + strip - 1) / strip;
   const int64_t bands = plane_bands(f.N * groups * strips, f.H, (f.H + B - 1) / B, Ry);
   const int64_t per_group = strips * bands, tasks = f.N * groups * per_group;
