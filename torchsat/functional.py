@@ -179,7 +179,7 @@ def box_filter(
         O(1) per pixel whatever the box size, forward and backward (the image gradient is a
         scatter onto box corners and a reverse SAT). Random per-pixel radii in the hundreds
         read table cells far apart, and cache misses make them 3-4x slower per pixel than
-        r <= 31 forward (more forward+backward); a fixed radius costs no more for large boxes
+        r <= 31 forward (more forward+backward); a fixed radius costs about the same at any size
         (``docs/design/box_filter.md``). When a radius map that varies over ``H`` or
         ``W`` requires a gradient (grad mode on, default table), the forward pass also computes
         ``d(output)/d(radius)`` from the table cells it reads anyway
