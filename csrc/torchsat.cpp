@@ -54,11 +54,20 @@ PYBIND11_MODULE(_C, m) {
         pybind11::arg("h"), pybind11::arg("w"), pybind11::arg("ry_max"), pybind11::arg("rx_max"),
         "Whether box_filter with per-pixel radii up to (ry_max, rx_max), shared by the c channels of an "
         "(n, c, h, w) image, takes the strip-local tables at this SIMD level and thread count (for tests).");
-  m.def("forward_route", &torchsat::cpu::forward_route_name, pybind11::arg("n"), pybind11::arg("c"),
-        pybind11::arg("h"), pybind11::arg("w"), pybind11::arg("ry_max"), pybind11::arg("rx_max"),
-        pybind11::arg("border") = "normalize",
+  auto route = [](bool backward) {
+    return [backward](int64_t n, int64_t c, int64_t h, int64_t w, double ry_max, double rx_max,
+                      const std::string& border) {
+      return torchsat::cpu::route_name(n, c, h, w, ry_max, rx_max, border, backward);
+    };
+  };
+  m.def("forward_route", route(false), pybind11::arg("n"), pybind11::arg("c"), pybind11::arg("h"),
+        pybind11::arg("w"), pybind11::arg("ry_max"), pybind11::arg("rx_max"), pybind11::arg("border") = "normalize",
         "The route of box_filter's forward pass with per-pixel radii up to (ry_max, rx_max), shared by the c "
         "channels of an (n, c, h, w) image: 'local' (strip-local tables), 'cell table' (one image-sized "
         "table of channel cells) or 'tables' (image-sized float64 tables a plane), at this SIMD level and "
         "thread count (for tests).");
+  m.def("backward_route", route(true), pybind11::arg("n"), pybind11::arg("c"), pybind11::arg("h"),
+        pybind11::arg("w"), pybind11::arg("ry_max"), pybind11::arg("rx_max"), pybind11::arg("border") = "normalize",
+        "The route of box_filter's image gradient, as forward_route: 'local', 'cell table' (one image-sized "
+        "table gradient of channel cells) or 'tables' (for tests).");
 }

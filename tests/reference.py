@@ -195,14 +195,22 @@ def box_mean_ref(image: torch.Tensor | np.ndarray, cy: float, cx: float, ry: flo
     x = x.astype(np.float64, copy=False)
     if x.ndim != 2:
         raise ValueError(f"box_mean_ref: image must be (H, W), got shape {x.shape}")
-    h, w = x.shape
+    wy, wx, area = _box_weights(x.shape, cy, cx, ry, rx, border)
+    return float(wy @ x @ wx) / area if area > 0 else 0.0
+
+
+def _box_weights(
+    shape: tuple[int, int], cy: float, cx: float, ry: float, rx: float, border: str
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(wy, wx, area) of one box on an (H, W) image: its mean is ``wy^T X wx / area`` (0 where
+    the area is 0: a normalized box that misses the image)."""
+    h, w = shape
     wy, ly, iny = _axis_weights(float(cy), float(ry), h, border)
     wx, lx, inx = _axis_weights(float(cx), float(rx), w, border)
-    total = float(wy @ x @ wx)
     if border == "normalize":
         area = iny * inx
-        return total / area if area > 0 else 0.0
-    return total / (ly * lx)
+        return wy, wx, area
+    return wy, wx, ly * lx
 
 
 def _as_radius_array(r: float | torch.Tensor, shape: Sequence[int]) -> np.ndarray:
@@ -253,6 +261,48 @@ def box_filter_ref(
         for i in range(h):
             for j in range(w):
                 out[p, i, j] = box_mean_ref(planes[p], i + 0.5, j + 0.5, ry_p[p, i, j], rx_p[p, i, j], border)
+    return torch.from_numpy(out.reshape(shape))
+
+
+def box_filter_grad_ref(
+    grad: torch.Tensor,
+    ry: float | torch.Tensor,
+    rx: float | torch.Tensor,
+    border: str = "normalize",
+) -> torch.Tensor:
+    """The image gradient of :func:`box_filter_ref` for the output gradient ``grad``: every
+    output pixel's gradient spread over its box with the box's weights (the adjoint, summed
+    directly; the same sizes as :func:`box_filter_ref`).
+
+    Args:
+        grad: (..., H, W) output gradient (computed in float64).
+        ry: half height in pixels: a number or a tensor broadcastable to ``grad.shape``.
+        rx: half width in pixels: a number or a tensor broadcastable to ``grad.shape``.
+        border: one of :data:`BORDERS`.
+
+    Returns:
+        float64 tensor of ``grad.shape``.
+
+    Example:
+        >>> g = torch.tensor([[1.0, 0.0, 0.0]])
+        >>> box_filter_grad_ref(g, 0.5, 1.5, "normalize")  # the first box: pixels 0 and 1 in the image
+        tensor([[0.5000, 0.5000, 0.0000]], dtype=torch.float64)
+    """
+    g = grad.detach().cpu().double()
+    shape = tuple(g.shape)
+    if len(shape) < 2:
+        raise ValueError(f"box_filter_grad_ref: grad must be (..., H, W), got shape {shape}")
+    h, w = shape[-2:]
+    planes = g.reshape(-1, h, w).numpy()
+    ry_p = _as_radius_array(ry, shape).reshape(-1, h, w)
+    rx_p = _as_radius_array(rx, shape).reshape(-1, h, w)
+    out = np.zeros_like(planes)
+    for p in range(planes.shape[0]):
+        for i in range(h):
+            for j in range(w):
+                wy, wx, area = _box_weights((h, w), i + 0.5, j + 0.5, ry_p[p, i, j], rx_p[p, i, j], border)
+                if area > 0:
+                    out[p] += np.outer(wy, wx) * (planes[p, i, j] / area)
     return torch.from_numpy(out.reshape(shape))
 
 

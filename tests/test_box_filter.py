@@ -46,7 +46,7 @@ import pytest
 import scipy.ndimage as ndi
 import torch
 from _util import TOLERANCES, assert_deterministic, capture_calls, local_tables
-from reference import BORDERS, box_filter_ref
+from reference import BORDERS, box_filter_grad_ref, box_filter_ref
 from torch.autograd import gradcheck, gradgradcheck
 
 import torchsat
@@ -606,6 +606,111 @@ def test_cell_table_thread_count_and_nonfinite(gen: torch.Generator) -> None:
 
 
 @pytest.mark.usefixtures("restore_threads")
+def test_backward_route_by_radius_and_border() -> None:
+    """The image gradient takes the route of the forward: the rings up to r = 256 (384 at the
+    scalar level), the table gradient of channel cells above under the zero extensions, the
+    rings and then the tables a plane under the other borders."""
+    torch.set_num_threads(1)
+    route = torchsat._C.backward_route
+    for border in ("normalize", "zeros"):
+        assert route(1, 3, 2048, 2048, 128.0, 128.0, border) == "local"
+        assert route(1, 3, 2048, 2048, 256.0, 31.0, border) == "local"
+        assert route(1, 3, 2048, 2048, 31.0, 385.0, border) == "cell table"
+        assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "cell table"
+        assert route(1, 3, 64, 64, 129.0, 129.0, border) == "cell table"
+        assert route(2, 5, 300, 200, 3000.0, 1.0, border) == "cell table"
+    for border in ("reflect", "symmetric", "circular", "replicate"):
+        assert route(1, 3, 2048, 2048, 385.0, 385.0, border) == "local"
+        assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "tables"
+        assert route(1, 3, 64, 64, 129.0, 129.0, border) == "tables"
+    assert route(1, 3, 1, 1, 0.0, 0.0) == "local"
+
+
+def image_gradient(g: torch.Tensor, x: torch.Tensor, radius: Any, border: str) -> torch.Tensor:
+    """The image gradient of ``box_filter(x, radius, border)`` for the output gradient ``g``, from
+    ``_box_filter_backward`` alone (no radius gradient asked for)."""
+    ry, rx = (radius if isinstance(radius, tuple) else (radius, radius))
+    ry, rx = (torch.as_tensor(r, dtype=torch.float64) for r in (ry, rx))
+    return torch.ops.torchsat._box_filter_backward(g, None, ry, rx, border, [True, False, False], None, None)[0]
+
+
+@pytest.mark.parametrize("border", ["zeros", "normalize"])
+@pytest.mark.parametrize("shape", CELL_TABLE_SHAPES, ids=str)
+def test_cell_table_image_gradient(border: str, shape, simd_level: str, both_paths, gen) -> None:
+    """The image gradient from the table gradient of channel cells (the adjoint of the forward's
+    table) against the tables a plane and, in float64, against the dense float64 reference: maps
+    shared by the channels and a map per channel, pairs of maps, zero radii, boxes far wider than
+    the image, channels-last and strided output gradients, float32 and float64."""
+    n, c, h, w = shape
+    shared = mixed_radii((n, 1, h, w), gen, hi=300.0)
+    shared.view(-1)[0] = 300.0  # past the rings
+    own = mixed_radii(shape, gen, hi=40.0)
+    own.view(-1)[-1] = 300.0
+    g = torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1
+    for radius in [shared, own, (shared, 0.0), (own, shared), torch.full((n, 1, h, w), 1e4, dtype=torch.float64)]:
+        ry, rx = radius if isinstance(radius, tuple) else (radius, radius)
+        ref = box_filter_grad_ref(g, ry, rx, border)
+        for layout in ("contiguous", "channels_last", "strided"):
+            if layout == "channels_last":
+                gl = g.contiguous(memory_format=torch.channels_last)
+            elif layout == "strided":
+                gl = torch.zeros(n, c, h, 2 * w, dtype=torch.float64)[..., ::2].copy_(g)
+            else:
+                gl = g
+            for dtype in (torch.float64, torch.float32):
+                gd = gl.to(dtype)
+                got, want = both_paths(lambda gd=gd, r=radius: image_gradient(gd, gd, r, border))
+                what = f"{dtype} {layout} {radius_desc(radius)}"
+                assert got.dtype == dtype and got.shape == g.shape
+                tol = 1e-12 if dtype == torch.float64 else 2e-6
+                torch.testing.assert_close(got, want, rtol=tol, atol=tol, msg=lambda m, q=what: f"{q}: {m}")
+                if dtype == torch.float64:
+                    torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10, msg=lambda m, q=what: f"{q}: {m}")
+                if layout == "channels_last" and c > 1 and h * w > 1:
+                    assert got.is_contiguous(memory_format=torch.channels_last), what
+
+
+@pytest.mark.parametrize("border", ["zeros", "normalize"])
+def test_cell_table_training_step(border: str, simd_level: str, both_paths, gen) -> None:
+    """A training step beyond the rings (image and radius gradients, through the derivatives of
+    the forward and through the op's recomputing backward) agrees with the tables a plane."""
+    shape = (2, 3, 23, 31)
+    x = torch.rand(shape, generator=gen, dtype=torch.float64)
+    g = torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1
+    r = mixed_radii((2, 1, 23, 31), gen, hi=300.0)
+    r.view(-1)[0] = 300.0
+    for rs in [(r,), (r, mixed_radii((1, 1, 23, 31), gen, hi=50.0))]:
+        loc, tab = both_paths(lambda rs=rs: filter_and_grads(x, rs, border, g))
+        for a, b in zip(loc, tab):
+            torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
+        ry, rx = (rs[0], rs[0]) if len(rs) == 1 else rs
+        op = torch.ops.torchsat._box_filter_backward
+        for dtype in (torch.float64, torch.float32):
+            got, want = both_paths(
+                lambda d=dtype, ry=ry, rx=rx: op(g.to(d), x.to(d), ry, rx, border, [True, True, True], None, None)
+            )
+            tol = 1e-11 if dtype == torch.float64 else 1e-4
+            for name, a, b in zip(("image", "radius_y", "radius_x"), got, want):
+                assert a.dtype == b.dtype and a.shape == b.shape, name
+                torch.testing.assert_close(a, b, rtol=tol, atol=tol, msg=lambda m, q=name, d=dtype: f"{q} {d}: {m}")
+
+
+@pytest.mark.usefixtures("restore_threads")
+def test_cell_table_gradient_thread_count(gen: torch.Generator) -> None:
+    """The table gradient of channel cells gives the same bits at every thread count: its slices
+    and bands are fixed, their carries summed in one order."""
+    shape = (2, 3, 150, 170)
+    g = torch.rand(shape, generator=gen) * 2 - 1
+    r = torch.rand(2, 1, 150, 170, generator=gen, dtype=torch.float64) * 400
+    assert torchsat._C.backward_route(*shape, 400.0, 400.0) == "cell table"
+    grads = []
+    for threads in (1, 2, 3):
+        torch.set_num_threads(threads)
+        grads.append(image_gradient(g, g, r, "normalize"))
+    assert all(torch.equal(grads[0], o) for o in grads[1:])
+
+
+@pytest.mark.usefixtures("restore_threads")
 def test_determinism(route: str, gen: torch.Generator) -> None:
     x = torch.rand(2, 3, 150, 170, generator=gen, requires_grad=True)
     r = (torch.rand(2, 3, 150, 170, generator=gen) * 20).requires_grad_()
@@ -1147,8 +1252,8 @@ def test_radius_above_128_takes_an_image_sized_table(border: str, both_paths, ge
                 torch.testing.assert_close(loc, tab, rtol=tol, atol=tol, msg=f"{border} {dtype} {radius_desc(radius)}")
             else:
                 assert torch.equal(loc, tab), (border, dtype, radius_desc(radius))
-    # the image gradient comes from the tables a plane on both paths; the value and the radius
-    # derivatives of a training step from the table of channel cells under the zero extensions
+    # a training step: under the zero extensions the value, the radius derivatives and the image
+    # gradient from the table of channel cells, under the other borders from the tables a plane
     g = torch.rand(x.shape, generator=gen, dtype=torch.float64)
     loc, tab = both_paths(lambda: filter_and_grads(x, (rmap,), border, g))
     for a, b in zip(loc, tab):

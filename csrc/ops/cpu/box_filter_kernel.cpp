@@ -20,7 +20,8 @@
 // lookup scatters +-g/area onto the box's table corners (each plane owned by one task, so the
 // result is deterministic), and the adjoint of sat, a reverse SAT, turns that into the image
 // gradient: O(1) per pixel whatever the box size. Radius gradients are the exact derivatives of
-// the bilinear table lookups.
+// the bilinear table lookups. Per-pixel boxes beyond the rings under the zero extensions scatter
+// into one table of channel cells instead (table_filter_backward), its rows owned by tasks.
 #include <ATen/Dispatch.h>
 #include <ATen/ExpandUtils.h>
 #include <ATen/Parallel.h>
@@ -602,12 +603,12 @@ at::Tensor box_filter_cpu(const at::Tensor& input, const at::Tensor& radius_y, c
   advise_huge_pages(out);
   if (tdt == at::kDouble && !offset.has_value()) {
     LocalFilter lf = local_filter(a, border);
-    const ForwardRoute route = forward_route(lf);
-    if (route != ForwardRoute::Tables) {
+    const FilterRoute route = forward_route(lf);
+    if (route != FilterRoute::Tables) {
       at::Tensor out4 = to4d(out);
       lf.set_layout(out4);
       const at::Tensor xin = a.x.contiguous(fmt);
-      if (route == ForwardRoute::Local ? local_filter_forward(lf, xin, out4) : table_filter_forward(lf, xin, out4))
+      if (route == FilterRoute::Local ? local_filter_forward(lf, xin, out4) : table_filter_forward(lf, xin, out4))
         return out;
     }
   }
@@ -785,13 +786,46 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_backward_cpu(
   FilterArgs a = check_filter_args(input.has_value() ? *input : grad_in, radius_y, radius_x, fn);
   const bool want_r = mask[1] || mask[2];
   const auto gdt = grad_in.scalar_type();
-  if (mask[0] && !want_r && a.per_plane && (gdt == at::kFloat || gdt == at::kDouble) && grad_in.numel() > 0) {
+  const bool fast_dtype = (gdt == at::kFloat || gdt == at::kDouble) && grad_in.numel() > 0;
+  if (mask[0] && !want_r && a.per_plane && fast_dtype) {
     const at::Tensor gi = per_plane_image_grad(grad_in, a, radius_y, radius_x, border, border_name);
     if (gi.defined())
       return {gi.view(grad_in.sizes()).contiguous(result_format(grad_in)), none(radius_y), none(radius_x)};
   }
-  if ((gdt == at::kFloat || gdt == at::kDouble) && (!want_r || input->scalar_type() == gdt) &&
-      (mask[0] || want_r) && grad_in.numel() > 0) {
+  // Per-pixel boxes beyond the rings under the zero extensions: the table of channel cells. The
+  // radius gradients from its derivatives (as a training step's forward computes them), the image
+  // gradient from its adjoint.
+  if (fast_dtype && !a.per_plane && want_r && input->scalar_type() == gdt) {
+    LocalFilter lf = local_filter(a, border);
+    if (forward_route(lf, /*derivs=*/true) == FilterRoute::CellTable) {
+      const at::MemoryFormat fmt = result_format(*input);
+      const auto opts = input->options().memory_format(fmt);
+      at::Tensor out4 = to4d(at::empty(input->sizes(), opts));
+      at::Tensor vy4 = to4d(at::empty(input->sizes(), opts)), vx4 = to4d(at::empty(input->sizes(), opts));
+      lf.set_layout(out4);
+      if (table_filter_forward(lf, a.x.contiguous(fmt), out4, &vy4, &vx4)) {
+        at::Tensor gi = mask[0] ? std::get<0>(box_filter_backward_cpu(grad_in, input, radius_y, radius_x, border_name,
+                                                                      {true, false, false}, c10::nullopt, c10::nullopt))
+                                : none(grad_in);
+        return {gi, mask[1] ? radius_grad_from_derivs(grad_in, vy4.view(grad_in.sizes()), radius_y) : none(radius_y),
+                mask[2] ? radius_grad_from_derivs(grad_in, vx4.view(grad_in.sizes()), radius_x) : none(radius_x)};
+      }
+    }
+  }
+  if (fast_dtype && !a.per_plane && mask[0] && !want_r) {
+    LocalFilter lf = local_filter(a, border);
+    if (backward_route(lf) == FilterRoute::CellTable) {
+      const at::MemoryFormat fmt = result_format(grad_in);
+      at::Tensor gi = at::empty(grad_in.sizes(), grad_in.options().memory_format(fmt));
+      advise_huge_pages(gi);
+      at::Tensor gi4 = to4d(gi);
+      const at::Tensor g4 = to4d(grad_in).contiguous(fmt);
+      lf.set_layout(g4);
+      table_filter_backward(lf, g4, gi4);
+      return {gi, none(radius_y), none(radius_x)};
+    }
+  }
+  if (fast_dtype && (!want_r || input->scalar_type() == gdt) && (mask[0] || want_r)) {
     const LocalFilter lf = local_filter(a, border);
     if (local_filter_applies(lf)) {
       const bool rg_float = (!mask[1] || radius_y.scalar_type() == at::kFloat) &&
@@ -966,13 +1000,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> box_filter_with_derivs_cpu(const 
     if (t->numel() > 0) advise_huge_pages(*t);
   if (input.scalar_type() == ddt) {
     LocalFilter lf = local_filter(a, border);
-    const ForwardRoute route = forward_route(lf, /*derivs=*/true);
-    if (route != ForwardRoute::Tables) {
+    const FilterRoute route = forward_route(lf, /*derivs=*/true);
+    if (route != FilterRoute::Tables) {
       at::Tensor out4 = to4d(out), vy4 = to4d(vy), vx4 = iso ? vx : to4d(vx);
       lf.set_layout(out4);
       const at::Tensor xin = a.x.contiguous(fmt);
       at::Tensor* dx = iso ? nullptr : &vx4;
-      if (route == ForwardRoute::Local ? local_filter_forward(lf, xin, out4, &vy4, dx)
+      if (route == FilterRoute::Local ? local_filter_forward(lf, xin, out4, &vy4, dx)
                                        : table_filter_forward(lf, xin, out4, &vy4, dx))
         return {out, vy, vx};
     }

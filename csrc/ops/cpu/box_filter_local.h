@@ -111,18 +111,29 @@ bool table_filter_applies(const LocalFilter& f);
 bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor& out, at::Tensor* vy = nullptr,
                           at::Tensor* vx = nullptr);
 
+// gin = the image gradient of box_filter for the output gradient g (N, C, H, W) in f's layout,
+// float32 or float64, gin of g's dtype and layout, from one image-sized table gradient of channel
+// cells a channel group (box_filter_table.cpp): per-pixel boxes of any size under the zero
+// extensions, the adjoint of table_filter_forward. Deterministic at any thread count.
+void table_filter_backward(const LocalFilter& f, const at::Tensor& g, at::Tensor& gin);
+
 // The route of a forward pass, as box_filter (or, with derivs, _box_filter_with_derivs) takes it:
 // the strip-local rings or per-plane sums (local_filter_forward), the table of channel cells
 // (table_filter_forward: per-pixel boxes above r = 256, or beyond the rings, under the zero
 // extensions), or the image-sized float64 tables a plane.
-enum class ForwardRoute { Local, CellTable, Tables };
-ForwardRoute forward_route(const LocalFilter& f, bool derivs = false);
+enum class FilterRoute { Local, CellTable, Tables };
+FilterRoute forward_route(const LocalFilter& f, bool derivs = false);
 
-// forward_route of a per-pixel box_filter of an (N, C, H, W) image with radii up to (ry_max,
-// rx_max) shared by the channels, at the current SIMD level and thread count: "local",
-// "cell table" or "tables" (for the tests of the route).
-const char* forward_route_name(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max,
-                               const std::string& border);
+// The route of the image gradient of _box_filter_backward: the rings (local_filter_backward),
+// the table of channel cells (table_filter_backward: per-pixel boxes above r = 256, or beyond the
+// rings, under the zero extensions) or the image-sized float64 tables a plane.
+FilterRoute backward_route(const LocalFilter& f);
+
+// forward_route (backward: backward_route) of a per-pixel box_filter of an (N, C, H, W) image with
+// radii up to (ry_max, rx_max) shared by the channels, at the current SIMD level and thread
+// count: "local", "cell table" or "tables" (for the tests of the route).
+const char* route_name(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max,
+                       const std::string& border, bool backward);
 
 // True when the radii are shared by all C (2..4) channels, one channel group per item: the
 // backward can then sum the radius gradients over the channels itself (rsum below).

@@ -53,28 +53,6 @@ struct BwdOut {
   bool rsum = false;                  // gry, grx are (N, 1, H, W): summed over the lanes
 };
 
-// The adjoint of box_mean (without the 1 / area): add s * d(box integral)/d(table) to the table-gradient ring.
-template <int CL>
-TS_INLINE void box_scatter(double* G, const Block& b, int k, vec_t<CL> s) {
-  // the geometry in locals first: the stores below may alias the block's arrays for the compiler,
-  // which would otherwise reload every weight after every store
-  const int32_t a1 = b.ox1[k], a0 = b.ox0[k];
-  const double w0 = b.wx[0][k], w1 = b.wx[1][k], w2 = b.wx[2][k], w3 = b.wx[3][k];
-  double* rows[4];
-  vec_t<CL> sq[4];
-  for (int q = 0; q < 4; ++q) {
-    rows[q] = G + b.oy[q][k];
-    sq[q] = s * b.wy[q][k];
-  }
-  for (int q = 0; q < 4; ++q) {
-    double* row = rows[q];
-    vstore<CL>(row + a1, vload<CL>(row + a1) + sq[q] * w0);
-    vstore<CL>(row + a1 + CL, vload<CL>(row + a1 + CL) + sq[q] * w1);
-    vstore<CL>(row + a0, vload<CL>(row + a0) + sq[q] * w2);
-    vstore<CL>(row + a0 + CL, vload<CL>(row + a0 + CL) + sq[q] * w3);
-  }
-}
-
 struct BwdScratch {
   LineBuf grad;
   std::vector<double> colsum, suffix, rows;

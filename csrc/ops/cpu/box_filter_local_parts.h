@@ -188,6 +188,47 @@ TS_INLINE void box_mean(const double* ring, const Block& b, int k, double* dst) 
   }
 }
 
+// The adjoint of box_mean (without the 1 / area): add s * d(box integral)/d(table) to a table
+// gradient of the same layout. Own: only to the rows whose offsets lie in [lo, hi) (a task that
+// owns those rows of an image-sized table gradient), skipping the rows of weight 0.
+template <int CL, bool Own = false>
+TS_INLINE void box_scatter(double* G, const Block& b, int k, vec_t<CL> s, int32_t lo = 0, int32_t hi = 0) {
+  // the geometry in locals first: the stores below may alias the block's arrays for the compiler,
+  // which would otherwise reload every weight after every store
+  const int32_t a1 = b.ox1[k], a0 = b.ox0[k];
+  const double w0 = b.wx[0][k], w1 = b.wx[1][k], w2 = b.wx[2][k], w3 = b.wx[3][k];
+  int32_t oq[4];
+  double wq[4];
+  for (int q = 0; q < 4; ++q) {
+    oq[q] = b.oy[q][k];
+    wq[q] = b.wy[q][k];
+  }
+  for (int q = 0; q < 4; ++q) {
+    if constexpr (Own)
+      if (oq[q] < lo || oq[q] >= hi || wq[q] == 0.0) continue;
+    double* row = G + oq[q];
+    const vec_t<CL> sq = s * wq[q];
+    vstore<CL>(row + a1, vload<CL>(row + a1) + sq * w0);
+    vstore<CL>(row + a1 + CL, vload<CL>(row + a1 + CL) + sq * w1);
+    vstore<CL>(row + a0, vload<CL>(row + a0) + sq * w2);
+    vstore<CL>(row + a0 + CL, vload<CL>(row + a0 + CL) + sq * w3);
+  }
+}
+
+// Prefetch, for writing, the cells box_scatter<CL, true> will update for pixel k: both ends of
+// each pair of cells (a pair of 2- or 4-lane cells can straddle two cache lines).
+template <int CL>
+TS_INLINE void prefetch_scatter(double* G, const Block& b, int k, int32_t lo, int32_t hi) {
+  for (int q = 0; q < 4; ++q) {
+    const int32_t o = b.oy[q][k];
+    if (o < lo || o >= hi) continue;
+    for (const int32_t a : {b.ox1[k], b.ox0[k]}) {
+      __builtin_prefetch(G + o + a, 1);
+      __builtin_prefetch(G + o + a + 2 * CL - 1, 1);
+    }
+  }
+}
+
 // Fetch a row of the radius maps ahead of use (they are read in runs the prefetchers miss).
 inline void prefetch_radii(const LocalFilter& f, int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1) {
   for (const RadiusMap* m : {&f.ry, &f.rx}) {

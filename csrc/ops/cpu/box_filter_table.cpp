@@ -38,6 +38,7 @@ namespace {
 using namespace local;
 
 constexpr int64_t kBand = 64;  // table rows a build task sums from zero
+constexpr int kScatterAhead = 8;  // pixels between a cell's prefetch and its read-modify-write
 
 // The table of a channel group, cells of CL lanes: rows -1 .. H + 1 of ld doubles, each with
 // cells -1 .. W + 1. Rows 0 .. H and cells 0 .. W are the summed-area table; row -1 and cell -1
@@ -141,6 +142,104 @@ struct FilterRows {
   }
 };
 
+// The image gradient, the adjoint of filter_rows without derivatives: every box scatters
+// g / area onto its 16 table cells (box_scatter), into a table gradient G of channel cells laid
+// out as the table (rows 0 .. H); the adjoint of the table, a reverse SAT, then gives the image
+// gradient: pixel (i, j) receives the sum of G over rows > i and cells > j.
+//
+// The scatter is "owner computes": a task owns a range of table rows [t0, t1) and visits every
+// pixel whose box can reach them (rows within R of the range), adding only into its own rows. A
+// cell's sum is then added in pixel order whatever the tasks, and the random read-modify-writes
+// of a task stay in its own rows; the price is the box geometry of the overlap, computed by every
+// task that reaches it.
+template <Simd L, int CL, typename T>
+TS_INLINE void scatter_rows(const LocalFilter& f, Table G, const T* g, int64_t n, int64_t c0, int cl, int64_t t0,
+                            int64_t t1, Scratch& s) {
+  Frame fr;
+  fr.ox = 0;
+  fr.oy = 0;
+  fr.npx = f.W;
+  fr.mask = -1;  // every row
+  fr.ld = G.ld;
+  fr.CL = CL;
+  std::fill(G.row(t0), G.row(t1), 0.0);
+  // a box of pixel row i reaches table rows i - R .. i + R + 1 (block_geometry's cells)
+  const int64_t R = static_cast<int64_t>(std::ceil(pixel_half(f.ry.max)));
+  const int64_t i0 = std::max<int64_t>(0, t0 - R - 1), i1 = std::min<int64_t>(f.H, t1 + R);
+  const int32_t lo = static_cast<int32_t>(t0 * G.ld), hi = static_cast<int32_t>(t1 * G.ld);
+  Planes<T> gsrc;
+  gsrc.cl = cl;
+  gsrc.sy = f.sh;
+  gsrc.sx = f.sw;
+  for (int c = 0; c < cl; ++c) gsrc.p[c] = g + f.at(n, c0 + c, 0, 0);
+  Block& b = s.blk;
+  double gbuf[kBlk * CL] = {};  // the lanes past cl stay 0
+  for (int64_t i = i0; i < i1; ++i) {
+    if (i + kAhead < i1) {
+      prefetch_radii(f, n, c0, i + kAhead, 0, f.W);
+      prefetch_row(gsrc, i + kAhead, 0, f.W);
+    }
+    for (int64_t jb = 0; jb < f.W; jb += kBlk) {
+      const int cnt = static_cast<int>(std::min<int64_t>(kBlk, f.W - jb));
+      block_geometry<true>(f, fr, n, c0, i, jb, cnt, b);
+      const T* grows[4];
+      for (int c = 0; c < cl; ++c) grows[c] = gsrc.p[c] + i * f.sh + jb * f.sw;
+      load_lanes<L, CL, T>(grows, cl, 0, cnt, gbuf, f.sw);
+      // the cells of pixel k + kScatterAhead fetched while pixel k's are written: measured, 1.6-2x
+      // faster than the read-modify-writes waiting on their misses one by one
+      for (int k = 0; k < std::min(cnt, kScatterAhead); ++k) prefetch_scatter<CL>(G.p, b, k, lo, hi);
+      for (int k = 0; k < cnt; ++k) {
+        if (k + kScatterAhead < cnt) prefetch_scatter<CL>(G.p, b, k + kScatterAhead, lo, hi);
+        box_scatter<CL, true>(G.p, b, k, vload<CL>(gbuf + k * CL) * b.inv[k], lo, hi);
+      }
+    }
+  }
+}
+
+// Image rows [i0, i1) of the gradient from G: acc starts as the column sums of G's rows
+// > i1 (the carry) and takes row i + 1 before image row i is its suffix sums.
+template <Simd L, int CL, typename T>
+TS_INLINE void reverse_rows(const LocalFilter& f, Table G, const double* carry, T* gin, int64_t n, int64_t c0, int cl,
+                            int64_t i0, int64_t i1, Scratch& s) {
+  const int64_t ld = G.ld;
+  double* acc = s.ring.resize(static_cast<size_t>(ld));
+  std::copy(carry, carry + ld, acc);
+  s.vals.resize(static_cast<size_t>(f.W * CL));
+  double* vals = s.vals.data();
+  for (int64_t i = i1 - 1; i >= i0; --i) {
+    const double* Gt = G.row(i + 1);
+    for (int64_t q = 0; q < ld; ++q) acc[q] += Gt[q];
+    // cell k of the row at acc + (k + 1) CL (the row starts at cell -1)
+    vec_t<CL> sfx = {};
+    for (int64_t k = f.W; k >= 1; --k) {
+      sfx += vload<CL>(acc + (k + 1) * CL);
+      vstore<CL>(vals + (k - 1) * CL, sfx);
+    }
+    T* o[4];
+    for (int c = 0; c < cl; ++c) o[c] = gin + f.at(n, c0 + c, i, 0);
+    store_lanes<L, CL, T, true>(vals, static_cast<int>(f.W), cl, o, f.sw);
+  }
+  stream_fence();
+}
+
+template <int CL, typename T>
+struct ScatterRows {
+  template <Simd L, typename... A>
+  TS_INLINE static bool run(A&&... a) {
+    if constexpr (compiled_lanes<L, CL>()) scatter_rows<L, CL, T>(std::forward<A>(a)...);
+    return true;
+  }
+};
+
+template <int CL, typename T>
+struct ReverseRows {
+  template <Simd L, typename... A>
+  TS_INLINE static bool run(A&&... a) {
+    if constexpr (compiled_lanes<L, CL>()) reverse_rows<L, CL, T>(std::forward<A>(a)...);
+    return true;
+  }
+};
+
 // The lanes of a group's cells: its channel count, three taking four.
 int group_lanes(int cl) { return cl == 1 ? 1 : (cl == 2 ? 2 : 4); }
 
@@ -165,16 +264,24 @@ TS_INLINE void with_lanes(int cl, F&& body) {
 constexpr double kCellTableRadius = 256.0;
 constexpr double kCellTableRadiusScalar = 384.0;
 
-ForwardRoute forward_route(const LocalFilter& f, bool derivs) {
+FilterRoute forward_route(const LocalFilter& f, bool derivs) {
   const bool local = local_filter_applies(f, /*forward=*/!derivs), table = table_filter_applies(f);
   const double above = f.level == Simd::Scalar ? kCellTableRadiusScalar : kCellTableRadius;
-  if (!f.per_plane && table && std::max(f.rx.max, f.ry.max) > above) return ForwardRoute::CellTable;
-  if (local) return ForwardRoute::Local;
-  return table ? ForwardRoute::CellTable : ForwardRoute::Tables;
+  if (!f.per_plane && table && std::max(f.rx.max, f.ry.max) > above) return FilterRoute::CellTable;
+  if (local) return FilterRoute::Local;
+  return table ? FilterRoute::CellTable : FilterRoute::Tables;
 }
 
-const char* forward_route_name(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max,
-                               const std::string& border) {
+FilterRoute backward_route(const LocalFilter& f) {
+  const bool local = local_filter_applies(f), table = !f.per_plane && table_filter_applies(f);
+  const double above = f.level == Simd::Scalar ? kCellTableRadiusScalar : kCellTableRadius;
+  if (table && std::max(f.rx.max, f.ry.max) > above) return FilterRoute::CellTable;
+  if (local) return FilterRoute::Local;
+  return table ? FilterRoute::CellTable : FilterRoute::Tables;
+}
+
+const char* route_name(int64_t N, int64_t C, int64_t H, int64_t W, double ry_max, double rx_max,
+                       const std::string& border, bool backward) {
   LocalFilter f;
   f.N = N;
   f.C = C;
@@ -182,11 +289,11 @@ const char* forward_route_name(int64_t N, int64_t C, int64_t H, int64_t W, doubl
   f.W = W;
   f.ry.max = ry_max;
   f.rx.max = rx_max;
-  f.border = parse_border(border, "forward_route");
+  f.border = parse_border(border, backward ? "backward_route" : "forward_route");
   f.level = kernel_level();
-  switch (forward_route(f)) {
-    case ForwardRoute::Local: return "local";
-    case ForwardRoute::CellTable: return "cell table";
+  switch (backward ? backward_route(f) : forward_route(f)) {
+    case FilterRoute::Local: return "local";
+    case FilterRoute::CellTable: return "cell table";
     default: return "tables";
   }
 }
@@ -299,6 +406,83 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
     });
   });
   return finite;
+}
+
+void table_filter_backward(const LocalFilter& f, const at::Tensor& g, at::Tensor& gin) {
+  const Groups gr(f);
+  const int64_t ld = table_ld(f), rows = f.H + 1, bands = (f.H + kBand - 1) / kBand;
+  at::Tensor grads = at::empty({gr.count, rows * ld}, g.options().dtype(at::kDouble));
+  advise_huge_pages(grads);
+  double* tp = grads.mutable_data_ptr<double>();
+  std::vector<int> lanes(static_cast<size_t>(gr.count));
+  for (int64_t q = 0; q < gr.count; ++q) {
+    int64_t n, c0;
+    int cl;
+    gr.get(f, q, n, c0, cl);
+    lanes[q] = group_lanes(cl);
+  }
+  // rows 0 .. H of a group's table gradient (row 0, which no pixel's gradient reads, is not written)
+  auto table = [&](int64_t q) { return Table{tp + q * rows * ld + lanes[q], ld, lanes[q]}; };
+  // each group's rows 1 .. H in as many slices as it takes to occupy the threads
+  const int64_t threads = at::get_num_threads();
+  const int64_t slices = std::max<int64_t>(1, std::min<int64_t>(f.H, (threads + gr.count - 1) / gr.count));
+  const Simd level = f.level;
+  AT_DISPATCH_FLOATING_TYPES(g.scalar_type(), "box_filter_table_backward", [&] {
+    const scalar_t* gp = g.const_data_ptr<scalar_t>();
+    scalar_t* op = gin.mutable_data_ptr<scalar_t>();
+    // 1. the scatter, each task into the rows it owns
+    at::parallel_for(0, gr.count * slices, 1, [&](int64_t t0, int64_t t1) {
+      Scratch s;
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t q = t / slices, sl = t % slices;
+        int64_t n, c0;
+        int cl;
+        gr.get(f, q, n, c0, cl);
+        const int64_t r0 = 1 + sl * f.H / slices, r1 = 1 + (sl + 1) * f.H / slices;
+        with_lanes(cl, [&](auto cl_tag) {
+          constexpr int CL = decltype(cl_tag)::value;
+          dispatch<ScatterRows<CL, scalar_t>>(level, f, table(q), gp, n, c0, cl, r0, r1, s);
+        });
+      }
+    });
+    // 2. the column sums of every band's rows, then the carry of each band (the sums of the bands
+    // below it, in band order): the same sums whatever the thread count
+    std::vector<double> carry(static_cast<size_t>(gr.count * bands * ld), 0.0);
+    std::vector<double> sums(carry.size(), 0.0);
+    at::parallel_for(0, gr.count * bands, 1, [&](int64_t t0, int64_t t1) {
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t q = t / bands, bd = t % bands;
+        double* cs = sums.data() + t * ld;
+        for (int64_t r = std::min(f.H, (bd + 1) * kBand); r > bd * kBand; --r) {
+          const double* row = table(q).row(r);
+          for (int64_t k = 0; k < ld; ++k) cs[k] += row[k];
+        }
+      }
+    });
+    at::parallel_for(0, gr.count, 1, [&](int64_t q0, int64_t q1) {
+      for (int64_t q = q0; q < q1; ++q) {
+        double* cq = carry.data() + q * bands * ld;
+        const double* sq = sums.data() + q * bands * ld;
+        for (int64_t bd = bands - 2; bd >= 0; --bd)
+          for (int64_t k = 0; k < ld; ++k) cq[bd * ld + k] = cq[(bd + 1) * ld + k] + sq[(bd + 1) * ld + k];
+      }
+    });
+    // 3. every band's image rows, from the bottom up
+    at::parallel_for(0, gr.count * bands, 1, [&](int64_t t0, int64_t t1) {
+      Scratch s;
+      for (int64_t t = t0; t < t1; ++t) {
+        const int64_t q = t / bands, bd = t % bands;
+        int64_t n, c0;
+        int cl;
+        gr.get(f, q, n, c0, cl);
+        const int64_t i0 = bd * kBand, i1 = std::min(f.H, i0 + kBand);
+        with_lanes(cl, [&](auto cl_tag) {
+          constexpr int CL = decltype(cl_tag)::value;
+          dispatch<ReverseRows<CL, scalar_t>>(level, f, table(q), carry.data() + t * ld, op, n, c0, cl, i0, i1, s);
+        });
+      }
+    });
+  });
 }
 
 }  // namespace cpu
