@@ -679,12 +679,12 @@ def test_cell_table_training_step(border: str, simd_level: str, both_paths, gen)
     g = torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1
     r = mixed_radii((2, 1, 23, 31), gen, hi=300.0)
     r.view(-1)[0] = 300.0
+    op = torch.ops.torchsat._box_filter_backward
     for rs in [(r,), (r, mixed_radii((1, 1, 23, 31), gen, hi=50.0))]:
         loc, tab = both_paths(lambda rs=rs: filter_and_grads(x, rs, border, g))
         for a, b in zip(loc, tab):
             torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
         ry, rx = (rs[0], rs[0]) if len(rs) == 1 else rs
-        op = torch.ops.torchsat._box_filter_backward
         for dtype in (torch.float64, torch.float32):
             got, want = both_paths(
                 lambda d=dtype, ry=ry, rx=rx: op(g.to(d), x.to(d), ry, rx, border, [True, True, True], None, None)
