@@ -607,14 +607,15 @@ def test_cell_table_thread_count_and_nonfinite(gen: torch.Generator) -> None:
 
 @pytest.mark.usefixtures("restore_threads")
 def test_backward_route_by_radius_and_border() -> None:
-    """The image gradient takes the route of the forward: the rings up to r = 256 (384 at the
-    scalar level), the table gradient of channel cells above under the zero extensions, the
+    """The image gradient takes the rings up to r = 128 (384 at the scalar level), the table
+    gradient of channel cells above under the zero extensions (measured faster from there), the
     rings and then the tables a plane under the other borders."""
     torch.set_num_threads(1)
     route = torchsat._C.backward_route
+    scalar = torchsat._C.build_config()["simd"] == "scalar"
     for border in ("normalize", "zeros"):
         assert route(1, 3, 2048, 2048, 128.0, 128.0, border) == "local"
-        assert route(1, 3, 2048, 2048, 256.0, 31.0, border) == "local"
+        assert route(1, 3, 2048, 2048, 129.0, 31.0, border) == ("local" if scalar else "cell table")
         assert route(1, 3, 2048, 2048, 31.0, 385.0, border) == "cell table"
         assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "cell table"
         assert route(1, 3, 64, 64, 129.0, 129.0, border) == "cell table"

@@ -215,16 +215,17 @@ TS_INLINE void box_scatter(double* G, const Block& b, int k, vec_t<CL> s, int32_
   }
 }
 
-// Prefetch, for writing, the cells box_scatter<CL, true> will update for pixel k: both ends of
-// each pair of cells (a pair of 2- or 4-lane cells can straddle two cache lines).
-template <int CL>
-TS_INLINE void prefetch_scatter(double* G, const Block& b, int k, int32_t lo, int32_t hi) {
+// Prefetch the cells box_mean reads (RW = 0) or box_scatter<CL, true> updates (RW = 1, rows with
+// offsets in [lo, hi)) for pixel k: both ends of each pair of cells (a pair of 2- or 4-lane cells
+// can straddle two cache lines).
+template <int CL, int RW>
+TS_INLINE void prefetch_cells(const double* G, const Block& b, int k, int32_t lo, int32_t hi) {
   for (int q = 0; q < 4; ++q) {
     const int32_t o = b.oy[q][k];
     if (o < lo || o >= hi) continue;
     for (const int32_t a : {b.ox1[k], b.ox0[k]}) {
-      __builtin_prefetch(G + o + a, 1);
-      __builtin_prefetch(G + o + a + 2 * CL - 1, 1);
+      __builtin_prefetch(G + o + a, RW);
+      __builtin_prefetch(G + o + a + 2 * CL - 1, RW);
     }
   }
 }
@@ -646,7 +647,7 @@ TS_INLINE void box_derivs(const double* ring, const Block& b, const GradBlock& g
 // is 0 (the cells read there are finite: products with 0 suffice).
 template <int CL>
 TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock& gb, bool usual, int k0, int k1,
-                            double* V, double* vy, double* vx) {
+                            double* V, double* vy, double* vx, int ahead = 0) {
   auto finish = [&](int k, vec_t<CL> B, vec_t<CL> px, vec_t<CL> py) TS_INLINE_LAMBDA {
     if (V) vstore<CL>(V + k * CL, B * b.inv[k]);
     if (vx) {
@@ -658,8 +659,11 @@ TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock&
   };
   // Two loops rather than a test per pixel: with one, GCC shares the value reads of both variants
   // and keeps all 16 cells on the stack across the branch.
+  constexpr int32_t all = std::numeric_limits<int32_t>::max();
+  for (int k = k0; k < std::min(k1, k0 + ahead); ++k) prefetch_cells<CL, 0>(ring, b, k, -all, all);
   if (usual) {
     for (int k = k0; k < k1; ++k) {
+      if (ahead > 0 && k + ahead < k1) prefetch_cells<CL, 0>(ring, b, k + ahead, -all, all);
       vec_t<CL> B, px, py;
       box_derivs<CL, true>(ring, b, gb, k, B, px, py);
       finish(k, B, px, py);
@@ -667,6 +671,7 @@ TS_INLINE void block_derivs(const double* ring, const Block& b, const GradBlock&
     return;
   }
   for (int k = k0; k < k1; ++k) {
+    if (ahead > 0 && k + ahead < k1) prefetch_cells<CL, 0>(ring, b, k + ahead, -all, all);
     vec_t<CL> B, px, py;
     box_derivs<CL, false>(ring, b, gb, k, B, px, py);
     finish(k, B, px, py);

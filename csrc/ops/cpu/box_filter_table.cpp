@@ -38,7 +38,11 @@ namespace {
 using namespace local;
 
 constexpr int64_t kBand = 64;  // table rows a build task sums from zero
-constexpr int kScatterAhead = 8;  // pixels between a cell's prefetch and its read-modify-write
+// Pixels between the prefetch of a box's table cells and their use: the boxes of a row land on
+// rows far apart, so each read (or read-modify-write) misses; fetched 32 pixels ahead, the misses
+// overlap. Measured (2048^2 x 3, r in [0, 1024], 1 thread): forward 207 -> 131 ms, with
+// derivatives 449 -> ~190 ms, image gradient (8 ahead before) 204 -> 165 ms; 24 and 48 no better.
+constexpr int kCellsAhead = 32;
 
 // The table of a channel group, cells of CL lanes: rows -1 .. H + 1 of ld doubles, each with
 // cells -1 .. W + 1. Rows 0 .. H and cells 0 .. W are the summed-area table; row -1 and cell -1
@@ -107,7 +111,7 @@ TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, T* vy, T* vx,
         const bool usual = grad_geometry<true>(f, fr, i, cnt, b, gb);
         double* dyv = dvals;
         double* dxv = dvals + kBlk * CL;
-        block_derivs<CL>(tb.p, b, gb, usual, 0, cnt, vals, dyv, vx ? dxv : nullptr);
+        block_derivs<CL>(tb.p, b, gb, usual, 0, cnt, vals, dyv, vx ? dxv : nullptr, kCellsAhead);
         for (int c = 0; c < cl; ++c) o[c] = vy + f.at(n, c0 + c, i, jb);
         store_lanes<L, CL, T, true>(dyv, cnt, cl, o, f.sw);
         if (vx) {
@@ -115,7 +119,12 @@ TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, T* vy, T* vx,
           store_lanes<L, CL, T, true>(dxv, cnt, cl, o, f.sw);
         }
       } else {
-        for (int k = 0; k < cnt; ++k) box_mean<L, CL>(tb.p, b, k, vals + k * CL);
+        constexpr int32_t all = std::numeric_limits<int32_t>::max();
+        for (int k = 0; k < std::min(cnt, kCellsAhead); ++k) prefetch_cells<CL, 0>(tb.p, b, k, -all, all);
+        for (int k = 0; k < cnt; ++k) {
+          if (k + kCellsAhead < cnt) prefetch_cells<CL, 0>(tb.p, b, k + kCellsAhead, -all, all);
+          box_mean<L, CL>(tb.p, b, k, vals + k * CL);
+        }
       }
       for (int c = 0; c < cl; ++c) o[c] = out + f.at(n, c0 + c, i, jb);
       store_lanes<L, CL, T, true>(vals, cnt, cl, o, f.sw);
@@ -185,11 +194,10 @@ TS_INLINE void scatter_rows(const LocalFilter& f, Table G, const T* g, int64_t n
       const T* grows[4];
       for (int c = 0; c < cl; ++c) grows[c] = gsrc.p[c] + i * f.sh + jb * f.sw;
       load_lanes<L, CL, T>(grows, cl, 0, cnt, gbuf, f.sw);
-      // the cells of pixel k + kScatterAhead fetched while pixel k's are written: measured, 1.6-2x
-      // faster than the read-modify-writes waiting on their misses one by one
-      for (int k = 0; k < std::min(cnt, kScatterAhead); ++k) prefetch_scatter<CL>(G.p, b, k, lo, hi);
+      // the cells of pixel k + kCellsAhead fetched while pixel k's are written
+      for (int k = 0; k < std::min(cnt, kCellsAhead); ++k) prefetch_cells<CL, 1>(G.p, b, k, lo, hi);
       for (int k = 0; k < cnt; ++k) {
-        if (k + kScatterAhead < cnt) prefetch_scatter<CL>(G.p, b, k + kScatterAhead, lo, hi);
+        if (k + kCellsAhead < cnt) prefetch_cells<CL, 1>(G.p, b, k + kCellsAhead, lo, hi);
         box_scatter<CL, true>(G.p, b, k, vload<CL>(gbuf + k * CL) * b.inv[k], lo, hi);
       }
     }
@@ -260,22 +268,32 @@ TS_INLINE void with_lanes(int cl, F&& body) {
 // rings rebuild strip + 2 R cells a row for each strip, the table W cells once; measured
 // (docs/design/box_filter.md, "Where the cost still depends on the box"), the table is as fast
 // for maps of random radii from r_max = 256 at avx2 and avx512f (384 at the scalar level, whose
-// two-lane cells make its reads dearer) and faster for smooth maps from 128.
+// two-lane cells make its reads dearer) and faster for smooth maps from 128. The derivatives and
+// the image gradient, whose rings cost more a cell, take the table from r_max = 128 (2048^2 x 3,
+// 2 threads, image gradient rings / table: 83 / 88 ms at r_max = 96, 138 / 109 at 128, 171 / 102
+// at 160 at avx512f; 143 / 85 at 128 at avx2).
+namespace {
 constexpr double kCellTableRadius = 256.0;
+constexpr double kCellTableGradRadius = 128.0;
 constexpr double kCellTableRadiusScalar = 384.0;
+
+double cell_table_radius(const LocalFilter& f, bool grad) {
+  if (f.level == Simd::Scalar) return kCellTableRadiusScalar;
+  return grad ? kCellTableGradRadius : kCellTableRadius;
+}
+}  // namespace
 
 FilterRoute forward_route(const LocalFilter& f, bool derivs) {
   const bool local = local_filter_applies(f, /*forward=*/!derivs), table = table_filter_applies(f);
-  const double above = f.level == Simd::Scalar ? kCellTableRadiusScalar : kCellTableRadius;
-  if (!f.per_plane && table && std::max(f.rx.max, f.ry.max) > above) return FilterRoute::CellTable;
+  if (!f.per_plane && table && std::max(f.rx.max, f.ry.max) > cell_table_radius(f, derivs))
+    return FilterRoute::CellTable;
   if (local) return FilterRoute::Local;
   return table ? FilterRoute::CellTable : FilterRoute::Tables;
 }
 
 FilterRoute backward_route(const LocalFilter& f) {
   const bool local = local_filter_applies(f), table = !f.per_plane && table_filter_applies(f);
-  const double above = f.level == Simd::Scalar ? kCellTableRadiusScalar : kCellTableRadius;
-  if (table && std::max(f.rx.max, f.ry.max) > above) return FilterRoute::CellTable;
+  if (table && std::max(f.rx.max, f.ry.max) > cell_table_radius(f, /*grad=*/true)) return FilterRoute::CellTable;
   if (local) return FilterRoute::Local;
   return table ? FilterRoute::CellTable : FilterRoute::Tables;
 }
