@@ -497,18 +497,26 @@ def test_route_above_the_local_radius_follows_memory(gen: torch.Generator) -> No
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
 
 
+#: Per-pixel radii above these take the table of channel cells under the zero extensions, per SIMD
+#: level: (value forward, derivatives and image gradient), as measured (box_filter_table.cpp).
+CELL_TABLE_RADII = {"scalar": (192.0, 160.0), "avx2": (224.0, 126.0), "avx512f": (160.0, 126.0)}
+
+
 @pytest.mark.usefixtures("restore_threads")
-def test_forward_route_by_radius_and_border() -> None:
-    """Per-pixel radii up to 256 (384 at the scalar level) take the rings; larger ones, under the
-    zero extensions, the table of channel cells (measured faster from there, and its memory does
-    not grow with the box); under the other borders the rings while their memory allows, then the
-    tables a plane."""
+@pytest.mark.parametrize("backward", [False, True], ids=["forward", "backward"])
+def test_route_by_radius_and_border(backward: bool, simd_level: str) -> None:
+    """Per-pixel radii up to a measured radius per SIMD level take the rings; larger ones, under
+    the zero extensions, the table of channel cells (measured faster from there, and its memory
+    does not grow with the box); under the other borders the rings while their memory allows, then
+    the tables a plane. The image gradient takes the table from a smaller radius than the value."""
     torch.set_num_threads(1)
-    route = torchsat._C.forward_route
+    route = torchsat._C.backward_route if backward else torchsat._C.forward_route
+    above = CELL_TABLE_RADII[simd_level][backward]
     for border in ("normalize", "zeros"):
-        assert route(1, 3, 2048, 2048, 128.0, 128.0, border) == "local"
-        assert route(1, 3, 2048, 2048, 256.0, 31.0, border) == "local"
-        assert route(1, 3, 2048, 2048, 31.0, 385.0, border) == "cell table"
+        assert route(1, 3, 2048, 2048, 64.0, 64.0, border) == "local"
+        assert route(1, 3, 2048, 2048, above, 31.0, border) == "local"
+        assert route(1, 3, 2048, 2048, above + 1.0, 31.0, border) == "cell table"
+        assert route(1, 3, 2048, 2048, 31.0, above + 1.0, border) == "cell table"
         assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "cell table"
         assert route(1, 3, 64, 64, 129.0, 129.0, border) == "cell table"  # rings larger than the tables
         assert route(2, 5, 300, 200, 3000.0, 1.0, border) == "cell table"
@@ -603,28 +611,6 @@ def test_cell_table_thread_count_and_nonfinite(gen: torch.Generator) -> None:
     got = torchsat.box_filter(x, r)
     torch.testing.assert_close(got, want, rtol=1.2e-7, atol=1.2e-7, equal_nan=True)
     assert torch.isfinite(got[1, 2, :3, :3]).all() and torch.isfinite(got[0]).all()
-
-
-@pytest.mark.usefixtures("restore_threads")
-def test_backward_route_by_radius_and_border() -> None:
-    """The image gradient takes the rings up to r = 128 (384 at the scalar level), the table
-    gradient of channel cells above under the zero extensions (measured faster from there), the
-    rings and then the tables a plane under the other borders."""
-    torch.set_num_threads(1)
-    route = torchsat._C.backward_route
-    scalar = torchsat._C.build_config()["simd"] == "scalar"
-    for border in ("normalize", "zeros"):
-        assert route(1, 3, 2048, 2048, 128.0, 128.0, border) == "local"
-        assert route(1, 3, 2048, 2048, 129.0, 31.0, border) == ("local" if scalar else "cell table")
-        assert route(1, 3, 2048, 2048, 31.0, 385.0, border) == "cell table"
-        assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "cell table"
-        assert route(1, 3, 64, 64, 129.0, 129.0, border) == "cell table"
-        assert route(2, 5, 300, 200, 3000.0, 1.0, border) == "cell table"
-    for border in ("reflect", "symmetric", "circular", "replicate"):
-        assert route(1, 3, 2048, 2048, 385.0, 385.0, border) == "local"
-        assert route(1, 3, 2048, 2048, 1024.0, 1024.0, border) == "tables"
-        assert route(1, 3, 64, 64, 129.0, 129.0, border) == "tables"
-    assert route(1, 3, 1, 1, 0.0, 0.0) == "local"
 
 
 def image_gradient(g: torch.Tensor, x: torch.Tensor, radius: Any, border: str) -> torch.Tensor:

@@ -119,14 +119,16 @@ void table_filter_backward(const LocalFilter& f, const at::Tensor& g, at::Tensor
 
 // The route of a forward pass, as box_filter (or, with derivs, _box_filter_with_derivs) takes it:
 // the strip-local rings or per-plane sums (local_filter_forward), the table of channel cells
-// (table_filter_forward: per-pixel boxes above r = 256, or beyond the rings, under the zero
+// (table_filter_forward: per-pixel boxes above a radius measured per SIMD level, 126-224, or
+// beyond the rings, under the zero
 // extensions), or the image-sized float64 tables a plane.
 enum class FilterRoute { Local, CellTable, Tables };
 FilterRoute forward_route(const LocalFilter& f, bool derivs = false);
 
 // The route of the image gradient of _box_filter_backward: the rings (local_filter_backward),
-// the table of channel cells (table_filter_backward: per-pixel boxes above r = 256, or beyond the
-// rings, under the zero extensions) or the image-sized float64 tables a plane.
+// the table of channel cells (table_filter_backward: per-pixel boxes above a radius measured per
+// SIMD level, 126-160, or beyond the rings, under the zero extensions) or the image-sized float64
+// tables a plane.
 FilterRoute backward_route(const LocalFilter& f);
 
 // forward_route (backward: backward_route) of a per-pixel box_filter of an (N, C, H, W) image with

@@ -251,6 +251,18 @@ struct ReverseRows {
 // The lanes of a group's cells: its channel count, three taking four.
 int group_lanes(int cl) { return cl == 1 ? 1 : (cl == 2 ? 2 : 4); }
 
+// The lanes of every channel group's cells.
+std::vector<int> group_lanes(const LocalFilter& f, const Groups& gr) {
+  std::vector<int> lanes(static_cast<size_t>(gr.count));
+  for (int64_t q = 0; q < gr.count; ++q) {
+    int64_t n, c0;
+    int cl;
+    gr.get(f, q, n, c0, cl);
+    lanes[q] = group_lanes(cl);
+  }
+  return lanes;
+}
+
 // Calls body(std::integral_constant<int, CL>) for the lanes of cl channels.
 template <typename F>
 TS_INLINE void with_lanes(int cl, F&& body) {
@@ -264,22 +276,27 @@ TS_INLINE void with_lanes(int cl, F&& body) {
 
 }  // namespace
 
-// Per-pixel boxes above these radii take the table of channel cells rather than the rings. The
-// rings rebuild strip + 2 R cells a row for each strip, the table W cells once; measured
-// (docs/design/box_filter.md, "Where the cost still depends on the box"), the table is as fast
-// for maps of random radii from r_max = 256 at avx2 and avx512f (384 at the scalar level, whose
-// two-lane cells make its reads dearer) and faster for smooth maps from 128. The derivatives and
-// the image gradient, whose rings cost more a cell, take the table from r_max = 128 (2048^2 x 3,
-// 2 threads, image gradient rings / table: 83 / 88 ms at r_max = 96, 138 / 109 at 128, 171 / 102
-// at 160 at avx512f; 143 / 85 at 128 at avx2).
+// Per-pixel boxes above these radii take the table of channel cells rather than the rings: the
+// value forward, and the derivatives and the image gradient (whose rings cost more a cell). The
+// rings rebuild strip + 2 R cells a row for each strip, in rings of 2 R + 2 rows rounded up to a
+// power of two, so their cost jumps at R = 127 and 255; the table builds W cells a row once and
+// its reads miss the caches at any R. Measured (docs/design/box_filter.md, "Where the cost still
+// depends on the box"): 2048^2 x 3 float32, random radii in [0, r_max], 2 threads, both routes
+// alternated in one process, rings / table in ms:
+//   avx512f  value   128: 68 / 75    160: 84 / 86    192: 139 / 96   224: 94 / 85
+//            grads   116: 95 / 130   126: 214 / 144  128: 155 / 103 (image gradient)
+//   avx2     value   160: 84 / 102   192: 88 / 99    255: 167 / 134
+//            grads   124: 99 / 114   140: 191 / 124 (image gradient; derivatives 135 / 124)
+//   scalar   value   126: 145 / 180  200: 282 / 248;  grads 126: 201 / 205, 200: 368 / 184
 namespace {
-constexpr double kCellTableRadius = 256.0;
-constexpr double kCellTableGradRadius = 128.0;
-constexpr double kCellTableRadiusScalar = 384.0;
+struct CellTableRadii {
+  double value, grad;
+};
+constexpr CellTableRadii kCellTableRadii[] = {{192.0, 160.0}, {224.0, 126.0}, {160.0, 126.0}};  // scalar, avx2, avx512f
 
 double cell_table_radius(const LocalFilter& f, bool grad) {
-  if (f.level == Simd::Scalar) return kCellTableRadiusScalar;
-  return grad ? kCellTableGradRadius : kCellTableRadius;
+  const CellTableRadii& r = kCellTableRadii[static_cast<int>(f.level)];
+  return grad ? r.grad : r.value;
 }
 }  // namespace
 
@@ -342,13 +359,7 @@ bool table_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   at::Tensor tables = at::empty({gr.count, rows * ld}, x.options().dtype(at::kDouble));
   advise_huge_pages(tables);
   double* tp = tables.mutable_data_ptr<double>();
-  std::vector<int> lanes(static_cast<size_t>(gr.count));
-  for (int64_t g = 0; g < gr.count; ++g) {
-    int64_t n, c0;
-    int cl;
-    gr.get(f, g, n, c0, cl);
-    lanes[g] = group_lanes(cl);
-  }
+  const std::vector<int> lanes = group_lanes(f, gr);
   auto table = [&](int64_t g) { return Table{tp + g * rows * ld + ld + lanes[g], ld, lanes[g]}; };
   const Simd level = f.level;
   std::atomic<bool> finite{true};
@@ -432,13 +443,7 @@ void table_filter_backward(const LocalFilter& f, const at::Tensor& g, at::Tensor
   at::Tensor grads = at::empty({gr.count, rows * ld}, g.options().dtype(at::kDouble));
   advise_huge_pages(grads);
   double* tp = grads.mutable_data_ptr<double>();
-  std::vector<int> lanes(static_cast<size_t>(gr.count));
-  for (int64_t q = 0; q < gr.count; ++q) {
-    int64_t n, c0;
-    int cl;
-    gr.get(f, q, n, c0, cl);
-    lanes[q] = group_lanes(cl);
-  }
+  const std::vector<int> lanes = group_lanes(f, gr);
   // rows 0 .. H of a group's table gradient (row 0, which no pixel's gradient reads, is not written)
   auto table = [&](int64_t q) { return Table{tp + q * rows * ld + lanes[q], ld, lanes[q]}; };
   // each group's rows 1 .. H in as many slices as it takes to occupy the threads
