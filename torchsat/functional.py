@@ -106,8 +106,9 @@ def box_filter(
     Pixel ``(i, j)`` covers ``[j, j+1) x [i, i+1)``; its box spans ``[j + 0.5 - rx, j + 0.5 + rx]``
     by ``[i + 0.5 - ry, i + 0.5 + ry]`` and the result is the exact area-weighted mean of the
     piecewise-constant image over it, partial pixels included, read from a float64 summed-area
-    table built inside the call (the caller never holds it; on the CPU, for radii up to 256, only
-    the table rows a strip of boxes reads exist at a time). ``r = 0.5`` is the pixel itself,
+    table built inside the call (the caller never holds it; on the CPU, for per-pixel radii up to
+    about 128-224 by SIMD level, and fixed ones of any size, only the table rows a strip of boxes
+    reads exist at a time). ``r = 0.5`` is the pixel itself,
     ``r = k + 0.5`` the ``(2k+1)``-pixel box; as ``r -> 0`` the mean tends to the pixel containing
     the centre, and every ``r < 0.5`` (a box inside the pixel) returns exactly that, with zero radius
     gradient. Differentiable in the image, the radii and the shifts; radius gradients are exact
@@ -178,8 +179,8 @@ def box_filter(
     Note:
         O(1) per pixel whatever the box size, forward and backward (the image gradient is a
         scatter onto box corners and a reverse SAT). Random per-pixel radii in the hundreds
-        read table cells far apart, and cache misses make them 3-4x slower per pixel than
-        r <= 31 forward (more forward+backward); a fixed radius costs about the same at any size
+        read table cells far apart, and cache misses make them 2-3.5x slower per pixel than
+        r <= 31, forward and forward+backward; a fixed radius costs about the same at any size
         (``docs/design/box_filter.md``). When a radius map that varies over ``H`` or
         ``W`` requires a gradient (grad mode on, default table), the forward pass also computes
         ``d(output)/d(radius)`` from the table cells it reads anyway
