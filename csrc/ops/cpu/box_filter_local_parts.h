@@ -230,6 +230,18 @@ TS_INLINE void prefetch_cells(const double* G, const Block& b, int k, int32_t lo
   }
 }
 
+// The box means of pixels 0 .. cnt - 1 of a block into vals (CL lanes each), the cells of pixel
+// k + ahead prefetched before pixel k's reads (ahead 0: none).
+template <Simd L, int CL>
+TS_INLINE void block_means(const double* ring, const Block& b, int cnt, double* vals, int ahead) {
+  constexpr int32_t all = std::numeric_limits<int32_t>::max();
+  for (int k = 0; k < std::min(cnt, ahead); ++k) prefetch_cells<CL, 0>(ring, b, k, -all, all);
+  for (int k = 0; k < cnt; ++k) {
+    if (ahead > 0 && k + ahead < cnt) prefetch_cells<CL, 0>(ring, b, k + ahead, -all, all);
+    box_mean<L, CL>(ring, b, k, vals + k * CL);
+  }
+}
+
 // Fetch a row of the radius maps ahead of use (they are read in runs the prefetchers miss).
 inline void prefetch_radii(const LocalFilter& f, int64_t n, int64_t c, int64_t i, int64_t j0, int64_t j1) {
   for (const RadiusMap* m : {&f.ry, &f.rx}) {

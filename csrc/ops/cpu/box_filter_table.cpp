@@ -119,12 +119,7 @@ TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, T* vy, T* vx,
           store_lanes<L, CL, T, true>(dxv, cnt, cl, o, f.sw);
         }
       } else {
-        constexpr int32_t all = std::numeric_limits<int32_t>::max();
-        for (int k = 0; k < std::min(cnt, kCellsAhead); ++k) prefetch_cells<CL, 0>(tb.p, b, k, -all, all);
-        for (int k = 0; k < cnt; ++k) {
-          if (k + kCellsAhead < cnt) prefetch_cells<CL, 0>(tb.p, b, k + kCellsAhead, -all, all);
-          box_mean<L, CL>(tb.p, b, k, vals + k * CL);
-        }
+        block_means<L, CL>(tb.p, b, cnt, vals, kCellsAhead);
       }
       for (int c = 0; c < cl; ++c) o[c] = out + f.at(n, c0 + c, i, jb);
       store_lanes<L, CL, T, true>(vals, cnt, cl, o, f.sw);
