@@ -481,8 +481,10 @@ def test_route_above_the_local_radius_follows_memory(gen: torch.Generator) -> No
     route = torchsat._C.local_tables_route
     assert route(1, 3, 64, 64, 128.0, 128.0) and route(1, 1, 5, 5, 0.0, 0.0)
     assert not route(1, 3, 64, 64, 129.0, 129.0)  # a small image: its tables are the smaller
-    # rings of 512 rows of 200 + 2 R cells against 3 tables of 201 columns
-    assert route(1, 3, 1700, 200, 140.0, 140.0) and not route(1, 3, 1500, 200, 140.0, 140.0)
+    # rings of 512 rows of 200 + 2 R cells (four lanes a cell; two at the scalar level, whose
+    # rings then take half the memory) against 3 tables of 201 columns
+    tall, short = (850, 800) if torchsat._C.build_config()["simd"] == "scalar" else (1700, 1500)
+    assert route(1, 3, tall, 200, 140.0, 140.0) and not route(1, 3, short, 200, 140.0, 140.0)
     assert not route(1, 3, 1700, 200, 300.0, 300.0) and not route(1, 3, 1700, 200, 128.0, 1e6)
     shape = (1, 3, 1700, 200)
     x = torch.rand(shape, generator=gen, dtype=torch.float64, requires_grad=True)
