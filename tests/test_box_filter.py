@@ -660,6 +660,24 @@ def test_cell_table_image_gradient(border: str, shape, simd_level: str, both_pat
 
 
 @pytest.mark.parametrize("border", ["zeros", "normalize"])
+@pytest.mark.parametrize("huge", [2.0**40 + 0.5, 1e20, 1e300], ids=str)
+def test_cell_table_image_gradient_huge_radii(border: str, huge: float, both_paths, gen) -> None:
+    """Radii far past the image (up to 1e300, beyond any integer row count) on the table gradient:
+    every box reaches every row, as on the tables a plane; under normalize such a box is the
+    whole image's mean (the reference with the radius cut to the image's size)."""
+    shape = (1, 3, 20, 30)
+    g = torch.rand(shape, generator=gen, dtype=torch.float64) * 2 - 1
+    r = torch.full((1, 1, 20, 30), huge, dtype=torch.float64)
+    r[0, 0, 0, :5] = torch.tensor([0.0, 0.7, 3.5, 300.0, 12.25], dtype=torch.float64)
+    assert torchsat._C.backward_route(*shape, huge, huge, border) == "cell table"
+    got, want = both_paths(lambda: image_gradient(g, g, r, border))
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    if border == "normalize":
+        ref = box_filter_grad_ref(g, r.clamp(max=1e4), r.clamp(max=1e4), border)
+        torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("border", ["zeros", "normalize"])
 def test_cell_table_training_step(border: str, simd_level: str, both_paths, gen) -> None:
     """A training step beyond the rings (image and radius gradients, through the derivatives of
     the forward and through the op's recomputing backward) agrees with the tables a plane."""

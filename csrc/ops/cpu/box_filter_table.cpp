@@ -167,8 +167,10 @@ TS_INLINE void scatter_rows(const LocalFilter& f, Table G, const T* g, int64_t n
   fr.ld = G.ld;
   fr.CL = CL;
   std::fill(G.row(t0), G.row(t1), 0.0);
-  // a box of pixel row i reaches table rows i - R .. i + R + 1 (block_geometry's cells)
-  const int64_t R = static_cast<int64_t>(std::ceil(pixel_half(f.ry.max)));
+  // a box of pixel row i reaches table rows i - R .. i + R + 1 (block_geometry's cells), clipped
+  // to the table: R past the image's height reaches every row (and stays an int64_t)
+  const double rh = std::ceil(pixel_half(f.ry.max));
+  const int64_t R = rh > static_cast<double>(f.H) ? f.H + 1 : static_cast<int64_t>(rh);
   const int64_t i0 = std::max<int64_t>(0, t0 - R - 1), i1 = std::min<int64_t>(f.H, t1 + R);
   const int32_t lo = static_cast<int32_t>(t0 * G.ld), hi = static_cast<int32_t>(t1 * G.ld);
   Planes<T> gsrc;
