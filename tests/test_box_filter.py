@@ -615,9 +615,9 @@ def test_cell_table_thread_count_and_nonfinite(gen: torch.Generator) -> None:
     assert torch.isfinite(got[1, 2, :3, :3]).all() and torch.isfinite(got[0]).all()
 
 
-def image_gradient(g: torch.Tensor, x: torch.Tensor, radius: Any, border: str) -> torch.Tensor:
+def image_gradient(g: torch.Tensor, radius: Any, border: str) -> torch.Tensor:
     """The image gradient of ``box_filter(x, radius, border)`` for the output gradient ``g``, from
-    ``_box_filter_backward`` alone (no radius gradient asked for)."""
+    ``_box_filter_backward`` alone (no radius gradient asked for, so no input)."""
     ry, rx = (radius if isinstance(radius, tuple) else (radius, radius))
     ry, rx = (torch.as_tensor(r, dtype=torch.float64) for r in (ry, rx))
     return torch.ops.torchsat._box_filter_backward(g, None, ry, rx, border, [True, False, False], None, None)[0]
@@ -648,7 +648,7 @@ def test_cell_table_image_gradient(border: str, shape, simd_level: str, both_pat
                 gl = g
             for dtype in (torch.float64, torch.float32):
                 gd = gl.to(dtype)
-                got, want = both_paths(lambda gd=gd, r=radius: image_gradient(gd, gd, r, border))
+                got, want = both_paths(lambda gd=gd, r=radius: image_gradient(gd, r, border))
                 what = f"{dtype} {layout} {radius_desc(radius)}"
                 assert got.dtype == dtype and got.shape == g.shape
                 tol = 1e-12 if dtype == torch.float64 else 2e-6
@@ -670,7 +670,7 @@ def test_cell_table_image_gradient_huge_radii(border: str, huge: float, both_pat
     r = torch.full((1, 1, 20, 30), huge, dtype=torch.float64)
     r[0, 0, 0, :5] = torch.tensor([0.0, 0.7, 3.5, 300.0, 12.25], dtype=torch.float64)
     assert torchsat._C.backward_route(*shape, huge, huge, border) == "cell table"
-    got, want = both_paths(lambda: image_gradient(g, g, r, border))
+    got, want = both_paths(lambda: image_gradient(g, r, border))
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
     if border == "normalize":
         ref = box_filter_grad_ref(g, r.clamp(max=1e4), r.clamp(max=1e4), border)
@@ -713,7 +713,7 @@ def test_cell_table_gradient_thread_count(gen: torch.Generator) -> None:
     grads = []
     for threads in (1, 2, 3):
         torch.set_num_threads(threads)
-        grads.append(image_gradient(g, g, r, "normalize"))
+        grads.append(image_gradient(g, r, "normalize"))
     assert all(torch.equal(grads[0], o) for o in grads[1:])
 
 
