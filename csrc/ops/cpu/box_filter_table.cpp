@@ -61,13 +61,7 @@ struct Table {
 template <Simd L, int CL, typename T>
 TS_INLINE void build_band(const LocalFilter& f, const T* x, int64_t n, int64_t c0, int cl, Table tb, int64_t t0,
                           int64_t t1, Scratch& s) {
-  Frame fr;
-  fr.ox = 0;
-  fr.oy = 0;
-  fr.npx = f.W;
-  fr.mask = 0;  // one row, summed in place
-  fr.ld = tb.ld;
-  fr.CL = CL;
+  const Frame fr{0, 0, f.W, /*mask: one row, summed in place*/ 0, tb.ld, CL};
   double* acc = s.ring.assign(static_cast<size_t>(tb.ld), 0.0);  // cell -1 stays 0
   s.ext.assign(static_cast<size_t>(f.W * CL), 0.0);
   s.cols.resize(static_cast<size_t>(f.W));  // every column is inside the frame: never read
@@ -89,13 +83,7 @@ TS_INLINE void build_band(const LocalFilter& f, const T* x, int64_t n, int64_t c
 template <Simd L, int CL, typename T, bool DER>
 TS_INLINE void filter_rows(const LocalFilter& f, Table tb, T* out, T* vy, T* vx, int64_t n, int64_t c0, int cl,
                            int64_t i0, int64_t i1, Scratch& s) {
-  Frame fr;
-  fr.ox = 0;
-  fr.oy = 0;
-  fr.npx = f.W;
-  fr.mask = -1;  // every row
-  fr.ld = tb.ld;
-  fr.CL = CL;
+  const Frame fr{0, 0, f.W, /*mask: every row*/ -1, tb.ld, CL};
   s.vals.resize(static_cast<size_t>(kBlk * CL));
   double* vals = s.vals.data();
   Block& b = s.blk;
@@ -159,13 +147,7 @@ struct FilterRows {
 template <Simd L, int CL, typename T>
 TS_INLINE void scatter_rows(const LocalFilter& f, Table G, const T* g, int64_t n, int64_t c0, int cl, int64_t t0,
                             int64_t t1, Scratch& s) {
-  Frame fr;
-  fr.ox = 0;
-  fr.oy = 0;
-  fr.npx = f.W;
-  fr.mask = -1;  // every row
-  fr.ld = G.ld;
-  fr.CL = CL;
+  const Frame fr{0, 0, f.W, /*mask: every row*/ -1, G.ld, CL};
   std::fill(G.row(t0), G.row(t1), 0.0);
   // a box of pixel row i reaches table rows i - R .. i + R + 1 (block_geometry's cells), clipped
   // to the table: R past the image's height reaches every row (and stays an int64_t)
