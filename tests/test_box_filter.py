@@ -163,6 +163,28 @@ def test_wide_plane_boxes_on_a_wide_image(border: str, gen: torch.Generator) -> 
         torch.testing.assert_close(torchsat.box_filter(x, (ry, rx), border=border), want, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("border", ["replicate", "reflect", "symmetric", "circular"])
+def test_plane_boxes_wider_than_the_image_closed_form(border: str, simd_level: str, gen: torch.Generator) -> None:
+    """A strip whose halo folds onto the image reads its extended row's prefix sums in closed form
+    (the image row's prefix, its mirrored period, linear continuation for replicate) instead of
+    summing the extended row: fractional radii from below the image's width to many periods
+    beyond it, widths 1 (every border repeats the one column), 2 (reflect's period 2) and odd
+    ones, one to five channels contiguous and channels-last (cells of several lanes), float64
+    against the dense reference and float32 at its rounding."""
+    for h, w in [(5, 1), (4, 2), (3, 3), (6, 7), (2, 29)]:
+        for c in (1, 3, 5):
+            x = torch.randn(2, c, h, w, generator=gen, dtype=torch.float64)
+            for ry, rx in [(0.7, 0.45), (1.3, 2.6), (2.5, w + 0.25), (3.9, 4.1 * w + 0.6), (h * 9.3, w * 23.7)]:
+                want = box_filter_ref(x, ry, rx, border)
+                case = f"{h}x{w}, C={c}, r=({ry}, {rx})"
+                msg = lambda m, case=case: f"{case}: {m}"  # noqa: E731
+                for layout in (x, x.contiguous(memory_format=torch.channels_last)):
+                    out = torchsat.box_filter(layout, (ry, rx), border=border)
+                    torch.testing.assert_close(out, want, rtol=1e-11, atol=1e-11, msg=msg)
+                out32 = torchsat.box_filter(x.float(), (ry, rx), border=border)
+                torch.testing.assert_close(out32.double(), want, rtol=0, atol=3e-6 * want.abs().max().item())
+
+
 @pytest.mark.parametrize("border", ["normalize", "zeros"])
 def test_plane_boxes_beyond_the_image(border: str, gen: torch.Generator) -> None:
     """A box past both ends of an axis from every pixel sums that whole axis, as the box of the

@@ -30,6 +30,7 @@ def _cases(seed: int) -> dict[str, Case]:
     g = torch.Generator().manual_seed(seed)
     img32 = torch.rand(3, 2, 101, 257, generator=g) * 2 - 1
     img64 = torch.rand(1, 1, 320, 240, generator=g, dtype=torch.float64)
+    img_tall = torch.rand(1, 3, 1100, 40, generator=g, dtype=torch.float64)
     img_u8 = torch.randint(0, 256, (4, 257, 263), generator=g, dtype=torch.uint8)
     radius = torch.rand(1, 1, 101, 257, generator=g) * 6
     n, ho, wo = 3, 64, 96
@@ -66,6 +67,8 @@ def _cases(seed: int) -> dict[str, Case]:
             torchsat.box_filter(img64, (2.5, 7.25), border="wrap", table_dtype=torch.float32),
         ),
         "box_filter_offset_mean": lambda: (torchsat.box_filter(img32, 3.0, value_offset="mean"),),
+        # bands of rows whose count balances three planes over the threads
+        "box_filter_tall_box": lambda: (torchsat.box_filter(img_tall, (300.5, 5.5), border="reflect"),),
         "box_sample": lambda: (torchsat.box_sample(table, grid, half, border="replicate"),),
         "sat_grad": sat_grad,
         "box_filter_grad": box_filter_grad,

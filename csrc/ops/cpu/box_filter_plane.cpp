@@ -301,6 +301,104 @@ TS_INLINE void add_scaled(double* __restrict dst, const double* src, const T* ro
   }
 }
 
+// Cells of Kp lanes (off: Kp lanes): d[t] = off + e[t] (Dir = 1) or off - e[-t] (Dir = -1).
+template <int Dir>
+TS_INLINE void offset_cells(double* __restrict d, const double* __restrict e, const double* off, int64_t len,
+                            int64_t Kp) {
+  if (Kp == 1) {
+    const double o = off[0];
+    for (int64_t t = 0; t < len; ++t) d[t] = Dir > 0 ? o + e[t] : o - e[-t];
+    return;
+  }
+  for (int64_t t = 0; t < len; ++t)
+    for (int64_t l = 0; l < Kp; ++l) d[t * Kp + l] = Dir > 0 ? off[l] + e[t * Kp + l] : off[l] - e[-t * Kp + l];
+}
+
+// Cells of Kp lanes: d[t] = base + t * slope.
+TS_INLINE void linear_cells(double* __restrict d, const double* base, const double* slope, int64_t len, int64_t Kp) {
+  if (Kp == 1) {
+    const double b = base[0], s = slope[0];
+    for (int64_t t = 0; t < len; ++t) d[t] = b + static_cast<double>(t) * s;
+    return;
+  }
+  for (int64_t t = 0; t < len; ++t)
+    for (int64_t l = 0; l < Kp; ++l) d[t * Kp + l] = base[l] + static_cast<double>(t) * slope[l];
+}
+
+// The prefix sums of a border-extended row from those of the image's W columns E (W + 1 cells of
+// Kp lanes, E[0] = 0), for the borders that map every column into the image: Pe[u] = the prefix
+// at extended column o + u less the prefix at column ref, u in [0, n]. The extended row repeats
+// with period m:
+// circular repeats the columns (m = W), symmetric mirrors them all (m = 2W), reflect all but the
+// edge columns (m = 2W - 2); so the prefix at column p is floor(p / m) T_m + F(p mod m), T_m one
+// period's sum and F the prefix of one period: E on [0, W], T + E[c - W] - E[c - j] on the mirrored
+// half (c = 2W symmetric, 2W - 1 reflect). Replicate continues E linearly with the edge columns,
+// as every border does for W = 1. Each cell is one add: the extended row is neither gathered nor
+// summed.
+TS_INLINE void extended_prefix(const double* E, double* Pe, int64_t ref, int64_t o, int64_t n, int64_t W, int64_t Kp,
+                               Border b) {
+  const double* T = E + W * Kp;  // the row's totals
+  double Qr[16], off[16], base[16];
+  if (b == Border::Replicate || W == 1) {
+    const double* v0 = E + Kp;  // E[1] - E[0]: column 0
+    double vw[16];              // column W - 1
+    for (int64_t l = 0; l < Kp; ++l) vw[l] = T[l] - E[(W - 1) * Kp + l];
+    auto Q = [&](int64_t p, int64_t l) TS_INLINE_LAMBDA {
+      return p <= 0 ? static_cast<double>(p) * v0[l] : (p <= W ? E[p * Kp + l] : T[l] + static_cast<double>(p - W) * vw[l]);
+    };
+    for (int64_t l = 0; l < Kp; ++l) Qr[l] = Q(ref, l);
+    for (int64_t u = 0; u <= n;) {
+      const int64_t p = o + u;
+      int64_t len = n + 1 - u;
+      for (int64_t l = 0; l < Kp; ++l) base[l] = Q(p, l) - Qr[l];
+      if (p < 0) {
+        len = std::min(len, -p);
+        linear_cells(Pe + u * Kp, base, v0, len, Kp);
+      } else if (p < W) {
+        len = std::min(len, W - p);
+        for (int64_t l = 0; l < Kp; ++l) off[l] = -Qr[l];
+        offset_cells<1>(Pe + u * Kp, E + p * Kp, off, len, Kp);
+      } else {
+        linear_cells(Pe + u * Kp, base, vw, len, Kp);
+      }
+      u += len;
+    }
+    return;
+  }
+  const int64_t m = b == Border::Wrap ? W : (b == Border::Symmetric ? 2 * W : 2 * W - 2);
+  const int64_t c = b == Border::Symmetric ? 2 * W : 2 * W - 1, fwd = std::min(W, m - 1);
+  auto F = [&](int64_t j, int64_t l) TS_INLINE_LAMBDA {
+    return j <= W ? E[j * Kp + l] : (T[l] + E[(c - W) * Kp + l]) - E[(c - j) * Kp + l];
+  };
+  int64_t q = ref >= 0 ? ref / m : -((m - 1 - ref) / m), j = ref - q * m;
+  double Tm[16];
+  for (int64_t l = 0; l < Kp; ++l) {
+    Tm[l] = F(m, l);
+    Qr[l] = static_cast<double>(q) * Tm[l] + F(j, l);
+  }
+  q = o >= 0 ? o / m : -((m - 1 - o) / m);
+  j = o - q * m;
+  for (int64_t u = 0; u <= n;) {
+    double* d = Pe + u * Kp;
+    int64_t len = n + 1 - u;
+    if (j <= fwd) {  // E[j ..]
+      len = std::min(len, fwd + 1 - j);
+      for (int64_t l = 0; l < Kp; ++l) off[l] = static_cast<double>(q) * Tm[l] - Qr[l];
+      offset_cells<1>(d, E + j * Kp, off, len, Kp);
+    } else {  // the mirrored half: T + E[c - W] - E[c - j ..]
+      len = std::min(len, m - j);
+      for (int64_t l = 0; l < Kp; ++l) off[l] = (static_cast<double>(q) * Tm[l] - Qr[l]) + (T[l] + E[(c - W) * Kp + l]);
+      offset_cells<-1>(d, E + (c - j) * Kp, off, len, Kp);
+    }
+    u += len;
+    j += len;
+    if (j == m) {
+      j = 0;
+      ++q;
+    }
+  }
+}
+
 // One task: channels c0 .. c0 + io.K - 1 of item n (one radius), columns [j0, j1), rows [i0, i1).
 // Returns false when a row sum is not finite.
 template <Simd L, typename T>
@@ -336,14 +434,15 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
   const bool cells = K > 1 && K <= 4 * VW && (io.packed() || K % VW == 0);
   const int NV = cells ? static_cast<int>((K + VW - 1) / VW) : 0;
   const int64_t Kp = NV ? VW * NV : K;
-  // Folded: a strip whose extended columns outnumber the image's (boxes about as wide as the
-  // image or wider) sums the image columns only, vertically, and reads the extended row's sums
-  // through the border's index map: the vertical work stays W columns however wide the box.
+  // Folded: a strip whose extended columns outnumber the image's (a strip as wide as the image, or
+  // boxes about as wide or wider) sums the image columns only, vertically, and takes the extended
+  // row's prefix sums from the image row's (zeros and normalize: 0 before, the total after;
+  // the other borders: extended_prefix): the work stays W columns a row however wide the box.
   const bool fold = npx > W, clip = f.border == Border::Zero || norm;
   const int64_t vx0 = fold ? 0 : ox, vn = fold ? W : npx, va = fold ? 0 : ua, vb = fold ? W : ub;
   s.colsum.assign(static_cast<size_t>(vn * K + 4), 0.0);
   s.vrow.assign(static_cast<size_t>(vn * K + 4), 0.0);
-  if (fold && !clip) s.ext.assign(static_cast<size_t>(npx * K + 4), 0.0);
+  if (fold && !clip) s.ext.resize(static_cast<size_t>((W + 1) * Kp));  // the image row's prefix sums
   if (fold && clip)
     s.prefix.assign(static_cast<size_t>((npx + 1) * Kp), 0.0);  // [0, ua) stays 0
   else
@@ -390,20 +489,10 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
       v += (ox + ua) * K;
       p0 = ua;
       pn = ub - ua;
-    } else if (fold) {  // the image's columns as they are, the halo through the index map
-      double* e = s.ext.data();
-      std::copy(v + (ox + ua) * K, v + (ox + ub) * K, e + ua * K);
-      for (const auto& [u0, u1] : {std::pair<int64_t, int64_t>{0, ua}, std::pair<int64_t, int64_t>{ub, npx}}) {
-        if (K == 1) {  // these borders map every column into the image
-          for (int64_t u = u0; u < u1; ++u) e[u] = v[cols[u]];
-        } else {
-          for (int64_t u = u0; u < u1; ++u)
-            for (int64_t c = 0; c < K; ++c) e[u * K + c] = v[cols[u] * K + c];
-        }
-      }
-      v = e;
+    } else if (fold) {  // the image's columns: their prefix sums, extended by extended_prefix
+      pn = W;
     }
-    double* Pp = P + p0 * Kp;
+    double* Pp = fold && !clip ? s.ext.data() : P + p0 * Kp;
     switch (NV) {
       case 1: prefix_cells_v<VW, 1>(v, Pp, pn, K); break;
       case 2: prefix_cells_v<VW, 2>(v, Pp, pn, K); break;
@@ -411,7 +500,16 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
       case 4: prefix_cells_v<VW, 4>(v, Pp, pn, K); break;
       default: prefix_cells<L>(v, Pp, pn, K); break;
     }
-    if (p0 + pn < npx) {  // the total after the image's columns (zero extensions)
+    if (fold && !clip) {
+      for (int64_t c = 0; c < K; ++c) bad += Pp[W * Kp + c] - Pp[W * Kp + c];  // every column counts
+      // the cells the boxes read: [a0, a0 + S] and [a1, a1 + S] (one run where they overlap)
+      if (a1 - a0 <= S + 1) {
+        extended_prefix(Pp, P + a0 * Kp, ox + a0, ox + a0, a1 - a0 + S, W, Kp, f.border);
+      } else {
+        extended_prefix(Pp, P + a0 * Kp, ox + a0, ox + a0, S, W, Kp, f.border);
+        extended_prefix(Pp, P + a1 * Kp, ox + a0, ox + a1, S, W, Kp, f.border);
+      }
+    } else if (p0 + pn < npx) {  // the total after the image's columns (zero extensions)
       const double* last = Pp + pn * Kp;
       if (Kp == 1)
         std::fill(P + p0 + pn + 1, P + npx + 1, last[0]);
@@ -771,21 +869,27 @@ constexpr int64_t kMaxGroup = 16;  // channels a channels-last task runs togethe
 constexpr int64_t kLaneRing = 256 << 10;     // bytes of a lanes_task's ring, where the strip allows
 constexpr int64_t kMaxLaneRing = 4 << 20;    // larger rings (tall boxes) take one plane per task
 
-// The bands a plane is cut into: at least `fewest` (bands of B rows), more where the threads
-// would otherwise idle. A task costs its first rows (up to 2 Ry + 1 rows summed, about a third of
-// an output row each) and its output rows; the count with the least modelled time wins (tasks
-// run ceil(tasks / threads) rounds). Wide boxes give few strips, and one band a plane leaves a
-// thread idle whenever the planes do not divide among the threads.
+// The bands a plane is cut into, each of ceil(H / count) rows: at least `fewest` (bands of at most
+// B rows), more where threads would otherwise idle. A task costs its first rows (up to 2 Ry + 1
+// rows summed, about a third of an output row each) and its output rows, and tasks run in
+// ceil(tasks / threads) rounds; the count wins whose modelled time over the ideal, summed over 1,
+// 2, 4 and 8 threads, is least. Not at the actual thread count: a band's sums start at its first
+// row, so its boundaries (and the bits of the result) must not depend on the threads. Wide boxes
+// give few strips, and one band a plane leaves threads idle when the planes do not divide among
+// them (three planes on two threads: 1.5x).
 int64_t plane_bands(int64_t columns, int64_t H, int64_t fewest, int64_t Ry) {
-  const int64_t threads = std::max(1, at::get_num_threads());
   const double first = static_cast<double>(std::min(2 * Ry + 1, H)) / 3.0;
+  const double work = static_cast<double>(columns) * static_cast<double>(H);
   int64_t best = fewest;
-  double best_time = std::numeric_limits<double>::infinity();
+  double best_cost = std::numeric_limits<double>::infinity();
   for (int64_t nb = fewest; nb <= std::min(4 * fewest, H); ++nb) {
-    const int64_t rounds = (columns * nb + threads - 1) / threads;
-    const double time = static_cast<double>(rounds) * (first + static_cast<double>((H + nb - 1) / nb));
-    if (time < best_time) {
-      best_time = time;
+    double cost = 0.0;
+    for (const int64_t threads : {1, 2, 4, 8}) {
+      const int64_t rounds = (columns * nb + threads - 1) / threads;
+      cost += static_cast<double>(rounds) * (first + static_cast<double>((H + nb - 1) / nb)) * static_cast<double>(threads) / work;
+    }
+    if (cost < best_cost) {
+      best_cost = cost;
       best = nb;
     }
   }
@@ -826,6 +930,7 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
   if (!lanes) strip = std::min(f.W, std::max({strip, 8 * Rx, kWideStrip / std::min<int64_t>(io.K, 4)}));
   const int64_t strips = (f.W + strip - 1) / strip;
   const int64_t bands = plane_bands(f.N * groups * strips, f.H, (f.H + B - 1) / B, Ry);
+  const int64_t rows = (f.H + bands - 1) / bands;  // a band's rows (B at most)
   const int64_t per_group = strips * bands, tasks = f.N * groups * per_group;
   const Simd level = kernel_level();
   std::atomic<bool> finite{true};
@@ -841,7 +946,7 @@ bool plane_filter_forward(const LocalFilter& f, const at::Tensor& x, at::Tensor&
         PlaneIo tio = io;
         tio.K = std::min(io.K, f.C - c0);
         const int64_t j0 = st * strip, j1 = std::min(f.W, j0 + strip);
-        const int64_t i0 = bd * B, i1 = std::min(f.H, i0 + B);
+        const int64_t i0 = bd * rows, i1 = std::min(f.H, i0 + rows);
         const bool ok = lanes && tio.K > 1
                             ? dispatch<LanesTask<scalar_t>>(level, f, Rx, Ry, xp, op, n, c0, tio, j0, j1, i0, i1, ls)
                             : dispatch<PlaneTask<scalar_t>>(level, f, Rx, Ry, xp, op, n, c0, tio, j0, j1, i0, i1, s);
