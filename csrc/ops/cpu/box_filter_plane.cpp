@@ -316,13 +316,14 @@ TS_INLINE void offset_cells(double* __restrict d, const double* __restrict e, co
 
 // Cells of Kp lanes: d[t] = base + t * slope.
 TS_INLINE void linear_cells(double* __restrict d, const double* base, const double* slope, int64_t len, int64_t Kp) {
+  double k = 0.0;  // t as a double counter: int64 to double vectorises only with AVX-512DQ
   if (Kp == 1) {
     const double b = base[0], s = slope[0];
-    for (int64_t t = 0; t < len; ++t) d[t] = b + static_cast<double>(t) * s;
+    for (int64_t t = 0; t < len; ++t, k += 1.0) d[t] = b + k * s;
     return;
   }
-  for (int64_t t = 0; t < len; ++t)
-    for (int64_t l = 0; l < Kp; ++l) d[t * Kp + l] = base[l] + static_cast<double>(t) * slope[l];
+  for (int64_t t = 0; t < len; ++t, k += 1.0)
+    for (int64_t l = 0; l < Kp; ++l) d[t * Kp + l] = base[l] + k * slope[l];
 }
 
 // The prefix sums of a border-extended row from those of the image's W columns E (W + 1 cells of
