@@ -169,8 +169,9 @@ def test_plane_boxes_wider_than_the_image_closed_form(border: str, simd_level: s
     (the image row's prefix, its mirrored period, linear continuation for replicate) instead of
     summing the extended row: fractional radii from below the image's width to many periods
     beyond it, widths 1 (every border repeats the one column), 2 (reflect's period 2) and odd
-    ones, one to five channels contiguous and channels-last (cells of several lanes), float64
-    against the dense reference and float32 at its rounding."""
+    ones, one to five channels contiguous, channels-last (cells of several lanes) and strided
+    (every other column of a wider tensor), float64 against the dense reference and float32 at
+    its rounding."""
     for h, w in [(5, 1), (4, 2), (3, 3), (6, 7), (2, 29)]:
         for c in (1, 3, 5):
             x = torch.randn(2, c, h, w, generator=gen, dtype=torch.float64)
@@ -178,7 +179,8 @@ def test_plane_boxes_wider_than_the_image_closed_form(border: str, simd_level: s
                 want = box_filter_ref(x, ry, rx, border)
                 case = f"{h}x{w}, C={c}, r=({ry}, {rx})"
                 msg = lambda m, case=case: f"{case}: {m}"  # noqa: E731
-                for layout in (x, x.contiguous(memory_format=torch.channels_last)):
+                strided = torch.empty(2, c, h, 2 * w, dtype=torch.float64)[..., ::2].copy_(x)
+                for layout in (x, x.contiguous(memory_format=torch.channels_last), strided):
                     out = torchsat.box_filter(layout, (ry, rx), border=border)
                     torch.testing.assert_close(out, want, rtol=1e-11, atol=1e-11, msg=msg)
                 out32 = torchsat.box_filter(x.float(), (ry, rx), border=border)

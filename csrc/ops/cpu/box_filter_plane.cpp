@@ -327,15 +327,14 @@ TS_INLINE void linear_cells(double* __restrict d, const double* base, const doub
 }
 
 // The prefix sums of a border-extended row from those of the image's W columns E (W + 1 cells of
-// Kp lanes, E[0] = 0), for the borders that map every column into the image: Pe[u] = the prefix
-// at extended column o + u less the prefix at column ref, u in [0, n]. The extended row repeats
-// with period m:
-// circular repeats the columns (m = W), symmetric mirrors them all (m = 2W), reflect all but the
-// edge columns (m = 2W - 2); so the prefix at column p is floor(p / m) T_m + F(p mod m), T_m one
-// period's sum and F the prefix of one period: E on [0, W], T + E[c - W] - E[c - j] on the mirrored
-// half (c = 2W symmetric, 2W - 1 reflect). Replicate continues E linearly with the edge columns,
-// as every border does for W = 1. Each cell is one add: the extended row is neither gathered nor
-// summed.
+// Kp <= 16 lanes, E[0] = 0), for the borders that map every column into the image: Pe[u] = the
+// prefix at extended column o + u less the prefix at column ref, u in [0, n]. The extended row
+// repeats with period m: circular repeats the columns (m = W), symmetric mirrors them all
+// (m = 2W), reflect all but the edge columns (m = 2W - 2); so the prefix at column p is
+// floor(p / m) T_m + F(p mod m), T_m one period's sum and F the prefix of one period: E on
+// [0, W], T + E[c - W] - E[c - j] on the mirrored half (c = 2W symmetric, 2W - 1 reflect).
+// Replicate continues E linearly with the edge columns, as every border does for W = 1. Each cell
+// is one add: the extended row is neither gathered nor summed.
 TS_INLINE void extended_prefix(const double* E, double* Pe, int64_t ref, int64_t o, int64_t n, int64_t W, int64_t Kp,
                                Border b) {
   const double* T = E + W * Kp;  // the row's totals
@@ -345,7 +344,8 @@ TS_INLINE void extended_prefix(const double* E, double* Pe, int64_t ref, int64_t
     double vw[16];              // column W - 1
     for (int64_t l = 0; l < Kp; ++l) vw[l] = T[l] - E[(W - 1) * Kp + l];
     auto Q = [&](int64_t p, int64_t l) TS_INLINE_LAMBDA {
-      return p <= 0 ? static_cast<double>(p) * v0[l] : (p <= W ? E[p * Kp + l] : T[l] + static_cast<double>(p - W) * vw[l]);
+      if (p <= 0) return static_cast<double>(p) * v0[l];
+      return p <= W ? E[p * Kp + l] : T[l] + static_cast<double>(p - W) * vw[l];
     };
     for (int64_t l = 0; l < Kp; ++l) Qr[l] = Q(ref, l);
     for (int64_t u = 0; u <= n;) {
@@ -887,7 +887,8 @@ int64_t plane_bands(int64_t columns, int64_t H, int64_t fewest, int64_t Ry) {
     double cost = 0.0;
     for (const int64_t threads : {1, 2, 4, 8}) {
       const int64_t rounds = (columns * nb + threads - 1) / threads;
-      cost += static_cast<double>(rounds) * (first + static_cast<double>((H + nb - 1) / nb)) * static_cast<double>(threads) / work;
+      const double task = first + static_cast<double>((H + nb - 1) / nb);
+      cost += static_cast<double>(rounds) * task * static_cast<double>(threads) / work;
     }
     if (cost < best_cost) {
       best_cost = cost;
