@@ -368,16 +368,17 @@ TS_INLINE void extended_prefix(const double* E, double* Pe, int64_t ref, int64_t
   }
   const int64_t m = b == Border::Wrap ? W : (b == Border::Symmetric ? 2 * W : 2 * W - 2);
   const int64_t c = b == Border::Symmetric ? 2 * W : 2 * W - 1, fwd = std::min(W, m - 1);
-  auto F = [&](int64_t j, int64_t l) TS_INLINE_LAMBDA {
-    return j <= W ? E[j * Kp + l] : (T[l] + E[(c - W) * Kp + l]) - E[(c - j) * Kp + l];
-  };
-  int64_t q = ref >= 0 ? ref / m : -((m - 1 - ref) / m), j = ref - q * m;
+  double top[16];  // the mirrored half's constant: F(j) = top - E[c - j] for j > W
+  for (int64_t l = 0; l < Kp; ++l) top[l] = T[l] + E[(c - W) * Kp + l];
+  auto F = [&](int64_t j, int64_t l) TS_INLINE_LAMBDA { return j <= W ? E[j * Kp + l] : top[l] - E[(c - j) * Kp + l]; };
+  auto floor_div = [m](int64_t p) TS_INLINE_LAMBDA { return p >= 0 ? p / m : -((m - 1 - p) / m); };
+  int64_t q = floor_div(ref), j = ref - q * m;
   double Tm[16];
   for (int64_t l = 0; l < Kp; ++l) {
     Tm[l] = F(m, l);
     Qr[l] = static_cast<double>(q) * Tm[l] + F(j, l);
   }
-  q = o >= 0 ? o / m : -((m - 1 - o) / m);
+  q = floor_div(o);
   j = o - q * m;
   for (int64_t u = 0; u <= n;) {
     double* d = Pe + u * Kp;
@@ -386,9 +387,9 @@ TS_INLINE void extended_prefix(const double* E, double* Pe, int64_t ref, int64_t
       len = std::min(len, fwd + 1 - j);
       for (int64_t l = 0; l < Kp; ++l) off[l] = static_cast<double>(q) * Tm[l] - Qr[l];
       offset_cells<1>(d, E + j * Kp, off, len, Kp);
-    } else {  // the mirrored half: T + E[c - W] - E[c - j ..]
+    } else {  // the mirrored half: top - E[c - j ..]
       len = std::min(len, m - j);
-      for (int64_t l = 0; l < Kp; ++l) off[l] = (static_cast<double>(q) * Tm[l] - Qr[l]) + (T[l] + E[(c - W) * Kp + l]);
+      for (int64_t l = 0; l < Kp; ++l) off[l] = (static_cast<double>(q) * Tm[l] - Qr[l]) + top[l];
       offset_cells<-1>(d, E + (c - j) * Kp, off, len, Kp);
     }
     u += len;
@@ -502,7 +503,6 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
       default: prefix_cells<L>(v, Pp, pn, K); break;
     }
     if (fold && !clip) {
-      for (int64_t c = 0; c < K; ++c) bad += Pp[W * Kp + c] - Pp[W * Kp + c];  // every column counts
       // the cells the boxes read: [a0, a0 + S] and [a1, a1 + S] (one run where they overlap)
       if (a1 - a0 <= S + 1) {
         extended_prefix(Pp, P + a0 * Kp, ox + a0, ox + a0, a1 - a0 + S, W, Kp, f.border);
@@ -518,7 +518,10 @@ TS_INLINE bool plane_task(const LocalFilter& f, int64_t Rx, int64_t Ry, const T*
         for (int64_t u = p0 + pn + 1; u <= npx; ++u)
           for (int64_t c = 0; c < Kp; ++c) P[u * Kp + c] = last[c];
     }
-    for (int64_t c = 0; c < K; ++c) bad += P[npx * Kp + c] - P[npx * Kp + c];  // NaN when a sum is not finite
+    // NaN when a sum is not finite: the row's totals (folded under the other borders, the image
+    // row's: extended_prefix writes only the cells the boxes read)
+    const double* total = fold && !clip ? Pp + W * Kp : P + npx * Kp;
+    for (int64_t c = 0; c < K; ++c) bad += total[c] - total[c];
     const double iy = bx.inv_height(k, norm, H, oy);
     T* o = out + f.at(n, c0, i, j0);
     const double* Pa = P + a1 * Kp;
