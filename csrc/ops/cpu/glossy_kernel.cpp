@@ -224,9 +224,9 @@ struct ForwardBlock {
   double wx[kMaxBoxes][4][kBlock], wy[kMaxBoxes][4][kBlock];
   int32_t ix0[kMaxBoxes][kBlock], ix1[kMaxBoxes][kBlock], iy0[kMaxBoxes][kBlock], iy1[kMaxBoxes][kBlock];
   int32_t face[kMaxBoxes][kBlock];
-  // tents: per box and direction, the 6 cells of each axis, their weights and d(weights)/d(centre)
-  int32_t tix[kMaxBoxes][kBlock][6], tiy[kMaxBoxes][kBlock][6];
-  double twx[kMaxBoxes][kBlock][6], twy[kMaxBoxes][kBlock][6], tdx[kMaxBoxes][kBlock][6], tdy[kMaxBoxes][kBlock][6];
+  // tents: per box, the 6 cells of each axis, their weights and d(weights)/d(centre), per direction
+  int32_t tix[kMaxBoxes][6][kBlock], tiy[kMaxBoxes][6][kBlock];
+  double twx[kMaxBoxes][6][kBlock], twy[kMaxBoxes][6][kBlock], tdx[kMaxBoxes][6][kBlock], tdy[kMaxBoxes][6][kBlock];
 };
 
 // Lookup direction i: dp[i] itself or, with a view (vp, element stride vs: 0 or 3), the
@@ -360,8 +360,9 @@ TS_INLINE void block_boxes(const Geometry& g, int cnt, ForwardBlock& b) {
 
 // The tents of a block (block_boxes for the tent kernel): per tent j = which * K + k, its weight
 // (as block_boxes), face and the 6 cells, weights and d(weights)/d(centre) of each axis
-// (tent_axis). Centre X, Y and half-width H in texels; a tent whose support misses the face is
-// not needed (its box is "invalid").
+// (tent_axes; the derivatives with Grads). Centre X, Y and half-width H in texels; a tent whose
+// support misses the face is not needed (its box is "invalid").
+template <bool Grads>
 TS_INLINE void block_tents(const Geometry& g, int cnt, ForwardBlock& b) {
   const double half = 0.5 * static_cast<double>(g.S), Sd = static_cast<double>(g.S);
   const double nan = std::numeric_limits<double>::quiet_NaN();
@@ -389,10 +390,8 @@ TS_INLINE void block_tents(const Geometry& g, int cnt, ForwardBlock& b) {
         H[i] = valid ? h : 0.5;
         b.face[j][i] = static_cast<int32_t>(base + sign * b.own[i]);
       }
-      for (int i = 0; i < cnt; ++i) {
-        tent_axis(X[i], H[i], S, b.tix[j][i], b.twx[j][i], b.tdx[j][i]);
-        tent_axis(Y[i], H[i], S, b.tiy[j][i], b.twy[j][i], b.tdy[j][i]);
-      }
+      tent_axes<Grads, kBlock>(X, H, cnt, S, b.tix[j], b.twx[j], b.tdx[j]);
+      tent_axes<Grads, kBlock>(Y, H, cnt, S, b.tiy[j], b.twy[j], b.tdy[j]);
     }
   }
 }
@@ -403,23 +402,61 @@ struct TentCells {
   double w[6], d[6];
 };
 
-TS_INLINE void tent_cells(const ForwardBlock& b, int j, int i, int64_t ldc, int64_t cp, TentCells& ax, TentCells& ay) {
+TS_INLINE void tent_cells(const ForwardBlock& b, int j, int i, int64_t ldc, int64_t cp, bool grads, TentCells& ax,
+                          TentCells& ay) {
   for (int e = 0; e < 6; ++e) {
-    ax.i[e] = b.tix[j][i][e] * cp;
-    ax.w[e] = b.twx[j][i][e];
-    ax.d[e] = b.tdx[j][i][e];
-    ay.i[e] = b.tiy[j][i][e] * ldc;
-    ay.w[e] = b.twy[j][i][e];
-    ay.d[e] = b.tdy[j][i][e];
+    ax.i[e] = b.tix[j][e][i] * cp;
+    ax.w[e] = b.twx[j][e][i];
+    ay.i[e] = b.tiy[j][e][i] * ldc;
+    ay.w[e] = b.twy[j][e][i];
+    ax.d[e] = grads ? b.tdx[j][e][i] : 0.0;
+    ay.d[e] = grads ? b.tdy[j][e][i] : 0.0;
   }
 }
 
 // The tent integral (times H^2) of NV * 4 channels and, with grads, its derivatives with respect
-// to the centre X, Y and the half-width H (d[0..2], texel units).
-template <int NV>
+// to the centre X, Y and the half-width H (d[0..2], texel units). At AVX-512 with one group of
+// four channels, the two cells of a tap (cells 2a and 2a + 1, adjacent in a row) are one 8-lane
+// vector: half the loads and multiply-adds.
+template <Simd L, int NV>
 TS_INLINE void tent_read_v(const double* tab, const TentCells& ax, const TentCells& ay, v4d* __restrict v,
                            v4d (*__restrict d)[NV], bool grads) {
   constexpr double sg[6] = {-1.0, -1.0, 0.0, 0.0, 1.0, 1.0};  // d(tap)/dH
+  if constexpr (L == Simd::Avx512 && NV == 1) {
+    v8d wx[3], dx[3], hx[3];
+    for (int a = 0; a < 3; ++a) {
+      wx[a] = halves(ax.w[2 * a], ax.w[2 * a + 1]);
+      dx[a] = halves(ax.d[2 * a], ax.d[2 * a + 1]);
+      hx[a] = sg[2 * a] * dx[a];
+    }
+    v8d acc = {}, aX = {}, aHx = {}, aY = {}, aHy = {};
+    for (int b = 0; b < 6; ++b) {
+      const double* row = tab + ay.i[b];
+      v8d r = {}, rX = {}, rH = {};
+      for (int a = 0; a < 3; ++a) {
+        const v8d p = loadu<8>(row + ax.i[2 * a]);
+        r += wx[a] * p;
+        if (grads) {
+          rX += dx[a] * p;
+          rH += hx[a] * p;
+        }
+      }
+      acc += ay.w[b] * r;
+      if (grads) {
+        aX += ay.w[b] * rX;
+        aHx += ay.w[b] * rH;
+        aY += ay.d[b] * r;
+        aHy += (sg[b] * ay.d[b]) * r;
+      }
+    }
+    v[0] = add_halves(acc);
+    if (grads) {
+      d[0][0] = add_halves(aX);
+      d[1][0] = add_halves(aY);
+      d[2][0] = add_halves(aHx + aHy);
+    }
+    return;
+  }
   for (int q = 0; q < NV; ++q) {
     v4d acc = {}, aX = {}, aHx = {}, aY = {}, aHy = {};
     for (int b = 0; b < 6; ++b) {
@@ -450,9 +487,23 @@ TS_INLINE void tent_read_v(const double* tab, const TentCells& ax, const TentCel
   }
 }
 
-// The adjoint of tent_read_v: add q times its derivative with respect to the table.
-template <int NV>
+// The adjoint of tent_read_v: add q times its derivative with respect to the table (at AVX-512
+// with one group, a tap's two cells as one 8-lane vector).
+template <Simd L, int NV>
 TS_INLINE void tent_scatter_v(double* tab, const TentCells& ax, const TentCells& ay, const v4d* __restrict qv) {
+  if constexpr (L == Simd::Avx512 && NV == 1) {
+    const v8d q2 = concat4(qv[0], qv[0]);
+    v8d wx[3];
+    for (int a = 0; a < 3; ++a) wx[a] = halves(ax.w[2 * a], ax.w[2 * a + 1]);
+    for (int b = 0; b < 6; ++b) {
+      double* row = tab + ay.i[b];
+      for (int a = 0; a < 3; ++a) {
+        double* p = row + ax.i[2 * a];
+        storeu<8>(p, loadu<8>(p) + (ay.w[b] * wx[a]) * q2);
+      }
+    }
+    return;
+  }
   for (int b = 0; b < 6; ++b) {
     double* row = tab + ay.i[b];
     for (int a = 0; a < 6; ++a) {
@@ -479,7 +530,7 @@ TS_INLINE void box_read_v(const double* tab, const int64_t ox[4], const int64_t 
   }
 }
 
-template <int G, typename D, typename F>
+template <Simd L, int G, typename D, typename F>
 TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0,
                              int64_t q1) {
   constexpr int NV = G / 4;
@@ -498,7 +549,7 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
     const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - q, P - s0}));
     const D* vb = vp ? vp + 3 * n * a.Pv + vs * s0 : nullptr;
     block_prepare(g, dp + 3 * q, vb, vs, np + q, cnt, b);
-    if (g.tent) block_tents(g, cnt, b);
+    if (g.tent) block_tents<false>(g, cnt, b);
     else block_boxes(g, cnt, b);
     for (int i = 0; i < cnt; ++i) {
       v4d acc[NV] = {};
@@ -509,17 +560,17 @@ TS_INLINE void forward_range(const Args& a, const double* tab, const D* dp, cons
         const double* T = tab + (n * 2 + b.face[j][i]) * face_size;
         if (g.tent) {
           TentCells ax, ay;
-          tent_cells(b, j, i, ldc, cp, ax, ay);
+          tent_cells(b, j, i, ldc, cp, false, ax, ay);
           if (one_group) {
             v4d val[NV];
-            tent_read_v<NV>(T, ax, ay, val, nullptr, false);
+            tent_read_v<L, NV>(T, ax, ay, val, nullptr, false);
             if (!(val[0][0] > 0.0) && w == w) continue;
             const double f = w / val[0][0];
             for (int k = 0; k < NV; ++k) acc[k] += f * val[k];
           } else {
             for (int64_t c0 = 0; c0 < cp; c0 += G) {
               v4d val[NV];
-              tent_read_v<NV>(T + c0, ax, ay, val, nullptr, false);
+              tent_read_v<L, NV>(T + c0, ax, ay, val, nullptr, false);
               for (int k = 0; k < NV; ++k) store4(v.data() + c0 + 4 * k, val[k]);
             }
             if (!(v[0] > 0.0) && w == w) continue;
@@ -564,7 +615,7 @@ template <int G>
 struct ForwardRange {
   template <Simd L, typename D, typename F>
   TS_INLINE static void run(const Args& a, const double* tab, const D* dp, const D* np, F* op, int64_t q0, int64_t q1) {
-    forward_range<G>(a, tab, dp, np, op, q0, q1);
+    forward_range<L, G>(a, tab, dp, np, op, q0, q1);
   }
 };
 
@@ -737,7 +788,7 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
   else block_adjoint_t<false>(g, dp, vp, vs, np, cnt, b, bb, gdp, gnp);
 }
 
-template <int G, typename D>
+template <Simd L, int G, typename D>
 TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                                const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
   const Geometry& g = a.g;
@@ -761,7 +812,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
       const int cnt = static_cast<int>(std::min<int64_t>({kBlock, q1 - qb, P - s0}));
       const D* vb = vp ? vp + 3 * n * a.Pv + vs * s0 : nullptr;
       block_prepare(g, dp + 3 * qb, vb, vs, np + qb, cnt, b);
-      if (g.tent) block_tents(g, cnt, b);
+      if (g.tent) block_tents<true>(g, cnt, b);
       else block_boxes(g, cnt, b);
       for (int i = 0; i < cnt; ++i) {
         bool any = false;
@@ -783,10 +834,32 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
           constexpr int NV = G / 4;
           if (g.tent) {
             TentCells tx, ty;
-            tent_cells(b, j, i, ldc, cp, tx, ty);
+            tent_cells(b, j, i, ldc, cp, geo, tx, ty);
+            if (cp == G) {  // one group: everything in registers
+              v4d val[NV], dd[3][NV], gv[NV], qv[NV];
+              for (int kk = 0; kk < NV; ++kk) gv[kk] = load4(gc.data() + 4 * kk);
+              tent_read_v<L, NV>(tab + fo, tx, ty, val, dd, geo);
+              const double Iw = val[0][0];
+              if (!(Iw > 0.0)) continue;
+              const double f = w / Iw;
+              v4d acc = {};
+              for (int kk = 0; kk < NV; ++kk) acc += gv[kk] * val[kk];
+              const double dot = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+              dW[which] += g.wt[k] * dot / Iw;
+              for (int kk = 0; kk < NV; ++kk) qv[kk] = f * gv[kk];
+              qv[0][0] = -f * dot / Iw;
+              if (Gt) tent_scatter_v<L, NV>(Gt + fo, tx, ty, qv);
+              if (geo)
+                for (int e = 0; e < 3; ++e) {
+                  v4d se = {};
+                  for (int kk = 0; kk < NV; ++kk) se += qv[kk] * dd[e][kk];
+                  bb.ge[j][e][i] = (se[0] + se[1]) + (se[2] + se[3]);
+                }
+              continue;
+            }
             for (int64_t c0 = 0; c0 < cp; c0 += G) {
               v4d val[NV], dd[3][NV];
-              tent_read_v<NV>(tab + fo + c0, tx, ty, val, dd, geo);
+              tent_read_v<L, NV>(tab + fo + c0, tx, ty, val, dd, geo);
               for (int kk = 0; kk < NV; ++kk) {
                 store4(v.data() + c0 + 4 * kk, val[kk]);
                 if (geo)
@@ -805,7 +878,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
               for (int64_t c0 = 0; c0 < cp; c0 += G) {
                 v4d qv[NV];
                 for (int kk = 0; kk < NV; ++kk) qv[kk] = load4(q.data() + c0 + 4 * kk);
-                tent_scatter_v<NV>(Gt + fo + c0, tx, ty, qv);
+                tent_scatter_v<L, NV>(Gt + fo + c0, tx, ty, qv);
               }
             if (geo)
               for (int e = 0; e < 3; ++e) {
@@ -894,7 +967,7 @@ struct BackwardChunks {
   template <Simd L, typename D>
   TS_INLINE static void run(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                             const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
-    backward_chunks<G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
+    backward_chunks<L, G>(a, tab, gp, dp, np, gtabs, gdp, gnp, t0, t1);
   }
 };
 

@@ -126,24 +126,32 @@ void reverse_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const doub
   });
 }
 
-// The 6 cells and weights of a tent's three taps X - H, X, X + H along one axis (nodes 0..S+1),
-// and the derivatives of the weights with respect to X (dw; with respect to H: (a - 1) dw for tap a).
-TS_INLINE void tent_axis(double X, double H, int32_t S, int32_t* __restrict idx, double* __restrict w,
-                         double* __restrict dw) {
+// The 6 cells and weights of the tents of directions [0, cnt) along one axis, their three taps
+// X - H, X, X + H (nodes 0..S+1): idx[e][i], w[e][i], and with Grads the derivatives of the
+// weights with respect to X in dw[e][i] (with respect to H: (a - 1) dw for tap a). One loop a tap
+// over the directions, so that it vectorises.
+template <bool Grads, int B>
+TS_INLINE void tent_axes(const double* __restrict X, const double* __restrict H, int cnt, int32_t S,
+                         int32_t (*__restrict idx)[B], double (*__restrict w)[B], double (*__restrict dw)[B]) {
   const double coef[3] = {1.0, -2.0, 1.0};
   const double Sd = static_cast<double>(S);
   for (int a = 0; a < 3; ++a) {
-    const double p0 = X + static_cast<double>(a - 1) * H;
-    const bool live = p0 > 0.0;
-    const double p = live ? p0 : 0.0;
-    const double fl = p < Sd ? static_cast<double>(static_cast<int32_t>(p)) : Sd;
-    const double f = p - fl;  // >= 1 beyond node S + 1: linear extrapolation
-    idx[2 * a] = static_cast<int32_t>(fl);
-    idx[2 * a + 1] = static_cast<int32_t>(fl) + 1;
-    w[2 * a] = coef[a] * (1.0 - f);
-    w[2 * a + 1] = coef[a] * f;
-    dw[2 * a] = live ? -coef[a] : 0.0;
-    dw[2 * a + 1] = live ? coef[a] : 0.0;
+    const double c = coef[a], t = static_cast<double>(a - 1);
+    for (int i = 0; i < cnt; ++i) {
+      const double p0 = X[i] + t * H[i];
+      const bool live = p0 > 0.0;
+      const double p = live ? p0 : 0.0;
+      const double fl = p < Sd ? static_cast<double>(static_cast<int32_t>(p)) : Sd;
+      const double f = p - fl;  // >= 1 beyond node S + 1: linear extrapolation
+      idx[2 * a][i] = static_cast<int32_t>(fl);
+      idx[2 * a + 1][i] = static_cast<int32_t>(fl) + 1;
+      w[2 * a][i] = c * (1.0 - f);
+      w[2 * a + 1][i] = c * f;
+      if constexpr (Grads) {
+        dw[2 * a][i] = live ? -c : 0.0;
+        dw[2 * a + 1][i] = live ? c : 0.0;
+      }
+    }
   }
 }
 

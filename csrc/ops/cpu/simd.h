@@ -265,6 +265,14 @@ TS_INLINE void interleave8(const v8d ch[4], double* cells) {
   storeu<8>(cells + 24, __builtin_shuffle(ab1, cd1, c23));
 }
 
+// Two cells of four channels as one 8-lane vector (AVX-512): {a, a, a, a, b, b, b, b} (a scalar
+// per cell), a ++ b, and the sum of the two cells.
+TS_INLINE v8d halves(double a, double b) { return v8d{a, a, a, a, b, b, b, b}; }
+TS_INLINE v8d concat4(v4d a, v4d b) { return __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7); }
+TS_INLINE v4d add_halves(v8d v) {
+  return __builtin_shufflevector(v, v, 0, 1, 2, 3) + __builtin_shufflevector(v, v, 4, 5, 6, 7);
+}
+
 // cells[m * 4 + c] = ch[c][m] for four cells: the inverse of deinterleave4.
 TS_INLINE void interleave4(v4d ch[4], double* cells) {
   transpose4(ch[0], ch[1], ch[2], ch[3]);
