@@ -788,6 +788,18 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
   else block_adjoint_t<false>(g, dp, vp, vs, np, cnt, b, bb, gdp, gnp);
 }
 
+// The output gradient of lookup s of item n in lanes 1..C of the cells gv (lane 0 and the padding
+// 0), built in registers (a vector load of gc, stored a lane at a time, cannot take its lanes
+// from the pending stores and waits for them to reach the cache).
+template <int NV>
+TS_INLINE void out_grad(const double* gp, int64_t n, int64_t C, int64_t P, int64_t s, v4d* gv) {
+  for (int kk = 0; kk < NV; ++kk)
+    for (int l = 0; l < 4; ++l) {
+      const int64_t c = 4 * kk + l - 1;
+      gv[kk][l] = c >= 0 && c < C ? gp[(n * C + c) * P + s] : 0.0;
+    }
+}
+
 template <Simd L, int G, typename D>
 TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                                const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
@@ -837,7 +849,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
             tent_cells(b, j, i, ldc, cp, geo, tx, ty);
             if (cp == G) {  // one group: everything in registers
               v4d val[NV], dd[3][NV], gv[NV], qv[NV];
-              for (int kk = 0; kk < NV; ++kk) gv[kk] = load4(gc.data() + 4 * kk);
+              out_grad<NV>(gp, n, C, P, s0 + i, gv);
               tent_read_v<L, NV>(tab + fo, tx, ty, val, dd, geo);
               const double Iw = val[0][0];
               if (!(Iw > 0.0)) continue;
@@ -903,7 +915,7 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
           }
           if (cp == G) {  // one group: everything in registers
             v4d val[NV], dd[4][NV], gv[NV], qv[NV];
-            for (int kk = 0; kk < NV; ++kk) gv[kk] = load4(gc.data() + 4 * kk);
+            out_grad<NV>(gp, n, C, P, s0 + i, gv);
             box_read_grad_v<NV>(tab + fo, ldc, cp, ax, ay, val, dd, geo);
             const double Iw = val[0][0];
             if (!(Iw > 0.0)) continue;

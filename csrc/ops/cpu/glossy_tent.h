@@ -16,6 +16,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <type_traits>
 #include <vector>
 
 namespace torchsat {
@@ -23,8 +24,11 @@ namespace cpu {
 namespace {
 
 // tab (N, 2, S+2, S+2, cp): F2 of x = (dw, L_0 dw, ..., L_{C-1} dw, 0...) per face, nodes 0..S+1.
-template <typename F>
-void build_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const F* faces, const double* sa, double* tab) {
+// CP: the lane count cp, as a std::integral_constant where it is 4 (C <= 3, the common case: the
+// channel loops unrolled and vectorised) or an int64_t.
+template <typename F, typename CP>
+void build_tent_tables_cp(int64_t N, int64_t C, int64_t S, CP cp_, const F* faces, const double* sa, double* tab) {
+  const int64_t cp = cp_;
   const int64_t M = S + 2, ldc = M * cp, face_size = M * ldc;
   at::parallel_for(0, N * 2, 1, [&](int64_t f0, int64_t f1) {
     std::vector<double> prev(M * cp), cur(M * cp), run(cp), acc(cp);
@@ -64,10 +68,17 @@ void build_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const F* fac
   });
 }
 
+template <typename F>
+void build_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const F* faces, const double* sa, double* tab) {
+  if (cp == 4) return build_tent_tables_cp(N, C, S, std::integral_constant<int64_t, 4>{}, faces, sa, tab);
+  build_tent_tables_cp(N, C, S, cp, faces, sa, tab);
+}
+
 // The adjoint of build_tent_tables: from G, the gradient with respect to the table (N, 2, S+2,
 // S+2, cp), grad_faces[n, f, c, i, j] = dw[i, j] * dL/dx[n, f, i, j, 1 + c].
-template <typename F>
-void reverse_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const double* G, const double* sa, F* gf) {
+template <typename F, typename CP>
+void reverse_tent_tables_cp(int64_t N, int64_t C, int64_t S, CP cp_, const double* G, const double* sa, F* gf) {
+  const int64_t cp = cp_;
   const int64_t M = S + 2, ldc = M * cp, face_size = M * ldc;
   at::parallel_for(0, N * 2, 1, [&](int64_t f0, int64_t f1) {
     // B: 2-D suffix sums of G (B[r][s] = sum of G over r' >= r, s' >= s), with a zero border row
@@ -124,6 +135,12 @@ void reverse_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const doub
         }
     }
   });
+}
+
+template <typename F>
+void reverse_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const double* G, const double* sa, F* gf) {
+  if (cp == 4) return reverse_tent_tables_cp(N, C, S, std::integral_constant<int64_t, 4>{}, G, sa, gf);
+  reverse_tent_tables_cp(N, C, S, cp, G, sa, gf);
 }
 
 // The 6 cells and weights of the tents of directions [0, cnt) along one axis, their three taps
