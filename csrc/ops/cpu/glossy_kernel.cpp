@@ -414,6 +414,36 @@ TS_INLINE void tent_cells(const ForwardBlock& b, int j, int i, int64_t ldc, int6
   }
 }
 
+// The sums of tent_read_v over the six rows: s = (value, d/dX, d/dH along x, d/dY, d/dH along y) from
+// NX vectors V of a row (at offsets ox, weights wx, d(weights)/dX dx and d(weights)/dH hx: scalars
+// or vectors W).
+template <typename V, int NX, typename W>
+TS_INLINE void tent_sums(const double* tab, const int64_t* ox, const W* wx, const W* dx, const W* hx,
+                         const TentCells& ay, bool grads, V s[5]) {
+  constexpr double sg[6] = {-1.0, -1.0, 0.0, 0.0, 1.0, 1.0};
+  constexpr int VW = static_cast<int>(sizeof(V) / sizeof(double));
+  for (int k = 0; k < 5; ++k) s[k] = V{};
+  for (int b = 0; b < 6; ++b) {
+    const double* row = tab + ay.i[b];
+    V r = {}, rX = {}, rH = {};
+    for (int a = 0; a < NX; ++a) {
+      const V p = loadu<VW>(row + ox[a]);
+      r += wx[a] * p;
+      if (grads) {
+        rX += dx[a] * p;
+        rH += hx[a] * p;
+      }
+    }
+    s[0] += ay.w[b] * r;
+    if (grads) {
+      s[1] += ay.w[b] * rX;
+      s[2] += ay.w[b] * rH;
+      s[3] += ay.d[b] * r;
+      s[4] += (sg[b] * ay.d[b]) * r;
+    }
+  }
+}
+
 // The tent integral (times H^2) of NV * 4 channels and, with grads, its derivatives with respect
 // to the centre X, Y and the half-width H (d[0..2], texel units). At AVX-512 with one group of
 // four channels, the two cells of a tap (cells 2a and 2a + 1, adjacent in a row) are one 8-lane
@@ -423,66 +453,33 @@ TS_INLINE void tent_read_v(const double* tab, const TentCells& ax, const TentCel
                            v4d (*__restrict d)[NV], bool grads) {
   constexpr double sg[6] = {-1.0, -1.0, 0.0, 0.0, 1.0, 1.0};  // d(tap)/dH
   if constexpr (L == Simd::Avx512 && NV == 1) {
-    v8d wx[3], dx[3], hx[3];
+    int64_t ox[3];
+    v8d wx[3], dx[3], hx[3], s[5];
     for (int a = 0; a < 3; ++a) {
+      ox[a] = ax.i[2 * a];
       wx[a] = halves(ax.w[2 * a], ax.w[2 * a + 1]);
       dx[a] = halves(ax.d[2 * a], ax.d[2 * a + 1]);
       hx[a] = sg[2 * a] * dx[a];
     }
-    v8d acc = {}, aX = {}, aHx = {}, aY = {}, aHy = {};
-    for (int b = 0; b < 6; ++b) {
-      const double* row = tab + ay.i[b];
-      v8d r = {}, rX = {}, rH = {};
-      for (int a = 0; a < 3; ++a) {
-        const v8d p = loadu<8>(row + ax.i[2 * a]);
-        r += wx[a] * p;
-        if (grads) {
-          rX += dx[a] * p;
-          rH += hx[a] * p;
-        }
-      }
-      acc += ay.w[b] * r;
-      if (grads) {
-        aX += ay.w[b] * rX;
-        aHx += ay.w[b] * rH;
-        aY += ay.d[b] * r;
-        aHy += (sg[b] * ay.d[b]) * r;
-      }
-    }
-    v[0] = add_halves(acc);
+    tent_sums<v8d, 3>(tab, ox, wx, dx, hx, ay, grads, s);
+    v[0] = add_halves(s[0]);
     if (grads) {
-      d[0][0] = add_halves(aX);
-      d[1][0] = add_halves(aY);
-      d[2][0] = add_halves(aHx + aHy);
+      d[0][0] = add_halves(s[1]);
+      d[1][0] = add_halves(s[3]);
+      d[2][0] = add_halves(s[2] + s[4]);
     }
     return;
   }
+  double hx[6];
+  for (int a = 0; a < 6; ++a) hx[a] = sg[a] * ax.d[a];
   for (int q = 0; q < NV; ++q) {
-    v4d acc = {}, aX = {}, aHx = {}, aY = {}, aHy = {};
-    for (int b = 0; b < 6; ++b) {
-      const double* row = tab + ay.i[b] + 4 * q;
-      v4d r = {}, rX = {}, rH = {};
-      for (int a = 0; a < 6; ++a) {
-        const v4d p = load4(row + ax.i[a]);
-        r += ax.w[a] * p;
-        if (grads) {
-          rX += ax.d[a] * p;
-          rH += (sg[a] * ax.d[a]) * p;
-        }
-      }
-      acc += ay.w[b] * r;
-      if (grads) {
-        aX += ay.w[b] * rX;
-        aHx += ay.w[b] * rH;
-        aY += ay.d[b] * r;
-        aHy += (sg[b] * ay.d[b]) * r;
-      }
-    }
-    v[q] = acc;
+    v4d s[5];
+    tent_sums<v4d, 6>(tab + 4 * q, ax.i, ax.w, ax.d, hx, ay, grads, s);
+    v[q] = s[0];
     if (grads) {
-      d[0][q] = aX;
-      d[1][q] = aY;
-      d[2][q] = aHx + aHy;
+      d[0][q] = s[1];
+      d[1][q] = s[3];
+      d[2][q] = s[2] + s[4];
     }
   }
 }
@@ -800,6 +797,31 @@ TS_INLINE void out_grad(const double* gp, int64_t n, int64_t C, int64_t P, int64
     }
 }
 
+// The adjoint of one lookup's normalised read in registers (one group): from its cells val (lane 0
+// the weight integral Iw) and the output gradient gv, adds wt * dL/dw to dW and sets qv, the weights
+// its table gradient and its read's derivatives take. False where the lookup has no weight (Iw <= 0).
+template <int NV>
+TS_INLINE bool read_adjoint(const v4d* val, const v4d* gv, double w, double wt, double& dW, v4d* qv) {
+  const double Iw = val[0][0];
+  if (!(Iw > 0.0)) return false;
+  const double f = w / Iw;
+  v4d acc = {};
+  for (int kk = 0; kk < NV; ++kk) acc += gv[kk] * val[kk];
+  const double dot = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+  dW += wt * dot / Iw;
+  for (int kk = 0; kk < NV; ++kk) qv[kk] = f * gv[kk];
+  qv[0][0] = -f * dot / Iw;
+  return true;
+}
+
+// The sum over the lanes of q times d.
+template <int NV>
+TS_INLINE double lanes_dot(const v4d* q, const v4d* d) {
+  v4d se = {};
+  for (int kk = 0; kk < NV; ++kk) se += q[kk] * d[kk];
+  return (se[0] + se[1]) + (se[2] + se[3]);
+}
+
 template <Simd L, int G, typename D>
 TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* gp, const D* dp, const D* np,
                                const std::vector<double*>& gtabs, D* gdp, D* gnp, int64_t t0, int64_t t1) {
@@ -851,22 +873,10 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
               v4d val[NV], dd[3][NV], gv[NV], qv[NV];
               out_grad<NV>(gp, n, C, P, s0 + i, gv);
               tent_read_v<L, NV>(tab + fo, tx, ty, val, dd, geo);
-              const double Iw = val[0][0];
-              if (!(Iw > 0.0)) continue;
-              const double f = w / Iw;
-              v4d acc = {};
-              for (int kk = 0; kk < NV; ++kk) acc += gv[kk] * val[kk];
-              const double dot = (acc[0] + acc[1]) + (acc[2] + acc[3]);
-              dW[which] += g.wt[k] * dot / Iw;
-              for (int kk = 0; kk < NV; ++kk) qv[kk] = f * gv[kk];
-              qv[0][0] = -f * dot / Iw;
+              if (!read_adjoint<NV>(val, gv, w, g.wt[k], dW[which], qv)) continue;
               if (Gt) tent_scatter_v<L, NV>(Gt + fo, tx, ty, qv);
               if (geo)
-                for (int e = 0; e < 3; ++e) {
-                  v4d se = {};
-                  for (int kk = 0; kk < NV; ++kk) se += qv[kk] * dd[e][kk];
-                  bb.ge[j][e][i] = (se[0] + se[1]) + (se[2] + se[3]);
-                }
+                for (int e = 0; e < 3; ++e) bb.ge[j][e][i] = lanes_dot<NV>(qv, dd[e]);
               continue;
             }
             for (int64_t c0 = 0; c0 < cp; c0 += G) {
@@ -917,23 +927,10 @@ TS_INLINE void backward_chunks(const Args& a, const double* tab, const double* g
             v4d val[NV], dd[4][NV], gv[NV], qv[NV];
             out_grad<NV>(gp, n, C, P, s0 + i, gv);
             box_read_grad_v<NV>(tab + fo, ldc, cp, ax, ay, val, dd, geo);
-            const double Iw = val[0][0];
-            if (!(Iw > 0.0)) continue;
-            const double f = w / Iw;
-            v4d acc = {};
-            for (int kk = 0; kk < NV; ++kk) acc += gv[kk] * val[kk];
-            const double dot = (acc[0] + acc[1]) + (acc[2] + acc[3]);
-            dW[which] += g.wt[k] * dot / Iw;
-            for (int kk = 0; kk < NV; ++kk) qv[kk] = f * gv[kk];
-            qv[0][0] = -f * dot / Iw;
+            if (!read_adjoint<NV>(val, gv, w, g.wt[k], dW[which], qv)) continue;
             if (Gt) box_scatter_v<NV>(Gt + fo, ldc, cp, ax, ay, qv);
-            if (geo) {
-              for (int e = 0; e < 4; ++e) {
-                v4d se = {};
-                for (int kk = 0; kk < NV; ++kk) se += qv[kk] * dd[e][kk];
-                bb.ge[j][e][i] = (se[0] + se[1]) + (se[2] + se[3]);
-              }
-            }
+            if (geo)
+              for (int e = 0; e < 4; ++e) bb.ge[j][e][i] = lanes_dot<NV>(qv, dd[e]);
             continue;
           }
           for (int64_t c0 = 0; c0 < cp; c0 += G) {

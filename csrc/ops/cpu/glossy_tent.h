@@ -25,7 +25,7 @@ namespace {
 
 // tab (N, 2, S+2, S+2, cp): F2 of x = (dw, L_0 dw, ..., L_{C-1} dw, 0...) per face, nodes 0..S+1.
 // CP: the lane count cp, as a std::integral_constant where it is 4 (C <= 3, the common case: the
-// channel loops unrolled and vectorised) or an int64_t.
+// channel loops unrolled) or an int64_t.
 template <typename F, typename CP>
 void build_tent_tables_cp(int64_t N, int64_t C, int64_t S, CP cp_, const F* faces, const double* sa, double* tab) {
   const int64_t cp = cp_;
@@ -145,8 +145,8 @@ void reverse_tent_tables(int64_t N, int64_t C, int64_t S, int64_t cp, const doub
 
 // The 6 cells and weights of the tents of directions [0, cnt) along one axis, their three taps
 // X - H, X, X + H (nodes 0..S+1): idx[e][i], w[e][i], and with Grads the derivatives of the
-// weights with respect to X in dw[e][i] (with respect to H: (a - 1) dw for tap a). One loop a tap
-// over the directions, so that it vectorises.
+// weights with respect to X in dw[e][i] (with respect to H: (a - 1) dw for tap a): one loop a tap
+// over the directions.
 template <bool Grads, int B>
 TS_INLINE void tent_axes(const double* __restrict X, const double* __restrict H, int cnt, int32_t S,
                          int32_t (*__restrict idx)[B], double (*__restrict w)[B], double (*__restrict dw)[B]) {
