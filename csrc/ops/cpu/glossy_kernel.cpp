@@ -402,6 +402,9 @@ struct TentCells {
   double w[6], d[6];
 };
 
+// d(tap)/dH of a tent axis's 6 cells (taps X - H, X, X + H, two cells each).
+constexpr double kTapDH[6] = {-1.0, -1.0, 0.0, 0.0, 1.0, 1.0};
+
 TS_INLINE void tent_cells(const ForwardBlock& b, int j, int i, int64_t ldc, int64_t cp, bool grads, TentCells& ax,
                           TentCells& ay) {
   for (int e = 0; e < 6; ++e) {
@@ -420,7 +423,6 @@ TS_INLINE void tent_cells(const ForwardBlock& b, int j, int i, int64_t ldc, int6
 template <typename V, int NX, typename W>
 TS_INLINE void tent_sums(const double* tab, const int64_t* ox, const W* wx, const W* dx, const W* hx,
                          const TentCells& ay, bool grads, V s[5]) {
-  constexpr double sg[6] = {-1.0, -1.0, 0.0, 0.0, 1.0, 1.0};
   constexpr int VW = static_cast<int>(sizeof(V) / sizeof(double));
   for (int k = 0; k < 5; ++k) s[k] = V{};
   for (int b = 0; b < 6; ++b) {
@@ -439,7 +441,7 @@ TS_INLINE void tent_sums(const double* tab, const int64_t* ox, const W* wx, cons
       s[1] += ay.w[b] * rX;
       s[2] += ay.w[b] * rH;
       s[3] += ay.d[b] * r;
-      s[4] += (sg[b] * ay.d[b]) * r;
+      s[4] += (kTapDH[b] * ay.d[b]) * r;
     }
   }
 }
@@ -451,15 +453,16 @@ TS_INLINE void tent_sums(const double* tab, const int64_t* ox, const W* wx, cons
 template <Simd L, int NV>
 TS_INLINE void tent_read_v(const double* tab, const TentCells& ax, const TentCells& ay, v4d* __restrict v,
                            v4d (*__restrict d)[NV], bool grads) {
-  constexpr double sg[6] = {-1.0, -1.0, 0.0, 0.0, 1.0, 1.0};  // d(tap)/dH
   if constexpr (L == Simd::Avx512 && NV == 1) {
     int64_t ox[3];
     v8d wx[3], dx[3], hx[3], s[5];
     for (int a = 0; a < 3; ++a) {
       ox[a] = ax.i[2 * a];
       wx[a] = halves(ax.w[2 * a], ax.w[2 * a + 1]);
-      dx[a] = halves(ax.d[2 * a], ax.d[2 * a + 1]);
-      hx[a] = sg[2 * a] * dx[a];
+      if (grads) {
+        dx[a] = halves(ax.d[2 * a], ax.d[2 * a + 1]);
+        hx[a] = kTapDH[2 * a] * dx[a];
+      }
     }
     tent_sums<v8d, 3>(tab, ox, wx, dx, hx, ay, grads, s);
     v[0] = add_halves(s[0]);
@@ -471,7 +474,8 @@ TS_INLINE void tent_read_v(const double* tab, const TentCells& ax, const TentCel
     return;
   }
   double hx[6];
-  for (int a = 0; a < 6; ++a) hx[a] = sg[a] * ax.d[a];
+  if (grads)
+    for (int a = 0; a < 6; ++a) hx[a] = kTapDH[a] * ax.d[a];
   for (int q = 0; q < NV; ++q) {
     v4d s[5];
     tent_sums<v4d, 6>(tab + 4 * q, ax.i, ax.w, ax.d, hx, ay, grads, s);
@@ -790,11 +794,13 @@ TS_INLINE void block_adjoint(const Geometry& g, const D* __restrict dp, const D*
 // from the pending stores and waits for them to reach the cache).
 template <int NV>
 TS_INLINE void out_grad(const double* gp, int64_t n, int64_t C, int64_t P, int64_t s, v4d* gv) {
-  for (int kk = 0; kk < NV; ++kk)
+  for (int kk = 0; kk < NV; ++kk) {
+    gv[kk] = v4d{};
     for (int l = 0; l < 4; ++l) {
       const int64_t c = 4 * kk + l - 1;
-      gv[kk][l] = c >= 0 && c < C ? gp[(n * C + c) * P + s] : 0.0;
+      if (c >= 0 && c < C) gv[kk][l] = gp[(n * C + c) * P + s];
     }
+  }
 }
 
 // The adjoint of one lookup's normalised read in registers (one group): from its cells val (lane 0
